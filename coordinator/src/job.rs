@@ -1,0 +1,144 @@
+//! A job as the scheduler holds it, and its state: an enum with the data each state needs, so that impossible
+//! combinations (a lease without a deadline, a failure without an error) cannot be written down.
+
+use crate::plan::Gate;
+use std::sync::Arc;
+use tokio::time::Instant;
+
+pub type JobIx = u32;
+pub type WorkerIx = u32;
+pub type KindIx = u16;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GateOutcome {
+    /// The stage has no gate.
+    Open,
+    Accepted,
+    Rejected,
+}
+
+impl GateOutcome {
+    pub fn lets_dependents_run(self) -> bool {
+        !matches!(self, GateOutcome::Rejected)
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GateOutcome::Open => "",
+            GateOutcome::Accepted => "accepted",
+            GateOutcome::Rejected => "rejected",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lease {
+    pub worker: WorkerIx,
+    /// Fencing token with the job id: only the holder of the current attempt may report on it.
+    pub attempt: u32,
+    pub deadline: Instant,
+    pub leased_ms: i64,
+    pub progress: f32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobState {
+    /// Waiting for `waiting` dependencies to succeed (and pass their gate).
+    Blocked { waiting: u32 },
+    /// In its kind's ready queue.
+    Ready,
+    /// Failed retryably; becomes ready at `until`.
+    Backoff { until: Instant },
+    Leased(Lease),
+    Succeeded { attempt: u32, gate: GateOutcome },
+    Failed { attempt: u32, error: Arc<str> },
+    /// A dependency failed, was skipped, cancelled or rejected by its gate.
+    Skipped,
+    Cancelled,
+}
+
+/// The buckets status counts jobs in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bucket {
+    Blocked = 0,
+    Ready = 1,
+    Leased = 2,
+    Accepted = 3,
+    Rejected = 4,
+    Failed = 5,
+    Skipped = 6,
+    Cancelled = 7,
+}
+
+pub const BUCKETS: usize = 8;
+
+impl JobState {
+    pub fn bucket(&self) -> Bucket {
+        match self {
+            JobState::Blocked { .. } => Bucket::Blocked,
+            JobState::Ready | JobState::Backoff { .. } => Bucket::Ready,
+            JobState::Leased(_) => Bucket::Leased,
+            JobState::Succeeded { gate: GateOutcome::Rejected, .. } => Bucket::Rejected,
+            JobState::Succeeded { .. } => Bucket::Accepted,
+            JobState::Failed { .. } => Bucket::Failed,
+            JobState::Skipped => Bucket::Skipped,
+            JobState::Cancelled => Bucket::Cancelled,
+        }
+    }
+
+    pub fn is_terminal(&self) -> bool {
+        matches!(self, JobState::Succeeded { .. } | JobState::Failed { .. } | JobState::Skipped | JobState::Cancelled)
+    }
+
+    /// Succeeded and not refused by its gate: dependents may use it.
+    pub fn satisfies_dependents(&self) -> bool {
+        matches!(self, JobState::Succeeded { gate, .. } if gate.lets_dependents_run())
+    }
+
+    /// Terminal in a way that dooms its dependents.
+    pub fn dooms_dependents(&self) -> bool {
+        self.is_terminal() && !self.satisfies_dependents()
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            JobState::Blocked { .. } => "blocked",
+            JobState::Ready | JobState::Backoff { .. } => "ready",
+            JobState::Leased(_) => "leased",
+            JobState::Succeeded { .. } => "succeeded",
+            JobState::Failed { .. } => "failed",
+            JobState::Skipped => "skipped",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Artifact {
+    pub name: String,
+    pub sha256: String,
+    pub size: u64,
+    pub uri: String,
+}
+
+#[derive(Debug, Clone)]
+pub struct Job {
+    pub id: Arc<str>,
+    pub kind: KindIx,
+    pub params: Arc<str>,
+    /// (stage index, creation order): lower runs first.
+    pub priority: (u16, u32),
+    pub max_attempts: u32,
+    pub gate: Option<Gate>,
+    pub deps: Box<[JobIx]>,
+    pub dependents: Vec<JobIx>,
+    /// (campaign index, stage index) of every campaign that planned this job.
+    pub memberships: Vec<(u32, u16)>,
+    pub state: JobState,
+    /// Highest attempt number handed out so far (the fencing counter; never decreases).
+    pub attempt: u32,
+    /// Attempts charged against `max_attempts` since the last manual retry.
+    pub tries: u32,
+    pub result: Option<Arc<str>>,
+    pub artifacts: Vec<Artifact>,
+    pub busy_s: f64,
+}

@@ -1,0 +1,419 @@
+//! The owner task: the only code that touches the scheduler. RPC handlers send it `Command`s; it applies them,
+//! hands the resulting rows to the store writer, and replies with a `Commit` that the handler awaits before
+//! answering, so nothing is acknowledged before it is durable. A timer drives lease expiry, backoff and long-polls.
+
+use crate::error::CoordError;
+use crate::job::{Bucket, JobState};
+use crate::plan::Plan;
+use crate::sched::{CompletionReport, Grant, Outcome, Resources, Scheduler, SubmitResult, WorkerState};
+use crate::store::{Commit, Writer};
+use cacti_proto::v1 as pb;
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot};
+use tokio::time::Instant;
+
+type Reply<T> = oneshot::Sender<Result<Durable<T>, CoordError>>;
+
+/// A reply value and the commit it depends on.
+pub struct Durable<T> {
+    pub value: T,
+    pub commit: Option<Commit>,
+}
+
+impl<T> Durable<T> {
+    /// Waits until the state this reply reports is committed.
+    pub async fn wait(self) -> Result<T, CoordError> {
+        if let Some(c) = self.commit {
+            match c.await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => return Err(CoordError::InvalidArgument(format!("not committed: {e}"))),
+                Err(_) => return Err(CoordError::ShuttingDown),
+            }
+        }
+        Ok(self.value)
+    }
+}
+
+pub struct RegisterArgs {
+    pub name: String,
+    pub resources: Resources,
+    pub slots: u32,
+    pub kinds: Vec<String>,
+}
+
+pub struct Failure {
+    pub job_id: String,
+    pub attempt: u32,
+    pub error: String,
+    pub retryable: bool,
+}
+
+pub struct JobFilter {
+    pub campaign: String,
+    pub stage: String,
+    pub state: String,
+    pub kind: String,
+    pub limit: u32,
+    pub offset: u32,
+}
+
+pub type ProgressReport = (String, u32, f32, Vec<(String, i64, f64)>);
+
+pub enum Command {
+    Register { args: RegisterArgs, reply: Reply<String> },
+    Lease { worker: String, max: u32, wait: Duration, reply: Reply<Vec<Grant>> },
+    Heartbeat { worker: String, progress: Vec<ProgressReport>, reply: Reply<(Vec<(String, u32)>, i64)> },
+    Complete { worker: String, reports: Vec<CompletionReport>, reply: Reply<Vec<Outcome>> },
+    Fail { worker: String, failures: Vec<Failure>, reply: Reply<Vec<Outcome>> },
+    Release { worker: String, tokens: Vec<(String, u32)>, deregister: bool, reply: Reply<Vec<Outcome>> },
+    Submit { plan: Box<Plan>, spec_text: String, reply: Reply<SubmitResult> },
+    Status { campaign: String, reply: Reply<Vec<pb::CampaignStatus>> },
+    ListJobs { filter: JobFilter, reply: Reply<(Vec<pb::JobInfo>, u64)> },
+    ListWorkers { reply: Reply<Vec<pb::WorkerInfo>> },
+    Cancel { campaign: String, reply: Reply<u64> },
+    Retry { campaign: String, reply: Reply<u64> },
+}
+
+/// Handle used by the gRPC services to reach the owner task.
+#[derive(Clone)]
+pub struct OwnerHandle {
+    tx: mpsc::Sender<Command>,
+}
+
+impl OwnerHandle {
+    /// Sends a command built around a reply channel and waits for its durable answer.
+    pub async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, CoordError> {
+        let (tx, rx) = oneshot::channel();
+        self.tx.send(make(tx)).await.map_err(|_| CoordError::ShuttingDown)?;
+        let durable = rx.await.map_err(|_| CoordError::ShuttingDown)??;
+        durable.wait().await
+    }
+}
+
+struct Waiter {
+    worker: u32,
+    max: u32,
+    until: Instant,
+    reply: Reply<Vec<Grant>>,
+}
+
+struct Owner {
+    sched: Scheduler,
+    writer: Writer,
+    acks: Vec<oneshot::Sender<Result<(), String>>>,
+    waiters: Vec<Waiter>,
+    /// Something may have become ready since waiters were last served.
+    dirty: bool,
+}
+
+/// Starts the owner task. Long-polls never wait past `max_wait`.
+pub fn spawn_owner(sched: Scheduler, writer: Writer) -> (OwnerHandle, tokio::task::JoinHandle<()>) {
+    let (tx, rx) = mpsc::channel(4096);
+    let owner = Owner { sched, writer, acks: Vec::new(), waiters: Vec::new(), dirty: true };
+    let handle = tokio::spawn(owner.run(rx));
+    (OwnerHandle { tx }, handle)
+}
+
+fn not_found(what: &'static str, id: &str) -> CoordError {
+    CoordError::NotFound { what, id: id.to_string() }
+}
+
+impl Owner {
+    async fn run(mut self, mut rx: mpsc::Receiver<Command>) {
+        // any writes produced while restoring (derived states) go out first
+        self.flush();
+        let mut cmds = Vec::with_capacity(256);
+        loop {
+            let now = Instant::now();
+            let next = self.sched.tick(now);
+            self.dirty |= self.sched.has_writes();
+            self.serve_waiters(now);
+            self.flush();
+            let waiter_next = self.waiters.iter().map(|w| w.until).min();
+            let wake = [next, waiter_next, Some(now + Duration::from_secs(1))].into_iter().flatten().min().unwrap_or(now);
+            tokio::select! {
+                n = rx.recv_many(&mut cmds, 256) => {
+                    if n == 0 {
+                        break;
+                    }
+                    let now = Instant::now();
+                    for cmd in cmds.drain(..) {
+                        self.handle(cmd, now);
+                    }
+                }
+                _ = tokio::time::sleep_until(wake) => {}
+            }
+        }
+        for w in self.waiters.drain(..) {
+            let _ = w.reply.send(Err(CoordError::ShuttingDown));
+        }
+        self.flush();
+    }
+
+    /// Sends the rows produced so far to the writer, with the acks of the replies that depend on them.
+    fn flush(&mut self) {
+        let writes = self.sched.take_writes();
+        let acks = std::mem::take(&mut self.acks);
+        self.writer.submit(writes, acks);
+    }
+
+    fn commit(&mut self) -> Option<Commit> {
+        let (tx, rx) = oneshot::channel();
+        self.acks.push(tx);
+        Some(rx)
+    }
+
+    fn reply<T>(&mut self, reply: Reply<T>, value: Result<T, CoordError>) {
+        let value = value.map(|v| Durable { value: v, commit: self.commit() });
+        let _ = reply.send(value);
+    }
+
+    fn worker(&self, id: &str) -> Result<u32, CoordError> {
+        self.sched.worker(id).ok_or_else(|| not_found("worker", id))
+    }
+
+    fn serve_waiters(&mut self, now: Instant) {
+        if self.waiters.is_empty() {
+            self.dirty = false;
+            return;
+        }
+        let waiters = std::mem::take(&mut self.waiters);
+        for w in waiters {
+            let grants = if self.dirty || now >= w.until { self.sched.lease(w.worker, w.max, now) } else { Vec::new() };
+            if !grants.is_empty() || now >= w.until {
+                self.reply(w.reply, Ok(grants));
+            } else {
+                self.waiters.push(w);
+            }
+        }
+        self.dirty = false;
+    }
+
+    fn handle(&mut self, cmd: Command, now: Instant) {
+        match cmd {
+            Command::Register { args, reply } => {
+                let id = self.sched.register_worker(args.name, args.resources, args.slots, args.kinds, now);
+                self.reply(reply, Ok(id.to_string()));
+            }
+            Command::Lease { worker, max, wait, reply } => {
+                let wx = match self.worker(&worker) {
+                    Ok(wx) => wx,
+                    Err(e) => return self.reply(reply, Err(e)),
+                };
+                self.sched.touch_worker(wx, now);
+                let grants = self.sched.lease(wx, max, now);
+                if grants.is_empty() && !wait.is_zero() {
+                    self.waiters.push(Waiter { worker: wx, max, until: now + wait, reply });
+                } else {
+                    self.reply(reply, Ok(grants));
+                }
+            }
+            Command::Heartbeat { worker, progress, reply } => {
+                let r = self.worker(&worker).map(|wx| self.sched.heartbeat(wx, &progress, now));
+                // heartbeats change nothing that must be durable first: answer without waiting for a commit
+                let _ = reply.send(r.map(|value| Durable { value, commit: None }));
+            }
+            Command::Complete { worker, reports, reply } => {
+                let r = self.worker(&worker).map(|wx| {
+                    reports.into_iter().map(|rep| self.sched.complete(wx, rep, now)).collect::<Vec<_>>()
+                });
+                self.dirty = true;
+                self.reply(reply, r);
+            }
+            Command::Fail { worker, failures, reply } => {
+                let r = self.worker(&worker).map(|wx| {
+                    failures
+                        .into_iter()
+                        .map(|f| self.sched.fail(wx, &f.job_id, f.attempt, f.error, f.retryable, now))
+                        .collect::<Vec<_>>()
+                });
+                self.dirty = true;
+                self.reply(reply, r);
+            }
+            Command::Release { worker, tokens, deregister, reply } => {
+                let r = self.worker(&worker).map(|wx| {
+                    let out = tokens.iter().map(|(j, a)| self.sched.release(wx, j, *a, now)).collect::<Vec<_>>();
+                    if deregister {
+                        self.sched.deregister_worker(wx, now);
+                        self.waiters.retain(|w| w.worker != wx);
+                    }
+                    out
+                });
+                self.dirty = true;
+                self.reply(reply, r);
+            }
+            Command::Submit { plan, spec_text, reply } => {
+                let r = self.sched.add_campaign(&plan, &spec_text, now);
+                tracing::info!(campaign = %r.campaign_id, created = r.created, jobs = r.jobs_total, new = r.jobs_new, "campaign submitted");
+                self.dirty = true;
+                self.reply(reply, Ok(r));
+            }
+            Command::Status { campaign, reply } => {
+                let r = self.status(&campaign);
+                let _ = reply.send(r.map(|value| Durable { value, commit: None }));
+            }
+            Command::ListJobs { filter, reply } => {
+                let r = self.list_jobs(&filter);
+                let _ = reply.send(r.map(|value| Durable { value, commit: None }));
+            }
+            Command::ListWorkers { reply } => {
+                let _ = reply.send(Ok(Durable { value: self.list_workers(), commit: None }));
+            }
+            Command::Cancel { campaign, reply } => {
+                let r = self.resolve_campaign(&campaign).map(|c| self.sched.cancel(c, now));
+                self.reply(reply, r);
+            }
+            Command::Retry { campaign, reply } => {
+                let r = self.resolve_campaign(&campaign).map(|c| self.sched.retry(c, now));
+                self.dirty = true;
+                self.reply(reply, r);
+            }
+        }
+    }
+
+    /// Finds a campaign by id, unique id prefix, or unique name.
+    fn resolve_campaign(&self, key: &str) -> Result<u32, CoordError> {
+        if let Some(c) = self.sched.campaign(key) {
+            return Ok(c);
+        }
+        let matches: Vec<u32> = self
+            .sched
+            .campaigns
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| (key.len() >= 4 && c.id.starts_with(key)) || c.name == key)
+            .map(|(i, _)| i as u32)
+            .collect();
+        match matches.as_slice() {
+            [c] => Ok(*c),
+            [] => Err(not_found("campaign", key)),
+            _ => Err(CoordError::InvalidArgument(format!("`{key}` matches {} campaigns: give more of the id", matches.len()))),
+        }
+    }
+
+    fn status(&self, key: &str) -> Result<Vec<pb::CampaignStatus>, CoordError> {
+        let list: Vec<u32> = if key.is_empty() {
+            (0..self.sched.campaigns.len() as u32).collect()
+        } else {
+            vec![self.resolve_campaign(key)?]
+        };
+        Ok(list
+            .into_iter()
+            .map(|c| {
+                let camp = &self.sched.campaigns[c as usize];
+                let stages = camp
+                    .stages
+                    .iter()
+                    .enumerate()
+                    .map(|(i, name)| {
+                        let n = &camp.counts[i];
+                        let g = |b: Bucket| n[b as usize];
+                        pb::StageCounts {
+                            name: name.clone(),
+                            total: n.iter().sum(),
+                            blocked: g(Bucket::Blocked),
+                            ready: g(Bucket::Ready),
+                            leased: g(Bucket::Leased),
+                            succeeded: g(Bucket::Accepted) + g(Bucket::Rejected),
+                            failed: g(Bucket::Failed),
+                            skipped: g(Bucket::Skipped),
+                            cancelled: g(Bucket::Cancelled),
+                            accepted: g(Bucket::Accepted),
+                            rejected: g(Bucket::Rejected),
+                            busy_seconds: camp.busy_s[i],
+                        }
+                    })
+                    .collect();
+                pb::CampaignStatus {
+                    id: camp.id.to_string(),
+                    name: camp.name.clone(),
+                    state: camp.state.as_str().to_string(),
+                    stages,
+                    created_unix_ms: camp.created_ms as u64,
+                    started_unix_ms: camp.started_ms.unwrap_or(0) as u64,
+                    finished_unix_ms: camp.finished_ms.unwrap_or(0) as u64,
+                }
+            })
+            .collect())
+    }
+
+    fn list_jobs(&self, f: &JobFilter) -> Result<(Vec<pb::JobInfo>, u64), CoordError> {
+        let limit = if f.limit == 0 { 100 } else { f.limit.min(10_000) } as usize;
+        let campaigns: Vec<u32> = if f.campaign.is_empty() {
+            (0..self.sched.campaigns.len() as u32).collect()
+        } else {
+            vec![self.resolve_campaign(&f.campaign)?]
+        };
+        let valid = ["", "blocked", "ready", "leased", "succeeded", "failed", "skipped", "cancelled"];
+        if !valid.contains(&f.state.as_str()) {
+            return Err(CoordError::InvalidArgument(format!("unknown state `{}`: use one of {}", f.state, valid[1..].join(", "))));
+        }
+        let mut out = Vec::new();
+        let mut total = 0u64;
+        let mut seen = std::collections::HashSet::new();
+        for c in campaigns {
+            let camp = &self.sched.campaigns[c as usize];
+            for &ix in &camp.jobs {
+                if !seen.insert(ix) {
+                    continue;
+                }
+                let job = &self.sched.jobs[ix as usize];
+                let stage = job.memberships.iter().find(|m| m.0 == c).map(|m| camp.stages[m.1 as usize].as_str()).unwrap_or("");
+                let kind = &self.sched.kinds[job.kind as usize];
+                if (!f.stage.is_empty() && f.stage != stage)
+                    || (!f.state.is_empty() && f.state != job.state.name())
+                    || (!f.kind.is_empty() && &f.kind != kind)
+                {
+                    continue;
+                }
+                total += 1;
+                if total <= f.offset as u64 || out.len() >= limit {
+                    continue;
+                }
+                let (worker, progress, error, gate) = match &job.state {
+                    JobState::Leased(l) => (self.sched.workers[l.worker as usize].id.to_string(), l.progress as f64, String::new(), ""),
+                    JobState::Failed { error, .. } => (String::new(), 0.0, error.to_string(), ""),
+                    JobState::Succeeded { gate, .. } => (String::new(), 1.0, String::new(), gate.as_str()),
+                    _ => (String::new(), 0.0, String::new(), ""),
+                };
+                out.push(pb::JobInfo {
+                    id: job.id.to_string(),
+                    kind: kind.clone(),
+                    stage: stage.to_string(),
+                    state: job.state.name().to_string(),
+                    attempt: job.attempt,
+                    max_attempts: job.max_attempts,
+                    worker_id: worker,
+                    params_json: job.params.to_string(),
+                    result_json: job.result.as_deref().unwrap_or("").to_string(),
+                    error,
+                    progress,
+                    gate: gate.to_string(),
+                });
+            }
+        }
+        Ok((out, total))
+    }
+
+    fn list_workers(&self) -> Vec<pb::WorkerInfo> {
+        self.sched
+            .workers
+            .iter()
+            .map(|w| pb::WorkerInfo {
+                id: w.id.to_string(),
+                name: w.name.clone(),
+                resources: Some(pb::Resources { cores: w.resources.cores, memory_mb: w.resources.memory_mb, gpus: w.resources.gpus }),
+                slots: w.slots,
+                kinds: w.kind_names.clone(),
+                state: match w.state {
+                    WorkerState::Active => "active",
+                    WorkerState::Gone => "gone",
+                }
+                .to_string(),
+                leases: w.leases,
+                last_seen_unix_ms: self.sched.clock.unix_ms(w.last_seen) as u64,
+                completed: w.completed,
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,199 @@
+//! The planner: turns a validated `CampaignSpec` into a DAG of jobs with deterministic ids.
+//!
+//! A job id is a hash of (kind, canonical parameters, ids of the jobs it depends on), so the same work planned twice,
+//! by the same campaign or by a larger one that shares it, is the same job and is never redone.
+
+use crate::spec::{BenchStage, CampaignSpec, DepPattern};
+use serde_json::json;
+use sha2::{Digest, Sha256};
+
+/// A predicate on a finished job's result deciding whether its dependents may run.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Gate {
+    /// Field of the result JSON (top-level number) that is compared.
+    pub metric: String,
+    /// Accepted iff `result[metric] >= min`.
+    pub min: f64,
+}
+
+impl Gate {
+    /// Evaluates the gate on a result; a missing or non-numeric metric is a rejection.
+    pub fn accepts(&self, result: &serde_json::Value) -> bool {
+        result.get(&self.metric).and_then(|v| v.as_f64()).is_some_and(|v| v >= self.min)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedJob {
+    pub id: String,
+    pub kind: String,
+    /// Index into `Plan::stages`; earlier stages run first.
+    pub stage: u16,
+    pub params_json: String,
+    /// Indices into `Plan::jobs`.
+    pub deps: Vec<u32>,
+    pub max_attempts: u32,
+    pub gate: Option<Gate>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    pub campaign_id: String,
+    pub name: String,
+    pub stages: Vec<String>,
+    pub jobs: Vec<PlannedJob>,
+    pub artifact_store: Option<String>,
+    pub backoff_initial_ms: u64,
+    pub backoff_max_ms: u64,
+}
+
+/// Hex of the first 16 bytes of sha256 over the parts, each length-prefixed.
+pub fn hash_id(parts: &[&[u8]]) -> String {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update((p.len() as u64).to_le_bytes());
+        h.update(p);
+    }
+    hex::encode(&h.finalize()[..16])
+}
+
+fn job_id(kind: &str, params_json: &str, dep_ids: &[&str]) -> String {
+    let mut parts: Vec<&[u8]> = vec![kind.as_bytes(), params_json.as_bytes()];
+    let mut deps = dep_ids.to_vec();
+    deps.sort_unstable();
+    parts.extend(deps.iter().map(|d| d.as_bytes()));
+    hash_id(&parts)
+}
+
+/// Plans every job of a campaign. The spec has been validated, so every reference resolves.
+pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
+    let f = &spec.file;
+    let mut stages = Vec::new();
+    let mut jobs: Vec<PlannedJob> = Vec::new();
+    // first job index of each stage, and its count
+    let mut ranges: Vec<(String, u32, u32)> = Vec::new();
+    if let Some(bench) = &f.bench {
+        for st in &bench.stages {
+            let stage = stages.len() as u16;
+            stages.push(st.name.clone());
+            let start = jobs.len() as u32;
+            plan_bench_stage(bench.seed, st, stage, f.retry.max_attempts, &ranges, &mut jobs);
+            ranges.push((st.name.clone(), start, st.count as u32));
+        }
+    }
+    Plan {
+        campaign_id: hash_id(&[b"campaign", spec_text_normalized.as_bytes()]),
+        name: f.campaign.name.clone(),
+        stages,
+        jobs,
+        artifact_store: f.storage.as_ref().map(|s| s.artifacts.clone()),
+        backoff_initial_ms: f.retry.backoff_initial_ms,
+        backoff_max_ms: f.retry.backoff_max_ms,
+    }
+}
+
+fn plan_bench_stage(
+    seed: u64,
+    st: &BenchStage,
+    stage: u16,
+    default_attempts: u32,
+    ranges: &[(String, u32, u32)],
+    jobs: &mut Vec<PlannedJob>,
+) {
+    let kind = st.work.kind();
+    let dep_ranges: Vec<(u32, u32)> = st
+        .depends_on
+        .iter()
+        .filter_map(|d| ranges.iter().find(|r| &r.0 == d).map(|r| (r.1, r.2)))
+        .collect();
+    let gate = st.gate_min_score.map(|min| Gate { metric: "score".into(), min });
+    for i in 0..st.count {
+        let params = json!({
+            "seed": seed,
+            "stage": st.name,
+            "index": i,
+            "duration_ms": st.duration_ms,
+            "fail_prob": st.fail_prob,
+            "artifact_bytes": st.artifact_bytes,
+        })
+        .to_string();
+        let mut deps = Vec::new();
+        for &(start, count) in &dep_ranges {
+            match st.deps {
+                DepPattern::Each => deps.push(start + (i % count as u64) as u32),
+                DepPattern::All => deps.extend(start..start + count),
+            }
+        }
+        let dep_ids: Vec<&str> = deps.iter().map(|&d| jobs[d as usize].id.as_str()).collect();
+        let id = job_id(kind, &params, &dep_ids);
+        jobs.push(PlannedJob {
+            id,
+            kind: kind.to_string(),
+            stage,
+            params_json: params,
+            deps,
+            max_attempts: st.max_attempts.unwrap_or(default_attempts),
+            gate: gate.clone(),
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(text: &str) -> CampaignSpec {
+        CampaignSpec::parse("t.toml", text).unwrap()
+    }
+
+    const TEXT: &str = r#"
+[campaign]
+name = "p"
+[[bench.stages]]
+name = "a"
+count = 4
+work = "noop"
+[[bench.stages]]
+name = "b"
+count = 3
+work = "noop"
+depends_on = ["a"]
+[[bench.stages]]
+name = "c"
+count = 2
+work = "noop"
+depends_on = ["b"]
+deps = "all"
+"#;
+
+    #[test]
+    fn shapes_and_determinism() {
+        let p = plan(&spec(TEXT), "x");
+        assert_eq!(p.jobs.len(), 9);
+        assert_eq!(p.jobs[4].deps, vec![0]);
+        assert_eq!(p.jobs[6].deps, vec![2]);
+        assert_eq!(p.jobs[7].deps, vec![4, 5, 6]);
+        let q = plan(&spec(TEXT), "x");
+        assert_eq!(p, q);
+        let ids: std::collections::HashSet<_> = p.jobs.iter().map(|j| &j.id).collect();
+        assert_eq!(ids.len(), 9, "ids are distinct");
+    }
+
+    #[test]
+    fn shared_prefix_shares_ids() {
+        let small = plan(&spec(TEXT), "x");
+        let bigger = TEXT.replace("count = 4", "count = 8");
+        let big = plan(&spec(&bigger), "y");
+        // the first 4 jobs of stage a are the same work
+        assert_eq!(small.jobs[..4], big.jobs[..4]);
+        assert_ne!(small.campaign_id, big.campaign_id);
+    }
+
+    #[test]
+    fn gate_accepts() {
+        let g = Gate { metric: "score".into(), min: 0.5 };
+        assert!(g.accepts(&json!({"score": 0.5})));
+        assert!(!g.accepts(&json!({"score": 0.4})));
+        assert!(!g.accepts(&json!({})));
+    }
+}

@@ -1,0 +1,141 @@
+//! Starting and stopping a coordinator: open the store, rebuild the scheduler, start the writer and owner tasks,
+//! and serve the worker, control, health and reflection services behind the token check.
+
+use crate::error::CoordError;
+use crate::grpc::{ControlSvc, WorkerSvc};
+use crate::owner::{OwnerHandle, spawn_owner};
+use crate::sched::{Clock, SchedConfig, Scheduler};
+use crate::store::{Store, spawn_writer};
+use cacti_proto::v1 as pb;
+use cacti_proto::{AUTH_HEADER, FILE_DESCRIPTOR_SET, MAX_MESSAGE_BYTES};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::oneshot;
+use tonic::service::interceptor::InterceptedService;
+use tonic::{Request, Status};
+
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    pub listen: SocketAddr,
+    pub db: PathBuf,
+    /// Default artifact store for campaigns that name none.
+    pub artifacts: String,
+    pub token: Option<String>,
+    pub lease_ttl: Duration,
+    pub insecure: bool,
+}
+
+/// Refuses every RPC that does not carry the configured token.
+#[derive(Clone)]
+pub struct Auth {
+    expected: Option<Arc<str>>,
+}
+
+impl Auth {
+    pub fn new(token: Option<&str>) -> Self {
+        Self { expected: token.map(|t| format!("Bearer {t}").into()) }
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(expected) = &self.expected else { return Ok(req) };
+        match req.metadata().get(AUTH_HEADER).map(|v| v.as_bytes()) {
+            Some(got) if constant_time_eq(got, expected.as_bytes()) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("invalid token")),
+            None => Err(Status::unauthenticated("this coordinator requires a token: set CACTI_TOKEN or --token-file")),
+        }
+    }
+}
+
+/// A running coordinator.
+pub struct Running {
+    pub addr: SocketAddr,
+    pub owner: OwnerHandle,
+    shutdown: Option<oneshot::Sender<()>>,
+    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    owner_task: tokio::task::JoinHandle<()>,
+    writer_task: tokio::task::JoinHandle<crate::store::WriterStats>,
+}
+
+impl Running {
+    /// Stops serving, lets the owner flush, and waits for the last commit.
+    pub async fn stop(mut self) -> crate::store::WriterStats {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        let _ = self.server.await;
+        drop(self.owner);
+        let _ = self.owner_task.await;
+        self.writer_task.await.unwrap_or_default()
+    }
+}
+
+fn is_loopback(addr: &SocketAddr) -> bool {
+    addr.ip().is_loopback()
+}
+
+/// Opens the database, rebuilds the scheduler from it and starts serving.
+pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
+    if cfg.token.is_none() && !is_loopback(&cfg.listen) && !cfg.insecure {
+        return Err(CoordError::InvalidArgument(format!(
+            "refusing to listen on {} without a token: set CACTI_TOKEN or --token-file, or pass --insecure",
+            cfg.listen
+        )));
+    }
+    crate::spec::validate_store_url(&cfg.artifacts).map_err(|m| CoordError::InvalidArgument(format!("--artifacts: {m}")))?;
+    if cfg.lease_ttl < Duration::from_millis(500) {
+        return Err(CoordError::InvalidArgument("--lease-ttl must be at least 500ms".into()));
+    }
+    let store = Store::open(&cfg.db).await?;
+    let loaded = store.load().await?;
+    let now = tokio::time::Instant::now();
+    let sched_cfg = SchedConfig { lease_ttl: cfg.lease_ttl, worker_gone_after: cfg.lease_ttl * 3 };
+    let (jobs, campaigns) = (loaded.jobs.len(), loaded.campaigns.len());
+    let sched = Scheduler::restore(Clock::system(now), sched_cfg, rand::random(), loaded, now)?;
+    tracing::info!(db = %cfg.db.display(), jobs, campaigns, "state rebuilt from the database");
+    let (writer, writer_task) = spawn_writer(store);
+    let (owner, owner_task) = spawn_owner(sched, writer);
+
+    let listener = tokio::net::TcpListener::bind(cfg.listen)
+        .await
+        .map_err(|e| CoordError::InvalidArgument(format!("cannot listen on {}: {e}", cfg.listen)))?;
+    let addr = listener.local_addr().map_err(|e| CoordError::InvalidArgument(e.to_string()))?;
+    let auth = Auth::new(cfg.token.as_deref());
+    let worker = pb::worker_service_server::WorkerServiceServer::new(WorkerSvc {
+        owner: owner.clone(),
+        lease_ttl: cfg.lease_ttl,
+        artifact_store: cfg.artifacts.as_str().into(),
+    })
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let control = pb::control_service_server::ControlServiceServer::new(ControlSvc { owner: owner.clone() })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<pb::worker_service_server::WorkerServiceServer<WorkerSvc>>().await;
+    health_reporter.set_serving::<pb::control_service_server::ControlServiceServer<ControlSvc>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| CoordError::InvalidArgument(format!("reflection: {e}")))?;
+    let (tx, rx) = oneshot::channel::<()>();
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let router = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .add_service(InterceptedService::new(worker, auth.clone()))
+        .add_service(InterceptedService::new(control, auth.clone()))
+        .add_service(InterceptedService::new(health, auth.clone()))
+        .add_service(InterceptedService::new(reflection, auth));
+    let server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
+        let _ = rx.await;
+    }));
+    tracing::info!(%addr, lease_ttl_ms = cfg.lease_ttl.as_millis() as u64, "coordinator listening");
+    Ok(Running { addr, owner, shutdown: Some(tx), server, owner_task, writer_task })
+}

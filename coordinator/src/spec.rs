@@ -1,0 +1,478 @@
+//! The campaign file: its TOML shape (serde, unknown keys refused) and the one validation pass that turns a parsed
+//! file into a `CampaignSpec` or a `SpecError` naming file, line, column and the offending key.
+//!
+//! Stage sections (`[collect]`, `[augment]`, ...) are added by the stages' own issues; `[bench]` describes DAGs of
+//! synthetic jobs used to exercise and measure the scheduler.
+
+use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, HashSet};
+use std::fmt;
+
+/// Largest campaign file accepted (bytes).
+pub const MAX_SPEC_BYTES: usize = 4 * 1024 * 1024;
+/// Upper bound on the jobs one campaign may plan (protects the coordinator's memory).
+pub const MAX_JOBS: u64 = 2_000_000;
+/// Upper bound on dependency edges one campaign may plan.
+pub const MAX_EDGES: u64 = 20_000_000;
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignFile {
+    pub campaign: CampaignSection,
+    #[serde(default)]
+    pub storage: Option<StorageSection>,
+    #[serde(default)]
+    pub retry: RetrySection,
+    #[serde(default)]
+    pub bench: Option<BenchSection>,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignSection {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct StorageSection {
+    /// Object store URL for this campaign's artifacts: `file:///abs/dir`, `file://./rel/dir`, `s3://bucket/prefix`,
+    /// `memory://`. Absent: the coordinator's default store.
+    pub artifacts: String,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RetrySection {
+    #[serde(default = "default_max_attempts")]
+    pub max_attempts: u32,
+    #[serde(default = "default_backoff_initial_ms")]
+    pub backoff_initial_ms: u64,
+    #[serde(default = "default_backoff_max_ms")]
+    pub backoff_max_ms: u64,
+}
+
+fn default_max_attempts() -> u32 {
+    3
+}
+fn default_backoff_initial_ms() -> u64 {
+    1_000
+}
+fn default_backoff_max_ms() -> u64 {
+    60_000
+}
+
+impl Default for RetrySection {
+    fn default() -> Self {
+        Self {
+            max_attempts: default_max_attempts(),
+            backoff_initial_ms: default_backoff_initial_ms(),
+            backoff_max_ms: default_backoff_max_ms(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BenchSection {
+    /// Varies every job id: the same file with another seed is a new set of jobs.
+    #[serde(default)]
+    pub seed: u64,
+    pub stages: Vec<BenchStage>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Hash)]
+#[serde(rename_all = "snake_case")]
+pub enum BenchWork {
+    /// Returns at once: measures the control plane alone.
+    Noop,
+    /// Sleeps for the duration (an I/O-bound job).
+    Sleep,
+    /// Spins on the CPU for the duration (a compute-bound job).
+    Busy,
+}
+
+impl BenchWork {
+    pub fn kind(self) -> &'static str {
+        match self {
+            BenchWork::Noop => "bench.noop",
+            BenchWork::Sleep => "bench.sleep",
+            BenchWork::Busy => "bench.busy",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Hash, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DepPattern {
+    /// Job i depends on job i mod n of each named stage.
+    #[default]
+    Each,
+    /// Every job depends on every job of each named stage (fan-in).
+    All,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BenchStage {
+    pub name: String,
+    pub count: u64,
+    #[serde(default = "default_work")]
+    pub work: BenchWork,
+    #[serde(default)]
+    pub duration_ms: u64,
+    /// Probability that one attempt fails (retryably); drawn deterministically from (job id, attempt).
+    #[serde(default)]
+    pub fail_prob: f64,
+    #[serde(default)]
+    pub depends_on: Vec<String>,
+    #[serde(default)]
+    pub deps: DepPattern,
+    /// Each job writes an artifact of this many bytes; dependents download and verify it.
+    #[serde(default)]
+    pub artifact_bytes: u64,
+    /// Gate: a job is accepted iff its result's `score` (uniform in [0, 1), drawn from its id) is >= this.
+    #[serde(default)]
+    pub gate_min_score: Option<f64>,
+    #[serde(default)]
+    pub max_attempts: Option<u32>,
+}
+
+fn default_work() -> BenchWork {
+    BenchWork::Sleep
+}
+
+/// A campaign file that passed validation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CampaignSpec {
+    pub file: CampaignFile,
+}
+
+/// Where in the file a problem is.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Position {
+    pub line: usize,
+    pub column: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub struct SpecError {
+    pub file: String,
+    pub position: Option<Position>,
+    /// Dotted path of the offending key, e.g. `bench.stages[2].depends_on`.
+    pub key: Option<String>,
+    pub message: String,
+}
+
+impl fmt::Display for SpecError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file)?;
+        if let Some(p) = &self.position {
+            write!(f, ":{}:{}", p.line, p.column)?;
+        }
+        write!(f, ": ")?;
+        if let Some(k) = &self.key {
+            write!(f, "key `{k}`: ")?;
+        }
+        write!(f, "{}", self.message)
+    }
+}
+
+/// One element of a key path, for locating a key in the source.
+#[derive(Debug, Clone)]
+enum Seg {
+    Key(String),
+    Index(usize),
+}
+
+fn path_string(path: &[Seg]) -> String {
+    let mut s = String::new();
+    for seg in path {
+        match seg {
+            Seg::Key(k) => {
+                if !s.is_empty() {
+                    s.push('.');
+                }
+                s.push_str(k);
+            }
+            Seg::Index(i) => s.push_str(&format!("[{i}]")),
+        }
+    }
+    s
+}
+
+fn line_col(text: &str, offset: usize) -> Position {
+    let offset = offset.min(text.len());
+    let before = &text[..offset];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rsplit('\n').next().map(|l| l.chars().count()).unwrap_or(0) + 1;
+    Position { line, column }
+}
+
+/// Finds the byte span of the key (or value) at `path` in the source, walking toml's spanned document.
+fn locate(text: &str, path: &[Seg]) -> Option<std::ops::Range<usize>> {
+    use toml::de::{DeTable, DeValue};
+    let doc = DeTable::parse(text).ok()?;
+    let mut table: &DeTable = doc.get_ref();
+    let mut value: Option<&toml::Spanned<DeValue>> = None;
+    let mut span = None;
+    for seg in path {
+        match seg {
+            Seg::Key(k) => {
+                if let Some(v) = value {
+                    match v.get_ref() {
+                        DeValue::Table(t) => table = t,
+                        _ => return span,
+                    }
+                }
+                let (key, v) = table.get_key_value(k.as_str())?;
+                span = Some(key.span());
+                value = Some(v);
+            }
+            Seg::Index(i) => match value?.get_ref() {
+                DeValue::Array(a) => {
+                    let v = a.get(*i)?;
+                    span = Some(v.span());
+                    value = Some(v);
+                }
+                _ => return span,
+            },
+        }
+    }
+    span
+}
+
+/// Extracts the key named in a serde message such as "unknown field `foo`, expected ..." or "missing field `bar`".
+fn key_from_message(message: &str) -> Option<String> {
+    let start = message.find('`')?;
+    let rest = &message[start + 1..];
+    let end = rest.find('`')?;
+    Some(rest[..end].to_string())
+}
+
+impl CampaignSpec {
+    /// Parses and validates a campaign file. `file` is only used to name the file in errors.
+    pub fn parse(file: &str, text: &str) -> Result<CampaignSpec, SpecError> {
+        if text.len() > MAX_SPEC_BYTES {
+            return Err(SpecError {
+                file: file.to_string(),
+                position: None,
+                key: None,
+                message: format!("file is {} bytes; at most {} are accepted", text.len(), MAX_SPEC_BYTES),
+            });
+        }
+        let parsed: CampaignFile = toml::from_str(text).map_err(|e| {
+            let message = e.message().trim().to_string();
+            SpecError {
+                file: file.to_string(),
+                position: e.span().map(|s| line_col(text, s.start)),
+                key: key_from_message(&message),
+                message,
+            }
+        })?;
+        let spec = CampaignSpec { file: parsed };
+        spec.validate().map_err(|(path, message)| SpecError {
+            file: file.to_string(),
+            position: locate(text, &path).map(|s| line_col(text, s.start)),
+            key: Some(path_string(&path)),
+            message,
+        })?;
+        Ok(spec)
+    }
+
+    pub fn name(&self) -> &str {
+        &self.file.campaign.name
+    }
+
+    /// The one validation pass: every semantic rule, with the key path of the first violation.
+    fn validate(&self) -> Result<(), (Vec<Seg>, String)> {
+        let k = |parts: &[&str]| parts.iter().map(|p| Seg::Key(p.to_string())).collect::<Vec<_>>();
+        let f = &self.file;
+        let name = f.campaign.name.trim();
+        if name.is_empty() || name.len() > 128 {
+            return Err((k(&["campaign", "name"]), "must be 1 to 128 characters".into()));
+        }
+        if let Some(s) = &f.storage {
+            validate_store_url(&s.artifacts).map_err(|m| (k(&["storage", "artifacts"]), m))?;
+        }
+        let r = &f.retry;
+        if !(1..=100).contains(&r.max_attempts) {
+            return Err((k(&["retry", "max_attempts"]), "must be between 1 and 100".into()));
+        }
+        if r.backoff_max_ms < r.backoff_initial_ms {
+            return Err((k(&["retry", "backoff_max_ms"]), "must be at least backoff_initial_ms".into()));
+        }
+        if r.backoff_max_ms > 24 * 3_600_000 {
+            return Err((k(&["retry", "backoff_max_ms"]), "must be at most one day".into()));
+        }
+        let Some(bench) = &f.bench else {
+            return Err((k(&["campaign"]), "the campaign has no stage: add a [bench] section".into()));
+        };
+        if bench.stages.is_empty() {
+            return Err((k(&["bench", "stages"]), "needs at least one [[bench.stages]]".into()));
+        }
+        let mut seen: HashMap<&str, usize> = HashMap::new();
+        let (mut jobs, mut edges) = (0u64, 0u64);
+        for (i, st) in bench.stages.iter().enumerate() {
+            let at = |key: &str| vec![Seg::Key("bench".into()), Seg::Key("stages".into()), Seg::Index(i), Seg::Key(key.into())];
+            let valid_name = !st.name.is_empty()
+                && st.name.len() <= 64
+                && st.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+            if !valid_name {
+                return Err((at("name"), "must be 1 to 64 characters of [A-Za-z0-9_-]".into()));
+            }
+            if seen.contains_key(st.name.as_str()) {
+                return Err((at("name"), format!("stage `{}` is defined twice", st.name)));
+            }
+            if st.count == 0 || st.count > MAX_JOBS {
+                return Err((at("count"), format!("must be between 1 and {MAX_JOBS}")));
+            }
+            if st.duration_ms > 3_600_000 {
+                return Err((at("duration_ms"), "must be at most 3600000 (one hour)".into()));
+            }
+            if st.work == BenchWork::Noop && st.duration_ms != 0 {
+                return Err((at("duration_ms"), "a noop stage takes no duration (use work = \"sleep\" or \"busy\")".into()));
+            }
+            if !(0.0..=1.0).contains(&st.fail_prob) {
+                return Err((at("fail_prob"), "must be a probability in [0, 1]".into()));
+            }
+            if st.artifact_bytes > 256 * 1024 * 1024 {
+                return Err((at("artifact_bytes"), "must be at most 268435456 (256 MiB)".into()));
+            }
+            if let Some(g) = st.gate_min_score
+                && !(0.0..=1.0).contains(&g)
+            {
+                return Err((at("gate_min_score"), "must be in [0, 1]".into()));
+            }
+            if let Some(m) = st.max_attempts
+                && !(1..=100).contains(&m)
+            {
+                return Err((at("max_attempts"), "must be between 1 and 100".into()));
+            }
+            let mut dup = HashSet::new();
+            for (j, d) in st.depends_on.iter().enumerate() {
+                let mut p = at("depends_on");
+                p.push(Seg::Index(j));
+                let Some(&di) = seen.get(d.as_str()) else {
+                    let msg = if bench.stages.iter().any(|s| &s.name == d) {
+                        format!("stage `{d}` is defined later: a stage may only depend on stages above it")
+                    } else {
+                        format!("no stage is named `{d}`")
+                    };
+                    return Err((p, msg));
+                };
+                if !dup.insert(d) {
+                    return Err((p, format!("stage `{d}` is listed twice")));
+                }
+                let dep_count = bench.stages[di].count;
+                edges += match st.deps {
+                    DepPattern::Each => st.count,
+                    DepPattern::All => st.count.saturating_mul(dep_count),
+                };
+            }
+            jobs += st.count;
+            if jobs > MAX_JOBS {
+                return Err((at("count"), format!("the campaign would plan more than {MAX_JOBS} jobs")));
+            }
+            if edges > MAX_EDGES {
+                return Err((at("deps"), format!("the campaign would plan more than {MAX_EDGES} dependency edges")));
+            }
+            seen.insert(&st.name, i);
+        }
+        Ok(())
+    }
+}
+
+/// Checks that an artifact store URL has a scheme this system can open.
+pub fn validate_store_url(url: &str) -> Result<(), String> {
+    let parsed = url::Url::parse(url).map_err(|e| format!("`{url}` is not a URL: {e}"))?;
+    match parsed.scheme() {
+        "file" | "memory" | "s3" => Ok(()),
+        other => Err(format!("scheme `{other}` is not supported: use file://, s3:// or memory://")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+[campaign]
+name = "t"
+
+[[bench.stages]]
+name = "a"
+count = 10
+work = "noop"
+
+[[bench.stages]]
+name = "b"
+count = 5
+work = "sleep"
+duration_ms = 1
+depends_on = ["a"]
+"#;
+
+    #[test]
+    fn good_file_parses() {
+        let s = CampaignSpec::parse("good.toml", GOOD).unwrap();
+        assert_eq!(s.name(), "t");
+        assert_eq!(s.file.bench.as_ref().unwrap().stages.len(), 2);
+        assert_eq!(s.file.retry.max_attempts, 3);
+    }
+
+    #[test]
+    fn unknown_key_names_line_column_and_key() {
+        let text = GOOD.replace("work = \"noop\"", "work = \"noop\"\ncolour = 3");
+        let e = CampaignSpec::parse("x.toml", &text).unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("colour"), "{e}");
+        assert_eq!(e.position, Some(Position { line: 9, column: 1 }), "{e}");
+        assert!(e.to_string().starts_with("x.toml:9:1: key `colour`"), "{e}");
+    }
+
+    #[test]
+    fn syntax_error_has_position() {
+        let e = CampaignSpec::parse("x.toml", "[campaign\nname = 1").unwrap_err();
+        assert!(e.position.is_some(), "{e}");
+    }
+
+    #[test]
+    fn unknown_dependency_is_located() {
+        let text = GOOD.replace("depends_on = [\"a\"]", "depends_on = [\"zz\"]");
+        let e = CampaignSpec::parse("x.toml", &text).unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("bench.stages[1].depends_on[0]"));
+        assert_eq!(e.position.as_ref().unwrap().line, 16, "{e}");
+        assert!(e.message.contains("zz"));
+    }
+
+    #[test]
+    fn semantic_errors() {
+        for (from, to, key) in [
+            ("count = 10", "count = 0", "bench.stages[0].count"),
+            ("name = \"b\"", "name = \"a\"", "bench.stages[1].name"),
+            ("duration_ms = 1", "duration_ms = 1\nfail_prob = 2.0", "bench.stages[1].fail_prob"),
+            ("name = \"t\"", "name = \"\"", "campaign.name"),
+        ] {
+            let e = CampaignSpec::parse("x.toml", &GOOD.replace(from, to)).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{e}");
+            assert!(e.position.is_some(), "{e}");
+        }
+    }
+
+    #[test]
+    fn wrong_type_and_missing_section() {
+        let e = CampaignSpec::parse("x.toml", &GOOD.replace("count = 10", "count = \"ten\"")).unwrap_err();
+        assert!(e.position.is_some(), "{e}");
+        let e = CampaignSpec::parse("x.toml", "[bench]\nstages = []\n").unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("campaign"), "{e}");
+    }
+
+    #[test]
+    fn bad_store_url() {
+        let text = format!("{GOOD}\n[storage]\nartifacts = \"ftp://x\"\n");
+        let e = CampaignSpec::parse("x.toml", &text).unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("storage.artifacts"));
+    }
+}

@@ -1,0 +1,411 @@
+//! The SQLite store (sqlx, WAL): schema migrations, the single writer task with group commit, and loading
+//! everything back on start so the scheduler can rebuild its queues.
+//!
+//! Group commit: the writer takes every batch waiting in its queue, writes them in one transaction with
+//! multi-row statements, commits once (one fsync), then acknowledges each batch. Throughput therefore grows with
+//! load instead of dying on fsync.
+
+use crate::records::*;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{QueryBuilder, Row, Sqlite, Transaction};
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database {path}: {source}")]
+    Open { path: String, source: sqlx::Error },
+    #[error("database migration failed: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("database error: {0}")]
+    Sql(#[from] sqlx::Error),
+    #[error("database writer has stopped")]
+    WriterGone,
+    #[error("corrupt row in {table}: {detail}")]
+    Corrupt { table: &'static str, detail: String },
+}
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+/// SQLite allows 32766 bound variables per statement; stay well below.
+const MAX_VARS: usize = 30_000;
+
+#[derive(Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens (creating if needed) the database file, in WAL mode with full fsync on commit, and migrates it.
+    pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        if let Some(dir) = path.parent()
+            && !dir.as_os_str().is_empty()
+        {
+            std::fs::create_dir_all(dir).map_err(|e| StoreError::Open {
+                path: path.display().to_string(),
+                source: sqlx::Error::Io(e),
+            })?;
+        }
+        let opts = SqliteConnectOptions::from_str("sqlite://")
+            .map_err(|e| StoreError::Open { path: path.display().to_string(), source: e })?
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(false);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(2)
+            .connect_with(opts)
+            .await
+            .map_err(|e| StoreError::Open { path: path.display().to_string(), source: e })?;
+        MIGRATOR.run(&pool).await?;
+        Ok(Store { pool })
+    }
+
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// Writes a group of batches in one transaction.
+    pub async fn write(&self, writes: &[Write]) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin().await?;
+        write_all(&mut tx, writes).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// A fingerprint of every table's content, to prove that refused input changed nothing.
+    pub async fn row_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
+        let mut out = Vec::new();
+        for t in ["campaigns", "jobs", "job_state", "campaign_jobs", "deps", "attempts", "workers", "artifacts", "metrics", "events"] {
+            let sql = format!("SELECT COUNT(*) FROM {t}");
+            let n: i64 = sqlx::query(sqlx::AssertSqlSafe(sql)).fetch_one(&self.pool).await?.get(0);
+            out.push((t.to_string(), n));
+        }
+        Ok(out)
+    }
+}
+
+/// Pushes rows of one table as multi-row INSERTs, chunked under SQLite's variable limit.
+async fn insert_rows<'a, T: 'a>(
+    tx: &mut Transaction<'static, Sqlite>,
+    head: &str,
+    tail: &str,
+    columns: usize,
+    rows: &[&'a T],
+    mut bind: impl FnMut(&mut sqlx::query_builder::Separated<'_, Sqlite, &'static str>, &'a T),
+) -> Result<(), StoreError> {
+    for chunk in rows.chunks((MAX_VARS / columns).max(1)) {
+        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(head);
+        qb.push_values(chunk.iter(), |mut b, row| bind(&mut b, row));
+        qb.push(tail);
+        qb.build().execute(&mut **tx).await?;
+    }
+    Ok(())
+}
+
+async fn write_all(tx: &mut Transaction<'static, Sqlite>, writes: &[Write]) -> Result<(), StoreError> {
+    let (mut camps, mut defs, mut cjobs, mut deps, mut states, mut attempts, mut events, mut workers, mut arts, mut metrics) =
+        (vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+    for w in writes {
+        match w {
+            Write::Campaign(r) => camps.push(r),
+            Write::JobDef(r) => defs.push(r),
+            Write::CampaignJob { .. } => cjobs.push(w),
+            Write::Dep { .. } => deps.push(w),
+            Write::State(r) => states.push(r),
+            Write::Attempt(r) => attempts.push(r),
+            Write::Event(r) => events.push(r),
+            Write::Worker(r) => workers.push(r),
+            Write::Artifact(r) => arts.push(r),
+            Write::Metric(r) => metrics.push(r),
+        }
+    }
+    // order: parents before children, so the database is consistent at every commit
+    insert_rows(tx, "INSERT OR REPLACE INTO campaigns (id, name, spec, stages_json, artifact_store, backoff_initial_ms, backoff_max_ms, state, created_ms, started_ms, finished_ms) ", "", 11, &camps, |b, r: &CampaignRow| {
+        b.push_bind(r.id.clone()).push_bind(r.name.clone()).push_bind(r.spec.clone()).push_bind(r.stages_json.clone())
+            .push_bind(r.artifact_store.clone()).push_bind(r.backoff_initial_ms).push_bind(r.backoff_max_ms)
+            .push_bind(r.state.clone()).push_bind(r.created_ms).push_bind(r.started_ms).push_bind(r.finished_ms);
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR IGNORE INTO jobs (id, kind, params, stage_index, max_attempts, gate_json, created_ms) ", "", 7, &defs, |b, r: &JobDefRow| {
+        b.push_bind(r.id.clone()).push_bind(r.kind.clone()).push_bind(r.params.clone()).push_bind(r.stage_index)
+            .push_bind(r.max_attempts).push_bind(r.gate_json.clone()).push_bind(r.created_ms);
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR IGNORE INTO campaign_jobs (campaign_id, job_id, stage, seq) ", "", 4, &cjobs, |b, w: &Write| {
+        if let Write::CampaignJob { campaign_id, job_id, stage, seq } = w {
+            b.push_bind(campaign_id.clone()).push_bind(job_id.clone()).push_bind(stage.clone()).push_bind(*seq);
+        }
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR IGNORE INTO deps (job_id, dep_id) ", "", 2, &deps, |b, w: &Write| {
+        if let Write::Dep { job_id, dep_id } = w {
+            b.push_bind(job_id.clone()).push_bind(dep_id.clone());
+        }
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR REPLACE INTO workers (id, name, cores, memory_mb, gpus, slots, kinds_json, registered_ms, last_seen_ms, state) ", "", 10, &workers, |b, r: &WorkerRow| {
+        b.push_bind(r.id.clone()).push_bind(r.name.clone()).push_bind(r.cores).push_bind(r.memory_mb).push_bind(r.gpus)
+            .push_bind(r.slots).push_bind(r.kinds_json.clone()).push_bind(r.registered_ms).push_bind(r.last_seen_ms).push_bind(r.state);
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR IGNORE INTO artifacts (sha256, size, uri, producer_job, name, created_ms) ", "", 6, &arts, |b, r: &ArtifactRow| {
+        b.push_bind(r.sha256.clone()).push_bind(r.size).push_bind(r.uri.clone()).push_bind(r.producer_job.clone())
+            .push_bind(r.name.clone()).push_bind(r.created_ms);
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR REPLACE INTO job_artifacts (job_id, name, sha256) ", "", 3, &arts, |b, r: &ArtifactRow| {
+        b.push_bind(r.producer_job.clone()).push_bind(r.name.clone()).push_bind(r.sha256.clone());
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR REPLACE INTO job_state (job_id, state, attempt, tries, worker_id, deadline_ms, not_before_ms, result, accepted, error, busy_s, updated_ms) ", "", 12, &states, |b, r: &StateRow| {
+        b.push_bind(r.job_id.clone()).push_bind(r.state).push_bind(r.attempt).push_bind(r.tries).push_bind(r.worker_id.clone())
+            .push_bind(r.deadline_ms).push_bind(r.not_before_ms).push_bind(r.result.clone()).push_bind(r.accepted)
+            .push_bind(r.error.clone()).push_bind(r.busy_s).push_bind(r.updated_ms);
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR REPLACE INTO attempts (job_id, attempt, worker_id, leased_ms, ended_ms, outcome, error, busy_s) ", "", 8, &attempts, |b, r: &AttemptRow| {
+        b.push_bind(r.job_id.clone()).push_bind(r.attempt).push_bind(r.worker_id.clone()).push_bind(r.leased_ms)
+            .push_bind(r.ended_ms).push_bind(r.outcome).push_bind(r.error.clone()).push_bind(r.busy_s);
+    })
+    .await?;
+    insert_rows(tx, "INSERT OR REPLACE INTO metrics (job_id, name, step, value) ", "", 4, &metrics, |b, r: &MetricRow| {
+        b.push_bind(r.job_id.clone()).push_bind(r.name.clone()).push_bind(r.step).push_bind(r.value);
+    })
+    .await?;
+    insert_rows(tx, "INSERT INTO events (ts_ms, job_id, campaign_id, kind, attempt, worker_id, detail) ", "", 7, &events, |b, r: &EventRow| {
+        b.push_bind(r.ts_ms).push_bind(r.job_id.clone()).push_bind(r.campaign_id.clone()).push_bind(r.kind)
+            .push_bind(r.attempt).push_bind(r.worker_id.clone()).push_bind(r.detail.clone());
+    })
+    .await?;
+    Ok(())
+}
+
+/// A group of writes and who to tell once they are durable.
+pub struct Batch {
+    pub writes: Vec<Write>,
+    pub acks: Vec<oneshot::Sender<Result<(), String>>>,
+}
+
+/// Resolves once the writes it was handed out for are committed.
+pub type Commit = oneshot::Receiver<Result<(), String>>;
+
+#[derive(Clone)]
+pub struct Writer {
+    tx: mpsc::UnboundedSender<Batch>,
+}
+
+impl Writer {
+    /// Queues writes; every ack fires once they (and everything queued before) are committed.
+    pub fn submit(&self, writes: Vec<Write>, acks: Vec<oneshot::Sender<Result<(), String>>>) {
+        if writes.is_empty() && acks.is_empty() {
+            return;
+        }
+        if let Err(mpsc::error::SendError(batch)) = self.tx.send(Batch { writes, acks }) {
+            for ack in batch.acks {
+                let _ = ack.send(Err("database writer has stopped".into()));
+            }
+        }
+    }
+}
+
+/// Statistics of the writer, for the benchmark and logs.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct WriterStats {
+    pub commits: u64,
+    pub rows: u64,
+}
+
+/// Starts the one writer task. A failed commit is fatal: the coordinator's memory is then ahead of its
+/// database, so the process exits and a restart rebuilds from what was committed.
+pub fn spawn_writer(store: Store) -> (Writer, tokio::task::JoinHandle<WriterStats>) {
+    let (tx, mut rx) = mpsc::unbounded_channel::<Batch>();
+    let handle = tokio::spawn(async move {
+        let mut stats = WriterStats::default();
+        let mut batches: Vec<Batch> = Vec::new();
+        let mut writes: Vec<Write> = Vec::new();
+        loop {
+            if rx.recv_many(&mut batches, 4096).await == 0 {
+                break;
+            }
+            for b in batches.iter_mut() {
+                writes.append(&mut b.writes);
+            }
+            let result = if writes.is_empty() { Ok(()) } else { store.write(&writes).await };
+            match &result {
+                Ok(()) => {
+                    if !writes.is_empty() {
+                        stats.commits += 1;
+                        stats.rows += writes.len() as u64;
+                    }
+                }
+                Err(e) => {
+                    tracing::error!(error = %e, rows = writes.len(), "commit failed; exiting so a restart rebuilds from the database");
+                    for ack in batches.drain(..).flat_map(|b| b.acks) {
+                        let _ = ack.send(Err(e.to_string()));
+                    }
+                    std::process::exit(70);
+                }
+            }
+            writes.clear();
+            for ack in batches.drain(..).flat_map(|b| b.acks) {
+                let _ = ack.send(Ok(()));
+            }
+        }
+        stats
+    });
+    (Writer { tx }, handle)
+}
+
+// ---------------------------------------------------------------------- loading
+
+pub struct LoadedJob {
+    pub def: JobDefRow,
+    pub state: StateRow,
+    pub deps: Vec<String>,
+    pub artifacts: Vec<ArtifactRow>,
+}
+
+pub struct Loaded {
+    pub campaigns: Vec<(CampaignRow, Vec<(String, String)>)>,
+    /// In creation order (topological).
+    pub jobs: Vec<LoadedJob>,
+    pub workers: Vec<WorkerRow>,
+}
+
+fn state_name(s: &str) -> Result<&'static str, StoreError> {
+    Ok(match s {
+        "blocked" => "blocked",
+        "ready" => "ready",
+        "leased" => "leased",
+        "succeeded" => "succeeded",
+        "failed" => "failed",
+        "skipped" => "skipped",
+        "cancelled" => "cancelled",
+        other => return Err(StoreError::Corrupt { table: "job_state", detail: format!("unknown state `{other}`") }),
+    })
+}
+
+impl Store {
+    /// Reads everything the scheduler needs to rebuild itself.
+    pub async fn load(&self) -> Result<Loaded, StoreError> {
+        let p = &self.pool;
+        let mut jobs = Vec::new();
+        let mut index = std::collections::HashMap::new();
+        let rows = sqlx::query(
+            "SELECT j.id, j.kind, j.params, j.stage_index, j.max_attempts, j.gate_json, j.created_ms, \
+             s.state, s.attempt, s.tries, s.worker_id, s.deadline_ms, s.not_before_ms, s.result, s.accepted, s.error, s.busy_s, s.updated_ms \
+             FROM jobs j JOIN job_state s ON s.job_id = j.id ORDER BY j.seq",
+        )
+        .fetch_all(p)
+        .await?;
+        for r in rows {
+            let id: String = r.get(0);
+            index.insert(id.clone(), jobs.len());
+            jobs.push(LoadedJob {
+                def: JobDefRow {
+                    id: id.clone(),
+                    kind: r.get(1),
+                    params: r.get(2),
+                    stage_index: r.get(3),
+                    max_attempts: r.get(4),
+                    gate_json: r.get(5),
+                    created_ms: r.get(6),
+                },
+                state: StateRow {
+                    job_id: id,
+                    state: state_name(r.get::<&str, _>(7))?,
+                    attempt: r.get(8),
+                    tries: r.get(9),
+                    worker_id: r.get(10),
+                    deadline_ms: r.get(11),
+                    not_before_ms: r.get(12),
+                    result: r.get(13),
+                    accepted: r.get(14),
+                    error: r.get(15),
+                    busy_s: r.get(16),
+                    updated_ms: r.get(17),
+                },
+                deps: Vec::new(),
+                artifacts: Vec::new(),
+            });
+        }
+        for r in sqlx::query("SELECT job_id, dep_id FROM deps").fetch_all(p).await? {
+            let job: String = r.get(0);
+            if let Some(&i) = index.get(&job) {
+                jobs[i].deps.push(r.get(1));
+            }
+        }
+        let arts = sqlx::query(
+            "SELECT ja.job_id, ja.name, a.sha256, a.size, a.uri, a.created_ms FROM job_artifacts ja JOIN artifacts a ON a.sha256 = ja.sha256 ORDER BY ja.job_id, ja.name",
+        )
+        .fetch_all(p)
+        .await?;
+        for r in arts {
+            let job: String = r.get(0);
+            if let Some(&i) = index.get(&job) {
+                jobs[i].artifacts.push(ArtifactRow {
+                    producer_job: job,
+                    name: r.get(1),
+                    sha256: r.get(2),
+                    size: r.get(3),
+                    uri: r.get(4),
+                    created_ms: r.get(5),
+                });
+            }
+        }
+        let mut campaigns = Vec::new();
+        let camp_rows = sqlx::query(
+            "SELECT id, name, spec, stages_json, artifact_store, backoff_initial_ms, backoff_max_ms, state, created_ms, started_ms, finished_ms FROM campaigns ORDER BY created_ms, id",
+        )
+        .fetch_all(p)
+        .await?;
+        for r in camp_rows {
+            let row = CampaignRow {
+                id: r.get(0),
+                name: r.get(1),
+                spec: r.get(2),
+                stages_json: r.get(3),
+                artifact_store: r.get(4),
+                backoff_initial_ms: r.get(5),
+                backoff_max_ms: r.get(6),
+                state: r.get(7),
+                created_ms: r.get(8),
+                started_ms: r.get(9),
+                finished_ms: r.get(10),
+            };
+            let members = sqlx::query("SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq")
+                .bind(&row.id)
+                .fetch_all(p)
+                .await?
+                .into_iter()
+                .map(|m| (m.get(0), m.get(1)))
+                .collect();
+            campaigns.push((row, members));
+        }
+        let workers = sqlx::query(
+            "SELECT id, name, cores, memory_mb, gpus, slots, kinds_json, registered_ms, last_seen_ms, state FROM workers ORDER BY registered_ms, id",
+        )
+        .fetch_all(p)
+        .await?
+        .into_iter()
+        .map(|r| WorkerRow {
+            id: r.get(0),
+            name: r.get(1),
+            cores: r.get(2),
+            memory_mb: r.get(3),
+            gpus: r.get(4),
+            slots: r.get(5),
+            kinds_json: r.get(6),
+            registered_ms: r.get(7),
+            last_seen_ms: r.get(8),
+            state: if r.get::<&str, _>(9) == "gone" { "gone" } else { "active" },
+        })
+        .collect();
+        Ok(Loaded { campaigns, jobs, workers })
+    }
+}

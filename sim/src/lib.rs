@@ -1,0 +1,1 @@
+//! The simulated kitchen (built in its own issue).
