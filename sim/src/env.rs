@@ -1,0 +1,552 @@
+//! One environment: a kitchen plus a task, the action space, the control loop at 12.5 Hz
+//! (80 ms per control step, `substeps` physics steps each), observations, reward, success,
+//! reset with optional semantic randomization, and snapshots.
+//!
+//! Action spaces ([`ActionMode`]):
+//! - `JointVelocity` (default, the reference): 9 numbers in [-1, 1] scaled to joint velocities
+//!   (2 rad/s arm, 0.25 m/s fingers), integrated into position targets every control step.
+//! - `EndEffectorDelta`: 7 numbers in [-1, 1]: TCP translation (x 0.05 m), rotation vector
+//!   (x 0.2 rad) per control step, turned into joint targets by damped least-squares IK, and a
+//!   gripper opening (-1 closed .. 1 open). Offered for stage-1 experiments; the default stays
+//!   the reference space so experts remain comparable with the paper.
+
+use crate::kitchen::{
+    JOINT_LIMITS, JOINT_OBJECTS, Kitchen, OBJECT_DOF, PhysicsConfig, PhysicsState,
+};
+use crate::layout::Layout;
+use crate::rng::SplitMix64;
+use crate::robot::{self, ARM_DOF, Frame, IkParams, ROBOT_DOF};
+use crate::scene::SceneDescription;
+use crate::task::{self, CONTEXT_DIM, HORIZON, Task};
+use rapier3d::glamx::{DQuat, DVec3};
+use serde::{Deserialize, Serialize};
+
+/// Seconds per control step.
+pub const CONTROL_DT: f64 = 0.08;
+/// Joint velocity at action 1 (rad/s for the arm, m/s for each finger).
+pub const VELOCITY_SCALE: [f64; ROBOT_DOF] = [2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 0.25, 0.25];
+/// Observation length: robot q (9), robot qd (9), object DoFs (15), goal - DoFs (15),
+/// TCP position (3), target handle - TCP (3).
+pub const OBS_DIM: usize = 54;
+/// Largest lead of a joint target over the measured joint (rad or m): limits wind-up when blocked.
+const MAX_TARGET_LEAD: f64 = 0.3;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+pub enum ActionMode {
+    #[default]
+    JointVelocity,
+    EndEffectorDelta,
+}
+
+impl ActionMode {
+    pub fn dim(self) -> usize {
+        match self {
+            ActionMode::JointVelocity => ROBOT_DOF,
+            ActionMode::EndEffectorDelta => 7,
+        }
+    }
+}
+
+/// Environment settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EnvConfig {
+    pub action_mode: ActionMode,
+    /// Physics steps per control step; the physics dt is CONTROL_DT / substeps.
+    pub substeps: usize,
+    pub solver_iterations: usize,
+    pub horizon: usize,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            action_mode: ActionMode::JointVelocity,
+            substeps: 4,
+            solver_iterations: 4,
+            horizon: HORIZON,
+        }
+    }
+}
+
+/// Errors of the environment.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SimError {
+    #[error("action has {got} numbers, the action space has {expected}")]
+    ActionDim { expected: usize, got: usize },
+    #[error("action[{index}] is not finite ({value})")]
+    NonFiniteAction { index: usize, value: f64 },
+    #[error("episode is over after {0} steps; call reset")]
+    EpisodeOver(usize),
+    #[error("physics diverged (non-finite body pose)")]
+    Diverged,
+    #[error("batch of {got} doesn't match {expected} environments")]
+    BatchSize { expected: usize, got: usize },
+}
+
+/// Per-step extra information.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct StepInfo {
+    /// Control steps taken in this episode (after this step).
+    pub t: usize,
+    pub solved_steps: usize,
+    /// More than 5 solved steps so far.
+    pub success: bool,
+    /// The horizon is reached.
+    pub done: bool,
+    pub goal_error: f64,
+    pub tcp_to_handle: f64,
+}
+
+/// What a step returns.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Step {
+    pub observation: [f64; OBS_DIM],
+    pub reward: f64,
+    pub solved: bool,
+    pub info: StepInfo,
+}
+
+/// Optional semantic randomization at reset: non-target joints set to given values (their
+/// goals follow, since non-target goals are their initial values) and a kettle position.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct ResetOptions {
+    pub joints: [Option<f64>; JOINT_OBJECTS],
+    pub kettle_xy: Option<(f64, f64)>,
+}
+
+impl ResetOptions {
+    /// Up to `max_joints` non-target joints set uniformly in their ranges, drawn from `seed`.
+    pub fn semantic_random(task: Task, seed: u64, max_joints: usize) -> ResetOptions {
+        let mut rng = SplitMix64::new(seed ^ 0x5e3a_0f1c);
+        let mut o = ResetOptions::default();
+        let n = rng.below(max_joints.min(JOINT_OBJECTS - 1) as u64 + 1) as usize;
+        let mut chosen = 0;
+        while chosen < n {
+            let j = rng.below(JOINT_OBJECTS as u64) as usize;
+            if j == task.joint() || o.joints[j].is_some() {
+                continue;
+            }
+            o.joints[j] = Some(rng.uniform(JOINT_LIMITS[j].0, JOINT_LIMITS[j].1));
+            chosen += 1;
+        }
+        o
+    }
+}
+
+/// A full copy of an environment's dynamic state.
+#[derive(Clone)]
+pub struct Snapshot {
+    physics: PhysicsState,
+    ctl: Control,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Control {
+    q_target: [f64; ROBOT_DOF],
+    t: usize,
+    solved_steps: usize,
+    initial: [f64; OBJECT_DOF],
+    goal: [f64; OBJECT_DOF],
+    context: [f64; CONTEXT_DIM],
+    episode_seed: u64,
+}
+
+/// One kitchen environment.
+pub struct Env {
+    kitchen: Kitchen,
+    task: Task,
+    config: EnvConfig,
+    pristine: PhysicsState,
+    ctl: Control,
+}
+
+impl Env {
+    /// Create and reset an environment.
+    pub fn new(task: Task, layout_seed: u64, episode_seed: u64, config: EnvConfig) -> Env {
+        let physics = PhysicsConfig {
+            dt: (CONTROL_DT / config.substeps as f64) as f32,
+            solver_iterations: config.solver_iterations,
+            ..PhysicsConfig::default()
+        };
+        let kitchen = Kitchen::new(Layout::from_seed(layout_seed), physics);
+        let pristine = kitchen.state.clone();
+        let ctl = Control {
+            q_target: robot::RESET_POSE,
+            t: 0,
+            solved_steps: 0,
+            initial: [0.0; OBJECT_DOF],
+            goal: [0.0; OBJECT_DOF],
+            context: [0.0; CONTEXT_DIM],
+            episode_seed,
+        };
+        let mut env = Env {
+            kitchen,
+            task,
+            config,
+            pristine,
+            ctl,
+        };
+        env.reset(episode_seed);
+        env
+    }
+
+    pub fn task(&self) -> Task {
+        self.task
+    }
+    pub fn layout(&self) -> &Layout {
+        &self.kitchen.layout
+    }
+    pub fn config(&self) -> &EnvConfig {
+        &self.config
+    }
+    pub fn action_dim(&self) -> usize {
+        self.config.action_mode.dim()
+    }
+    pub fn kitchen(&self) -> &Kitchen {
+        &self.kitchen
+    }
+    pub fn goal(&self) -> &[f64; OBJECT_DOF] {
+        &self.ctl.goal
+    }
+    pub fn context(&self) -> &[f64; CONTEXT_DIM] {
+        &self.ctl.context
+    }
+    /// Object DoFs at the start of this episode.
+    pub fn initial_dofs(&self) -> &[f64; OBJECT_DOF] {
+        &self.ctl.initial
+    }
+    pub fn episode_seed(&self) -> u64 {
+        self.ctl.episode_seed
+    }
+    pub fn t(&self) -> usize {
+        self.ctl.t
+    }
+    pub fn solved_steps(&self) -> usize {
+        self.ctl.solved_steps
+    }
+    /// The robot joint targets the controller holds.
+    pub fn q_target(&self) -> &[f64; ROBOT_DOF] {
+        &self.ctl.q_target
+    }
+
+    /// Reset with the reference initial state and seeded reset-pose noise.
+    pub fn reset(&mut self, episode_seed: u64) -> [f64; OBS_DIM] {
+        self.reset_with(episode_seed, &ResetOptions::default())
+    }
+
+    /// Reset with semantic randomization.
+    pub fn reset_with(&mut self, episode_seed: u64, opts: &ResetOptions) -> [f64; OBS_DIM] {
+        self.kitchen.state.clone_from(&self.pristine);
+        let mut rng = SplitMix64::new(episode_seed ^ 0x7265_7365_74);
+        let mut q = robot::RESET_POSE;
+        for (i, qi) in q.iter_mut().enumerate() {
+            *qi += robot::RESET_NOISE_FRACTION * robot::joint_range(i) * rng.uniform(-1.0, 1.0);
+        }
+        robot::clamp_to_limits(&mut q, 0.0);
+        self.kitchen.set_robot_q(&q);
+        let mut base = self.kitchen.initial_object_dofs();
+        for (j, v) in opts.joints.iter().enumerate() {
+            if let Some(v) = v {
+                base[j] = v.clamp(JOINT_LIMITS[j].0, JOINT_LIMITS[j].1);
+            }
+        }
+        if let Some((x, y)) = opts.kettle_xy {
+            base[9] = x;
+            base[10] = y;
+        }
+        let initial = self.task.initial_dofs(&base);
+        self.kitchen.set_object_dofs(&initial);
+        let goal = self.task.goal(&initial);
+        let kettle = self.kitchen.kettle_pose();
+        let context = task::context_vector(&goal, &self.kitchen.object_poses(), kettle);
+        self.ctl = Control {
+            q_target: q,
+            t: 0,
+            solved_steps: 0,
+            initial,
+            goal,
+            context,
+            episode_seed,
+        };
+        self.kitchen.canonicalize();
+        self.observation()
+    }
+
+    /// Take one control step.
+    pub fn step(&mut self, action: &[f64]) -> Result<Step, SimError> {
+        let dim = self.action_dim();
+        if action.len() != dim {
+            return Err(SimError::ActionDim {
+                expected: dim,
+                got: action.len(),
+            });
+        }
+        if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
+            return Err(SimError::NonFiniteAction { index, value });
+        }
+        if self.ctl.t >= self.config.horizon {
+            return Err(SimError::EpisodeOver(self.ctl.t));
+        }
+        let q_meas = self.kitchen.robot_q();
+        let prev = self.ctl.q_target;
+        let mut next = prev;
+        match self.config.action_mode {
+            ActionMode::JointVelocity => {
+                for i in 0..ROBOT_DOF {
+                    next[i] += action[i].clamp(-1.0, 1.0) * VELOCITY_SCALE[i] * CONTROL_DT;
+                }
+            }
+            ActionMode::EndEffectorDelta => {
+                let a: [f64; 7] = std::array::from_fn(|i| action[i].clamp(-1.0, 1.0));
+                let fk = robot::forward(&prev);
+                let cur = Frame::from_mat(&fk.tcp);
+                let dp = DVec3::new(a[0], a[1], a[2]) * 0.05;
+                let dr = DVec3::new(a[3], a[4], a[5]) * 0.2;
+                let target = Frame {
+                    pos: cur.pos + dp,
+                    rot: (DQuat::from_scaled_axis(dr) * cur.rot).normalize(),
+                };
+                let sol = robot::solve_ik(
+                    &target,
+                    &prev,
+                    &IkParams {
+                        iterations: 8,
+                        posture_gain: 0.0,
+                        ..Default::default()
+                    },
+                );
+                next[..ARM_DOF].copy_from_slice(&sol.q);
+                let open = (a[6] + 1.0) / 2.0 * robot::LIMITS[7].1;
+                next[7] = open;
+                next[8] = open;
+            }
+        }
+        for i in 0..ROBOT_DOF {
+            // Joint-space speed limit, lead limit, then the joint limits themselves.
+            let max_dq = VELOCITY_SCALE[i] * CONTROL_DT;
+            next[i] = next[i].clamp(prev[i] - max_dq, prev[i] + max_dq);
+            next[i] = next[i].clamp(q_meas[i] - MAX_TARGET_LEAD, q_meas[i] + MAX_TARGET_LEAD);
+            next[i] = next[i].clamp(robot::LIMITS[i].0, robot::LIMITS[i].1);
+        }
+        let n = self.config.substeps;
+        let mut qd = [0.0; ROBOT_DOF];
+        for i in 0..ROBOT_DOF {
+            qd[i] = (next[i] - prev[i]) / CONTROL_DT;
+        }
+        for k in 1..=n {
+            let f = k as f64 / n as f64;
+            let mut q = [0.0; ROBOT_DOF];
+            for i in 0..ROBOT_DOF {
+                q[i] = prev[i] + (next[i] - prev[i]) * f;
+            }
+            self.kitchen.set_robot_targets(&q, &qd);
+            self.kitchen.step_physics();
+        }
+        if !self.kitchen.is_finite() {
+            return Err(SimError::Diverged);
+        }
+        self.ctl.q_target = next;
+        self.ctl.t += 1;
+        let dofs = self.kitchen.object_dofs();
+        let solved = task::is_solved(&dofs, &self.ctl.goal);
+        if solved {
+            self.ctl.solved_steps += 1;
+        }
+        let tcp_to_handle = (self.kitchen.handle_position(self.task.joint())
+            - self.kitchen.tcp_position())
+        .length();
+        let reward = task::dense_reward(&dofs, &self.ctl.goal, tcp_to_handle);
+        let info = StepInfo {
+            t: self.ctl.t,
+            solved_steps: self.ctl.solved_steps,
+            success: self.ctl.solved_steps > task::SUCCESS_MIN_SOLVED_STEPS,
+            done: self.ctl.t >= self.config.horizon,
+            goal_error: task::goal_error(&dofs, &self.ctl.goal),
+            tcp_to_handle,
+        };
+        Ok(Step {
+            observation: self.observation(),
+            reward,
+            solved,
+            info,
+        })
+    }
+
+    /// Whether the episode so far is a success (more than 5 solved steps).
+    pub fn success(&self) -> bool {
+        self.ctl.solved_steps > task::SUCCESS_MIN_SOLVED_STEPS
+    }
+
+    /// The current observation vector (layout in [`OBS_DIM`]).
+    pub fn observation(&self) -> [f64; OBS_DIM] {
+        let mut o = [0.0; OBS_DIM];
+        let q = self.kitchen.robot_q();
+        let qd = self.kitchen.robot_qd();
+        let dofs = self.kitchen.object_dofs();
+        o[..9].copy_from_slice(&q);
+        o[9..18].copy_from_slice(&qd);
+        o[18..33].copy_from_slice(&dofs);
+        for i in 0..OBJECT_DOF {
+            o[33 + i] = self.ctl.goal[i] - dofs[i];
+        }
+        let tcp = robot::forward(&q).tcp.transform_point3(DVec3::ZERO);
+        o[48..51].copy_from_slice(&tcp.to_array());
+        let h = self.kitchen.handle_position(self.task.joint()) - tcp;
+        o[51..54].copy_from_slice(&h.to_array());
+        o
+    }
+
+    /// The 15 object DoFs now.
+    pub fn object_dofs(&self) -> [f64; OBJECT_DOF] {
+        self.kitchen.object_dofs()
+    }
+
+    /// The scene for a renderer, at the current state.
+    pub fn scene(&self) -> SceneDescription {
+        let mut s = SceneDescription::default();
+        self.kitchen.write_scene(&mut s);
+        s
+    }
+
+    /// Write the scene into `out`, reusing its allocation.
+    pub fn write_scene(&self, out: &mut SceneDescription) {
+        self.kitchen.write_scene(out);
+    }
+
+    /// Copy the full dynamic state. Takes `&mut self` because it also canonicalizes the
+    /// stepping workspace, so that continuing from here and restoring here later give the
+    /// same trajectory bit for bit.
+    pub fn snapshot(&mut self) -> Snapshot {
+        self.kitchen.canonicalize();
+        Snapshot {
+            physics: self.kitchen.state.clone(),
+            ctl: self.ctl,
+        }
+    }
+
+    pub fn restore(&mut self, s: &Snapshot) {
+        self.kitchen.state.clone_from(&s.physics);
+        self.kitchen.canonicalize();
+        self.ctl = s.ctl;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_and_wrong_size_actions_are_refused() {
+        let mut env = Env::new(Task::LightOn, 3, 0, EnvConfig::default());
+        let mut a = [0.0; 9];
+        a[2] = f64::NAN;
+        assert!(matches!(
+            env.step(&a),
+            Err(SimError::NonFiniteAction { index: 2, .. })
+        ));
+        assert_eq!(
+            env.step(&[0.0; 3]),
+            Err(SimError::ActionDim {
+                expected: 9,
+                got: 3
+            })
+        );
+        assert!(
+            env.step(&[5.0; 9]).is_ok(),
+            "out-of-range actions are clipped"
+        );
+    }
+
+    #[test]
+    fn same_seeds_and_actions_give_the_same_trajectory() {
+        let run = || {
+            let mut env = Env::new(Task::SlideOpen, 11, 5, EnvConfig::default());
+            let mut out = vec![];
+            for t in 0..20 {
+                let a: Vec<f64> = (0..9).map(|i| ((t * 7 + i) as f64 * 0.37).sin()).collect();
+                out.push(env.step(&a).unwrap().observation);
+            }
+            out
+        };
+        assert_eq!(run(), run());
+    }
+
+    #[test]
+    fn snapshot_restore_replays_exactly() {
+        let mut env = Env::new(Task::KnobOn(1), 4, 2, EnvConfig::default());
+        for _ in 0..5 {
+            env.step(&[0.3; 9]).unwrap();
+        }
+        let snap = env.snapshot();
+        let a: Vec<_> = (0..10).map(|_| env.step(&[-0.5; 9]).unwrap()).collect();
+        env.restore(&snap);
+        let b: Vec<_> = (0..10).map(|_| env.step(&[-0.5; 9]).unwrap()).collect();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn reset_pose_has_bounded_seeded_noise() {
+        let e1 = Env::new(Task::LightOff, 1, 10, EnvConfig::default());
+        let e2 = Env::new(Task::LightOff, 1, 10, EnvConfig::default());
+        let e3 = Env::new(Task::LightOff, 1, 11, EnvConfig::default());
+        let q1 = e1.kitchen().robot_q();
+        assert_eq!(q1, e2.kitchen().robot_q());
+        assert_ne!(q1, e3.kitchen().robot_q());
+        for i in 0..ROBOT_DOF {
+            let bound = robot::RESET_NOISE_FRACTION * robot::joint_range(i) + 1e-5;
+            assert!((q1[i] - robot::RESET_POSE[i]).abs() <= bound, "joint {i}");
+        }
+        assert!(
+            (e1.object_dofs()[4] + 0.7).abs() < 1e-5,
+            "light_off starts on"
+        );
+    }
+
+    #[test]
+    fn joint_limits_hold_under_saturated_actions() {
+        let mut env = Env::new(
+            Task::LightOn,
+            2,
+            0,
+            EnvConfig {
+                horizon: 1000,
+                ..Default::default()
+            },
+        );
+        for sign in [1.0, -1.0] {
+            for _ in 0..60 {
+                env.step(&[sign; 9]).unwrap();
+                let q = env.kitchen().robot_q();
+                for i in 0..ROBOT_DOF {
+                    // The arm links and fingers press on furniture here; the fingers' limits are
+                    // allowed 5 mm of give under such contact.
+                    let tol = if i < ARM_DOF {
+                        0.02 * robot::joint_range(i)
+                    } else {
+                        0.005
+                    };
+                    assert!(
+                        q[i] >= robot::LIMITS[i].0 - tol && q[i] <= robot::LIMITS[i].1 + tol,
+                        "joint {i} = {}",
+                        q[i]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn semantic_randomization_moves_goals_with_joints() {
+        let t = Task::MicrowaveOpen;
+        let opts = ResetOptions::semantic_random(t, 3, 8);
+        let mut env = Env::new(t, 5, 0, EnvConfig::default());
+        env.reset_with(1, &opts);
+        let d = env.object_dofs();
+        for j in 0..JOINT_OBJECTS {
+            if j != t.joint() {
+                assert!((env.goal()[j] - d[j]).abs() < 1e-3, "joint {j}");
+            }
+        }
+        assert_eq!(env.goal()[t.joint()], -1.25);
+    }
+}
