@@ -20,7 +20,9 @@ pub enum CoordError {
 impl From<CoordError> for tonic::Status {
     fn from(e: CoordError) -> Self {
         match &e {
-            CoordError::Spec(_) | CoordError::InvalidArgument(_) => tonic::Status::invalid_argument(e.to_string()),
+            CoordError::Spec(_) | CoordError::InvalidArgument(_) => {
+                tonic::Status::invalid_argument(e.to_string())
+            }
             CoordError::NotFound { .. } => tonic::Status::not_found(e.to_string()),
             CoordError::Store(_) => tonic::Status::internal(e.to_string()),
             CoordError::ShuttingDown => tonic::Status::unavailable(e.to_string()),

@@ -56,19 +56,30 @@ fn worker_id(id: &str) -> Result<String, Status> {
 
 fn artifact(a: pb::ArtifactRef) -> Result<Artifact, Status> {
     if a.sha256.len() != 64 || !a.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return Err(bad(format!("artifact `{}`: sha256 must be 64 hex digits", a.name)));
+        return Err(bad(format!(
+            "artifact `{}`: sha256 must be 64 hex digits",
+            a.name
+        )));
     }
     if a.name.is_empty() || a.uri.is_empty() {
         return Err(bad("artifact needs a name and a uri"));
     }
-    Ok(Artifact { name: a.name, sha256: a.sha256.to_ascii_lowercase(), size: a.size, uri: a.uri })
+    Ok(Artifact {
+        name: a.name,
+        sha256: a.sha256.to_ascii_lowercase(),
+        size: a.size,
+        uri: a.uri,
+    })
 }
 
 fn metrics(ms: Vec<pb::Metric>) -> Result<Vec<(String, i64, f64)>, Status> {
     ms.into_iter()
         .map(|m| {
             if m.name.is_empty() || !m.value.is_finite() {
-                return Err(bad(format!("metric `{}` needs a name and a finite value", m.name)));
+                return Err(bad(format!(
+                    "metric `{}` needs a name and a finite value",
+                    m.name
+                )));
             }
             Ok((m.name, m.step, m.value))
         })
@@ -88,12 +99,20 @@ fn outcomes(os: Vec<Outcome>) -> Vec<i32> {
 }
 
 fn artifact_ref(a: &Artifact) -> pb::ArtifactRef {
-    pb::ArtifactRef { name: a.name.clone(), sha256: a.sha256.clone(), size: a.size, uri: a.uri.clone() }
+    pb::ArtifactRef {
+        name: a.name.clone(),
+        sha256: a.sha256.clone(),
+        size: a.size,
+        uri: a.uri.clone(),
+    }
 }
 
 #[tonic::async_trait]
 impl pb::worker_service_server::WorkerService for WorkerSvc {
-    async fn register(&self, req: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterResponse>, Status> {
+    async fn register(
+        &self,
+        req: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterResponse>, Status> {
         let r = req.into_inner();
         if r.name.is_empty() || r.name.len() > 256 {
             return Err(bad("worker name must be 1 to 256 characters"));
@@ -104,11 +123,18 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
         let res = r.resources.unwrap_or_default();
         let args = RegisterArgs {
             name: r.name,
-            resources: Resources { cores: res.cores, memory_mb: res.memory_mb, gpus: res.gpus },
+            resources: Resources {
+                cores: res.cores,
+                memory_mb: res.memory_mb,
+                gpus: res.gpus,
+            },
             slots: r.slots,
             kinds: r.kinds,
         };
-        let id = self.owner.call(|reply| Command::Register { args, reply }).await?;
+        let id = self
+            .owner
+            .call(|reply| Command::Register { args, reply })
+            .await?;
         let ttl = self.lease_ttl.as_millis() as u32;
         Ok(Response::new(pb::RegisterResponse {
             worker_id: id,
@@ -118,16 +144,30 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
         }))
     }
 
-    async fn lease(&self, req: Request<pb::LeaseRequest>) -> Result<Response<pb::LeaseResponse>, Status> {
+    async fn lease(
+        &self,
+        req: Request<pb::LeaseRequest>,
+    ) -> Result<Response<pb::LeaseResponse>, Status> {
         let r = req.into_inner();
         let worker = worker_id(&r.worker_id)?;
         let max = r.max_jobs.clamp(1, MAX_LEASE_BATCH);
         let wait = Duration::from_millis(r.wait_ms.min(MAX_WAIT_MS) as u64);
-        let grants = self.owner.call(|reply| Command::Lease { worker, max, wait, reply }).await?;
+        let grants = self
+            .owner
+            .call(|reply| Command::Lease {
+                worker,
+                max,
+                wait,
+                reply,
+            })
+            .await?;
         let leases = grants
             .into_iter()
             .map(|g| pb::JobLease {
-                token: Some(pb::LeaseToken { job_id: g.job_id.to_string(), attempt: g.attempt }),
+                token: Some(pb::LeaseToken {
+                    job_id: g.job_id.to_string(),
+                    attempt: g.attempt,
+                }),
                 kind: g.kind,
                 params_json: g.params.to_string(),
                 deadline_unix_ms: g.deadline_ms as u64,
@@ -139,35 +179,66 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
         Ok(Response::new(pb::LeaseResponse { leases }))
     }
 
-    async fn heartbeat(&self, req: Request<pb::HeartbeatRequest>) -> Result<Response<pb::HeartbeatResponse>, Status> {
+    async fn heartbeat(
+        &self,
+        req: Request<pb::HeartbeatRequest>,
+    ) -> Result<Response<pb::HeartbeatResponse>, Status> {
         let r = req.into_inner();
         let worker = worker_id(&r.worker_id)?;
         let mut progress = Vec::with_capacity(r.progress.len());
         for p in r.progress {
             let (job, attempt) = token(p.token)?;
-            let fraction = if p.fraction.is_finite() { p.fraction as f32 } else { 0.0 };
+            let fraction = if p.fraction.is_finite() {
+                p.fraction as f32
+            } else {
+                0.0
+            };
             progress.push((job, attempt, fraction, metrics(p.metrics)?));
         }
-        let (revoked, deadline) = self.owner.call(|reply| Command::Heartbeat { worker, progress, reply }).await?;
+        let (revoked, deadline) = self
+            .owner
+            .call(|reply| Command::Heartbeat {
+                worker,
+                progress,
+                reply,
+            })
+            .await?;
         Ok(Response::new(pb::HeartbeatResponse {
-            revoked: revoked.into_iter().map(|(job_id, attempt)| pb::LeaseToken { job_id, attempt }).collect(),
+            revoked: revoked
+                .into_iter()
+                .map(|(job_id, attempt)| pb::LeaseToken { job_id, attempt })
+                .collect(),
             deadline_unix_ms: deadline as u64,
         }))
     }
 
-    async fn complete(&self, req: Request<pb::CompleteRequest>) -> Result<Response<pb::CompleteResponse>, Status> {
+    async fn complete(
+        &self,
+        req: Request<pb::CompleteRequest>,
+    ) -> Result<Response<pb::CompleteResponse>, Status> {
         let r = req.into_inner();
         let worker = worker_id(&r.worker_id)?;
         let mut reports = Vec::with_capacity(r.completions.len());
         for c in r.completions {
             let (job_id, attempt) = token(c.token)?;
             if c.result_json.len() > MAX_RESULT_BYTES {
-                return Err(bad(format!("result of job {job_id} is {} bytes; at most {MAX_RESULT_BYTES}", c.result_json.len())));
+                return Err(bad(format!(
+                    "result of job {job_id} is {} bytes; at most {MAX_RESULT_BYTES}",
+                    c.result_json.len()
+                )));
             }
-            let text = if c.result_json.is_empty() { "{}".to_string() } else { c.result_json };
-            let value: serde_json::Value =
-                serde_json::from_str(&text).map_err(|e| bad(format!("result of job {job_id} is not JSON: {e}")))?;
-            let artifacts = c.artifacts.into_iter().map(artifact).collect::<Result<_, _>>()?;
+            let text = if c.result_json.is_empty() {
+                "{}".to_string()
+            } else {
+                c.result_json
+            };
+            let value: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| bad(format!("result of job {job_id} is not JSON: {e}")))?;
+            let artifacts = c
+                .artifacts
+                .into_iter()
+                .map(artifact)
+                .collect::<Result<_, _>>()?;
             reports.push(CompletionReport {
                 job_id,
                 attempt,
@@ -175,14 +246,30 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
                 result_value: value,
                 artifacts,
                 metrics: metrics(c.metrics)?,
-                busy_s: if c.busy_seconds.is_finite() { c.busy_seconds.max(0.0) } else { 0.0 },
+                busy_s: if c.busy_seconds.is_finite() {
+                    c.busy_seconds.max(0.0)
+                } else {
+                    0.0
+                },
             });
         }
-        let os = self.owner.call(|reply| Command::Complete { worker, reports, reply }).await?;
-        Ok(Response::new(pb::CompleteResponse { outcomes: outcomes(os) }))
+        let os = self
+            .owner
+            .call(|reply| Command::Complete {
+                worker,
+                reports,
+                reply,
+            })
+            .await?;
+        Ok(Response::new(pb::CompleteResponse {
+            outcomes: outcomes(os),
+        }))
     }
 
-    async fn fail(&self, req: Request<pb::FailRequest>) -> Result<Response<pb::FailResponse>, Status> {
+    async fn fail(
+        &self,
+        req: Request<pb::FailRequest>,
+    ) -> Result<Response<pb::FailResponse>, Status> {
         let r = req.into_inner();
         let worker = worker_id(&r.worker_id)?;
         let mut failures = Vec::with_capacity(r.failures.len());
@@ -190,26 +277,58 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
             let (job_id, attempt) = token(f.token)?;
             let mut error = f.error;
             error.truncate(8 * 1024);
-            failures.push(Failure { job_id, attempt, error, retryable: f.retryable });
+            failures.push(Failure {
+                job_id,
+                attempt,
+                error,
+                retryable: f.retryable,
+            });
         }
-        let os = self.owner.call(|reply| Command::Fail { worker, failures, reply }).await?;
-        Ok(Response::new(pb::FailResponse { outcomes: outcomes(os) }))
+        let os = self
+            .owner
+            .call(|reply| Command::Fail {
+                worker,
+                failures,
+                reply,
+            })
+            .await?;
+        Ok(Response::new(pb::FailResponse {
+            outcomes: outcomes(os),
+        }))
     }
 
-    async fn release(&self, req: Request<pb::ReleaseRequest>) -> Result<Response<pb::ReleaseResponse>, Status> {
+    async fn release(
+        &self,
+        req: Request<pb::ReleaseRequest>,
+    ) -> Result<Response<pb::ReleaseResponse>, Status> {
         let r = req.into_inner();
         let worker = worker_id(&r.worker_id)?;
-        let tokens = r.tokens.into_iter().map(|t| token(Some(t))).collect::<Result<Vec<_>, _>>()?;
+        let tokens = r
+            .tokens
+            .into_iter()
+            .map(|t| token(Some(t)))
+            .collect::<Result<Vec<_>, _>>()?;
         let deregister = r.deregister;
-        let os = self.owner.call(|reply| Command::Release { worker, tokens, deregister, reply }).await?;
-        Ok(Response::new(pb::ReleaseResponse { outcomes: outcomes(os) }))
+        let os = self
+            .owner
+            .call(|reply| Command::Release {
+                worker,
+                tokens,
+                deregister,
+                reply,
+            })
+            .await?;
+        Ok(Response::new(pb::ReleaseResponse {
+            outcomes: outcomes(os),
+        }))
     }
 }
 
 /// Parses, validates and plans a campaign text; nothing is written when this fails.
 pub fn plan_campaign(file: &str, text: &str) -> Result<crate::plan::Plan, CoordError> {
     let spec = CampaignSpec::parse(file, text)?;
-    let normalized = serde_json::to_string(&spec.file).map_err(|e| CoordError::InvalidArgument(e.to_string()))?;
+    let normalized = serde_json::to_string(&spec.file)
+        .map_err(|e| CoordError::InvalidArgument(e.to_string()))?;
     Ok(plan(&spec, &normalized))
 }
 
@@ -217,12 +336,26 @@ type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::CampaignStatus, Status>>
 
 #[tonic::async_trait]
 impl pb::control_service_server::ControlService for ControlSvc {
-    async fn submit(&self, req: Request<pb::SubmitRequest>) -> Result<Response<pb::SubmitResponse>, Status> {
+    async fn submit(
+        &self,
+        req: Request<pb::SubmitRequest>,
+    ) -> Result<Response<pb::SubmitResponse>, Status> {
         let r = req.into_inner();
-        let file = if r.file_name.is_empty() { "campaign.toml".to_string() } else { r.file_name };
+        let file = if r.file_name.is_empty() {
+            "campaign.toml".to_string()
+        } else {
+            r.file_name
+        };
         let plan = Box::new(plan_campaign(&file, &r.spec_toml)?);
         let spec_text = r.spec_toml;
-        let res = self.owner.call(|reply| Command::Submit { plan, spec_text, reply }).await?;
+        let res = self
+            .owner
+            .call(|reply| Command::Submit {
+                plan,
+                spec_text,
+                reply,
+            })
+            .await?;
         Ok(Response::new(pb::SubmitResponse {
             campaign_id: res.campaign_id,
             created: res.created,
@@ -231,9 +364,15 @@ impl pb::control_service_server::ControlService for ControlSvc {
         }))
     }
 
-    async fn status(&self, req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {
+    async fn status(
+        &self,
+        req: Request<pb::StatusRequest>,
+    ) -> Result<Response<pb::StatusResponse>, Status> {
         let campaign = req.into_inner().campaign_id;
-        let campaigns = self.owner.call(|reply| Command::Status { campaign, reply }).await?;
+        let campaigns = self
+            .owner
+            .call(|reply| Command::Status { campaign, reply })
+            .await?;
         Ok(Response::new(pb::StatusResponse { campaigns }))
     }
 
@@ -251,7 +390,10 @@ impl pb::control_service_server::ControlService for ControlSvc {
             let mut last: Option<pb::CampaignStatus> = None;
             loop {
                 let campaign = r.campaign_id.clone();
-                let status = match owner.call(|reply| Command::Status { campaign, reply }).await {
+                let status = match owner
+                    .call(|reply| Command::Status { campaign, reply })
+                    .await
+                {
                     Ok(mut v) if !v.is_empty() => v.remove(0),
                     Ok(_) => break,
                     Err(e) => {
@@ -272,36 +414,69 @@ impl pb::control_service_server::ControlService for ControlSvc {
                 tokio::time::sleep(interval).await;
             }
         });
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
     }
 
-    async fn list_jobs(&self, req: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsResponse>, Status> {
+    async fn list_jobs(
+        &self,
+        req: Request<pb::ListJobsRequest>,
+    ) -> Result<Response<pb::ListJobsResponse>, Status> {
         let r = req.into_inner();
-        let filter = JobFilter { campaign: r.campaign_id, stage: r.stage, state: r.state, kind: r.kind, limit: r.limit, offset: r.offset };
-        let (jobs, total) = self.owner.call(|reply| Command::ListJobs { filter, reply }).await?;
+        let filter = JobFilter {
+            campaign: r.campaign_id,
+            stage: r.stage,
+            state: r.state,
+            kind: r.kind,
+            limit: r.limit,
+            offset: r.offset,
+        };
+        let (jobs, total) = self
+            .owner
+            .call(|reply| Command::ListJobs { filter, reply })
+            .await?;
         Ok(Response::new(pb::ListJobsResponse { jobs, total }))
     }
 
-    async fn list_workers(&self, _req: Request<pb::ListWorkersRequest>) -> Result<Response<pb::ListWorkersResponse>, Status> {
-        let workers = self.owner.call(|reply| Command::ListWorkers { reply }).await?;
+    async fn list_workers(
+        &self,
+        _req: Request<pb::ListWorkersRequest>,
+    ) -> Result<Response<pb::ListWorkersResponse>, Status> {
+        let workers = self
+            .owner
+            .call(|reply| Command::ListWorkers { reply })
+            .await?;
         Ok(Response::new(pb::ListWorkersResponse { workers }))
     }
 
-    async fn cancel(&self, req: Request<pb::CancelRequest>) -> Result<Response<pb::CancelResponse>, Status> {
+    async fn cancel(
+        &self,
+        req: Request<pb::CancelRequest>,
+    ) -> Result<Response<pb::CancelResponse>, Status> {
         let campaign = req.into_inner().campaign_id;
         if campaign.is_empty() {
             return Err(bad("cancel needs a campaign id"));
         }
-        let cancelled = self.owner.call(|reply| Command::Cancel { campaign, reply }).await?;
+        let cancelled = self
+            .owner
+            .call(|reply| Command::Cancel { campaign, reply })
+            .await?;
         Ok(Response::new(pb::CancelResponse { cancelled }))
     }
 
-    async fn retry(&self, req: Request<pb::RetryRequest>) -> Result<Response<pb::RetryResponse>, Status> {
+    async fn retry(
+        &self,
+        req: Request<pb::RetryRequest>,
+    ) -> Result<Response<pb::RetryResponse>, Status> {
         let campaign = req.into_inner().campaign_id;
         if campaign.is_empty() {
             return Err(bad("retry needs a campaign id"));
         }
-        let retried = self.owner.call(|reply| Command::Retry { campaign, reply }).await?;
+        let retried = self
+            .owner
+            .call(|reply| Command::Retry { campaign, reply })
+            .await?;
         Ok(Response::new(pb::RetryResponse { retried }))
     }
 }

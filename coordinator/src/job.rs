@@ -30,6 +30,31 @@ impl GateOutcome {
     }
 }
 
+/// Why a job will not run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SkipCause {
+    /// Every dependency was refused by its gate (or filtered itself): the work was filtered out, not failed.
+    Filtered,
+    /// A dependency failed, was cancelled, or was skipped because of a failure.
+    DependencyFailed,
+}
+
+impl SkipCause {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SkipCause::Filtered => "filtered",
+            SkipCause::DependencyFailed => "dependency_failed",
+        }
+    }
+    pub fn parse(s: &str) -> Self {
+        if s == "filtered" {
+            SkipCause::Filtered
+        } else {
+            SkipCause::DependencyFailed
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Lease {
     pub worker: WorkerIx,
@@ -42,17 +67,27 @@ pub struct Lease {
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobState {
-    /// Waiting for `waiting` dependencies to succeed (and pass their gate).
-    Blocked { waiting: u32 },
+    /// Waiting for `waiting` dependencies to finish.
+    Blocked {
+        waiting: u32,
+    },
     /// In its kind's ready queue.
     Ready,
     /// Failed retryably; becomes ready at `until`.
-    Backoff { until: Instant },
+    Backoff {
+        until: Instant,
+    },
     Leased(Lease),
-    Succeeded { attempt: u32, gate: GateOutcome },
-    Failed { attempt: u32, error: Arc<str> },
-    /// A dependency failed, was skipped, cancelled or rejected by its gate.
-    Skipped,
+    Succeeded {
+        attempt: u32,
+        gate: GateOutcome,
+    },
+    Failed {
+        attempt: u32,
+        error: Arc<str>,
+    },
+    /// Will not run; the cause says whether that is a failure upstream or the gate filtering work out.
+    Skipped(SkipCause),
     Cancelled,
 }
 
@@ -77,16 +112,25 @@ impl JobState {
             JobState::Blocked { .. } => Bucket::Blocked,
             JobState::Ready | JobState::Backoff { .. } => Bucket::Ready,
             JobState::Leased(_) => Bucket::Leased,
-            JobState::Succeeded { gate: GateOutcome::Rejected, .. } => Bucket::Rejected,
+            JobState::Succeeded {
+                gate: GateOutcome::Rejected,
+                ..
+            } => Bucket::Rejected,
             JobState::Succeeded { .. } => Bucket::Accepted,
             JobState::Failed { .. } => Bucket::Failed,
-            JobState::Skipped => Bucket::Skipped,
+            JobState::Skipped(_) => Bucket::Skipped,
             JobState::Cancelled => Bucket::Cancelled,
         }
     }
 
     pub fn is_terminal(&self) -> bool {
-        matches!(self, JobState::Succeeded { .. } | JobState::Failed { .. } | JobState::Skipped | JobState::Cancelled)
+        matches!(
+            self,
+            JobState::Succeeded { .. }
+                | JobState::Failed { .. }
+                | JobState::Skipped(_)
+                | JobState::Cancelled
+        )
     }
 
     /// Succeeded and not refused by its gate: dependents may use it.
@@ -94,9 +138,14 @@ impl JobState {
         matches!(self, JobState::Succeeded { gate, .. } if gate.lets_dependents_run())
     }
 
-    /// Terminal in a way that dooms its dependents.
+    /// Terminal in a way that dooms its dependents (a failure, not a filter).
     pub fn dooms_dependents(&self) -> bool {
-        self.is_terminal() && !self.satisfies_dependents()
+        matches!(
+            self,
+            JobState::Failed { .. }
+                | JobState::Cancelled
+                | JobState::Skipped(SkipCause::DependencyFailed)
+        )
     }
 
     pub fn name(&self) -> &'static str {
@@ -106,7 +155,7 @@ impl JobState {
             JobState::Leased(_) => "leased",
             JobState::Succeeded { .. } => "succeeded",
             JobState::Failed { .. } => "failed",
-            JobState::Skipped => "skipped",
+            JobState::Skipped(_) => "skipped",
             JobState::Cancelled => "cancelled",
         }
     }

@@ -1,14 +1,18 @@
 //! The CACTI coordinator: campaign spec, planner, scheduler, SQLite store, gRPC services and the CLI behind the
 //! `coordinator` binary.
 
+pub mod bench;
+pub mod cli;
 pub mod error;
+pub mod grpc;
 pub mod job;
+pub mod owner;
 pub mod plan;
 pub mod records;
+pub mod render;
 pub mod restore;
 pub mod sched;
+pub mod server;
 pub mod spec;
 pub mod store;
-pub mod grpc;
-pub mod owner;
-pub mod server;
+pub mod up;

@@ -1,1 +1,274 @@
-fn main() {}
+//! `coordinator`: serve, submit, observe and steer CACTI campaigns; `up` runs one end to end on this machine.
+
+use cacti_coordinator::cli::{self, CliError, JobsArgs};
+use cacti_coordinator::server::{self, ServeConfig};
+use cacti_coordinator::{bench, up};
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(name = "coordinator", version, about = "CACTI campaign coordinator")]
+struct Cli {
+    /// Coordinator URL (client commands).
+    #[arg(
+        long,
+        global = true,
+        env = "CACTI_COORDINATOR",
+        default_value = "http://127.0.0.1:7070"
+    )]
+    coordinator: String,
+    /// File holding the access token (default: the CACTI_TOKEN variable).
+    #[arg(long, global = true)]
+    token_file: Option<PathBuf>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the coordinator server.
+    Serve {
+        #[arg(long, default_value = "127.0.0.1:7070")]
+        listen: String,
+        #[arg(long, default_value = "cacti-data/cacti.db")]
+        db: PathBuf,
+        /// Default artifact store URL (file:///abs/dir, s3://bucket/prefix); default: cacti-data/artifacts.
+        #[arg(long)]
+        artifacts: Option<String>,
+        /// Seconds a lease lives without a heartbeat.
+        #[arg(long, default_value_t = 30.0)]
+        lease_ttl_s: f64,
+        /// Allow a non-loopback listen address without a token.
+        #[arg(long)]
+        insecure: bool,
+    },
+    /// Check a campaign file without submitting it.
+    Validate { file: PathBuf },
+    /// Submit a campaign file; prints its id.
+    Submit { file: PathBuf },
+    /// One-shot status table of campaigns (or one campaign).
+    Status {
+        campaign: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Live dashboard of a campaign (default: the newest).
+    Watch { campaign: Option<String> },
+    /// List jobs, filtered.
+    Jobs {
+        #[arg(long)]
+        campaign: Option<String>,
+        #[arg(long)]
+        stage: Option<String>,
+        #[arg(long)]
+        state: Option<String>,
+        #[arg(long)]
+        kind: Option<String>,
+        #[arg(long, default_value_t = 50)]
+        limit: u32,
+        #[arg(long, default_value_t = 0)]
+        offset: u32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// List workers.
+    Workers {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Cancel every unfinished job of a campaign.
+    Cancel { campaign: String },
+    /// Run failed, skipped and cancelled jobs of a campaign again.
+    Retry { campaign: String },
+    /// All in one: coordinator + local workers + submit + live progress; exits when the campaign ends.
+    Up {
+        file: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        workers: u32,
+        /// Job slots per worker (default: cores).
+        #[arg(long)]
+        slots: Option<u32>,
+        #[arg(long, default_value = "cacti-data")]
+        data_dir: PathBuf,
+        #[arg(long, default_value_t = 30.0)]
+        lease_ttl_s: f64,
+        #[arg(long)]
+        worker_bin: Option<PathBuf>,
+    },
+    /// Scheduler benchmark through real worker processes on loopback against a real SQLite file.
+    Bench(bench::BenchArgs),
+}
+
+fn seconds(name: &str, v: f64) -> Result<Duration, CliError> {
+    if !v.is_finite() || v <= 0.0 || v > 86_400.0 {
+        return Err(CliError::bad_input(format!(
+            "{name} must be a number of seconds in (0, 86400]"
+        )));
+    }
+    Ok(Duration::from_secs_f64(v))
+}
+
+async fn run(cli: Cli) -> Result<(), CliError> {
+    let token =
+        cacti_proto::common::read_token(cli.token_file.as_deref()).map_err(CliError::bad_input)?;
+    let connect = || cli::connect(&cli.coordinator, token.as_deref());
+    match cli.cmd {
+        Cmd::Serve {
+            listen,
+            db,
+            artifacts,
+            lease_ttl_s,
+            insecure,
+        } => {
+            let listen = listen
+                .parse()
+                .map_err(|e| CliError::bad_input(format!("--listen `{listen}`: {e}")))?;
+            let artifacts = match artifacts {
+                Some(a) => a,
+                None => {
+                    let dir = std::env::current_dir()
+                        .map_err(|e| CliError::failed(e.to_string()))?
+                        .join("cacti-data/artifacts");
+                    format!("file://{}", dir.display())
+                }
+            };
+            let cfg = ServeConfig {
+                listen,
+                db,
+                artifacts,
+                token,
+                lease_ttl: seconds("--lease-ttl-s", lease_ttl_s)?,
+                insecure,
+            };
+            let running = server::start(cfg).await.map_err(|e| match e {
+                cacti_coordinator::error::CoordError::InvalidArgument(m) => CliError::bad_input(m),
+                other => CliError::failed(other.to_string()),
+            })?;
+            cacti_proto::common::shutdown_signal().await;
+            tracing::info!("shutting down");
+            let stats = running.stop().await;
+            tracing::info!(commits = stats.commits, rows = stats.rows, "stopped");
+            Ok(())
+        }
+        Cmd::Validate { file } => {
+            cli::read_campaign(&file)?;
+            println!("{}: ok", file.display());
+            Ok(())
+        }
+        Cmd::Submit { file } => {
+            let r = cli::submit(&mut connect()?, &file).await?;
+            eprintln!(
+                "{} jobs, {} new{}",
+                r.jobs_total,
+                r.jobs_new,
+                if r.created {
+                    ""
+                } else {
+                    " (already submitted: nothing to do)"
+                }
+            );
+            println!("{}", r.campaign_id);
+            Ok(())
+        }
+        Cmd::Status { campaign, json } => {
+            cli::status(&mut connect()?, campaign.as_deref().unwrap_or(""), json).await
+        }
+        Cmd::Watch { campaign } => {
+            let state = cli::watch(&mut connect()?, campaign).await?;
+            if state == "succeeded" {
+                Ok(())
+            } else {
+                Err(CliError::failed(format!("campaign {state}")))
+            }
+        }
+        Cmd::Jobs {
+            campaign,
+            stage,
+            state,
+            kind,
+            limit,
+            offset,
+            json,
+        } => {
+            cli::jobs(
+                &mut connect()?,
+                JobsArgs {
+                    campaign,
+                    stage,
+                    state,
+                    kind,
+                    limit,
+                    offset,
+                    json,
+                },
+            )
+            .await
+        }
+        Cmd::Workers { json } => cli::workers(&mut connect()?, json).await,
+        Cmd::Cancel { campaign } => {
+            let r = connect()?
+                .cancel(cacti_proto::v1::CancelRequest {
+                    campaign_id: campaign,
+                })
+                .await?
+                .into_inner();
+            println!("{} jobs cancelled", r.cancelled);
+            Ok(())
+        }
+        Cmd::Retry { campaign } => {
+            let r = connect()?
+                .retry(cacti_proto::v1::RetryRequest {
+                    campaign_id: campaign,
+                })
+                .await?
+                .into_inner();
+            println!("{} jobs set to run again", r.retried);
+            Ok(())
+        }
+        Cmd::Up {
+            file,
+            workers,
+            slots,
+            data_dir,
+            lease_ttl_s,
+            worker_bin,
+        } => {
+            let slots = slots.unwrap_or_else(|| {
+                std::thread::available_parallelism()
+                    .map(|n| n.get() as u32)
+                    .unwrap_or(1)
+            });
+            up::up(up::UpArgs {
+                file,
+                workers,
+                slots,
+                data_dir,
+                lease_ttl: seconds("--lease-ttl-s", lease_ttl_s)?,
+                worker_bin,
+            })
+            .await
+        }
+        Cmd::Bench(args) => bench::run(args).await,
+    }
+}
+
+fn main() -> ExitCode {
+    cacti_proto::common::init_logging();
+    let cli = Cli::parse();
+    let rt = match tokio::runtime::Runtime::new() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(run(cli)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", e.message);
+            ExitCode::from(e.code)
+        }
+    }
+}

@@ -5,7 +5,9 @@
 use crate::error::CoordError;
 use crate::job::{Bucket, JobState};
 use crate::plan::Plan;
-use crate::sched::{CompletionReport, Grant, Outcome, Resources, Scheduler, SubmitResult, WorkerState};
+use crate::sched::{
+    CompletionReport, Grant, Outcome, Resources, Scheduler, SubmitResult, WorkerState,
+};
 use crate::store::{Commit, Writer};
 use cacti_proto::v1 as pb;
 use std::time::Duration;
@@ -26,7 +28,9 @@ impl<T> Durable<T> {
         if let Some(c) = self.commit {
             match c.await {
                 Ok(Ok(())) => {}
-                Ok(Err(e)) => return Err(CoordError::InvalidArgument(format!("not committed: {e}"))),
+                Ok(Err(e)) => {
+                    return Err(CoordError::InvalidArgument(format!("not committed: {e}")));
+                }
                 Err(_) => return Err(CoordError::ShuttingDown),
             }
         }
@@ -60,18 +64,61 @@ pub struct JobFilter {
 pub type ProgressReport = (String, u32, f32, Vec<(String, i64, f64)>);
 
 pub enum Command {
-    Register { args: RegisterArgs, reply: Reply<String> },
-    Lease { worker: String, max: u32, wait: Duration, reply: Reply<Vec<Grant>> },
-    Heartbeat { worker: String, progress: Vec<ProgressReport>, reply: Reply<(Vec<(String, u32)>, i64)> },
-    Complete { worker: String, reports: Vec<CompletionReport>, reply: Reply<Vec<Outcome>> },
-    Fail { worker: String, failures: Vec<Failure>, reply: Reply<Vec<Outcome>> },
-    Release { worker: String, tokens: Vec<(String, u32)>, deregister: bool, reply: Reply<Vec<Outcome>> },
-    Submit { plan: Box<Plan>, spec_text: String, reply: Reply<SubmitResult> },
-    Status { campaign: String, reply: Reply<Vec<pb::CampaignStatus>> },
-    ListJobs { filter: JobFilter, reply: Reply<(Vec<pb::JobInfo>, u64)> },
-    ListWorkers { reply: Reply<Vec<pb::WorkerInfo>> },
-    Cancel { campaign: String, reply: Reply<u64> },
-    Retry { campaign: String, reply: Reply<u64> },
+    Register {
+        args: RegisterArgs,
+        reply: Reply<String>,
+    },
+    Lease {
+        worker: String,
+        max: u32,
+        wait: Duration,
+        reply: Reply<Vec<Grant>>,
+    },
+    Heartbeat {
+        worker: String,
+        progress: Vec<ProgressReport>,
+        reply: Reply<(Vec<(String, u32)>, i64)>,
+    },
+    Complete {
+        worker: String,
+        reports: Vec<CompletionReport>,
+        reply: Reply<Vec<Outcome>>,
+    },
+    Fail {
+        worker: String,
+        failures: Vec<Failure>,
+        reply: Reply<Vec<Outcome>>,
+    },
+    Release {
+        worker: String,
+        tokens: Vec<(String, u32)>,
+        deregister: bool,
+        reply: Reply<Vec<Outcome>>,
+    },
+    Submit {
+        plan: Box<Plan>,
+        spec_text: String,
+        reply: Reply<SubmitResult>,
+    },
+    Status {
+        campaign: String,
+        reply: Reply<Vec<pb::CampaignStatus>>,
+    },
+    ListJobs {
+        filter: JobFilter,
+        reply: Reply<(Vec<pb::JobInfo>, u64)>,
+    },
+    ListWorkers {
+        reply: Reply<Vec<pb::WorkerInfo>>,
+    },
+    Cancel {
+        campaign: String,
+        reply: Reply<u64>,
+    },
+    Retry {
+        campaign: String,
+        reply: Reply<u64>,
+    },
 }
 
 /// Handle used by the gRPC services to reach the owner task.
@@ -84,7 +131,10 @@ impl OwnerHandle {
     /// Sends a command built around a reply channel and waits for its durable answer.
     pub async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, CoordError> {
         let (tx, rx) = oneshot::channel();
-        self.tx.send(make(tx)).await.map_err(|_| CoordError::ShuttingDown)?;
+        self.tx
+            .send(make(tx))
+            .await
+            .map_err(|_| CoordError::ShuttingDown)?;
         let durable = rx.await.map_err(|_| CoordError::ShuttingDown)??;
         durable.wait().await
     }
@@ -109,13 +159,22 @@ struct Owner {
 /// Starts the owner task. Long-polls never wait past `max_wait`.
 pub fn spawn_owner(sched: Scheduler, writer: Writer) -> (OwnerHandle, tokio::task::JoinHandle<()>) {
     let (tx, rx) = mpsc::channel(4096);
-    let owner = Owner { sched, writer, acks: Vec::new(), waiters: Vec::new(), dirty: true };
+    let owner = Owner {
+        sched,
+        writer,
+        acks: Vec::new(),
+        waiters: Vec::new(),
+        dirty: true,
+    };
     let handle = tokio::spawn(owner.run(rx));
     (OwnerHandle { tx }, handle)
 }
 
 fn not_found(what: &'static str, id: &str) -> CoordError {
-    CoordError::NotFound { what, id: id.to_string() }
+    CoordError::NotFound {
+        what,
+        id: id.to_string(),
+    }
 }
 
 impl Owner {
@@ -130,7 +189,11 @@ impl Owner {
             self.serve_waiters(now);
             self.flush();
             let waiter_next = self.waiters.iter().map(|w| w.until).min();
-            let wake = [next, waiter_next, Some(now + Duration::from_secs(1))].into_iter().flatten().min().unwrap_or(now);
+            let wake = [next, waiter_next, Some(now + Duration::from_secs(1))]
+                .into_iter()
+                .flatten()
+                .min()
+                .unwrap_or(now);
             tokio::select! {
                 n = rx.recv_many(&mut cmds, 256) => {
                     if n == 0 {
@@ -164,7 +227,10 @@ impl Owner {
     }
 
     fn reply<T>(&mut self, reply: Reply<T>, value: Result<T, CoordError>) {
-        let value = value.map(|v| Durable { value: v, commit: self.commit() });
+        let value = value.map(|v| Durable {
+            value: v,
+            commit: self.commit(),
+        });
         let _ = reply.send(value);
     }
 
@@ -179,7 +245,11 @@ impl Owner {
         }
         let waiters = std::mem::take(&mut self.waiters);
         for w in waiters {
-            let grants = if self.dirty || now >= w.until { self.sched.lease(w.worker, w.max, now) } else { Vec::new() };
+            let grants = if self.dirty || now >= w.until {
+                self.sched.lease(w.worker, w.max, now)
+            } else {
+                Vec::new()
+            };
             if !grants.is_empty() || now >= w.until {
                 self.reply(w.reply, Ok(grants));
             } else {
@@ -192,10 +262,21 @@ impl Owner {
     fn handle(&mut self, cmd: Command, now: Instant) {
         match cmd {
             Command::Register { args, reply } => {
-                let id = self.sched.register_worker(args.name, args.resources, args.slots, args.kinds, now);
+                let id = self.sched.register_worker(
+                    args.name,
+                    args.resources,
+                    args.slots,
+                    args.kinds,
+                    now,
+                );
                 self.reply(reply, Ok(id.to_string()));
             }
-            Command::Lease { worker, max, wait, reply } => {
+            Command::Lease {
+                worker,
+                max,
+                wait,
+                reply,
+            } => {
                 let wx = match self.worker(&worker) {
                     Ok(wx) => wx,
                     Err(e) => return self.reply(reply, Err(e)),
@@ -203,36 +284,72 @@ impl Owner {
                 self.sched.touch_worker(wx, now);
                 let grants = self.sched.lease(wx, max, now);
                 if grants.is_empty() && !wait.is_zero() {
-                    self.waiters.push(Waiter { worker: wx, max, until: now + wait, reply });
+                    self.waiters.push(Waiter {
+                        worker: wx,
+                        max,
+                        until: now + wait,
+                        reply,
+                    });
                 } else {
                     self.reply(reply, Ok(grants));
                 }
             }
-            Command::Heartbeat { worker, progress, reply } => {
-                let r = self.worker(&worker).map(|wx| self.sched.heartbeat(wx, &progress, now));
+            Command::Heartbeat {
+                worker,
+                progress,
+                reply,
+            } => {
+                let r = self
+                    .worker(&worker)
+                    .map(|wx| self.sched.heartbeat(wx, &progress, now));
                 // heartbeats change nothing that must be durable first: answer without waiting for a commit
-                let _ = reply.send(r.map(|value| Durable { value, commit: None }));
+                let _ = reply.send(r.map(|value| Durable {
+                    value,
+                    commit: None,
+                }));
             }
-            Command::Complete { worker, reports, reply } => {
+            Command::Complete {
+                worker,
+                reports,
+                reply,
+            } => {
                 let r = self.worker(&worker).map(|wx| {
-                    reports.into_iter().map(|rep| self.sched.complete(wx, rep, now)).collect::<Vec<_>>()
-                });
-                self.dirty = true;
-                self.reply(reply, r);
-            }
-            Command::Fail { worker, failures, reply } => {
-                let r = self.worker(&worker).map(|wx| {
-                    failures
+                    reports
                         .into_iter()
-                        .map(|f| self.sched.fail(wx, &f.job_id, f.attempt, f.error, f.retryable, now))
+                        .map(|rep| self.sched.complete(wx, rep, now))
                         .collect::<Vec<_>>()
                 });
                 self.dirty = true;
                 self.reply(reply, r);
             }
-            Command::Release { worker, tokens, deregister, reply } => {
+            Command::Fail {
+                worker,
+                failures,
+                reply,
+            } => {
                 let r = self.worker(&worker).map(|wx| {
-                    let out = tokens.iter().map(|(j, a)| self.sched.release(wx, j, *a, now)).collect::<Vec<_>>();
+                    failures
+                        .into_iter()
+                        .map(|f| {
+                            self.sched
+                                .fail(wx, &f.job_id, f.attempt, f.error, f.retryable, now)
+                        })
+                        .collect::<Vec<_>>()
+                });
+                self.dirty = true;
+                self.reply(reply, r);
+            }
+            Command::Release {
+                worker,
+                tokens,
+                deregister,
+                reply,
+            } => {
+                let r = self.worker(&worker).map(|wx| {
+                    let out = tokens
+                        .iter()
+                        .map(|(j, a)| self.sched.release(wx, j, *a, now))
+                        .collect::<Vec<_>>();
                     if deregister {
                         self.sched.deregister_worker(wx, now);
                         self.waiters.retain(|w| w.worker != wx);
@@ -242,7 +359,11 @@ impl Owner {
                 self.dirty = true;
                 self.reply(reply, r);
             }
-            Command::Submit { plan, spec_text, reply } => {
+            Command::Submit {
+                plan,
+                spec_text,
+                reply,
+            } => {
                 let r = self.sched.add_campaign(&plan, &spec_text, now);
                 tracing::info!(campaign = %r.campaign_id, created = r.created, jobs = r.jobs_total, new = r.jobs_new, "campaign submitted");
                 self.dirty = true;
@@ -250,21 +371,34 @@ impl Owner {
             }
             Command::Status { campaign, reply } => {
                 let r = self.status(&campaign);
-                let _ = reply.send(r.map(|value| Durable { value, commit: None }));
+                let _ = reply.send(r.map(|value| Durable {
+                    value,
+                    commit: None,
+                }));
             }
             Command::ListJobs { filter, reply } => {
                 let r = self.list_jobs(&filter);
-                let _ = reply.send(r.map(|value| Durable { value, commit: None }));
+                let _ = reply.send(r.map(|value| Durable {
+                    value,
+                    commit: None,
+                }));
             }
             Command::ListWorkers { reply } => {
-                let _ = reply.send(Ok(Durable { value: self.list_workers(), commit: None }));
+                let _ = reply.send(Ok(Durable {
+                    value: self.list_workers(),
+                    commit: None,
+                }));
             }
             Command::Cancel { campaign, reply } => {
-                let r = self.resolve_campaign(&campaign).map(|c| self.sched.cancel(c, now));
+                let r = self
+                    .resolve_campaign(&campaign)
+                    .map(|c| self.sched.cancel(c, now));
                 self.reply(reply, r);
             }
             Command::Retry { campaign, reply } => {
-                let r = self.resolve_campaign(&campaign).map(|c| self.sched.retry(c, now));
+                let r = self
+                    .resolve_campaign(&campaign)
+                    .map(|c| self.sched.retry(c, now));
                 self.dirty = true;
                 self.reply(reply, r);
             }
@@ -287,7 +421,10 @@ impl Owner {
         match matches.as_slice() {
             [c] => Ok(*c),
             [] => Err(not_found("campaign", key)),
-            _ => Err(CoordError::InvalidArgument(format!("`{key}` matches {} campaigns: give more of the id", matches.len()))),
+            _ => Err(CoordError::InvalidArgument(format!(
+                "`{key}` matches {} campaigns: give more of the id",
+                matches.len()
+            ))),
         }
     }
 
@@ -338,15 +475,32 @@ impl Owner {
     }
 
     fn list_jobs(&self, f: &JobFilter) -> Result<(Vec<pb::JobInfo>, u64), CoordError> {
-        let limit = if f.limit == 0 { 100 } else { f.limit.min(10_000) } as usize;
+        let limit = if f.limit == 0 {
+            100
+        } else {
+            f.limit.min(10_000)
+        } as usize;
         let campaigns: Vec<u32> = if f.campaign.is_empty() {
             (0..self.sched.campaigns.len() as u32).collect()
         } else {
             vec![self.resolve_campaign(&f.campaign)?]
         };
-        let valid = ["", "blocked", "ready", "leased", "succeeded", "failed", "skipped", "cancelled"];
+        let valid = [
+            "",
+            "blocked",
+            "ready",
+            "leased",
+            "succeeded",
+            "failed",
+            "skipped",
+            "cancelled",
+        ];
         if !valid.contains(&f.state.as_str()) {
-            return Err(CoordError::InvalidArgument(format!("unknown state `{}`: use one of {}", f.state, valid[1..].join(", "))));
+            return Err(CoordError::InvalidArgument(format!(
+                "unknown state `{}`: use one of {}",
+                f.state,
+                valid[1..].join(", ")
+            )));
         }
         let mut out = Vec::new();
         let mut total = 0u64;
@@ -358,7 +512,12 @@ impl Owner {
                     continue;
                 }
                 let job = &self.sched.jobs[ix as usize];
-                let stage = job.memberships.iter().find(|m| m.0 == c).map(|m| camp.stages[m.1 as usize].as_str()).unwrap_or("");
+                let stage = job
+                    .memberships
+                    .iter()
+                    .find(|m| m.0 == c)
+                    .map(|m| camp.stages[m.1 as usize].as_str())
+                    .unwrap_or("");
                 let kind = &self.sched.kinds[job.kind as usize];
                 if (!f.stage.is_empty() && f.stage != stage)
                     || (!f.state.is_empty() && f.state != job.state.name())
@@ -371,9 +530,16 @@ impl Owner {
                     continue;
                 }
                 let (worker, progress, error, gate) = match &job.state {
-                    JobState::Leased(l) => (self.sched.workers[l.worker as usize].id.to_string(), l.progress as f64, String::new(), ""),
+                    JobState::Leased(l) => (
+                        self.sched.workers[l.worker as usize].id.to_string(),
+                        l.progress as f64,
+                        String::new(),
+                        "",
+                    ),
                     JobState::Failed { error, .. } => (String::new(), 0.0, error.to_string(), ""),
-                    JobState::Succeeded { gate, .. } => (String::new(), 1.0, String::new(), gate.as_str()),
+                    JobState::Succeeded { gate, .. } => {
+                        (String::new(), 1.0, String::new(), gate.as_str())
+                    }
                     _ => (String::new(), 0.0, String::new(), ""),
                 };
                 out.push(pb::JobInfo {
@@ -402,7 +568,11 @@ impl Owner {
             .map(|w| pb::WorkerInfo {
                 id: w.id.to_string(),
                 name: w.name.clone(),
-                resources: Some(pb::Resources { cores: w.resources.cores, memory_mb: w.resources.memory_mb, gpus: w.resources.gpus }),
+                resources: Some(pb::Resources {
+                    cores: w.resources.cores,
+                    memory_mb: w.resources.memory_mb,
+                    gpus: w.resources.gpus,
+                }),
                 slots: w.slots,
                 kinds: w.kind_names.clone(),
                 state: match w.state {

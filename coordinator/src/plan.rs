@@ -19,7 +19,10 @@ pub struct Gate {
 impl Gate {
     /// Evaluates the gate on a result; a missing or non-numeric metric is a rejection.
     pub fn accepts(&self, result: &serde_json::Value) -> bool {
-        result.get(&self.metric).and_then(|v| v.as_f64()).is_some_and(|v| v >= self.min)
+        result
+            .get(&self.metric)
+            .and_then(|v| v.as_f64())
+            .is_some_and(|v| v >= self.min)
     }
 }
 
@@ -77,7 +80,14 @@ pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
             let stage = stages.len() as u16;
             stages.push(st.name.clone());
             let start = jobs.len() as u32;
-            plan_bench_stage(bench.seed, st, stage, f.retry.max_attempts, &ranges, &mut jobs);
+            plan_bench_stage(
+                bench.seed,
+                st,
+                stage,
+                f.retry.max_attempts,
+                &ranges,
+                &mut jobs,
+            );
             ranges.push((st.name.clone(), start, st.count as u32));
         }
     }
@@ -106,7 +116,10 @@ fn plan_bench_stage(
         .iter()
         .filter_map(|d| ranges.iter().find(|r| &r.0 == d).map(|r| (r.1, r.2)))
         .collect();
-    let gate = st.gate_min_score.map(|min| Gate { metric: "score".into(), min });
+    let gate = st.gate_min_score.map(|min| Gate {
+        metric: "score".into(),
+        min,
+    });
     for i in 0..st.count {
         let params = json!({
             "seed": seed,
@@ -191,7 +204,10 @@ deps = "all"
 
     #[test]
     fn gate_accepts() {
-        let g = Gate { metric: "score".into(), min: 0.5 };
+        let g = Gate {
+            metric: "score".into(),
+            min: 0.5,
+        };
         assert!(g.accepts(&json!({"score": 0.5})));
         assert!(!g.accepts(&json!({"score": 0.4})));
         assert!(!g.accepts(&json!({})));

@@ -6,8 +6,16 @@
 pub enum Write {
     Campaign(CampaignRow),
     JobDef(JobDefRow),
-    CampaignJob { campaign_id: String, job_id: String, stage: String, seq: i64 },
-    Dep { job_id: String, dep_id: String },
+    CampaignJob {
+        campaign_id: String,
+        job_id: String,
+        stage: String,
+        seq: i64,
+    },
+    Dep {
+        job_id: String,
+        dep_id: String,
+    },
     State(StateRow),
     Attempt(AttemptRow),
     Event(EventRow),

@@ -4,10 +4,12 @@
 //! Leases survive a coordinator restart: a lease's deadline is pushed to at least one TTL after the restart, so a
 //! worker that kept running can still heartbeat and complete with its token; one that died expires as usual.
 
-use crate::job::{Artifact, BUCKETS, GateOutcome, Job, JobIx, JobState, Lease};
+use crate::job::{Artifact, BUCKETS, GateOutcome, Job, JobIx, JobState, Lease, SkipCause};
 use crate::plan::Gate;
 use crate::records::Write;
-use crate::sched::{Campaign, CampaignState, Clock, Resources, SchedConfig, Scheduler, Worker, WorkerState};
+use crate::sched::{
+    Campaign, CampaignState, Clock, Resources, SchedConfig, Scheduler, Worker, WorkerState,
+};
 use crate::store::{Loaded, StoreError};
 use std::sync::Arc;
 use tokio::time::Instant;
@@ -17,18 +19,32 @@ fn corrupt(table: &'static str, detail: String) -> StoreError {
 }
 
 impl Scheduler {
-    pub fn restore(clock: Clock, cfg: SchedConfig, seed: u64, loaded: Loaded, now: Instant) -> Result<Scheduler, StoreError> {
+    pub fn restore(
+        clock: Clock,
+        cfg: SchedConfig,
+        seed: u64,
+        loaded: Loaded,
+        now: Instant,
+    ) -> Result<Scheduler, StoreError> {
         let mut s = Scheduler::new(clock, cfg, seed);
         for w in loaded.workers {
             let kind_names: Vec<String> = serde_json::from_str(&w.kinds_json)
                 .map_err(|e| corrupt("workers", format!("kinds of {}: {e}", w.id)))?;
-            let kinds = if kind_names.is_empty() { None } else { Some(kind_names.iter().map(|k| s.intern_kind(k)).collect()) };
+            let kinds = if kind_names.is_empty() {
+                None
+            } else {
+                Some(kind_names.iter().map(|k| s.intern_kind(k)).collect())
+            };
             let id: Arc<str> = w.id.as_str().into();
             let wx = s.workers.len() as u32;
             s.workers.push(Worker {
                 id: id.clone(),
                 name: w.name,
-                resources: Resources { cores: w.cores as u32, memory_mb: w.memory_mb as u64, gpus: w.gpus as u32 },
+                resources: Resources {
+                    cores: w.cores as u32,
+                    memory_mb: w.memory_mb as u64,
+                    gpus: w.gpus as u32,
+                },
                 slots: w.slots as u32,
                 kinds,
                 kind_names,
@@ -36,7 +52,11 @@ impl Scheduler {
                 last_seen: now,
                 leases: 0,
                 completed: 0,
-                state: if w.state == "gone" { WorkerState::Gone } else { WorkerState::Active },
+                state: if w.state == "gone" {
+                    WorkerState::Gone
+                } else {
+                    WorkerState::Active
+                },
             });
             s.worker_ix.insert(id, wx);
         }
@@ -47,11 +67,19 @@ impl Scheduler {
             let kind = s.intern_kind(&lj.def.kind);
             let mut deps = Vec::with_capacity(lj.deps.len());
             for d in &lj.deps {
-                let dx = s.job_ix(d).ok_or_else(|| corrupt("deps", format!("job {} depends on unknown or later job {d}", lj.def.id)))?;
+                let dx = s.job_ix(d).ok_or_else(|| {
+                    corrupt(
+                        "deps",
+                        format!("job {} depends on unknown or later job {d}", lj.def.id),
+                    )
+                })?;
                 deps.push(dx);
             }
             let gate: Option<Gate> = match &lj.def.gate_json {
-                Some(g) => Some(serde_json::from_str(g).map_err(|e| corrupt("jobs", format!("gate of {}: {e}", lj.def.id)))?),
+                Some(g) => Some(
+                    serde_json::from_str(g)
+                        .map_err(|e| corrupt("jobs", format!("gate of {}: {e}", lj.def.id)))?,
+                ),
                 None => None,
             };
             let st = &lj.state;
@@ -62,10 +90,21 @@ impl Scheduler {
                         .worker_id
                         .as_deref()
                         .and_then(|w| s.worker(w))
-                        .ok_or_else(|| corrupt("job_state", format!("job {} is leased to an unknown worker", lj.def.id)))?;
+                        .ok_or_else(|| {
+                            corrupt(
+                                "job_state",
+                                format!("job {} is leased to an unknown worker", lj.def.id),
+                            )
+                        })?;
                     let deadline = clock.instant(st.deadline_ms.unwrap_or(0)).max(grace);
                     s.workers[worker as usize].leases += 1;
-                    JobState::Leased(Lease { worker, attempt, deadline, leased_ms: st.updated_ms, progress: 0.0 })
+                    JobState::Leased(Lease {
+                        worker,
+                        attempt,
+                        deadline,
+                        leased_ms: st.updated_ms,
+                        progress: 0.0,
+                    })
                 }
                 "succeeded" => JobState::Succeeded {
                     attempt,
@@ -75,24 +114,17 @@ impl Scheduler {
                         Some(false) => GateOutcome::Rejected,
                     },
                 },
-                "failed" => JobState::Failed { attempt, error: st.error.clone().unwrap_or_default().into() },
-                "skipped" => JobState::Skipped,
+                "failed" => JobState::Failed {
+                    attempt,
+                    error: st.error.clone().unwrap_or_default().into(),
+                },
+                "skipped" => JobState::Skipped(SkipCause::parse(st.error.as_deref().unwrap_or(""))),
                 "cancelled" => JobState::Cancelled,
-                "ready" if st.not_before_ms.is_some_and(|t| t > now_ms) => {
-                    JobState::Backoff { until: clock.instant(st.not_before_ms.unwrap_or(0)) }
-                }
+                "ready" if st.not_before_ms.is_some_and(|t| t > now_ms) => JobState::Backoff {
+                    until: clock.instant(st.not_before_ms.unwrap_or(0)),
+                },
                 // blocked and ready are derived from the dependencies, which are already restored
-                _ => {
-                    let doomed = deps.iter().any(|&d| s.jobs[d as usize].state.dooms_dependents());
-                    let waiting = deps.iter().filter(|&&d| !s.jobs[d as usize].state.satisfies_dependents()).count() as u32;
-                    if doomed {
-                        JobState::Skipped
-                    } else if waiting == 0 {
-                        JobState::Ready
-                    } else {
-                        JobState::Blocked { waiting }
-                    }
-                }
+                _ => s.resolve(&deps),
             };
             let id: Arc<str> = lj.def.id.as_str().into();
             for &d in &deps {
@@ -116,7 +148,12 @@ impl Scheduler {
                 artifacts: lj
                     .artifacts
                     .into_iter()
-                    .map(|a| Artifact { name: a.name, sha256: a.sha256, size: a.size as u64, uri: a.uri })
+                    .map(|a| Artifact {
+                        name: a.name,
+                        sha256: a.sha256,
+                        size: a.size as u64,
+                        uri: a.uri,
+                    })
                     .collect(),
                 busy_s: st.busy_s,
             });
@@ -138,8 +175,9 @@ impl Scheduler {
                 artifact_store: row.artifact_store,
                 backoff_initial_ms: row.backoff_initial_ms as u64,
                 backoff_max_ms: row.backoff_max_ms as u64,
-                state: CampaignState::parse(&row.state)
-                    .ok_or_else(|| corrupt("campaigns", format!("unknown state `{}`", row.state)))?,
+                state: CampaignState::parse(&row.state).ok_or_else(|| {
+                    corrupt("campaigns", format!("unknown state `{}`", row.state))
+                })?,
                 cancel_requested: row.state == "cancelled",
                 created_ms: row.created_ms,
                 started_ms: row.started_ms,
@@ -151,12 +189,15 @@ impl Scheduler {
                 stages,
             };
             for (job_id, stage) in members {
-                let ix = s.job_ix(&job_id).ok_or_else(|| corrupt("campaign_jobs", format!("unknown job {job_id}")))?;
+                let ix = s
+                    .job_ix(&job_id)
+                    .ok_or_else(|| corrupt("campaign_jobs", format!("unknown job {job_id}")))?;
                 let st = camp
                     .stages
                     .iter()
                     .position(|x| *x == stage)
-                    .ok_or_else(|| corrupt("campaign_jobs", format!("unknown stage `{stage}`")))? as u16;
+                    .ok_or_else(|| corrupt("campaign_jobs", format!("unknown stage `{stage}`")))?
+                    as u16;
                 let job = &mut s.jobs[ix as usize];
                 job.memberships.push((c, st));
                 camp.jobs.push(ix);
@@ -166,7 +207,9 @@ impl Scheduler {
             }
             s.campaign_ix.insert(camp.id.clone(), c);
             s.campaigns.push(camp);
-            if s.campaigns[c as usize].open == 0 && s.campaigns[c as usize].state == CampaignState::Running {
+            if s.campaigns[c as usize].open == 0
+                && s.campaigns[c as usize].state == CampaignState::Running
+            {
                 s.finish_campaign(c, now);
             }
         }

@@ -4,7 +4,10 @@
 //!
 //! Time is a parameter (`now`) everywhere, so tests drive it without sleeping.
 
-use crate::job::{Artifact, Bucket, BUCKETS, GateOutcome, Job, JobIx, JobState, KindIx, Lease, WorkerIx};
+use crate::job::{
+    Artifact, BUCKETS, Bucket, GateOutcome, Job, JobIx, JobState, KindIx, Lease, SkipCause,
+    WorkerIx,
+};
 use crate::plan::Plan;
 use crate::records::*;
 use rand::{Rng, SeedableRng, rngs::SmallRng};
@@ -26,7 +29,9 @@ impl Clock {
         Self { base, base_unix_ms }
     }
     pub fn system(now: Instant) -> Self {
-        let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+        let unix = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default();
         Self::new(now, unix.as_millis() as i64)
     }
     pub fn unix_ms(&self, t: Instant) -> i64 {
@@ -41,7 +46,9 @@ impl Clock {
         if d >= 0 {
             self.base + Duration::from_millis(d as u64)
         } else {
-            self.base.checked_sub(Duration::from_millis((-d) as u64)).unwrap_or(self.base)
+            self.base
+                .checked_sub(Duration::from_millis((-d) as u64))
+                .unwrap_or(self.base)
         }
     }
 }
@@ -55,7 +62,10 @@ pub struct SchedConfig {
 
 impl Default for SchedConfig {
     fn default() -> Self {
-        Self { lease_ttl: Duration::from_secs(30), worker_gone_after: Duration::from_secs(90) }
+        Self {
+            lease_ttl: Duration::from_secs(30),
+            worker_gone_after: Duration::from_secs(90),
+        }
     }
 }
 
@@ -312,7 +322,15 @@ impl Scheduler {
         let id = camp.id.to_string();
         let row = self.campaign_row(c);
         self.out.push(Write::Campaign(row));
-        self.event(now, None, Some(id), "campaign_finished", None, None, Some(state.to_string()));
+        self.event(
+            now,
+            None,
+            Some(id),
+            "campaign_finished",
+            None,
+            None,
+            Some(state.to_string()),
+        );
     }
 
     pub(crate) fn push_write(&mut self, w: Write) {
@@ -340,34 +358,68 @@ impl Scheduler {
         self.persist_state(ix, now);
     }
 
-    /// Marks every job downstream of `ix` that is still waiting as skipped.
-    fn skip_dependents(&mut self, ix: JobIx, now: Instant) {
-        let mut stack = vec![ix];
-        while let Some(j) = stack.pop() {
-            for k in self.jobs[j as usize].dependents.clone() {
-                if matches!(self.jobs[k as usize].state, JobState::Blocked { .. }) {
-                    self.set_state(k, JobState::Skipped, now);
-                    self.persist_state(k, now);
-                    let id = self.jobs[j as usize].id.to_string();
-                    self.job_event(k, now, "skipped", None, Some(format!("dependency {id} did not succeed")));
-                    stack.push(k);
-                }
+    /// Decides the state of a job from its dependencies' states: the one rule for submission, restore and retry.
+    /// A job runs once every dependency is finished and none failed; dependencies refused by their gate are left
+    /// out, and a job all of whose dependencies were filtered out is filtered out too.
+    pub(crate) fn resolve(&self, deps: &[JobIx]) -> JobState {
+        let mut waiting = 0;
+        let mut satisfied = 0;
+        for &d in deps {
+            let st = &self.jobs[d as usize].state;
+            if st.dooms_dependents() {
+                return JobState::Skipped(SkipCause::DependencyFailed);
             }
+            if !st.is_terminal() {
+                waiting += 1;
+            } else if st.satisfies_dependents() {
+                satisfied += 1;
+            }
+        }
+        if waiting > 0 {
+            JobState::Blocked { waiting }
+        } else if satisfied == 0 && !deps.is_empty() {
+            JobState::Skipped(SkipCause::Filtered)
+        } else {
+            JobState::Ready
         }
     }
 
-    /// After `ix` succeeded: dependents whose last dependency this was become ready; a gate refusal skips them.
-    fn release_dependents(&mut self, ix: JobIx, now: Instant) {
-        if !self.jobs[ix as usize].state.satisfies_dependents() {
-            self.skip_dependents(ix, now);
-            return;
-        }
-        for k in self.jobs[ix as usize].dependents.clone() {
-            if let JobState::Blocked { waiting } = self.jobs[k as usize].state {
-                if waiting <= 1 {
-                    self.make_ready(k, now);
+    /// After `ix` reached a terminal state: its waiting dependents advance, become ready, or are skipped, and the
+    /// skips propagate further down.
+    fn on_terminal(&mut self, ix: JobIx, now: Instant) {
+        let mut stack = vec![ix];
+        while let Some(j) = stack.pop() {
+            let doomed = self.jobs[j as usize].state.dooms_dependents();
+            for k in self.jobs[j as usize].dependents.clone() {
+                let JobState::Blocked { waiting } = self.jobs[k as usize].state else {
+                    continue;
+                };
+                let next = if doomed {
+                    JobState::Skipped(SkipCause::DependencyFailed)
+                } else if waiting > 1 {
+                    self.jobs[k as usize].state = JobState::Blocked {
+                        waiting: waiting - 1,
+                    };
+                    continue;
                 } else {
-                    self.jobs[k as usize].state = JobState::Blocked { waiting: waiting - 1 };
+                    self.resolve(&self.jobs[k as usize].deps.clone())
+                };
+                match next {
+                    JobState::Ready => self.make_ready(k, now),
+                    JobState::Skipped(cause) => {
+                        self.set_state(k, JobState::Skipped(cause), now);
+                        self.persist_state(k, now);
+                        let id = self.jobs[j as usize].id.to_string();
+                        self.job_event(
+                            k,
+                            now,
+                            "skipped",
+                            None,
+                            Some(format!("{}: upstream job {id}", cause.as_str())),
+                        );
+                        stack.push(k);
+                    }
+                    other => self.jobs[k as usize].state = other,
                 }
             }
         }
@@ -375,16 +427,28 @@ impl Scheduler {
 
     fn backoff_delay(&mut self, campaign: u32, tries: u32) -> Duration {
         let c = &self.campaigns[campaign as usize];
-        let exp = c.backoff_initial_ms.saturating_mul(1u64 << tries.saturating_sub(1).min(30));
+        let exp = c
+            .backoff_initial_ms
+            .saturating_mul(1u64 << tries.saturating_sub(1).min(30));
         let capped = exp.min(c.backoff_max_ms);
         // equal jitter: half fixed, half random
         let half = capped / 2;
-        let jitter = if half > 0 { self.rng.random_range(0..=half) } else { 0 };
+        let jitter = if half > 0 {
+            self.rng.random_range(0..=half)
+        } else {
+            0
+        };
         Duration::from_millis(capped - half + jitter)
     }
 
     /// A lease ended without success: retry after a backoff while attempts remain, else fail for good.
-    fn end_attempt_unsuccessfully(&mut self, ix: JobIx, error: String, retryable: bool, now: Instant) {
+    fn end_attempt_unsuccessfully(
+        &mut self,
+        ix: JobIx,
+        error: String,
+        retryable: bool,
+        now: Instant,
+    ) {
         let job = &self.jobs[ix as usize];
         let attempt = job.attempt;
         if retryable && job.tries < job.max_attempts {
@@ -401,18 +465,32 @@ impl Scheduler {
             } else {
                 error.into()
             };
-            self.set_state(ix, JobState::Failed { attempt, error: error.clone() }, now);
+            self.set_state(
+                ix,
+                JobState::Failed {
+                    attempt,
+                    error: error.clone(),
+                },
+                now,
+            );
             self.persist_state(ix, now);
             self.job_event(ix, now, "failed", Some(attempt), Some(error.to_string()));
-            self.skip_dependents(ix, now);
+            self.on_terminal(ix, now);
         }
     }
 
     /// Checks a token against the job's current lease.
-    fn current_lease(&self, worker: WorkerIx, job_id: &str, attempt: u32) -> Result<(JobIx, Lease), Outcome> {
+    fn current_lease(
+        &self,
+        worker: WorkerIx,
+        job_id: &str,
+        attempt: u32,
+    ) -> Result<(JobIx, Lease), Outcome> {
         let ix = self.job_ix(job_id).ok_or(Outcome::UnknownJob)?;
         match &self.jobs[ix as usize].state {
-            JobState::Leased(l) if l.attempt == attempt && l.worker == worker => Ok((ix, l.clone())),
+            JobState::Leased(l) if l.attempt == attempt && l.worker == worker => {
+                Ok((ix, l.clone()))
+            }
             _ => Err(Outcome::Stale),
         }
     }
@@ -491,24 +569,29 @@ impl Scheduler {
         if self.campaigns[c as usize].open == 0 {
             self.finish_campaign(c, now);
         }
-        SubmitResult { campaign_id: plan.campaign_id.clone(), created: true, jobs_total: plan.jobs.len() as u64, jobs_new: new_jobs }
+        SubmitResult {
+            campaign_id: plan.campaign_id.clone(),
+            created: true,
+            jobs_total: plan.jobs.len() as u64,
+            jobs_new: new_jobs,
+        }
     }
 
-    fn create_job(&mut self, pj: &crate::plan::PlannedJob, deps: Box<[JobIx]>, now_ms: i64) -> JobIx {
+    fn create_job(
+        &mut self,
+        pj: &crate::plan::PlannedJob,
+        deps: Box<[JobIx]>,
+        now_ms: i64,
+    ) -> JobIx {
         let ix = self.jobs.len() as JobIx;
         let kind = self.intern_kind(&pj.kind);
-        let doomed = deps.iter().any(|&d| self.jobs[d as usize].state.dooms_dependents());
-        let waiting = deps.iter().filter(|&&d| !self.jobs[d as usize].state.satisfies_dependents()).count() as u32;
-        let state = if doomed {
-            JobState::Skipped
-        } else if waiting == 0 {
-            JobState::Ready
-        } else {
-            JobState::Blocked { waiting }
-        };
+        let state = self.resolve(&deps);
         for &d in deps.iter() {
             self.jobs[d as usize].dependents.push(ix);
-            self.out.push(Write::Dep { job_id: pj.id.clone(), dep_id: self.jobs[d as usize].id.to_string() });
+            self.out.push(Write::Dep {
+                job_id: pj.id.clone(),
+                dep_id: self.jobs[d as usize].id.to_string(),
+            });
         }
         let id: Arc<str> = pj.id.as_str().into();
         self.jobs.push(Job {
@@ -535,7 +618,10 @@ impl Scheduler {
             params: pj.params_json.clone(),
             stage_index: pj.stage as i64,
             max_attempts: pj.max_attempts as i64,
-            gate_json: pj.gate.as_ref().map(|g| serde_json::to_string(g).unwrap_or_default()),
+            gate_json: pj
+                .gate
+                .as_ref()
+                .map(|g| serde_json::to_string(g).unwrap_or_default()),
             created_ms: now_ms,
         }));
         if matches!(self.jobs[ix as usize].state, JobState::Ready) {
@@ -556,10 +642,18 @@ impl Scheduler {
         now: Instant,
     ) -> Arc<str> {
         let now_ms = self.clock.unix_ms(now);
-        let id: Arc<str> = crate::plan::hash_id(&[name.as_bytes(), &now_ms.to_le_bytes(), &(self.workers.len() as u64).to_le_bytes()])[..16]
+        let id: Arc<str> = crate::plan::hash_id(&[
+            name.as_bytes(),
+            &now_ms.to_le_bytes(),
+            &(self.workers.len() as u64).to_le_bytes(),
+        ])[..16]
             .to_string()
             .into();
-        let kind_ix = if kinds.is_empty() { None } else { Some(kinds.iter().map(|k| self.intern_kind(k)).collect()) };
+        let kind_ix = if kinds.is_empty() {
+            None
+        } else {
+            Some(kinds.iter().map(|k| self.intern_kind(k)).collect())
+        };
         let w = Worker {
             id: id.clone(),
             name,
@@ -577,7 +671,15 @@ impl Scheduler {
         self.workers.push(w);
         self.worker_ix.insert(id.clone(), wx);
         self.out.push(Write::Worker(self.worker_row(wx)));
-        self.event(now, None, None, "worker_registered", None, Some(id.to_string()), None);
+        self.event(
+            now,
+            None,
+            None,
+            "worker_registered",
+            None,
+            Some(id.to_string()),
+            None,
+        );
         id
     }
 
@@ -629,13 +731,23 @@ impl Scheduler {
         let deadline = now + self.cfg.lease_ttl;
         let worker_id = self.workers[wx as usize].id.to_string();
         while (grants.len() as u32) < max {
-            let Some(k) = self.best_kind_for(wx) else { break };
-            let Some(Reverse((_, _, ix))) = self.ready[k].pop() else { break };
+            let Some(k) = self.best_kind_for(wx) else {
+                break;
+            };
+            let Some(Reverse((_, _, ix))) = self.ready[k].pop() else {
+                break;
+            };
             let job = &mut self.jobs[ix as usize];
             job.attempt += 1;
             job.tries += 1;
             let attempt = job.attempt;
-            let lease = Lease { worker: wx, attempt, deadline, leased_ms: now_ms, progress: 0.0 };
+            let lease = Lease {
+                worker: wx,
+                attempt,
+                deadline,
+                leased_ms: now_ms,
+                progress: 0.0,
+            };
             self.set_state(ix, JobState::Leased(lease), now);
             self.deadlines.push(Reverse((deadline, ix, attempt)));
             self.persist_state(ix, now);
@@ -652,7 +764,11 @@ impl Scheduler {
             }));
             self.job_event(ix, now, "leased", Some(attempt), None);
             let job = &self.jobs[ix as usize];
-            let inputs = job.deps.iter().flat_map(|&d| self.jobs[d as usize].artifacts.iter().cloned()).collect();
+            let inputs = job
+                .deps
+                .iter()
+                .flat_map(|&d| self.jobs[d as usize].artifacts.iter().cloned())
+                .collect();
             let c = job.memberships.first().map(|m| m.0).unwrap_or(0);
             grants.push(Grant {
                 job_id: job.id.clone(),
@@ -717,7 +833,11 @@ impl Scheduler {
                 let already = self.job_ix(&report.job_id).is_some_and(|ix| {
                     matches!(self.jobs[ix as usize].state, JobState::Succeeded { attempt, .. } if attempt == report.attempt)
                 });
-                return if already { Outcome::Accepted } else { Outcome::Stale };
+                return if already {
+                    Outcome::Accepted
+                } else {
+                    Outcome::Stale
+                };
             }
             Err(o) => return o,
         };
@@ -757,7 +877,14 @@ impl Scheduler {
         self.workers[wx as usize].completed += 1;
         let detail = (gate != GateOutcome::Open).then(|| gate.as_str().to_string());
         self.job_event(ix, now, "succeeded", Some(lease.attempt), detail);
-        self.set_state(ix, JobState::Succeeded { attempt: lease.attempt, gate }, now);
+        self.set_state(
+            ix,
+            JobState::Succeeded {
+                attempt: lease.attempt,
+                gate,
+            },
+            now,
+        );
         self.persist_state(ix, now);
         self.out.push(Write::Attempt(AttemptRow {
             job_id: report.job_id,
@@ -769,18 +896,32 @@ impl Scheduler {
             error: None,
             busy_s: report.busy_s,
         }));
-        self.release_dependents(ix, now);
+        self.on_terminal(ix, now);
         Outcome::Accepted
     }
 
-    pub fn fail(&mut self, wx: WorkerIx, job_id: &str, attempt: u32, error: String, retryable: bool, now: Instant) -> Outcome {
+    pub fn fail(
+        &mut self,
+        wx: WorkerIx,
+        job_id: &str,
+        attempt: u32,
+        error: String,
+        retryable: bool,
+        now: Instant,
+    ) -> Outcome {
         self.touch_worker(wx, now);
         let (ix, lease) = match self.current_lease(wx, job_id, attempt) {
             Ok(x) => x,
             Err(o) => return o,
         };
         self.attempt_ended(ix, &lease, "failed", Some(error.clone()), now);
-        self.job_event(ix, now, "attempt_failed", Some(attempt), Some(error.clone()));
+        self.job_event(
+            ix,
+            now,
+            "attempt_failed",
+            Some(attempt),
+            Some(error.clone()),
+        );
         self.end_attempt_unsuccessfully(ix, error, retryable, now);
         Outcome::Accepted
     }
@@ -807,7 +948,14 @@ impl Scheduler {
         self.event(now, None, None, "worker_deregistered", None, Some(id), None);
     }
 
-    fn attempt_ended(&mut self, ix: JobIx, lease: &Lease, outcome: &'static str, error: Option<String>, now: Instant) {
+    fn attempt_ended(
+        &mut self,
+        ix: JobIx,
+        lease: &Lease,
+        outcome: &'static str,
+        error: Option<String>,
+        now: Instant,
+    ) {
         let job = &self.jobs[ix as usize];
         self.out.push(Write::Attempt(AttemptRow {
             job_id: job.id.to_string(),
@@ -844,15 +992,19 @@ impl Scheduler {
                 break;
             }
             self.backoff.pop();
-            if matches!(self.jobs[ix as usize].state, JobState::Backoff { until: u } if u == until) {
+            if matches!(self.jobs[ix as usize].state, JobState::Backoff { until: u } if u == until)
+            {
                 self.make_ready(ix, now);
             }
         }
         for wx in 0..self.workers.len() {
             let w = &mut self.workers[wx];
-            if w.state == WorkerState::Active && now.duration_since(w.last_seen) > self.cfg.worker_gone_after {
+            if w.state == WorkerState::Active
+                && now.duration_since(w.last_seen) > self.cfg.worker_gone_after
+            {
                 w.state = WorkerState::Gone;
-                self.out.push(Write::Worker(self.worker_row(wx as WorkerIx)));
+                self.out
+                    .push(Write::Worker(self.worker_row(wx as WorkerIx)));
             }
         }
         let d = self.deadlines.peek().map(|r| r.0.0);
@@ -866,7 +1018,7 @@ impl Scheduler {
     /// Cancels every unfinished job of a campaign; workers holding them are told on their next heartbeat.
     pub fn cancel(&mut self, c: u32, now: Instant) -> u64 {
         self.campaigns[c as usize].cancel_requested = true;
-        let mut n = 0;
+        let mut cancelled = Vec::new();
         for ix in self.campaigns[c as usize].jobs.clone() {
             if self.jobs[ix as usize].state.is_terminal() {
                 continue;
@@ -877,12 +1029,16 @@ impl Scheduler {
             self.set_state(ix, JobState::Cancelled, now);
             self.persist_state(ix, now);
             self.job_event(ix, now, "cancelled", None, None);
-            n += 1;
+            cancelled.push(ix);
         }
-        if n == 0 && self.campaigns[c as usize].state == CampaignState::Running {
+        // jobs of other campaigns that waited on these are skipped
+        for &ix in &cancelled {
+            self.on_terminal(ix, now);
+        }
+        if cancelled.is_empty() && self.campaigns[c as usize].state == CampaignState::Running {
             self.finish_campaign(c, now);
         }
-        n
+        cancelled.len() as u64
     }
 
     /// Sets failed, skipped and cancelled jobs of a campaign back to run, with a fresh attempt budget.
@@ -892,20 +1048,23 @@ impl Scheduler {
         // a campaign's jobs are in creation order, which is topological: dependencies come first
         for ix in self.campaigns[c as usize].jobs.clone() {
             let job = &self.jobs[ix as usize];
-            if !matches!(job.state, JobState::Failed { .. } | JobState::Skipped | JobState::Cancelled) {
+            if !matches!(
+                job.state,
+                JobState::Failed { .. }
+                    | JobState::Skipped(SkipCause::DependencyFailed)
+                    | JobState::Cancelled
+            ) {
                 continue;
             }
-            let doomed = job.deps.iter().any(|&d| self.jobs[d as usize].state.dooms_dependents());
-            if doomed {
-                continue;
-            }
-            let waiting = job.deps.iter().filter(|&&d| !self.jobs[d as usize].state.satisfies_dependents()).count() as u32;
+            let next = self.resolve(&job.deps.clone());
             self.jobs[ix as usize].tries = 0;
-            if waiting == 0 {
-                self.make_ready(ix, now);
-            } else {
-                self.set_state(ix, JobState::Blocked { waiting }, now);
-                self.persist_state(ix, now);
+            match next {
+                JobState::Ready => self.make_ready(ix, now),
+                JobState::Blocked { .. } => {
+                    self.set_state(ix, next, now);
+                    self.persist_state(ix, now);
+                }
+                _ => continue,
             }
             self.job_event(ix, now, "retried", None, None);
             n += 1;
@@ -944,6 +1103,7 @@ impl Scheduler {
                 }
             }
             JobState::Failed { error, .. } => row.error = Some(error.to_string()),
+            JobState::Skipped(cause) => row.error = Some(cause.as_str().to_string()),
             _ => {}
         }
         row
@@ -995,14 +1155,29 @@ impl Scheduler {
         }
     }
 
-    fn job_event(&mut self, ix: JobIx, now: Instant, kind: &'static str, attempt: Option<u32>, detail: Option<String>) {
+    fn job_event(
+        &mut self,
+        ix: JobIx,
+        now: Instant,
+        kind: &'static str,
+        attempt: Option<u32>,
+        detail: Option<String>,
+    ) {
         let job = &self.jobs[ix as usize];
         let worker = match &job.state {
             JobState::Leased(l) => Some(self.workers[l.worker as usize].id.to_string()),
             _ => None,
         };
         let id = job.id.to_string();
-        self.event(now, Some(id), None, kind, attempt.map(|a| a as i64), worker, detail);
+        self.event(
+            now,
+            Some(id),
+            None,
+            kind,
+            attempt.map(|a| a as i64),
+            worker,
+            detail,
+        );
     }
 
     #[allow(clippy::too_many_arguments)]

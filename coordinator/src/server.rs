@@ -35,7 +35,9 @@ pub struct Auth {
 
 impl Auth {
     pub fn new(token: Option<&str>) -> Self {
-        Self { expected: token.map(|t| format!("Bearer {t}").into()) }
+        Self {
+            expected: token.map(|t| format!("Bearer {t}").into()),
+        }
     }
 }
 
@@ -45,11 +47,15 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 
 impl tonic::service::Interceptor for Auth {
     fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
-        let Some(expected) = &self.expected else { return Ok(req) };
+        let Some(expected) = &self.expected else {
+            return Ok(req);
+        };
         match req.metadata().get(AUTH_HEADER).map(|v| v.as_bytes()) {
             Some(got) if constant_time_eq(got, expected.as_bytes()) => Ok(req),
             Some(_) => Err(Status::unauthenticated("invalid token")),
-            None => Err(Status::unauthenticated("this coordinator requires a token: set CACTI_TOKEN or --token-file")),
+            None => Err(Status::unauthenticated(
+                "this coordinator requires a token: set CACTI_TOKEN or --token-file",
+            )),
         }
     }
 }
@@ -89,14 +95,20 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
             cfg.listen
         )));
     }
-    crate::spec::validate_store_url(&cfg.artifacts).map_err(|m| CoordError::InvalidArgument(format!("--artifacts: {m}")))?;
+    crate::spec::validate_store_url(&cfg.artifacts)
+        .map_err(|m| CoordError::InvalidArgument(format!("--artifacts: {m}")))?;
     if cfg.lease_ttl < Duration::from_millis(500) {
-        return Err(CoordError::InvalidArgument("--lease-ttl must be at least 500ms".into()));
+        return Err(CoordError::InvalidArgument(
+            "--lease-ttl must be at least 500ms".into(),
+        ));
     }
     let store = Store::open(&cfg.db).await?;
     let loaded = store.load().await?;
     let now = tokio::time::Instant::now();
-    let sched_cfg = SchedConfig { lease_ttl: cfg.lease_ttl, worker_gone_after: cfg.lease_ttl * 3 };
+    let sched_cfg = SchedConfig {
+        lease_ttl: cfg.lease_ttl,
+        worker_gone_after: cfg.lease_ttl * 3,
+    };
     let (jobs, campaigns) = (loaded.jobs.len(), loaded.campaigns.len());
     let sched = Scheduler::restore(Clock::system(now), sched_cfg, rand::random(), loaded, now)?;
     tracing::info!(db = %cfg.db.display(), jobs, campaigns, "state rebuilt from the database");
@@ -105,8 +117,12 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
 
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
-        .map_err(|e| CoordError::InvalidArgument(format!("cannot listen on {}: {e}", cfg.listen)))?;
-    let addr = listener.local_addr().map_err(|e| CoordError::InvalidArgument(e.to_string()))?;
+        .map_err(|e| {
+            CoordError::InvalidArgument(format!("cannot listen on {}: {e}", cfg.listen))
+        })?;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| CoordError::InvalidArgument(e.to_string()))?;
     let auth = Auth::new(cfg.token.as_deref());
     let worker = pb::worker_service_server::WorkerServiceServer::new(WorkerSvc {
         owner: owner.clone(),
@@ -115,12 +131,18 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let control = pb::control_service_server::ControlServiceServer::new(ControlSvc { owner: owner.clone() })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let control = pb::control_service_server::ControlServiceServer::new(ControlSvc {
+        owner: owner.clone(),
+    })
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let (health_reporter, health) = tonic_health::server::health_reporter();
-    health_reporter.set_serving::<pb::worker_service_server::WorkerServiceServer<WorkerSvc>>().await;
-    health_reporter.set_serving::<pb::control_service_server::ControlServiceServer<ControlSvc>>().await;
+    health_reporter
+        .set_serving::<pb::worker_service_server::WorkerServiceServer<WorkerSvc>>()
+        .await;
+    health_reporter
+        .set_serving::<pb::control_service_server::ControlServiceServer<ControlSvc>>()
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
         .build_v1()
@@ -137,5 +159,12 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
         let _ = rx.await;
     }));
     tracing::info!(%addr, lease_ttl_ms = cfg.lease_ttl.as_millis() as u64, "coordinator listening");
-    Ok(Running { addr, owner, shutdown: Some(tx), server, owner_task, writer_task })
+    Ok(Running {
+        addr,
+        owner,
+        shutdown: Some(tx),
+        server,
+        owner_task,
+        writer_task,
+    })
 }

@@ -207,7 +207,12 @@ fn line_col(text: &str, offset: usize) -> Position {
     let offset = offset.min(text.len());
     let before = &text[..offset];
     let line = before.matches('\n').count() + 1;
-    let column = before.rsplit('\n').next().map(|l| l.chars().count()).unwrap_or(0) + 1;
+    let column = before
+        .rsplit('\n')
+        .next()
+        .map(|l| l.chars().count())
+        .unwrap_or(0)
+        + 1;
     Position { line, column }
 }
 
@@ -260,7 +265,11 @@ impl CampaignSpec {
                 file: file.to_string(),
                 position: None,
                 key: None,
-                message: format!("file is {} bytes; at most {} are accepted", text.len(), MAX_SPEC_BYTES),
+                message: format!(
+                    "file is {} bytes; at most {} are accepted",
+                    text.len(),
+                    MAX_SPEC_BYTES
+                ),
             });
         }
         let parsed: CampaignFile = toml::from_str(text).map_err(|e| {
@@ -288,40 +297,76 @@ impl CampaignSpec {
 
     /// The one validation pass: every semantic rule, with the key path of the first violation.
     fn validate(&self) -> Result<(), (Vec<Seg>, String)> {
-        let k = |parts: &[&str]| parts.iter().map(|p| Seg::Key(p.to_string())).collect::<Vec<_>>();
+        let k = |parts: &[&str]| {
+            parts
+                .iter()
+                .map(|p| Seg::Key(p.to_string()))
+                .collect::<Vec<_>>()
+        };
         let f = &self.file;
         let name = f.campaign.name.trim();
         if name.is_empty() || name.len() > 128 {
-            return Err((k(&["campaign", "name"]), "must be 1 to 128 characters".into()));
+            return Err((
+                k(&["campaign", "name"]),
+                "must be 1 to 128 characters".into(),
+            ));
         }
         if let Some(s) = &f.storage {
             validate_store_url(&s.artifacts).map_err(|m| (k(&["storage", "artifacts"]), m))?;
         }
         let r = &f.retry;
         if !(1..=100).contains(&r.max_attempts) {
-            return Err((k(&["retry", "max_attempts"]), "must be between 1 and 100".into()));
+            return Err((
+                k(&["retry", "max_attempts"]),
+                "must be between 1 and 100".into(),
+            ));
         }
         if r.backoff_max_ms < r.backoff_initial_ms {
-            return Err((k(&["retry", "backoff_max_ms"]), "must be at least backoff_initial_ms".into()));
+            return Err((
+                k(&["retry", "backoff_max_ms"]),
+                "must be at least backoff_initial_ms".into(),
+            ));
         }
         if r.backoff_max_ms > 24 * 3_600_000 {
-            return Err((k(&["retry", "backoff_max_ms"]), "must be at most one day".into()));
+            return Err((
+                k(&["retry", "backoff_max_ms"]),
+                "must be at most one day".into(),
+            ));
         }
         let Some(bench) = &f.bench else {
-            return Err((k(&["campaign"]), "the campaign has no stage: add a [bench] section".into()));
+            return Err((
+                k(&["campaign"]),
+                "the campaign has no stage: add a [bench] section".into(),
+            ));
         };
         if bench.stages.is_empty() {
-            return Err((k(&["bench", "stages"]), "needs at least one [[bench.stages]]".into()));
+            return Err((
+                k(&["bench", "stages"]),
+                "needs at least one [[bench.stages]]".into(),
+            ));
         }
         let mut seen: HashMap<&str, usize> = HashMap::new();
         let (mut jobs, mut edges) = (0u64, 0u64);
         for (i, st) in bench.stages.iter().enumerate() {
-            let at = |key: &str| vec![Seg::Key("bench".into()), Seg::Key("stages".into()), Seg::Index(i), Seg::Key(key.into())];
+            let at = |key: &str| {
+                vec![
+                    Seg::Key("bench".into()),
+                    Seg::Key("stages".into()),
+                    Seg::Index(i),
+                    Seg::Key(key.into()),
+                ]
+            };
             let valid_name = !st.name.is_empty()
                 && st.name.len() <= 64
-                && st.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+                && st
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
             if !valid_name {
-                return Err((at("name"), "must be 1 to 64 characters of [A-Za-z0-9_-]".into()));
+                return Err((
+                    at("name"),
+                    "must be 1 to 64 characters of [A-Za-z0-9_-]".into(),
+                ));
             }
             if seen.contains_key(st.name.as_str()) {
                 return Err((at("name"), format!("stage `{}` is defined twice", st.name)));
@@ -330,16 +375,25 @@ impl CampaignSpec {
                 return Err((at("count"), format!("must be between 1 and {MAX_JOBS}")));
             }
             if st.duration_ms > 3_600_000 {
-                return Err((at("duration_ms"), "must be at most 3600000 (one hour)".into()));
+                return Err((
+                    at("duration_ms"),
+                    "must be at most 3600000 (one hour)".into(),
+                ));
             }
             if st.work == BenchWork::Noop && st.duration_ms != 0 {
-                return Err((at("duration_ms"), "a noop stage takes no duration (use work = \"sleep\" or \"busy\")".into()));
+                return Err((
+                    at("duration_ms"),
+                    "a noop stage takes no duration (use work = \"sleep\" or \"busy\")".into(),
+                ));
             }
             if !(0.0..=1.0).contains(&st.fail_prob) {
                 return Err((at("fail_prob"), "must be a probability in [0, 1]".into()));
             }
             if st.artifact_bytes > 256 * 1024 * 1024 {
-                return Err((at("artifact_bytes"), "must be at most 268435456 (256 MiB)".into()));
+                return Err((
+                    at("artifact_bytes"),
+                    "must be at most 268435456 (256 MiB)".into(),
+                ));
             }
             if let Some(g) = st.gate_min_score
                 && !(0.0..=1.0).contains(&g)
@@ -357,7 +411,9 @@ impl CampaignSpec {
                 p.push(Seg::Index(j));
                 let Some(&di) = seen.get(d.as_str()) else {
                     let msg = if bench.stages.iter().any(|s| &s.name == d) {
-                        format!("stage `{d}` is defined later: a stage may only depend on stages above it")
+                        format!(
+                            "stage `{d}` is defined later: a stage may only depend on stages above it"
+                        )
                     } else {
                         format!("no stage is named `{d}`")
                     };
@@ -374,10 +430,16 @@ impl CampaignSpec {
             }
             jobs += st.count;
             if jobs > MAX_JOBS {
-                return Err((at("count"), format!("the campaign would plan more than {MAX_JOBS} jobs")));
+                return Err((
+                    at("count"),
+                    format!("the campaign would plan more than {MAX_JOBS} jobs"),
+                ));
             }
             if edges > MAX_EDGES {
-                return Err((at("deps"), format!("the campaign would plan more than {MAX_EDGES} dependency edges")));
+                return Err((
+                    at("deps"),
+                    format!("the campaign would plan more than {MAX_EDGES} dependency edges"),
+                ));
             }
             seen.insert(&st.name, i);
         }
@@ -390,7 +452,9 @@ pub fn validate_store_url(url: &str) -> Result<(), String> {
     let parsed = url::Url::parse(url).map_err(|e| format!("`{url}` is not a URL: {e}"))?;
     match parsed.scheme() {
         "file" | "memory" | "s3" => Ok(()),
-        other => Err(format!("scheme `{other}` is not supported: use file://, s3:// or memory://")),
+        other => Err(format!(
+            "scheme `{other}` is not supported: use file://, s3:// or memory://"
+        )),
     }
 }
 
@@ -452,7 +516,11 @@ depends_on = ["a"]
         for (from, to, key) in [
             ("count = 10", "count = 0", "bench.stages[0].count"),
             ("name = \"b\"", "name = \"a\"", "bench.stages[1].name"),
-            ("duration_ms = 1", "duration_ms = 1\nfail_prob = 2.0", "bench.stages[1].fail_prob"),
+            (
+                "duration_ms = 1",
+                "duration_ms = 1\nfail_prob = 2.0",
+                "bench.stages[1].fail_prob",
+            ),
             ("name = \"t\"", "name = \"\"", "campaign.name"),
         ] {
             let e = CampaignSpec::parse("x.toml", &GOOD.replace(from, to)).unwrap_err();
@@ -463,7 +531,8 @@ depends_on = ["a"]
 
     #[test]
     fn wrong_type_and_missing_section() {
-        let e = CampaignSpec::parse("x.toml", &GOOD.replace("count = 10", "count = \"ten\"")).unwrap_err();
+        let e = CampaignSpec::parse("x.toml", &GOOD.replace("count = 10", "count = \"ten\""))
+            .unwrap_err();
         assert!(e.position.is_some(), "{e}");
         let e = CampaignSpec::parse("x.toml", "[bench]\nstages = []\n").unwrap_err();
         assert_eq!(e.key.as_deref(), Some("campaign"), "{e}");

@@ -6,7 +6,9 @@
 //! load instead of dying on fsync.
 
 use crate::records::*;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
 use sqlx::{QueryBuilder, Row, Sqlite, Transaction};
 use std::path::Path;
 use std::str::FromStr;
@@ -49,7 +51,10 @@ impl Store {
             })?;
         }
         let opts = SqliteConnectOptions::from_str("sqlite://")
-            .map_err(|e| StoreError::Open { path: path.display().to_string(), source: e })?
+            .map_err(|e| StoreError::Open {
+                path: path.display().to_string(),
+                source: e,
+            })?
             .filename(path)
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
@@ -60,7 +65,10 @@ impl Store {
             .max_connections(2)
             .connect_with(opts)
             .await
-            .map_err(|e| StoreError::Open { path: path.display().to_string(), source: e })?;
+            .map_err(|e| StoreError::Open {
+                path: path.display().to_string(),
+                source: e,
+            })?;
         MIGRATOR.run(&pool).await?;
         Ok(Store { pool })
     }
@@ -80,9 +88,23 @@ impl Store {
     /// A fingerprint of every table's content, to prove that refused input changed nothing.
     pub async fn row_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
         let mut out = Vec::new();
-        for t in ["campaigns", "jobs", "job_state", "campaign_jobs", "deps", "attempts", "workers", "artifacts", "metrics", "events"] {
+        for t in [
+            "campaigns",
+            "jobs",
+            "job_state",
+            "campaign_jobs",
+            "deps",
+            "attempts",
+            "workers",
+            "artifacts",
+            "metrics",
+            "events",
+        ] {
             let sql = format!("SELECT COUNT(*) FROM {t}");
-            let n: i64 = sqlx::query(sqlx::AssertSqlSafe(sql)).fetch_one(&self.pool).await?.get(0);
+            let n: i64 = sqlx::query(sqlx::AssertSqlSafe(sql))
+                .fetch_one(&self.pool)
+                .await?
+                .get(0);
             out.push((t.to_string(), n));
         }
         Ok(out)
@@ -107,9 +129,33 @@ async fn insert_rows<'a, T: 'a>(
     Ok(())
 }
 
-async fn write_all(tx: &mut Transaction<'static, Sqlite>, writes: &[Write]) -> Result<(), StoreError> {
-    let (mut camps, mut defs, mut cjobs, mut deps, mut states, mut attempts, mut events, mut workers, mut arts, mut metrics) =
-        (vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+async fn write_all(
+    tx: &mut Transaction<'static, Sqlite>,
+    writes: &[Write],
+) -> Result<(), StoreError> {
+    let (
+        mut camps,
+        mut defs,
+        mut cjobs,
+        mut deps,
+        mut states,
+        mut attempts,
+        mut events,
+        mut workers,
+        mut arts,
+        mut metrics,
+    ) = (
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+        vec![],
+    );
     for w in writes {
         match w {
             Write::Campaign(r) => camps.push(r),
@@ -136,31 +182,74 @@ async fn write_all(tx: &mut Transaction<'static, Sqlite>, writes: &[Write]) -> R
             .push_bind(r.max_attempts).push_bind(r.gate_json.clone()).push_bind(r.created_ms);
     })
     .await?;
-    insert_rows(tx, "INSERT OR IGNORE INTO campaign_jobs (campaign_id, job_id, stage, seq) ", "", 4, &cjobs, |b, w: &Write| {
-        if let Write::CampaignJob { campaign_id, job_id, stage, seq } = w {
-            b.push_bind(campaign_id.clone()).push_bind(job_id.clone()).push_bind(stage.clone()).push_bind(*seq);
-        }
-    })
+    insert_rows(
+        tx,
+        "INSERT OR IGNORE INTO campaign_jobs (campaign_id, job_id, stage, seq) ",
+        "",
+        4,
+        &cjobs,
+        |b, w: &Write| {
+            if let Write::CampaignJob {
+                campaign_id,
+                job_id,
+                stage,
+                seq,
+            } = w
+            {
+                b.push_bind(campaign_id.clone())
+                    .push_bind(job_id.clone())
+                    .push_bind(stage.clone())
+                    .push_bind(*seq);
+            }
+        },
+    )
     .await?;
-    insert_rows(tx, "INSERT OR IGNORE INTO deps (job_id, dep_id) ", "", 2, &deps, |b, w: &Write| {
-        if let Write::Dep { job_id, dep_id } = w {
-            b.push_bind(job_id.clone()).push_bind(dep_id.clone());
-        }
-    })
+    insert_rows(
+        tx,
+        "INSERT OR IGNORE INTO deps (job_id, dep_id) ",
+        "",
+        2,
+        &deps,
+        |b, w: &Write| {
+            if let Write::Dep { job_id, dep_id } = w {
+                b.push_bind(job_id.clone()).push_bind(dep_id.clone());
+            }
+        },
+    )
     .await?;
     insert_rows(tx, "INSERT OR REPLACE INTO workers (id, name, cores, memory_mb, gpus, slots, kinds_json, registered_ms, last_seen_ms, state) ", "", 10, &workers, |b, r: &WorkerRow| {
         b.push_bind(r.id.clone()).push_bind(r.name.clone()).push_bind(r.cores).push_bind(r.memory_mb).push_bind(r.gpus)
             .push_bind(r.slots).push_bind(r.kinds_json.clone()).push_bind(r.registered_ms).push_bind(r.last_seen_ms).push_bind(r.state);
     })
     .await?;
-    insert_rows(tx, "INSERT OR IGNORE INTO artifacts (sha256, size, uri, producer_job, name, created_ms) ", "", 6, &arts, |b, r: &ArtifactRow| {
-        b.push_bind(r.sha256.clone()).push_bind(r.size).push_bind(r.uri.clone()).push_bind(r.producer_job.clone())
-            .push_bind(r.name.clone()).push_bind(r.created_ms);
-    })
+    insert_rows(
+        tx,
+        "INSERT OR IGNORE INTO artifacts (sha256, size, uri, producer_job, name, created_ms) ",
+        "",
+        6,
+        &arts,
+        |b, r: &ArtifactRow| {
+            b.push_bind(r.sha256.clone())
+                .push_bind(r.size)
+                .push_bind(r.uri.clone())
+                .push_bind(r.producer_job.clone())
+                .push_bind(r.name.clone())
+                .push_bind(r.created_ms);
+        },
+    )
     .await?;
-    insert_rows(tx, "INSERT OR REPLACE INTO job_artifacts (job_id, name, sha256) ", "", 3, &arts, |b, r: &ArtifactRow| {
-        b.push_bind(r.producer_job.clone()).push_bind(r.name.clone()).push_bind(r.sha256.clone());
-    })
+    insert_rows(
+        tx,
+        "INSERT OR REPLACE INTO job_artifacts (job_id, name, sha256) ",
+        "",
+        3,
+        &arts,
+        |b, r: &ArtifactRow| {
+            b.push_bind(r.producer_job.clone())
+                .push_bind(r.name.clone())
+                .push_bind(r.sha256.clone());
+        },
+    )
     .await?;
     insert_rows(tx, "INSERT OR REPLACE INTO job_state (job_id, state, attempt, tries, worker_id, deadline_ms, not_before_ms, result, accepted, error, busy_s, updated_ms) ", "", 12, &states, |b, r: &StateRow| {
         b.push_bind(r.job_id.clone()).push_bind(r.state).push_bind(r.attempt).push_bind(r.tries).push_bind(r.worker_id.clone())
@@ -173,14 +262,36 @@ async fn write_all(tx: &mut Transaction<'static, Sqlite>, writes: &[Write]) -> R
             .push_bind(r.ended_ms).push_bind(r.outcome).push_bind(r.error.clone()).push_bind(r.busy_s);
     })
     .await?;
-    insert_rows(tx, "INSERT OR REPLACE INTO metrics (job_id, name, step, value) ", "", 4, &metrics, |b, r: &MetricRow| {
-        b.push_bind(r.job_id.clone()).push_bind(r.name.clone()).push_bind(r.step).push_bind(r.value);
-    })
+    insert_rows(
+        tx,
+        "INSERT OR REPLACE INTO metrics (job_id, name, step, value) ",
+        "",
+        4,
+        &metrics,
+        |b, r: &MetricRow| {
+            b.push_bind(r.job_id.clone())
+                .push_bind(r.name.clone())
+                .push_bind(r.step)
+                .push_bind(r.value);
+        },
+    )
     .await?;
-    insert_rows(tx, "INSERT INTO events (ts_ms, job_id, campaign_id, kind, attempt, worker_id, detail) ", "", 7, &events, |b, r: &EventRow| {
-        b.push_bind(r.ts_ms).push_bind(r.job_id.clone()).push_bind(r.campaign_id.clone()).push_bind(r.kind)
-            .push_bind(r.attempt).push_bind(r.worker_id.clone()).push_bind(r.detail.clone());
-    })
+    insert_rows(
+        tx,
+        "INSERT INTO events (ts_ms, job_id, campaign_id, kind, attempt, worker_id, detail) ",
+        "",
+        7,
+        &events,
+        |b, r: &EventRow| {
+            b.push_bind(r.ts_ms)
+                .push_bind(r.job_id.clone())
+                .push_bind(r.campaign_id.clone())
+                .push_bind(r.kind)
+                .push_bind(r.attempt)
+                .push_bind(r.worker_id.clone())
+                .push_bind(r.detail.clone());
+        },
+    )
     .await?;
     Ok(())
 }
@@ -235,7 +346,11 @@ pub fn spawn_writer(store: Store) -> (Writer, tokio::task::JoinHandle<WriterStat
             for b in batches.iter_mut() {
                 writes.append(&mut b.writes);
             }
-            let result = if writes.is_empty() { Ok(()) } else { store.write(&writes).await };
+            let result = if writes.is_empty() {
+                Ok(())
+            } else {
+                store.write(&writes).await
+            };
             match &result {
                 Ok(()) => {
                     if !writes.is_empty() {
@@ -286,7 +401,12 @@ fn state_name(s: &str) -> Result<&'static str, StoreError> {
         "failed" => "failed",
         "skipped" => "skipped",
         "cancelled" => "cancelled",
-        other => return Err(StoreError::Corrupt { table: "job_state", detail: format!("unknown state `{other}`") }),
+        other => {
+            return Err(StoreError::Corrupt {
+                table: "job_state",
+                detail: format!("unknown state `{other}`"),
+            });
+        }
     })
 }
 
@@ -334,7 +454,10 @@ impl Store {
                 artifacts: Vec::new(),
             });
         }
-        for r in sqlx::query("SELECT job_id, dep_id FROM deps").fetch_all(p).await? {
+        for r in sqlx::query("SELECT job_id, dep_id FROM deps")
+            .fetch_all(p)
+            .await?
+        {
             let job: String = r.get(0);
             if let Some(&i) = index.get(&job) {
                 jobs[i].deps.push(r.get(1));
@@ -378,13 +501,15 @@ impl Store {
                 started_ms: r.get(9),
                 finished_ms: r.get(10),
             };
-            let members = sqlx::query("SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq")
-                .bind(&row.id)
-                .fetch_all(p)
-                .await?
-                .into_iter()
-                .map(|m| (m.get(0), m.get(1)))
-                .collect();
+            let members = sqlx::query(
+                "SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq",
+            )
+            .bind(&row.id)
+            .fetch_all(p)
+            .await?
+            .into_iter()
+            .map(|m| (m.get(0), m.get(1)))
+            .collect();
             campaigns.push((row, members));
         }
         let workers = sqlx::query(
@@ -406,6 +531,10 @@ impl Store {
             state: if r.get::<&str, _>(9) == "gone" { "gone" } else { "active" },
         })
         .collect();
-        Ok(Loaded { campaigns, jobs, workers })
+        Ok(Loaded {
+            campaigns,
+            jobs,
+            workers,
+        })
     }
 }

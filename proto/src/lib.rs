@@ -7,10 +7,117 @@ pub mod v1 {
 }
 
 /// Encoded `FileDescriptorSet` of `cacti.proto`, served through gRPC reflection so `grpcurl` works.
-pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/cacti_descriptor.bin"));
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/cacti_descriptor.bin"));
 
 /// Metadata key that carries the bearer token on every RPC when the coordinator has one configured.
 pub const AUTH_HEADER: &str = "authorization";
 
 /// Largest message either side accepts (campaign texts, job listings); larger ones are refused with a clear status.
 pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;
+
+pub mod client {
+    //! A client channel to the coordinator that carries the bearer token, used by workers and the CLI alike.
+    use std::time::Duration;
+    use tonic::service::interceptor::InterceptedService;
+    use tonic::transport::Channel;
+
+    /// Adds `authorization: Bearer <token>` to every call.
+    #[derive(Clone)]
+    pub struct TokenInjector(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+    impl tonic::service::Interceptor for TokenInjector {
+        fn call(
+            &mut self,
+            mut req: tonic::Request<()>,
+        ) -> Result<tonic::Request<()>, tonic::Status> {
+            if let Some(t) = &self.0 {
+                req.metadata_mut().insert(super::AUTH_HEADER, t.clone());
+            }
+            Ok(req)
+        }
+    }
+
+    pub type AuthChannel = InterceptedService<Channel, TokenInjector>;
+
+    /// Why a channel could not be made.
+    #[derive(Debug)]
+    pub struct BadAddress(pub String);
+
+    impl std::fmt::Display for BadAddress {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str(&self.0)
+        }
+    }
+
+    impl std::error::Error for BadAddress {}
+
+    /// A lazily connecting channel; it reconnects by itself after failures.
+    pub fn channel(url: &str, token: Option<&str>) -> Result<AuthChannel, BadAddress> {
+        let bad = |d: String| BadAddress(format!("invalid coordinator address `{url}`: {d}"));
+        let endpoint = Channel::from_shared(url.to_string())
+            .map_err(|e| bad(e.to_string()))?
+            .connect_timeout(Duration::from_secs(3))
+            .tcp_nodelay(true)
+            .http2_keep_alive_interval(Duration::from_secs(20))
+            .keep_alive_timeout(Duration::from_secs(10));
+        let injector = match token {
+            Some(t) => Some(
+                format!("Bearer {t}")
+                    .parse()
+                    .map_err(|_| bad("the token has characters a header cannot carry".into()))?,
+            ),
+            None => None,
+        };
+        Ok(InterceptedService::new(
+            endpoint.connect_lazy(),
+            TokenInjector(injector),
+        ))
+    }
+}
+
+pub mod common {
+    //! Plumbing both binaries share: the access token, logging, and the shutdown signal.
+
+    /// Reads the access token from `--token-file` or `CACTI_TOKEN`; an empty file or variable is an error.
+    pub fn read_token(token_file: Option<&std::path::Path>) -> Result<Option<String>, String> {
+        if let Some(p) = token_file {
+            let t = std::fs::read_to_string(p)
+                .map_err(|e| format!("--token-file {}: {e}", p.display()))?;
+            let t = t.trim().to_string();
+            if t.is_empty() {
+                return Err(format!("--token-file {} is empty", p.display()));
+            }
+            return Ok(Some(t));
+        }
+        match std::env::var("CACTI_TOKEN") {
+            Ok(t) if t.trim().is_empty() => Err("CACTI_TOKEN is set but empty".into()),
+            Ok(t) => Ok(Some(t.trim().to_string())),
+            Err(_) => Ok(None),
+        }
+    }
+
+    /// Installs the log subscriber (RUST_LOG, default info) writing to stderr.
+    pub fn init_logging() {
+        let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(std::io::stderr)
+            .with_target(false)
+            .try_init();
+    }
+
+    /// Resolves when the process gets SIGTERM or SIGINT.
+    pub async fn shutdown_signal() {
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut term = match signal(SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(_) => return std::future::pending().await,
+        };
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+}

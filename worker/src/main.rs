@@ -1,1 +1,131 @@
-fn main() {}
+//! `worker`: runs jobs for a coordinator (`worker --coordinator URL --slots N`), or benchmarks (`worker bench ...`).
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "worker",
+    version,
+    about = "CACTI worker: leases and runs campaign jobs"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Coordinator URL.
+    #[arg(
+        long,
+        env = "CACTI_COORDINATOR",
+        default_value = "http://127.0.0.1:7070"
+    )]
+    coordinator: String,
+    /// Jobs run at once.
+    #[arg(long, default_value_t = default_slots())]
+    slots: u32,
+    /// Leases held beyond the running ones (default: as many as slots).
+    #[arg(long)]
+    prefetch: Option<u32>,
+    /// Name shown by `coordinator workers` (default: host-pid).
+    #[arg(long)]
+    name: Option<String>,
+    /// File holding the access token (default: the CACTI_TOKEN variable).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// Local cache of downloaded artifacts.
+    #[arg(long)]
+    cache_dir: Option<PathBuf>,
+    /// Only these job kinds (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    kinds: Vec<String>,
+    /// On SIGTERM, how long running jobs may take to finish before they are given back.
+    #[arg(long, default_value_t = 30.0)]
+    drain_timeout_s: f64,
+}
+
+fn default_slots() -> u32 {
+    std::thread::available_parallelism()
+        .map(|n| n.get() as u32)
+        .unwrap_or(1)
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Benchmarks of the job kinds' building blocks.
+    Bench {
+        #[command(subcommand)]
+        what: cacti_worker::bench::BenchCmd,
+    },
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|_| "worker".into())
+}
+
+fn main() -> ExitCode {
+    cacti_worker::init_logging();
+    let cli = Cli::parse();
+    if let Some(Cmd::Bench { what }) = cli.cmd {
+        return match cacti_worker::bench::run(what) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("error: {e}");
+                ExitCode::FAILURE
+            }
+        };
+    }
+    let a = cli.run;
+    let token = match cacti_worker::read_token(a.token_file.as_deref()) {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if !a.drain_timeout_s.is_finite() || a.drain_timeout_s < 0.0 {
+        eprintln!("error: --drain-timeout-s must be a non-negative number of seconds");
+        return ExitCode::from(2);
+    }
+    let cfg = cacti_worker::WorkerConfig {
+        coordinator: a.coordinator,
+        slots: a.slots,
+        prefetch: a.prefetch.unwrap_or(a.slots),
+        name: a
+            .name
+            .unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id())),
+        token,
+        cache_dir: a
+            .cache_dir
+            .unwrap_or_else(|| std::env::temp_dir().join("cacti-worker-cache")),
+        kinds: a.kinds,
+        drain_timeout: Duration::from_secs_f64(a.drain_timeout_s),
+        lease_wait: Duration::from_secs(5),
+    };
+    let rt = match tokio::runtime::Runtime::new() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(cacti_worker::run(cfg, cacti_worker::shutdown_signal())) {
+        Ok(_) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            match e {
+                cacti_worker::error::WorkerError::Config(_)
+                | cacti_worker::error::WorkerError::BadAddress { .. } => ExitCode::from(2),
+                _ => ExitCode::FAILURE,
+            }
+        }
+    }
+}

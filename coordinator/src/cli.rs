@@ -1,0 +1,210 @@
+//! The CLI's client commands (submit, status, watch, jobs, workers, cancel, retry) and its exit codes:
+//! 0 done, 1 failure (a failed campaign, an unreachable coordinator), 2 bad input (nothing was written).
+
+use crate::grpc::plan_campaign;
+use crate::render;
+use cacti_proto::v1 as pb;
+use pb::control_service_client::ControlServiceClient;
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::Duration;
+
+pub type Control = ControlServiceClient<cacti_proto::client::AuthChannel>;
+
+/// A CLI failure with the exit code it maps to.
+#[derive(Debug)]
+pub struct CliError {
+    pub code: u8,
+    pub message: String,
+}
+
+impl CliError {
+    pub fn bad_input(m: impl Into<String>) -> Self {
+        Self {
+            code: 2,
+            message: m.into(),
+        }
+    }
+    pub fn failed(m: impl Into<String>) -> Self {
+        Self {
+            code: 1,
+            message: m.into(),
+        }
+    }
+}
+
+impl From<tonic::Status> for CliError {
+    fn from(s: tonic::Status) -> Self {
+        let code = match s.code() {
+            tonic::Code::InvalidArgument
+            | tonic::Code::NotFound
+            | tonic::Code::Unauthenticated
+            | tonic::Code::OutOfRange => 2,
+            _ => 1,
+        };
+        let hint = if s.code() == tonic::Code::Unavailable {
+            " (is `coordinator serve` running there?)"
+        } else {
+            ""
+        };
+        CliError {
+            code,
+            message: format!("{}{hint}", s.message()),
+        }
+    }
+}
+
+pub fn connect(url: &str, token: Option<&str>) -> Result<Control, CliError> {
+    let ch =
+        cacti_proto::client::channel(url, token).map_err(|e| CliError::bad_input(e.to_string()))?;
+    Ok(ControlServiceClient::new(ch)
+        .max_decoding_message_size(cacti_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(cacti_proto::MAX_MESSAGE_BYTES))
+}
+
+/// Reads and validates a campaign file locally; returns its text.
+pub fn read_campaign(path: &Path) -> Result<String, CliError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
+    plan_campaign(&path.display().to_string(), &text)
+        .map_err(|e| CliError::bad_input(e.to_string()))?;
+    Ok(text)
+}
+
+pub async fn submit(c: &mut Control, path: &Path) -> Result<pb::SubmitResponse, CliError> {
+    let text = read_campaign(path)?;
+    let r = c
+        .submit(pb::SubmitRequest {
+            spec_toml: text,
+            file_name: path.display().to_string(),
+        })
+        .await?
+        .into_inner();
+    Ok(r)
+}
+
+pub async fn status(c: &mut Control, id: &str, json: bool) -> Result<(), CliError> {
+    let r = c
+        .status(pb::StatusRequest {
+            campaign_id: id.to_string(),
+        })
+        .await?
+        .into_inner();
+    if json {
+        println!("{}", render::status_json(&r.campaigns));
+    } else {
+        print!("{}", render::status_table(&r.campaigns));
+    }
+    Ok(())
+}
+
+/// Picks the campaign to watch: the one given, else the newest.
+async fn pick_campaign(c: &mut Control, id: Option<String>) -> Result<String, CliError> {
+    if let Some(id) = id {
+        return Ok(id);
+    }
+    let r = c.status(pb::StatusRequest::default()).await?.into_inner();
+    r.campaigns
+        .iter()
+        .max_by_key(|c| c.created_unix_ms)
+        .map(|c| c.id.clone())
+        .ok_or_else(|| {
+            CliError::failed("no campaigns yet: submit one with `coordinator submit FILE`")
+        })
+}
+
+/// The live dashboard; returns the campaign's final state.
+pub async fn watch(c: &mut Control, id: Option<String>) -> Result<String, CliError> {
+    let id = pick_campaign(c, id).await?;
+    let mut stream = c
+        .watch(pb::WatchRequest {
+            campaign_id: id,
+            interval_ms: 500,
+        })
+        .await?
+        .into_inner();
+    let tty = std::io::stderr().is_terminal();
+    let mut rate = render::Rate::default();
+    let start = std::time::Instant::now();
+    let mut last_state = String::new();
+    let mut last_print = std::time::Instant::now() - Duration::from_secs(60);
+    let mut lines = 0usize;
+    while let Some(st) = stream.message().await? {
+        let workers = c
+            .list_workers(pb::ListWorkersRequest {})
+            .await
+            .map(|r| r.into_inner().workers)
+            .unwrap_or_default();
+        let finished: u64 = st
+            .stages
+            .iter()
+            .map(|s| s.succeeded + s.failed + s.skipped + s.cancelled)
+            .sum();
+        let r = rate.push(start.elapsed().as_secs_f64(), finished);
+        let frame = render::dashboard(&st, &workers, r);
+        if tty {
+            if lines > 0 {
+                eprint!("\x1b[{lines}A\x1b[J");
+            }
+            eprint!("{frame}");
+            lines = frame.lines().count();
+        } else if last_print.elapsed() >= Duration::from_secs(5) || st.state != "running" {
+            eprint!("{frame}");
+            last_print = std::time::Instant::now();
+        }
+        last_state = st.state.clone();
+    }
+    Ok(last_state)
+}
+
+pub struct JobsArgs {
+    pub campaign: Option<String>,
+    pub stage: Option<String>,
+    pub state: Option<String>,
+    pub kind: Option<String>,
+    pub limit: u32,
+    pub offset: u32,
+    pub json: bool,
+}
+
+pub async fn jobs(c: &mut Control, a: JobsArgs) -> Result<(), CliError> {
+    let r = c
+        .list_jobs(pb::ListJobsRequest {
+            campaign_id: a.campaign.unwrap_or_default(),
+            stage: a.stage.unwrap_or_default(),
+            state: a.state.unwrap_or_default(),
+            kind: a.kind.unwrap_or_default(),
+            limit: a.limit,
+            offset: a.offset,
+        })
+        .await?
+        .into_inner();
+    if a.json {
+        let jobs: Vec<_> = r
+            .jobs
+            .iter()
+            .map(|j| {
+                serde_json::json!({"id": j.id, "kind": j.kind, "stage": j.stage, "state": j.state, "attempt": j.attempt,
+                "max_attempts": j.max_attempts, "worker_id": j.worker_id, "params": j.params_json, "result": j.result_json,
+                "error": j.error, "progress": j.progress, "gate": j.gate})
+            })
+            .collect();
+        println!("{}", serde_json::json!({"total": r.total, "jobs": jobs}));
+    } else {
+        print!("{}", render::jobs_table(&r.jobs, r.total));
+    }
+    Ok(())
+}
+
+pub async fn workers(c: &mut Control, json: bool) -> Result<(), CliError> {
+    let r = c
+        .list_workers(pb::ListWorkersRequest {})
+        .await?
+        .into_inner();
+    if json {
+        println!("{}", render::workers_json(&r.workers));
+    } else {
+        print!("{}", render::workers_table(&r.workers));
+    }
+    Ok(())
+}

@@ -1,0 +1,635 @@
+//! The worker's lease loop: register, keep up to `slots + prefetch` leases, run each job on its own blocking thread,
+//! heartbeat progress for every lease held, report results in batches, reconnect with backoff while the
+//! coordinator is away, and on shutdown stop leasing, give back what has not started, and let running jobs finish
+//! (up to a drain timeout) before giving back the rest.
+
+use crate::artifacts::Artifacts;
+use crate::error::{JobError, WorkerError};
+use crate::jobs::{self, JobCtx, JobInput};
+use cacti_proto::v1 as pb;
+use pb::worker_service_client::WorkerServiceClient;
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{Notify, Semaphore, mpsc, watch};
+
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    pub coordinator: String,
+    pub slots: u32,
+    /// Leases held beyond the running ones, so a slot never waits for a round trip.
+    pub prefetch: u32,
+    pub name: String,
+    pub token: Option<String>,
+    pub cache_dir: PathBuf,
+    /// Kinds to ask for; empty: every kind this worker knows.
+    pub kinds: Vec<String>,
+    pub drain_timeout: Duration,
+    pub lease_wait: Duration,
+}
+
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Summary {
+    pub succeeded: u64,
+    pub failed: u64,
+    pub released: u64,
+    pub stale: u64,
+}
+
+pub type Client = WorkerServiceClient<cacti_proto::client::AuthChannel>;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    Queued,
+    Running,
+}
+
+struct Held {
+    attempt: u32,
+    ctx: JobCtx,
+    phase: Phase,
+}
+
+enum Report {
+    Done(pb::Completion),
+    Failed(pb::Failure),
+}
+
+struct Shared {
+    cfg: WorkerConfig,
+    client: Client,
+    worker_id: Mutex<String>,
+    store_url: Mutex<String>,
+    heartbeat: Mutex<Duration>,
+    held: Mutex<HashMap<String, Held>>,
+    space: Notify,
+    artifacts: Artifacts,
+    summary: Mutex<Summary>,
+}
+
+fn is_transient(s: &tonic::Status) -> bool {
+    matches!(
+        s.code(),
+        tonic::Code::Unavailable
+            | tonic::Code::Unknown
+            | tonic::Code::DeadlineExceeded
+            | tonic::Code::Cancelled
+            | tonic::Code::ResourceExhausted
+            | tonic::Code::Aborted
+            | tonic::Code::Internal
+    )
+}
+
+async fn backoff(attempt: &mut u32) {
+    let ms = (100u64 << (*attempt).min(6)).min(5_000);
+    *attempt += 1;
+    let jitter = rand::random::<u64>() % (ms / 2 + 1);
+    tokio::time::sleep(Duration::from_millis(ms / 2 + jitter)).await;
+}
+
+impl Shared {
+    fn lock_held(&self) -> std::sync::MutexGuard<'_, HashMap<String, Held>> {
+        self.held.lock().unwrap_or_else(|e| e.into_inner())
+    }
+    fn id(&self) -> String {
+        self.worker_id
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// Registers, retrying with backoff while the coordinator cannot be reached.
+    async fn register(&self) -> Result<(), WorkerError> {
+        let kinds = if self.cfg.kinds.is_empty() {
+            jobs::KINDS.iter().map(|k| k.to_string()).collect()
+        } else {
+            self.cfg.kinds.clone()
+        };
+        let req = pb::RegisterRequest {
+            name: self.cfg.name.clone(),
+            resources: Some(pb::Resources {
+                cores: std::thread::available_parallelism()
+                    .map(|n| n.get() as u32)
+                    .unwrap_or(1),
+                memory_mb: memory_mb(),
+                gpus: 0,
+            }),
+            kinds,
+            slots: self.cfg.slots,
+            version: env!("CARGO_PKG_VERSION").to_string(),
+        };
+        let mut tries = 0;
+        loop {
+            match self.client.clone().register(req.clone()).await {
+                Ok(r) => {
+                    let r = r.into_inner();
+                    tracing::info!(worker = %r.worker_id, store = %r.artifact_store, "registered");
+                    *self.worker_id.lock().unwrap_or_else(|e| e.into_inner()) = r.worker_id;
+                    *self.store_url.lock().unwrap_or_else(|e| e.into_inner()) = r.artifact_store;
+                    *self.heartbeat.lock().unwrap_or_else(|e| e.into_inner()) =
+                        Duration::from_millis(r.heartbeat_interval_ms.max(100) as u64);
+                    return Ok(());
+                }
+                Err(s) if is_transient(&s) => {
+                    if tries % 10 == 0 {
+                        tracing::warn!(error = %s.message(), "coordinator unreachable; retrying");
+                    }
+                    backoff(&mut tries).await;
+                }
+                Err(s) => return Err(WorkerError::Refused(s)),
+            }
+        }
+    }
+}
+
+fn memory_mb() -> u64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .next()
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<u64>().ok())
+        })
+        .map(|kb| kb / 1024)
+        .unwrap_or(0)
+}
+
+/// Runs the worker until `shutdown` resolves, then drains.
+pub async fn run(
+    cfg: WorkerConfig,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<Summary, WorkerError> {
+    if cfg.slots == 0 {
+        return Err(WorkerError::Config("--slots must be at least 1".into()));
+    }
+    for k in &cfg.kinds {
+        if !jobs::KINDS.contains(&k.as_str()) {
+            return Err(WorkerError::Config(format!(
+                "unknown job kind `{k}`: this worker knows {}",
+                jobs::KINDS.join(", ")
+            )));
+        }
+    }
+    let channel =
+        cacti_proto::client::channel(&cfg.coordinator, cfg.token.as_deref()).map_err(|e| {
+            WorkerError::BadAddress {
+                url: cfg.coordinator.clone(),
+                detail: e.to_string(),
+            }
+        })?;
+    let client = WorkerServiceClient::new(channel)
+        .max_decoding_message_size(cacti_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(cacti_proto::MAX_MESSAGE_BYTES);
+    let artifacts = Artifacts::new(cfg.cache_dir.clone())?;
+    let shared = Arc::new(Shared {
+        cfg,
+        client,
+        worker_id: Mutex::new(String::new()),
+        store_url: Mutex::new(String::new()),
+        heartbeat: Mutex::new(Duration::from_secs(5)),
+        held: Mutex::new(HashMap::new()),
+        space: Notify::new(),
+        artifacts,
+        summary: Mutex::new(Summary::default()),
+    });
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let register = shared.register();
+    tokio::pin!(shutdown);
+    tokio::select! {
+        r = register => r?,
+        _ = &mut shutdown => return Ok(Summary::default()),
+    }
+    let (queue_tx, queue_rx) = mpsc::unbounded_channel::<pb::JobLease>();
+    let (report_tx, report_rx) = mpsc::unbounded_channel::<Report>();
+    let slots = Arc::new(Semaphore::new(shared.cfg.slots as usize));
+    let leaser = tokio::spawn(lease_loop(shared.clone(), queue_tx, stop_rx.clone()));
+    let executor = tokio::spawn(execute_loop(
+        shared.clone(),
+        queue_rx,
+        report_tx,
+        slots.clone(),
+        stop_rx.clone(),
+    ));
+    let reporter = tokio::spawn(report_loop(shared.clone(), report_rx));
+    let heartbeater = tokio::spawn(heartbeat_loop(shared.clone()));
+
+    shutdown.await;
+    tracing::info!("stopping: no new leases; finishing running jobs");
+    let _ = stop_tx.send(true);
+    let _ = leaser.await;
+    // give back what has not started
+    let queued: Vec<pb::LeaseToken> = {
+        let mut held = shared.lock_held();
+        let ids: Vec<String> = held
+            .iter()
+            .filter(|(_, h)| h.phase == Phase::Queued)
+            .map(|(k, _)| k.clone())
+            .collect();
+        ids.into_iter()
+            .filter_map(|id| {
+                held.remove(&id).map(|h| pb::LeaseToken {
+                    job_id: id,
+                    attempt: h.attempt,
+                })
+            })
+            .collect()
+    };
+    release(&shared, queued, false).await;
+    // let running jobs finish
+    let deadline = Instant::now() + shared.cfg.drain_timeout;
+    while Instant::now() < deadline && !shared.lock_held().is_empty() {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let rest: Vec<pb::LeaseToken> = {
+        let mut held = shared.lock_held();
+        held.drain()
+            .map(|(id, h)| {
+                h.ctx.cancel();
+                pb::LeaseToken {
+                    job_id: id,
+                    attempt: h.attempt,
+                }
+            })
+            .collect()
+    };
+    if !rest.is_empty() {
+        tracing::warn!(
+            jobs = rest.len(),
+            "drain timeout: giving back unfinished jobs"
+        );
+    }
+    release(&shared, rest, true).await;
+    executor.abort();
+    heartbeater.abort();
+    reporter.abort();
+    let s = *shared.summary.lock().unwrap_or_else(|e| e.into_inner());
+    tracing::info!(
+        succeeded = s.succeeded,
+        failed = s.failed,
+        released = s.released,
+        "worker stopped"
+    );
+    Ok(s)
+}
+
+async fn release(shared: &Shared, tokens: Vec<pb::LeaseToken>, deregister: bool) {
+    if tokens.is_empty() && !deregister {
+        return;
+    }
+    let n = tokens.len() as u64;
+    let req = pb::ReleaseRequest {
+        worker_id: shared.id(),
+        tokens,
+        deregister,
+    };
+    for _ in 0..3 {
+        match shared.client.clone().release(req.clone()).await {
+            Ok(_) => {
+                shared
+                    .summary
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .released += n;
+                return;
+            }
+            Err(s) if is_transient(&s) => tokio::time::sleep(Duration::from_millis(200)).await,
+            Err(s) => {
+                tracing::warn!(error = %s.message(), "release refused");
+                return;
+            }
+        }
+    }
+}
+
+async fn lease_loop(
+    shared: Arc<Shared>,
+    queue: mpsc::UnboundedSender<pb::JobLease>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let capacity = (shared.cfg.slots + shared.cfg.prefetch) as usize;
+    let mut tries = 0;
+    loop {
+        if *stop.borrow() {
+            return;
+        }
+        let free = capacity.saturating_sub(shared.lock_held().len());
+        if free == 0 {
+            tokio::select! {
+                _ = shared.space.notified() => continue,
+                _ = stop.changed() => return,
+            }
+        }
+        let req = pb::LeaseRequest {
+            worker_id: shared.id(),
+            max_jobs: free as u32,
+            wait_ms: shared.cfg.lease_wait.as_millis() as u32,
+        };
+        let mut client = shared.client.clone();
+        let res = tokio::select! {
+            r = client.lease(req) => r,
+            _ = stop.changed() => return,
+        };
+        match res {
+            Ok(r) => {
+                tries = 0;
+                let mut held = shared.lock_held();
+                for l in r.into_inner().leases {
+                    let Some(t) = &l.token else { continue };
+                    held.insert(
+                        t.job_id.clone(),
+                        Held {
+                            attempt: t.attempt,
+                            ctx: JobCtx::default(),
+                            phase: Phase::Queued,
+                        },
+                    );
+                    let _ = queue.send(l);
+                }
+            }
+            Err(s) if s.code() == tonic::Code::NotFound => {
+                tracing::warn!("coordinator does not know this worker; registering again");
+                if shared.register().await.is_err() {
+                    return;
+                }
+            }
+            Err(s) => {
+                if tries % 10 == 0 {
+                    tracing::warn!(code = ?s.code(), error = %s.message(), "lease failed; retrying");
+                }
+                backoff(&mut tries).await;
+            }
+        }
+    }
+}
+
+async fn execute_loop(
+    shared: Arc<Shared>,
+    mut queue: mpsc::UnboundedReceiver<pb::JobLease>,
+    reports: mpsc::UnboundedSender<Report>,
+    slots: Arc<Semaphore>,
+    stop: watch::Receiver<bool>,
+) {
+    while let Some(lease) = queue.recv().await {
+        let Ok(permit) = slots.clone().acquire_owned().await else {
+            return;
+        };
+        if *stop.borrow() {
+            continue; // stays queued in `held`, and is given back
+        }
+        let Some(token) = lease.token.clone() else {
+            continue;
+        };
+        let ctx = {
+            let mut held = shared.lock_held();
+            match held.get_mut(&token.job_id) {
+                Some(h) if h.attempt == token.attempt => {
+                    h.phase = Phase::Running;
+                    h.ctx.clone()
+                }
+                _ => continue, // revoked before it started
+            }
+        };
+        let shared = shared.clone();
+        let reports = reports.clone();
+        tokio::spawn(async move {
+            let report = run_one(&shared, lease, token, ctx).await;
+            if let Some(r) = report {
+                let _ = reports.send(r);
+            }
+            drop(permit);
+        });
+    }
+}
+
+/// Downloads inputs, runs the job, uploads outputs; `None` when it was cancelled.
+async fn run_one(
+    shared: &Shared,
+    lease: pb::JobLease,
+    token: pb::LeaseToken,
+    ctx: JobCtx,
+) -> Option<Report> {
+    let fail = |error: String, retryable: bool| {
+        Report::Failed(pb::Failure {
+            token: Some(token.clone()),
+            error,
+            retryable,
+        })
+    };
+    let mut inputs = Vec::with_capacity(lease.inputs.len());
+    for a in &lease.inputs {
+        match shared.artifacts.get(a).await {
+            Ok(f) => inputs.push(f),
+            Err(e) => return Some(fail(e.to_string(), true)),
+        }
+    }
+    let params: serde_json::Value = match serde_json::from_str(&lease.params_json) {
+        Ok(v) => v,
+        Err(e) => return Some(fail(format!("parameters are not JSON: {e}"), false)),
+    };
+    let start = Instant::now();
+    let outcome = if jobs::is_inline(&lease.kind) {
+        let input = JobInput {
+            job_id: &token.job_id,
+            attempt: token.attempt,
+            params: &params,
+            inputs: &inputs,
+        };
+        jobs::run(&lease.kind, &input, &ctx)
+    } else {
+        let (kind, job_id, attempt, ctx2) = (
+            lease.kind.clone(),
+            token.job_id.clone(),
+            token.attempt,
+            ctx.clone(),
+        );
+        let joined = tokio::task::spawn_blocking(move || {
+            let input = JobInput {
+                job_id: &job_id,
+                attempt,
+                params: &params,
+                inputs: &inputs,
+            };
+            jobs::run(&kind, &input, &ctx2)
+        })
+        .await;
+        joined.unwrap_or_else(|e| Err(JobError::Retryable(format!("job panicked: {e}"))))
+    };
+    let busy = start.elapsed().as_secs_f64();
+    match outcome {
+        Ok(out) => {
+            let store = if lease.artifact_store.is_empty() {
+                shared
+                    .store_url
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .clone()
+            } else {
+                lease.artifact_store.clone()
+            };
+            let mut refs = Vec::with_capacity(out.artifacts.len());
+            for (name, bytes) in out.artifacts {
+                match shared.artifacts.put(&store, &name, bytes).await {
+                    Ok(r) => refs.push(r),
+                    Err(e) => return Some(fail(e.to_string(), true)),
+                }
+            }
+            Some(Report::Done(pb::Completion {
+                token: Some(token.clone()),
+                result_json: out.result.to_string(),
+                artifacts: refs,
+                metrics: out
+                    .metrics
+                    .into_iter()
+                    .map(|(name, step, value)| pb::Metric { name, step, value })
+                    .collect(),
+                busy_seconds: busy,
+            }))
+        }
+        Err(JobError::Cancelled) => None,
+        Err(JobError::Retryable(e)) => Some(fail(e, true)),
+        Err(JobError::Fatal(e)) => Some(fail(e, false)),
+    }
+}
+
+async fn report_loop(shared: Arc<Shared>, mut reports: mpsc::UnboundedReceiver<Report>) {
+    let mut batch = Vec::with_capacity(1024);
+    while reports.recv_many(&mut batch, 1024).await > 0 {
+        let mut completions = Vec::new();
+        let mut failures = Vec::new();
+        for r in batch.drain(..) {
+            match r {
+                Report::Done(c) => completions.push(c),
+                Report::Failed(f) => failures.push(f),
+            }
+        }
+        let tokens: Vec<pb::LeaseToken> = completions
+            .iter()
+            .filter_map(|c| c.token.clone())
+            .chain(failures.iter().filter_map(|f| f.token.clone()))
+            .collect();
+        let (ok, bad) = (completions.len() as u64, failures.len() as u64);
+        let mut stale = 0;
+        if !completions.is_empty() {
+            let req = pb::CompleteRequest {
+                worker_id: shared.id(),
+                completions,
+            };
+            stale += send_until_answered(&shared, |mut c| {
+                let req = req.clone();
+                async move { c.complete(req).await.map(|r| r.into_inner().outcomes) }
+            })
+            .await;
+        }
+        if !failures.is_empty() {
+            let req = pb::FailRequest {
+                worker_id: shared.id(),
+                failures,
+            };
+            stale += send_until_answered(&shared, |mut c| {
+                let req = req.clone();
+                async move { c.fail(req).await.map(|r| r.into_inner().outcomes) }
+            })
+            .await;
+        }
+        {
+            let mut held = shared.lock_held();
+            for t in &tokens {
+                if held.get(&t.job_id).is_some_and(|h| h.attempt == t.attempt) {
+                    held.remove(&t.job_id);
+                }
+            }
+        }
+        {
+            let mut s = shared.summary.lock().unwrap_or_else(|e| e.into_inner());
+            s.succeeded += ok;
+            s.failed += bad;
+            s.stale += stale;
+        }
+        shared.space.notify_one();
+    }
+}
+
+/// Retries a report while the coordinator is unreachable (its answer is idempotent); returns how many were stale.
+async fn send_until_answered<F, Fut>(shared: &Shared, call: F) -> u64
+where
+    F: Fn(Client) -> Fut,
+    Fut: std::future::Future<Output = Result<Vec<i32>, tonic::Status>>,
+{
+    let mut tries = 0;
+    loop {
+        match call(shared.client.clone()).await {
+            Ok(outcomes) => {
+                return outcomes
+                    .iter()
+                    .filter(|&&o| o != pb::Outcome::Accepted as i32)
+                    .count() as u64;
+            }
+            Err(s) if is_transient(&s) => {
+                if tries % 10 == 0 {
+                    tracing::warn!(code = ?s.code(), error = %s.message(), "report failed; retrying");
+                }
+                backoff(&mut tries).await;
+            }
+            Err(s) => {
+                tracing::error!(code = ?s.code(), error = %s.message(), "report refused; dropping it");
+                return 0;
+            }
+        }
+    }
+}
+
+async fn heartbeat_loop(shared: Arc<Shared>) {
+    loop {
+        let interval = *shared.heartbeat.lock().unwrap_or_else(|e| e.into_inner());
+        tokio::time::sleep(interval).await;
+        let progress: Vec<pb::Progress> = shared
+            .lock_held()
+            .iter()
+            .map(|(id, h)| {
+                let p = h.ctx.take_progress();
+                pb::Progress {
+                    token: Some(pb::LeaseToken {
+                        job_id: id.clone(),
+                        attempt: h.attempt,
+                    }),
+                    fraction: p.fraction,
+                    message: p.message,
+                    metrics: p
+                        .metrics
+                        .into_iter()
+                        .map(|(name, step, value)| pb::Metric { name, step, value })
+                        .collect(),
+                }
+            })
+            .collect();
+        let req = pb::HeartbeatRequest {
+            worker_id: shared.id(),
+            progress,
+        };
+        match shared.client.clone().heartbeat(req).await {
+            Ok(r) => {
+                let revoked = r.into_inner().revoked;
+                if !revoked.is_empty() {
+                    let mut held = shared.lock_held();
+                    for t in revoked {
+                        if let Some(h) = held.get(&t.job_id)
+                            && h.attempt == t.attempt
+                        {
+                            tracing::info!(job = %t.job_id, attempt = t.attempt, "lease revoked; stopping the job");
+                            h.ctx.cancel();
+                            held.remove(&t.job_id);
+                        }
+                    }
+                    drop(held);
+                    shared.space.notify_one();
+                }
+            }
+            Err(s) if s.code() == tonic::Code::NotFound => {
+                let _ = shared.register().await;
+            }
+            Err(s) => tracing::debug!(code = ?s.code(), "heartbeat failed"),
+        }
+    }
+}
