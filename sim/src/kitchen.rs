@@ -819,6 +819,26 @@ impl Kitchen {
         p + r * o.handle_local
     }
 
+    /// World position of an object joint's handle if the joint were at `q` (the rest unchanged).
+    pub fn handle_position_at(&self, joint: usize, q: f64) -> DVec3 {
+        let o = &self.objects[joint];
+        let local = o.rot0 * o.handle_local;
+        match o.kind {
+            JointKind::Revolute { pivot, axis } => {
+                pivot + DQuat::from_axis_angle(axis, q) * (o.pos0 + local - pivot)
+            }
+            JointKind::Prismatic { dir } => o.pos0 + dir * q + local,
+        }
+    }
+
+    /// The pivot and axis of a revolute object joint, or the origin and direction of a sliding one.
+    pub fn joint_axis(&self, joint: usize) -> (DVec3, DVec3) {
+        match self.objects[joint].kind {
+            JointKind::Revolute { pivot, axis } => (pivot, axis),
+            JointKind::Prismatic { dir } => (self.objects[joint].pos0, dir),
+        }
+    }
+
     /// The kettle's current pose.
     pub fn kettle_pose(&self) -> (DVec3, DQuat) {
         to_d(self.state.bodies[self.kettle].position())

@@ -16,3 +16,8 @@ pub use env::{
 };
 pub use layout::{HELD_OUT_SEEDS, Layout, TRAIN_SEEDS};
 pub use task::{CONTEXT_DIM, HORIZON, Task};
+pub mod bench;
+pub mod scripted;
+pub mod vec_env;
+
+pub use vec_env::{EnvSpec, VecEnv};

@@ -1,52 +1,94 @@
-use cacti_sim::kitchen::{Kitchen, PhysicsConfig};
-use cacti_sim::layout::Layout;
-use cacti_sim::robot::RESET_POSE;
-use std::time::Instant;
+use cacti_sim::kitchen::{DOF_RANGE, OBJECT_DOF_NAMES};
+use cacti_sim::scripted::ScriptedExpert;
+use cacti_sim::{Env, Task};
 
 #[test]
 #[ignore]
 fn probe() {
-    for (dt, it) in [
-        (0.002f32, 4usize),
-        (0.01, 4),
-        (0.02, 4),
-        (0.02, 2),
-        (0.04, 4),
-        (0.08, 4),
-    ] {
-        let mut k = Kitchen::new(
-            Layout::from_seed(3),
-            PhysicsConfig {
-                dt,
-                solver_iterations: it,
-                ..Default::default()
-            },
-        );
-        let n = (4.0 / dt) as usize;
-        let t0 = Instant::now();
-        let mut max_err: f64 = 0.0;
-        let mut q_t = RESET_POSE;
-        for s in 0..n {
-            let time = s as f64 * dt as f64;
-            let mut qd = [0.0; 9];
-            for j in 0..7 {
-                qd[j] = 0.8 * (time * 2.0 + j as f64).sin();
-                q_t[j] += qd[j] * dt as f64;
-            }
-            k.set_robot_targets(&q_t, &qd);
-            k.step_physics();
-            let q = k.robot_q();
-            for j in 0..7 {
-                max_err = max_err.max((q[j] - q_t[j]).abs());
+    let seeds: Vec<u64> = std::env::var("SEEDS")
+        .ok()
+        .map(|s| s.split(',').map(|x| x.parse().unwrap()).collect())
+        .unwrap_or(vec![0, 1, 2]);
+    let filter = std::env::var("TASK").ok();
+    let verbose = std::env::var("V").is_ok();
+    let mut total = 0;
+    let mut good = 0;
+    for t in Task::ALL {
+        if let Some(f) = &filter {
+            if !t.name().starts_with(f.as_str()) {
+                continue;
             }
         }
-        let el = t0.elapsed().as_secs_f64();
-        println!(
-            "dt {dt} it {it}: {:.0} steps/s, max track err {:.4} finite {} q {:?}",
-            n as f64 / el,
-            max_err,
-            k.is_finite(),
-            &k.robot_q()[..3]
-        );
+        let mut line = format!("{:12}", t.name());
+        for &s in &seeds {
+            let mut env = Env::new(t, s, 0, Default::default());
+            let mut ex = ScriptedExpert::new(&env);
+            let mut bad = String::new();
+            if verbose {
+                let st: Vec<usize> = ex.segments().iter().map(|s| s.steps).collect();
+                println!("segments {st:?}");
+            }
+            for step in 0..50 {
+                let a = ex.act(&env);
+                let r = env.step(&a).unwrap();
+                if verbose {
+                    let d = env.object_dofs();
+                    let q = env.kitchen().robot_q();
+                    let qt = env.q_target();
+                    let errs: Vec<String> =
+                        (0..9).map(|i| format!("{:.2}", qt[i] - q[i])).collect();
+                    let tcp = env.kitchen().tcp_position();
+                    println!(
+                        "  t{step} q{:.2} tcp-handle {:.3} rew {:.2} tcp {:.2} {:.2} {:.2} err {}",
+                        d[t.joint()],
+                        r.info.tcp_to_handle,
+                        r.reward,
+                        tcp.x,
+                        tcp.y,
+                        tcp.z,
+                        errs.join(" ")
+                    );
+                }
+            }
+            let d = env.object_dofs();
+            let g = env.goal();
+            for i in 0..15 {
+                if (d[i] - g[i]).abs() >= 0.15 * DOF_RANGE[i] {
+                    bad += &format!("{}={:.2}/{:.2} ", OBJECT_DOF_NAMES[i], d[i], g[i]);
+                }
+            }
+            total += 1;
+            if env.success() {
+                good += 1;
+            }
+            let l = env.layout();
+            line += &format!(
+                " | {}{}({} ik{:.3}) {}",
+                if env.success() { "+" } else { "-" },
+                env.solved_steps(),
+                ex.planned_steps(),
+                ex.worst_ik_error,
+                bad
+            );
+            if !env.success() {
+                line += &format!(
+                    "[isl {:?} sc {:?} hc {:?} mw {:?}]",
+                    l.island,
+                    (
+                        l.slide_cabinet.wall,
+                        l.slide_cabinet.column,
+                        l.slide_cabinet.level
+                    ),
+                    (
+                        l.hinge_cabinet.wall,
+                        l.hinge_cabinet.column,
+                        l.hinge_cabinet.level
+                    ),
+                    (l.microwave.wall, l.microwave.column, l.microwave.level)
+                );
+            }
+        }
+        println!("{line}");
     }
+    println!("TOTAL {good}/{total}");
 }
