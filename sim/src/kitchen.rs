@@ -109,8 +109,8 @@ impl Default for PhysicsConfig {
         PhysicsConfig {
             dt: 0.02,
             solver_iterations: 4,
-            arm_stiffness: 1600.0,
-            arm_damping: 80.0,
+            arm_stiffness: 3600.0,
+            arm_damping: 120.0,
         }
     }
 }
@@ -375,7 +375,7 @@ impl Kitchen {
                         y_to(DVec3::Z),
                         Material::Knob,
                         groups(G_OBJ),
-                        300.0,
+                        3000.0,
                         0.6,
                     );
                     b.part(
@@ -386,7 +386,7 @@ impl Kitchen {
                         DQuat::from_rotation_z(u0.y.atan2(u0.x)),
                         Material::Knob,
                         groups(G_OBJ),
-                        300.0,
+                        3000.0,
                         0.6,
                     );
                     DVec3::new(0.0, 0.0, 0.0) // filled below
@@ -412,7 +412,7 @@ impl Kitchen {
                         DQuat::IDENTITY,
                         Material::LightSwitch,
                         groups(G_OBJ),
-                        300.0,
+                        3000.0,
                         0.6,
                     );
                     DVec3::ZERO

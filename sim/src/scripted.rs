@@ -271,12 +271,12 @@ fn plan_knob(task: Task, i: usize, k: &Kitchen) -> Vec<Waypoint> {
     let sg = sense(task);
     let (r, z) = (0.045, ISLAND_TOP + 0.007);
     let at = |th: f64| {
-        let psi = phi0 + th - sg * 0.5;
+        let psi = phi0 + th - sg * 0.6;
         DVec3::new(c.x + r * psi.cos(), c.y + r * psi.sin(), z)
     };
     let rot = down(DVec3::Y);
     let th0 = task.start_value();
-    let th1 = task.goal_value() + sg * 0.2;
+    let th1 = task.goal_value() + sg * 0.1;
     let mut w = vec![
         wp(at(th0) + DVec3::Z * 0.08, rot, CLOSED, 1),
         wp(at(th0), rot, CLOSED, 2),
@@ -295,11 +295,11 @@ fn plan_light(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let at = |th: f64| {
         let l = (z - p.z) / th.cos();
         let x_line = p.x + l * th.sin();
-        DVec3::new(x_line - sg * (0.008 / th.cos() + 0.013), p.y, z)
+        DVec3::new(x_line - sg * (0.008 / th.cos() + 0.018), p.y, z)
     };
     let rot = down(DVec3::Y);
     let th0 = task.start_value();
-    let th1 = task.goal_value() + sg * 0.2;
+    let th1 = task.goal_value() + sg * 0.1;
     let mut w = vec![
         wp(at(th0) + DVec3::Z * 0.1, rot, CLOSED, 1),
         wp(at(th0), rot, CLOSED, 2),

@@ -38,6 +38,11 @@ fn probe() {
                     let errs: Vec<String> =
                         (0..9).map(|i| format!("{:.2}", qt[i] - q[i])).collect();
                     let tcp = env.kitchen().tcp_position();
+                    let moved: Vec<String> = (0..9)
+                        .filter(|&i| i != t.joint() && (d[i] - env.goal()[i]).abs() > 0.02)
+                        .map(|i| format!("{}:{:.2}", OBJECT_DOF_NAMES[i], d[i]))
+                        .collect();
+                    print!("{moved:?}");
                     println!(
                         "  t{step} q{:.2} tcp-handle {:.3} rew {:.2} tcp {:.2} {:.2} {:.2} err {}",
                         d[t.joint()],
