@@ -1,1 +1,165 @@
-//! Helpers shared by the end-to-end tests.
+//! Helpers shared by the end-to-end tests: paths of the built binaries, free ports, and child processes that are
+//! killed when a test ends, however it ends.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// Directory holding the workspace's binaries (the profile the tests were built with).
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target dir")
+        .to_path_buf()
+}
+
+pub fn coordinator_bin() -> PathBuf {
+    let p = bin_dir().join("coordinator");
+    assert!(
+        p.is_file(),
+        "{} is missing: run `cargo build --release --workspace` first",
+        p.display()
+    );
+    p
+}
+
+pub fn worker_bin() -> PathBuf {
+    let p = bin_dir().join("worker");
+    assert!(
+        p.is_file(),
+        "{} is missing: run `cargo build --release --workspace` first",
+        p.display()
+    );
+    p
+}
+
+/// A loopback port nothing listens on right now.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A child process killed (SIGKILL) when dropped.
+pub struct Proc {
+    pub child: Child,
+}
+
+impl Proc {
+    pub fn spawn(cmd: &mut Command) -> Proc {
+        Proc {
+            child: cmd.stdin(Stdio::null()).spawn().expect("spawn"),
+        }
+    }
+    pub fn kill9(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+    pub fn terminate(&mut self) {
+        let _ = Command::new("kill")
+            .arg("-TERM")
+            .arg(self.child.id().to_string())
+            .status();
+    }
+    pub fn wait_exit(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let end = Instant::now() + timeout;
+        while Instant::now() < end {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
+/// `coordinator serve` on a database file and port, logging to `log`.
+pub fn serve(db: &Path, port: u16, extra: &[&str], env: &[(&str, &str)], log: &Path) -> Proc {
+    let mut cmd = Command::new(coordinator_bin());
+    cmd.arg("serve")
+        .arg("--db")
+        .arg(db)
+        .arg("--listen")
+        .arg(format!("127.0.0.1:{port}"));
+    cmd.arg("--artifacts").arg(format!(
+        "file://{}",
+        db.parent().unwrap().join("artifacts").display()
+    ));
+    cmd.args(extra).env_remove("CACTI_TOKEN");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.stdout(Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap());
+    Proc::spawn(&mut cmd)
+}
+
+pub fn worker(port: u16, slots: u32, name: &str, dir: &Path) -> Proc {
+    let mut cmd = Command::new(worker_bin());
+    cmd.arg("--coordinator")
+        .arg(format!("http://127.0.0.1:{port}"))
+        .arg("--slots")
+        .arg(slots.to_string());
+    cmd.arg("--name")
+        .arg(name)
+        .arg("--cache-dir")
+        .arg(dir.join(format!("cache-{name}")));
+    cmd.env_remove("CACTI_TOKEN")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join(format!("{name}.log"))).unwrap());
+    Proc::spawn(&mut cmd)
+}
+
+/// Runs a client command of the coordinator binary against a port.
+pub fn cli(port: u16, args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut cmd = Command::new(coordinator_bin());
+    cmd.arg("--coordinator")
+        .arg(format!("http://127.0.0.1:{port}"))
+        .args(args)
+        .env_remove("CACTI_TOKEN");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.stdin(Stdio::null()).output().expect("run coordinator")
+}
+
+/// Waits until `status --json` answers (the server is up).
+pub fn wait_ready(port: u16, env: &[(&str, &str)]) {
+    let end = Instant::now() + Duration::from_secs(30);
+    while Instant::now() < end {
+        if cli(port, &["status", "--json"], env).status.success() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("coordinator on port {port} did not come up");
+}
+
+/// `status --json` of one campaign.
+pub fn status_json(port: u16, campaign: &str) -> serde_json::Value {
+    let out = cli(port, &["status", campaign, "--json"], &[]);
+    assert!(
+        out.status.success(),
+        "status failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("status json")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}

@@ -1,0 +1,199 @@
+//! The scheduler end to end: a coordinator and two worker processes run a 600-job DAG; one worker and then the
+//! coordinator are killed with SIGKILL mid-run and the coordinator is restarted on the same database. The campaign
+//! completes, every job succeeds exactly once in the event log, and `status --json` agrees with the database.
+
+use cacti_e2e::*;
+use sqlx::Row;
+use std::time::{Duration, Instant};
+
+const CAMPAIGN: &str = r#"
+[campaign]
+name = "e2e-crash"
+
+[retry]
+max_attempts = 5
+backoff_initial_ms = 100
+backoff_max_ms = 500
+
+[bench]
+seed = 42
+
+[[bench.stages]]
+name = "collect"
+count = 300
+work = "sleep"
+duration_ms = 30
+fail_prob = 0.05
+gate_min_score = 0.1
+
+[[bench.stages]]
+name = "augment"
+count = 200
+work = "busy"
+duration_ms = 5
+depends_on = ["collect"]
+artifact_bytes = 2048
+
+[[bench.stages]]
+name = "train"
+count = 1
+work = "sleep"
+duration_ms = 200
+depends_on = ["augment"]
+deps = "all"
+
+[[bench.stages]]
+name = "eval"
+count = 99
+work = "sleep"
+duration_ms = 20
+depends_on = ["train"]
+"#;
+
+fn finished(v: &serde_json::Value) -> u64 {
+    v["campaigns"][0]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            s["succeeded"].as_u64().unwrap()
+                + s["skipped"].as_u64().unwrap()
+                + s["failed"].as_u64().unwrap()
+        })
+        .sum()
+}
+
+fn wait_until(
+    port: u16,
+    id: &str,
+    timeout: Duration,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let end = Instant::now() + timeout;
+    loop {
+        let out = cli(port, &["status", id, "--json"], &[]);
+        if out.status.success() {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            if pred(&v) {
+                return v;
+            }
+        }
+        assert!(
+            Instant::now() < end,
+            "timed out; last status: {}",
+            stdout(&out)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn kill9_worker_and_coordinator_then_complete_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let spec = dir.path().join("campaign.toml");
+    std::fs::write(&spec, CAMPAIGN).unwrap();
+    let port = free_port();
+    let ttl = ["--lease-ttl-s", "2"];
+    let mut coord = serve(&db, port, &ttl, &[], &dir.path().join("coord1.log"));
+    wait_ready(port, &[]);
+    let out = cli(port, &["submit", spec.to_str().unwrap()], &[]);
+    assert!(out.status.success(), "submit: {}", stderr(&out));
+    let id = stdout(&out).trim().to_string();
+    // resubmitting the same campaign is a no-op
+    let again = cli(port, &["submit", spec.to_str().unwrap()], &[]);
+    assert_eq!(stdout(&again).trim(), id);
+    assert!(stderr(&again).contains("0 new"), "{}", stderr(&again));
+
+    let mut a = worker(port, 4, "a", dir.path());
+    let mut b = worker(port, 4, "b", dir.path());
+    // let some work finish, then kill worker a while it holds leases
+    wait_until(port, &id, Duration::from_secs(60), |v| finished(v) >= 100);
+    a.kill9();
+    wait_until(port, &id, Duration::from_secs(60), |v| finished(v) >= 250);
+    coord.kill9();
+    std::thread::sleep(Duration::from_millis(500));
+    let _coord2 = serve(&db, port, &ttl, &[], &dir.path().join("coord2.log"));
+    wait_ready(port, &[]);
+    let mut c = worker(port, 4, "c", dir.path());
+    let v = wait_until(port, &id, Duration::from_secs(120), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
+    assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
+
+    b.terminate();
+    c.terminate();
+    assert!(
+        b.wait_exit(Duration::from_secs(20))
+            .is_some_and(|s| s.success()),
+        "worker b did not drain and exit"
+    );
+    assert!(
+        c.wait_exit(Duration::from_secs(20))
+            .is_some_and(|s| s.success()),
+        "worker c did not drain and exit"
+    );
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let pool = sqlx::sqlite::SqlitePoolOptions::new()
+            .connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(&db).read_only(true))
+            .await
+            .unwrap();
+        let total: i64 = sqlx::query("SELECT COUNT(*) FROM campaign_jobs WHERE campaign_id = ?")
+            .bind(&id)
+            .fetch_one(&pool)
+            .await
+            .unwrap()
+            .get(0);
+        assert_eq!(total, 600);
+        // no job succeeded twice
+        let doubles: i64 = sqlx::query(
+            "SELECT COUNT(*) FROM (SELECT job_id FROM events WHERE kind = 'succeeded' GROUP BY job_id HAVING COUNT(*) > 1)",
+        )
+        .fetch_one(&pool)
+        .await
+        .unwrap()
+        .get(0);
+        assert_eq!(doubles, 0, "a job succeeded twice");
+        // every job the state says succeeded has exactly one success event, and the others none
+        let rows = sqlx::query(
+            "SELECT s.state, COUNT(*), SUM((SELECT COUNT(*) FROM events e WHERE e.job_id = s.job_id AND e.kind = 'succeeded')) \
+             FROM job_state s JOIN campaign_jobs cj ON cj.job_id = s.job_id WHERE cj.campaign_id = ? GROUP BY s.state",
+        )
+        .bind(&id)
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+        let mut by_state = std::collections::HashMap::new();
+        for r in rows {
+            let (state, n, successes): (String, i64, i64) = (r.get(0), r.get(1), r.get(2));
+            if state == "succeeded" {
+                assert_eq!(n, successes, "succeeded jobs vs success events");
+            } else {
+                assert_eq!(successes, 0, "{state} jobs with success events");
+            }
+            by_state.insert(state, n);
+        }
+        // status --json agrees with the database
+        let stages = v["campaigns"][0]["stages"].as_array().unwrap();
+        let sum = |k: &str| stages.iter().map(|s| s[k].as_i64().unwrap()).sum::<i64>();
+        assert_eq!(sum("total"), 600);
+        assert_eq!(sum("succeeded"), *by_state.get("succeeded").unwrap_or(&0));
+        assert_eq!(sum("skipped"), *by_state.get("skipped").unwrap_or(&0));
+        assert_eq!(sum("failed"), 0);
+        assert_eq!(*by_state.get("failed").unwrap_or(&0), 0);
+        // the kill left traces: a lease expired or was retried, and the gate filtered some experts
+        let expired: i64 = sqlx::query("SELECT COUNT(*) FROM events WHERE kind = 'expired'")
+            .fetch_one(&pool)
+            .await
+            .unwrap()
+            .get(0);
+        assert!(expired > 0, "the killed worker's leases never expired");
+        let rejected = stages[0]["rejected"].as_i64().unwrap();
+        assert!(rejected > 0 && sum("skipped") > 0, "gate: rejected {rejected}, skipped {}", sum("skipped"));
+        // artifacts of augment jobs were recorded with their hashes
+        let arts: i64 = sqlx::query("SELECT COUNT(*) FROM artifacts").fetch_one(&pool).await.unwrap().get(0);
+        assert!(arts > 0);
+    });
+}
