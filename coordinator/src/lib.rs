@@ -12,6 +12,8 @@ pub mod records;
 pub mod render;
 pub mod restore;
 pub mod sched;
+#[cfg(test)]
+mod sched_tests;
 pub mod server;
 pub mod spec;
 pub mod store;

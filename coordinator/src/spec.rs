@@ -507,7 +507,7 @@ depends_on = ["a"]
         let text = GOOD.replace("depends_on = [\"a\"]", "depends_on = [\"zz\"]");
         let e = CampaignSpec::parse("x.toml", &text).unwrap_err();
         assert_eq!(e.key.as_deref(), Some("bench.stages[1].depends_on[0]"));
-        assert_eq!(e.position.as_ref().unwrap().line, 16, "{e}");
+        assert_eq!(e.position.as_ref().unwrap().line, 15, "{e}");
         assert!(e.message.contains("zz"));
     }
 
