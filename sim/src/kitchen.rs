@@ -109,8 +109,8 @@ impl Default for PhysicsConfig {
         PhysicsConfig {
             dt: 0.02,
             solver_iterations: 4,
-            arm_stiffness: 3600.0,
-            arm_damping: 120.0,
+            arm_stiffness: 6400.0,
+            arm_damping: 160.0,
         }
     }
 }
@@ -472,7 +472,7 @@ impl Kitchen {
                         DQuat::from_rotation_z(mt.yaw()),
                         Material::CabinetDoor,
                         groups(G_OBJ),
-                        300.0,
+                        2000.0,
                         0.6,
                     );
                     add_bar(b, body, bp, bar, mt.n, Material::Handle);
@@ -487,13 +487,13 @@ impl Kitchen {
             let (_, d, _) = Mounted::HingeCabinet.size();
             let pivot = mt.point(side * 0.17, d + 0.008, 0.0);
             let center = mt.point(side * 0.0875, d + 0.008, 0.0);
-            let bar = mt.point(side * 0.03, d + 0.054, 0.0);
+            let bar = mt.point(side * 0.05, d + 0.054, 0.0);
             objects.push(add_revolute(
                 &mut b,
                 pivot,
                 DVec3::Z,
                 JOINT_LIMITS[idx],
-                0.3,
+                1.0,
                 |b, body, bp| {
                     b.part(
                         body,
@@ -503,7 +503,7 @@ impl Kitchen {
                         DQuat::from_rotation_z(mt.yaw()),
                         Material::CabinetDoor,
                         groups(G_OBJ),
-                        300.0,
+                        2000.0,
                         0.6,
                     );
                     add_bar(b, body, bp, bar, mt.n, Material::Handle);
@@ -525,7 +525,7 @@ impl Kitchen {
                 pivot,
                 DVec3::Z,
                 JOINT_LIMITS[8],
-                0.3,
+                1.0,
                 |b, body, bp| {
                     b.part(
                         body,
@@ -535,7 +535,7 @@ impl Kitchen {
                         DQuat::from_rotation_z(mt.yaw()),
                         Material::MicrowaveDoor(v),
                         groups(G_OBJ),
-                        300.0,
+                        2000.0,
                         0.6,
                     );
                     add_bar(b, body, bp, bar, mt.n, Material::Handle);
@@ -877,6 +877,31 @@ impl Kitchen {
         }
     }
 
+    /// Touching collider pairs right now, as materials with the deepest penetration (m); for
+    /// diagnostics.
+    pub fn contacts(&self) -> Vec<(Material, Material, f64)> {
+        let mat = |h: ColliderHandle| {
+            self.visuals
+                .iter()
+                .find(|v| v.0 == h)
+                .map(|v| v.2)
+                .unwrap_or(Material::Counter)
+        };
+        let mut out = vec![];
+        for pair in self.state.narrow_phase.contact_pairs() {
+            let depth = pair
+                .manifolds()
+                .iter()
+                .flat_map(|m| m.points.iter())
+                .map(|p| -(p.dist as f64))
+                .fold(f64::NEG_INFINITY, f64::max);
+            if depth > -0.001 {
+                out.push((mat(pair.collider1), mat(pair.collider2), depth));
+            }
+        }
+        out
+    }
+
     /// Whether every body pose is finite.
     pub fn is_finite(&self) -> bool {
         self.state
@@ -918,7 +943,7 @@ fn add_bar(
         y_to(DVec3::Z),
         mat,
         groups(G_OBJ),
-        300.0,
+        2000.0,
         0.9,
     );
     for dz in [-0.045, 0.045] {

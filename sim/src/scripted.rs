@@ -13,6 +13,11 @@ use rapier3d::glamx::{DQuat, DVec3};
 /// Fraction of the joint speed limit the plans use.
 const SPEED: f64 = 0.95;
 const OPEN: f64 = 0.04;
+/// Fraction of a door's rotation the hand follows while pulling or pushing it.
+const HAND_TURN: f64 = 0.5;
+const PUSH_HAND_TURN: f64 = 0.85;
+/// Opening used around a door handle (clear of the neighbouring door's handle).
+const PREGRASP: f64 = 0.025;
 const CLOSED: f64 = 0.0;
 
 /// A TCP pose with a finger opening, reached in at least `min_steps` control steps.
@@ -280,10 +285,12 @@ fn plan_knob(task: Task, i: usize, k: &Kitchen) -> Vec<Waypoint> {
     let mut w = vec![
         wp(at(th0) + DVec3::Z * 0.08, rot, CLOSED, 1),
         wp(at(th0), rot, CLOSED, 2),
+        wp(at(th0), rot, CLOSED, 1),
     ];
     for th in sweep(th0, th1, 0.3) {
         w.push(wp(at(th), rot, CLOSED, 1));
     }
+    w.push(wp(at(th1), rot, CLOSED, 1));
     w.push(wp(at(th1) + DVec3::Z * 0.08, rot, CLOSED, 2));
     w
 }
@@ -295,7 +302,7 @@ fn plan_light(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let at = |th: f64| {
         let l = (z - p.z) / th.cos();
         let x_line = p.x + l * th.sin();
-        DVec3::new(x_line - sg * (0.008 / th.cos() + 0.018), p.y, z)
+        DVec3::new(x_line - sg * (0.008 / th.cos() + 0.022), p.y, z)
     };
     let rot = down(DVec3::Y);
     let th0 = task.start_value();
@@ -303,10 +310,12 @@ fn plan_light(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let mut w = vec![
         wp(at(th0) + DVec3::Z * 0.1, rot, CLOSED, 1),
         wp(at(th0), rot, CLOSED, 2),
+        wp(at(th0), rot, CLOSED, 1),
     ];
     for th in sweep(th0, th1, 0.3) {
         w.push(wp(at(th), rot, CLOSED, 1));
     }
+    w.push(wp(at(th1), rot, CLOSED, 1));
     w.push(wp(at(th1) + DVec3::Z * 0.1, rot, CLOSED, 2));
     w
 }
@@ -350,21 +359,25 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let (j, mt, _, _) = door_geometry(task, k);
     let th1 = match j {
         7 => 1.50,
-        _ => task.goal_value() - 0.05,
+        _ => task.goal_value() * 0.96,
     };
     let at = |th: f64| {
         let r = DQuat::from_rotation_z(th);
         let n = r * mt.n;
+        // The hand turns only part of the door angle (the pinch on a vertical bar allows it),
+        // which keeps the wrist within reach.
+        let rh = DQuat::from_rotation_z(th * HAND_TURN);
         (
             k.handle_position_at(j, th) - n * 0.01,
-            facing(n, r * mt.t),
+            facing(rh * mt.n, rh * mt.t),
             n,
         )
     };
     let (p0, rot0, n0) = at(0.0);
     let mut w = vec![
-        wp(p0 + n0 * 0.12, rot0, OPEN, 1),
-        wp(p0, rot0, OPEN, 3),
+        wp(p0 + n0 * 0.12, rot0, PREGRASP, 1),
+        wp(p0, rot0, PREGRASP, 4),
+        wp(p0, rot0, PREGRASP, 2),
         wp(p0, rot0, CLOSED, 3),
     ];
     for th in sweep(0.0, th1, 0.25) {
@@ -372,8 +385,8 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         w.push(wp(p, rot, CLOSED, 1));
     }
     let (p1, rot1, n1) = at(th1);
-    w.push(wp(p1, rot1, OPEN, 2));
-    w.push(wp(p1 + n1 * 0.12, rot1, OPEN, 2));
+    w.push(wp(p1, rot1, PREGRASP, 2));
+    w.push(wp(p1 + n1 * 0.12, rot1, PREGRASP, 2));
     w
 }
 
@@ -385,7 +398,12 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         let r = DQuat::from_rotation_z(th);
         let n = r * mt.n;
         let u = r * (mt.t * along);
-        (pivot + u * radius + n * 0.003, facing(n, DVec3::Z), n)
+        let rh = DQuat::from_rotation_z(th * PUSH_HAND_TURN);
+        (
+            pivot + u * radius + n * 0.003,
+            facing(rh * mt.n, DVec3::Z),
+            n,
+        )
     };
     let th0 = task.start_value();
     let th1 = task.goal_value() + sg * 0.1;

@@ -42,7 +42,14 @@ fn probe() {
                         .filter(|&i| i != t.joint() && (d[i] - env.goal()[i]).abs() > 0.02)
                         .map(|i| format!("{}:{:.2}", OBJECT_DOF_NAMES[i], d[i]))
                         .collect();
-                    print!("{moved:?}");
+                    print!(
+                        "{moved:?} {:?}",
+                        env.kitchen()
+                            .contacts()
+                            .iter()
+                            .map(|c| format!("{:?}-{:?}:{:.3}", c.0, c.1, c.2))
+                            .collect::<Vec<_>>()
+                    );
                     println!(
                         "  t{step} q{:.2} tcp-handle {:.3} rew {:.2} tcp {:.2} {:.2} {:.2} err {}",
                         d[t.joint()],
