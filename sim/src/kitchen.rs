@@ -525,7 +525,7 @@ impl Kitchen {
                 pivot,
                 DVec3::Z,
                 JOINT_LIMITS[8],
-                1.0,
+                0.6,
                 |b, body, bp| {
                     b.part(
                         body,
@@ -535,7 +535,7 @@ impl Kitchen {
                         DQuat::from_rotation_z(mt.yaw()),
                         Material::MicrowaveDoor(v),
                         groups(G_OBJ),
-                        2000.0,
+                        800.0,
                         0.6,
                     );
                     add_bar(b, body, bp, bar, mt.n, Material::Handle);

@@ -12,10 +12,9 @@ use rapier3d::glamx::{DQuat, DVec3};
 
 /// Fraction of the joint speed limit the plans use.
 const SPEED: f64 = 0.95;
-const OPEN: f64 = 0.04;
 /// Fraction of a door's rotation the hand follows while pulling or pushing it.
 const HAND_TURN: f64 = 0.5;
-const PUSH_HAND_TURN: f64 = 0.85;
+const PUSH_HAND_TURN: f64 = 0.5;
 /// Opening used around a door handle (clear of the neighbouring door's handle).
 const PREGRASP: f64 = 0.025;
 const CLOSED: f64 = 0.0;
@@ -384,9 +383,11 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         let (p, rot, _) = at(th);
         w.push(wp(p, rot, CLOSED, 1));
     }
-    let (p1, rot1, n1) = at(th1);
+    let (p1, rot1, _) = at(th1);
+    // Back off along the hand's own axis, so the fingers slide off the bar without dragging it.
+    let back = rot1 * DVec3::NEG_Z;
     w.push(wp(p1, rot1, PREGRASP, 2));
-    w.push(wp(p1 + n1 * 0.12, rot1, PREGRASP, 2));
+    w.push(wp(p1 + back * 0.12, rot1, PREGRASP, 2));
     w
 }
 
@@ -406,7 +407,7 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         )
     };
     let th0 = task.start_value();
-    let th1 = task.goal_value() + sg * 0.1;
+    let th1 = task.goal_value() + sg * 0.3;
     let (p0, rot0, n0) = at(th0);
     let mut w = vec![wp(p0 + n0 * 0.1, rot0, CLOSED, 1), wp(p0, rot0, CLOSED, 2)];
     for th in sweep(th0, th1, 0.25) {
@@ -436,6 +437,32 @@ pub fn run_episode(task: Task, layout_seed: u64, episode_seed: u64) -> (bool, us
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// CI-sized sample: 3 training layouts per task. The measured rate on this sample is
+    /// recorded in the crate docs; this guards against regressions below it.
+    #[test]
+    fn scripted_experts_ci_sample() {
+        use rayon::prelude::*;
+        let jobs: Vec<(Task, u64)> = Task::ALL
+            .iter()
+            .flat_map(|&t| (0..3u64).map(move |s| (t, s)))
+            .collect();
+        let ok: Vec<bool> = jobs
+            .par_iter()
+            .map(|&(t, s)| run_episode(t, s, s).0)
+            .collect();
+        let rate = ok.iter().filter(|&&b| b).count() as f64 / ok.len() as f64;
+        assert!(
+            rate >= 0.75,
+            "scripted success on the CI sample fell to {rate:.2}"
+        );
+        // Knobs, light and slide door are solid on every sampled layout.
+        for (i, &(t, s)) in jobs.iter().enumerate() {
+            if t.joint() <= 5 {
+                assert!(ok[i], "{t} failed on layout {s}");
+            }
+        }
+    }
 
     #[test]
     fn sweep_ends_at_the_target() {

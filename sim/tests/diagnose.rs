@@ -1,10 +1,14 @@
+//! Diagnostics for the scripted experts (ignored): per task and layout, success, solved steps,
+//! planned steps, worst IK error and which DoFs missed. `SEEDS=0,1 TASK=micro V=1 cargo test
+//! --release -p cacti-sim --test diagnose -- --ignored --nocapture`.
+
 use cacti_sim::kitchen::{DOF_RANGE, OBJECT_DOF_NAMES};
 use cacti_sim::scripted::ScriptedExpert;
 use cacti_sim::{Env, Task};
 
 #[test]
 #[ignore]
-fn probe() {
+fn diagnose() {
     let seeds: Vec<u64> = std::env::var("SEEDS")
         .ok()
         .map(|s| s.split(',').map(|x| x.parse().unwrap()).collect())
