@@ -120,6 +120,9 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
         if r.slots == 0 || r.slots > 4096 {
             return Err(bad("slots must be between 1 and 4096"));
         }
+        if r.kinds.len() > 256 || r.kinds.iter().any(|k| k.is_empty() || k.len() > 128) {
+            return Err(bad("kinds: at most 256, each 1 to 128 characters"));
+        }
         let res = r.resources.unwrap_or_default();
         let args = RegisterArgs {
             name: r.name,

@@ -21,13 +21,17 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             if !(seconds.is_finite() && seconds > 0.0) {
                 return Err("--seconds must be positive".into());
             }
-            Err("the kitchen simulator is not built yet".into())
+            let report = cacti_sim::bench::run_sim_bench(seconds);
+            println!("{report}");
+            Ok(())
         }
         BenchCmd::Scripted { layouts } => {
             if layouts == 0 {
                 return Err("--layouts must be at least 1".into());
             }
-            Err("the kitchen simulator is not built yet".into())
+            let report = cacti_sim::bench::run_scripted_bench(layouts);
+            println!("{report}");
+            Ok(())
         }
     }
 }

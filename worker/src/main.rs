@@ -48,6 +48,9 @@ struct RunArgs {
     /// On SIGTERM, how long running jobs may take to finish before they are given back.
     #[arg(long, default_value_t = 30.0)]
     drain_timeout_s: f64,
+    /// Nice value of job threads (0 to 19), so the worker's own control loop always gets the CPU first.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
+    job_nice: i32,
 }
 
 fn default_slots() -> u32 {
@@ -109,6 +112,7 @@ fn main() -> ExitCode {
         kinds: a.kinds,
         drain_timeout: Duration::from_secs_f64(a.drain_timeout_s),
         lease_wait: Duration::from_secs(5),
+        job_nice: a.job_nice,
     };
     let rt = match tokio::runtime::Runtime::new() {
         Ok(rt) => rt,

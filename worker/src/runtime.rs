@@ -27,6 +27,8 @@ pub struct WorkerConfig {
     pub kinds: Vec<String>,
     pub drain_timeout: Duration,
     pub lease_wait: Duration,
+    /// Nice value of job threads (0..=19): the lease loop and heartbeats must never wait behind a job.
+    pub job_nice: i32,
 }
 
 #[derive(Debug, Default, Clone, Copy)]
@@ -66,6 +68,8 @@ struct Shared {
     space: Notify,
     artifacts: Artifacts,
     summary: Mutex<Summary>,
+    /// Moving average of job run time in microseconds (0 until a job finished).
+    job_us: std::sync::atomic::AtomicU64,
 }
 
 fn is_transient(s: &tonic::Status) -> bool {
@@ -143,6 +147,15 @@ impl Shared {
     }
 }
 
+/// Sets the calling thread's nice value (Linux: setpriority on the thread id is per thread).
+fn set_thread_nice(nice: i32) {
+    // SAFETY: plain syscalls on the calling thread; failure only leaves the priority unchanged.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, nice);
+    }
+}
+
 fn memory_mb() -> u64 {
     std::fs::read_to_string("/proc/meminfo")
         .ok()
@@ -193,6 +206,7 @@ pub async fn run(
         space: Notify::new(),
         artifacts,
         summary: Mutex::new(Summary::default()),
+        job_us: std::sync::atomic::AtomicU64::new(0),
     });
     let (stop_tx, stop_rx) = watch::channel(false);
     let register = shared.register();
@@ -444,7 +458,9 @@ async fn run_one(
             token.attempt,
             ctx.clone(),
         );
+        let nice = shared.cfg.job_nice;
         let joined = tokio::task::spawn_blocking(move || {
+            set_thread_nice(nice);
             let input = JobInput {
                 job_id: &job_id,
                 attempt,
@@ -457,6 +473,17 @@ async fn run_one(
         joined.unwrap_or_else(|e| Err(JobError::Retryable(format!("job panicked: {e}"))))
     };
     let busy = start.elapsed().as_secs_f64();
+    let us = (busy * 1e6) as u64;
+    let old = shared.job_us.load(std::sync::atomic::Ordering::Relaxed);
+    let avg = if old == 0 {
+        us.max(1)
+    } else {
+        (old * 7 + us) / 8
+    }
+    .max(1);
+    shared
+        .job_us
+        .store(avg, std::sync::atomic::Ordering::Relaxed);
     match outcome {
         Ok(out) => {
             let store = if lease.artifact_store.is_empty() {

@@ -1,0 +1,54 @@
+# The coordinator as a single-replica StatefulSet (SQLite on a persistent volume) and workers as a Deployment.
+# The token lives in a Secret: kubectl create secret generic cacti-token --from-literal=token=$(openssl rand -hex 32)
+# Artifacts: set --artifacts to an s3:// URL (AWS_* variables from a Secret) so workers on any node can read them.
+apiVersion: v1
+kind: Service
+metadata: { name: cacti-coordinator }
+spec:
+  selector: { app: cacti-coordinator }
+  ports: [{ name: grpc, port: 7070, targetPort: 7070 }]
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata: { name: cacti-coordinator }
+spec:
+  serviceName: cacti-coordinator
+  replicas: 1
+  selector: { matchLabels: { app: cacti-coordinator } }
+  template:
+    metadata: { labels: { app: cacti-coordinator } }
+    spec:
+      containers:
+        - name: coordinator
+          image: cacti:latest
+          args: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/cacti.db", "--artifacts", "s3://my-bucket/cacti"]
+          env:
+            - name: CACTI_TOKEN
+              valueFrom: { secretKeyRef: { name: cacti-token, key: token } }
+          ports: [{ containerPort: 7070 }]
+          volumeMounts: [{ name: data, mountPath: /data }]
+          readinessProbe:
+            tcpSocket: { port: 7070 }
+  volumeClaimTemplates:
+    - metadata: { name: data }
+      spec: { accessModes: ["ReadWriteOnce"], resources: { requests: { storage: 20Gi } } }
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata: { name: cacti-worker }
+spec:
+  replicas: 4
+  selector: { matchLabels: { app: cacti-worker } }
+  template:
+    metadata: { labels: { app: cacti-worker } }
+    spec:
+      terminationGracePeriodSeconds: 60   # SIGTERM: the worker stops leasing, finishes or gives back its jobs
+      containers:
+        - name: worker
+          image: cacti:latest
+          command: ["/usr/local/bin/worker"]
+          args: ["--coordinator", "http://cacti-coordinator:7070", "--slots", "8", "--drain-timeout-s", "45"]
+          env:
+            - name: CACTI_TOKEN
+              valueFrom: { secretKeyRef: { name: cacti-token, key: token } }
+          resources: { requests: { cpu: "8", memory: 8Gi } }
