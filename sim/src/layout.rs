@@ -355,6 +355,15 @@ impl Layout {
             if !self.slot_allowed(self.slot_of(*a)) {
                 return false;
             }
+            // The microwave's 0.34 m door, opened, would swing into the robot's shoulder from
+            // the side walls' back column (x = 0.18): not reachable, so not a valid layout.
+            let s = self.slot_of(*a);
+            if *a == Mounted::Microwave
+                && s.wall != Wall::Front
+                && s.column == Slot::back_column(s.wall)
+            {
+                return false;
+            }
             let ba = self.swept_box(*a);
             if ba.intersects(&self.island_box()) {
                 return false;

@@ -375,7 +375,7 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let (p0, rot0, n0) = at(0.0);
     let mut w = vec![
         wp(p0 + n0 * 0.12, rot0, PREGRASP, 1),
-        wp(p0, rot0, PREGRASP, 4),
+        wp(p0, rot0, PREGRASP, 6),
         wp(p0, rot0, PREGRASP, 2),
         wp(p0, rot0, CLOSED, 3),
     ];
@@ -401,7 +401,7 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         let u = r * (mt.t * along);
         let rh = DQuat::from_rotation_z(th * PUSH_HAND_TURN);
         (
-            pivot + u * radius + n * 0.003,
+            pivot + u * radius - n * 0.002,
             facing(rh * mt.n, DVec3::Z),
             n,
         )
@@ -409,7 +409,16 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let th0 = task.start_value();
     let th1 = task.goal_value() + sg * 0.3;
     let (p0, rot0, n0) = at(th0);
-    let mut w = vec![wp(p0 + n0 * 0.1, rot0, CLOSED, 1), wp(p0, rot0, CLOSED, 2)];
+    // Come round the door's free edge first: the outer face of an open door faces away from
+    // the robot, and a straight approach would swing the door further open.
+    let width = if j == 8 { 0.34 } else { 0.165 };
+    let u0 = DQuat::from_rotation_z(th0) * (mt.t * along);
+    let round = pivot + u0 * (width + 0.07) + n0 * 0.06;
+    let mut w = vec![
+        wp(round, rot0, CLOSED, 1),
+        wp(p0 + n0 * 0.08, rot0, CLOSED, 2),
+        wp(p0, rot0, CLOSED, 2),
+    ];
     for th in sweep(th0, th1, 0.25) {
         let (p, rot, _) = at(th);
         w.push(wp(p, rot, CLOSED, 1));

@@ -25,7 +25,7 @@ fn diagnose() {
         }
         let mut line = format!("{:12}", t.name());
         for &s in &seeds {
-            let mut env = Env::new(t, s, 0, Default::default());
+            let mut env = Env::new(t, s, s, Default::default());
             let mut ex = ScriptedExpert::new(&env);
             let mut bad = String::new();
             if verbose {
