@@ -1,5 +1,5 @@
 -- The coordinator's durable state. Job definitions are immutable; job_state is replaced on every transition;
--- events is append-only.
+-- events is append-only. Keyed tables are WITHOUT ROWID: one B-tree per table, cheaper upserts.
 CREATE TABLE campaigns (
     id TEXT PRIMARY KEY,
     name TEXT NOT NULL,
@@ -12,7 +12,7 @@ CREATE TABLE campaigns (
     created_ms INTEGER NOT NULL,
     started_ms INTEGER,
     finished_ms INTEGER
-);
+) WITHOUT ROWID;
 
 CREATE TABLE jobs (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -38,7 +38,7 @@ CREATE TABLE job_state (
     error TEXT,
     busy_s REAL NOT NULL,
     updated_ms INTEGER NOT NULL
-);
+) WITHOUT ROWID;
 
 CREATE TABLE campaign_jobs (
     campaign_id TEXT NOT NULL REFERENCES campaigns(id),
@@ -46,13 +46,13 @@ CREATE TABLE campaign_jobs (
     stage TEXT NOT NULL,
     seq INTEGER NOT NULL,
     PRIMARY KEY (campaign_id, job_id)
-);
+) WITHOUT ROWID;
 
 CREATE TABLE deps (
     job_id TEXT NOT NULL REFERENCES jobs(id),
     dep_id TEXT NOT NULL REFERENCES jobs(id),
     PRIMARY KEY (job_id, dep_id)
-);
+) WITHOUT ROWID;
 
 CREATE TABLE attempts (
     job_id TEXT NOT NULL REFERENCES jobs(id),
@@ -64,7 +64,7 @@ CREATE TABLE attempts (
     error TEXT,
     busy_s REAL NOT NULL,
     PRIMARY KEY (job_id, attempt)
-);
+) WITHOUT ROWID;
 
 CREATE TABLE workers (
     id TEXT PRIMARY KEY,
@@ -77,7 +77,7 @@ CREATE TABLE workers (
     registered_ms INTEGER NOT NULL,
     last_seen_ms INTEGER NOT NULL,
     state TEXT NOT NULL
-);
+) WITHOUT ROWID;
 
 CREATE TABLE artifacts (
     sha256 TEXT PRIMARY KEY,
@@ -86,14 +86,14 @@ CREATE TABLE artifacts (
     producer_job TEXT NOT NULL,
     name TEXT NOT NULL,
     created_ms INTEGER NOT NULL
-);
+) WITHOUT ROWID;
 
 CREATE TABLE job_artifacts (
     job_id TEXT NOT NULL REFERENCES jobs(id),
     name TEXT NOT NULL,
     sha256 TEXT NOT NULL REFERENCES artifacts(sha256),
     PRIMARY KEY (job_id, name)
-);
+) WITHOUT ROWID;
 
 CREATE TABLE metrics (
     job_id TEXT NOT NULL,
@@ -101,10 +101,10 @@ CREATE TABLE metrics (
     step INTEGER NOT NULL,
     value REAL NOT NULL,
     PRIMARY KEY (job_id, name, step)
-);
+) WITHOUT ROWID;
 
 CREATE TABLE events (
-    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    seq INTEGER PRIMARY KEY,
     ts_ms INTEGER NOT NULL,
     job_id TEXT,
     campaign_id TEXT,
@@ -113,4 +113,4 @@ CREATE TABLE events (
     worker_id TEXT,
     detail TEXT
 );
-CREATE INDEX events_job ON events(job_id);
+-- no index on job_id: every event would pay a random-key B-tree insert; the log is read by seq range.

@@ -68,6 +68,7 @@ pub struct Running {
     server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
     owner_task: tokio::task::JoinHandle<()>,
     writer_task: tokio::task::JoinHandle<crate::store::WriterStats>,
+    checkpointer: tokio::task::JoinHandle<()>,
 }
 
 impl Running {
@@ -79,7 +80,9 @@ impl Running {
         let _ = self.server.await;
         drop(self.owner);
         let _ = self.owner_task.await;
-        self.writer_task.await.unwrap_or_default()
+        let stats = self.writer_task.await.unwrap_or_default();
+        self.checkpointer.abort();
+        stats
     }
 }
 
@@ -112,6 +115,7 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
     let (jobs, campaigns) = (loaded.jobs.len(), loaded.campaigns.len());
     let sched = Scheduler::restore(Clock::system(now), sched_cfg, rand::random(), loaded, now)?;
     tracing::info!(db = %cfg.db.display(), jobs, campaigns, "state rebuilt from the database");
+    let checkpointer = store.spawn_checkpointer(Duration::from_millis(500));
     let (writer, writer_task) = spawn_writer(store);
     let (owner, owner_task) = spawn_owner(sched, writer);
 
@@ -148,7 +152,8 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
         .build_v1()
         .map_err(|e| CoordError::InvalidArgument(format!("reflection: {e}")))?;
     let (tx, rx) = oneshot::channel::<()>();
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    // TCP_NODELAY on every accepted connection: without it, Nagle and delayed ACKs stall small replies by ~40 ms
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let router = tonic::transport::Server::builder()
         .tcp_nodelay(true)
         .add_service(InterceptedService::new(worker, auth.clone()))
@@ -166,5 +171,6 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
         server,
         owner_task,
         writer_task,
+        checkpointer,
     })
 }

@@ -37,6 +37,16 @@ const MAX_VARS: usize = 30_000;
 #[derive(Clone)]
 pub struct Store {
     pool: SqlitePool,
+    checkpoint_pool: SqlitePool,
+}
+
+fn opts_for_checkpoints(path: &Path) -> SqliteConnectOptions {
+    SqliteConnectOptions::new()
+        .filename(path)
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(SqliteSynchronous::Full)
+        .busy_timeout(Duration::from_secs(10))
+        .pragma("wal_autocheckpoint", "0")
 }
 
 impl Store {
@@ -60,9 +70,15 @@ impl Store {
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Full)
             .busy_timeout(Duration::from_secs(10))
-            .foreign_keys(false);
+            .foreign_keys(false)
+            // keep the hot part of job_state in memory: updates hit random keys across the whole table
+            .pragma("cache_size", "-262144")
+            .pragma("temp_store", "memory")
+            // checkpoints run on their own connection (see `spawn_checkpointer`), not inside the writer's commits
+            .pragma("wal_autocheckpoint", "0");
+        // one connection: the writer is the only writer, and one connection keeps one warm page cache
         let pool = SqlitePoolOptions::new()
-            .max_connections(2)
+            .max_connections(1)
             .connect_with(opts)
             .await
             .map_err(|e| StoreError::Open {
@@ -70,7 +86,36 @@ impl Store {
                 source: e,
             })?;
         MIGRATOR.run(&pool).await?;
-        Ok(Store { pool })
+        let checkpoint_pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(opts_for_checkpoints(path))
+            .await
+            .map_err(|e| StoreError::Open {
+                path: path.display().to_string(),
+                source: e,
+            })?;
+        Ok(Store {
+            pool,
+            checkpoint_pool,
+        })
+    }
+
+    /// Copies committed WAL frames into the database file every `every`, on its own connection and thread, so the
+    /// writer never pays for it; it truncates the WAL when it has caught up.
+    pub fn spawn_checkpointer(&self, every: Duration) -> tokio::task::JoinHandle<()> {
+        let pool = self.checkpoint_pool.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            loop {
+                tick.tick().await;
+                if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+                    .execute(&pool)
+                    .await
+                {
+                    tracing::warn!(error = %e, "wal checkpoint failed");
+                }
+            }
+        })
     }
 
     pub fn pool(&self) -> &SqlitePool {
@@ -536,5 +581,34 @@ impl Store {
             jobs,
             workers,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn opens_in_wal_with_full_sync_and_a_large_cache() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(&dir.path().join("x.db")).await.unwrap();
+        let mode: String = sqlx::query("PRAGMA journal_mode")
+            .fetch_one(s.pool())
+            .await
+            .unwrap()
+            .get(0);
+        assert_eq!(mode, "wal");
+        let sync: i64 = sqlx::query("PRAGMA synchronous")
+            .fetch_one(s.pool())
+            .await
+            .unwrap()
+            .get(0);
+        assert_eq!(sync, 2, "FULL");
+        let cache: i64 = sqlx::query("PRAGMA cache_size")
+            .fetch_one(s.pool())
+            .await
+            .unwrap()
+            .get(0);
+        assert_eq!(cache, -262144);
     }
 }
