@@ -355,13 +355,7 @@ impl Layout {
             if !self.slot_allowed(self.slot_of(*a)) {
                 return false;
             }
-            // The microwave's 0.34 m door, opened, would swing into the robot's shoulder from
-            // the side walls' back column (x = 0.18): not reachable, so not a valid layout.
-            let s = self.slot_of(*a);
-            if *a == Mounted::Microwave
-                && s.wall != Wall::Front
-                && s.column == Slot::back_column(s.wall)
-            {
+            if !mount_reachable(*a, self.slot_of(*a)) {
                 return false;
             }
             let ba = self.swept_box(*a);
@@ -375,6 +369,24 @@ impl Layout {
             }
         }
         !self.kettle_box().intersects(&self.island_box())
+    }
+}
+
+/// Whether every door of `m` can be worked by the arm from `s` (found with the scripted
+/// experts): on a side wall's front column (x = 0.52) a door hinged at the corner end swings
+/// into the front wall, so neither the hinge cabinet (one of its doors is hinged there) nor
+/// the microwave on the right wall's front column (hinged on its left, the corner end); on a
+/// side wall's back column (x = 0.18) the microwave's 0.34 m door swings into the robot's
+/// shoulder. So the microwave goes on the front wall or the left wall's front column.
+pub fn mount_reachable(m: Mounted, s: Slot) -> bool {
+    if s.wall == Wall::Front {
+        return true;
+    }
+    let front_column = if s.wall == Wall::Left { 1 } else { 0 };
+    match m {
+        Mounted::SlideCabinet => true,
+        Mounted::HingeCabinet => s.column != front_column,
+        Mounted::Microwave => s.wall == Wall::Left && s.column == front_column,
     }
 }
 

@@ -165,6 +165,9 @@ pub struct IkParams {
     pub max_step: f64,
     /// Pull toward the seed configuration (null-space-like regulariser).
     pub posture_gain: f64,
+    /// Weight of the orientation error about the world vertical (1 = like any other axis;
+    /// small = the hand may turn about z to keep the position reachable).
+    pub yaw_weight: f64,
 }
 
 impl Default for IkParams {
@@ -175,6 +178,7 @@ impl Default for IkParams {
             rot_weight: 0.3,
             max_step: 0.2,
             posture_gain: 0.02,
+            yaw_weight: 1.0,
         }
     }
 }
@@ -198,7 +202,8 @@ pub fn solve_ik(target: &Frame, seed: &[f64], params: &IkParams) -> IkSolution {
         let fk = forward(&q);
         let cur = Frame::from_mat(&fk.tcp);
         let ep = target.pos - cur.pos;
-        let er = rot_error(cur.rot, target.rot);
+        let mut er = rot_error(cur.rot, target.rot);
+        er -= DVec3::Z * (er.z * (1.0 - params.yaw_weight));
         err = (ep.length(), er.length());
         if err.0 < 1e-4 && err.1 < 1e-3 {
             break;

@@ -14,6 +14,10 @@ use rapier3d::glamx::{DQuat, DVec3};
 const SPEED: f64 = 0.95;
 /// Fraction of a door's rotation the hand follows while pulling or pushing it.
 const HAND_TURN: f64 = 0.5;
+/// How far out into the room (m) the arm first goes before approaching a wall object.
+const VIA: f64 = 0.24;
+/// Yaw weight of door-arc waypoints in the IK.
+const YAW_FREEDOM: f64 = 1.0;
 const PUSH_HAND_TURN: f64 = 0.5;
 /// Opening used around a door handle (clear of the neighbouring door's handle).
 const PREGRASP: f64 = 0.025;
@@ -25,6 +29,8 @@ struct Waypoint {
     pose: Frame,
     grip: f64,
     min_steps: usize,
+    /// IK weight of the yaw (about world z) error: < 1 lets the hand turn to stay in reach.
+    yaw_weight: f64,
 }
 
 /// A joint-space segment of a plan.
@@ -64,7 +70,14 @@ fn wp(pos: DVec3, rot: DQuat, grip: f64, min_steps: usize) -> Waypoint {
         pose: Frame { pos, rot },
         grip,
         min_steps,
+        yaw_weight: 1.0,
     }
+}
+
+/// Let the IK turn the hand about the vertical to keep a door-arc waypoint in reach.
+fn free_yaw(mut w: Waypoint) -> Waypoint {
+    w.yaw_weight = YAW_FREEDOM;
+    w
 }
 
 /// Values from `a` to `b` in increments of at most `step` (excluding `a`, including `b`).
@@ -98,7 +111,14 @@ impl ScriptedExpert {
             let sol = if i == 0 {
                 first
             } else {
-                robot::solve_ik(&w.pose, &prev, &ik_params())
+                robot::solve_ik(
+                    &w.pose,
+                    &prev,
+                    &IkParams {
+                        yaw_weight: w.yaw_weight,
+                        ..ik_params()
+                    },
+                )
             };
             if i == 0 && transit {
                 // Transit to the island: turn the base in the compact reset posture first, so
@@ -381,13 +401,13 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     ];
     for th in sweep(0.0, th1, 0.25) {
         let (p, rot, _) = at(th);
-        w.push(wp(p, rot, CLOSED, 1));
+        w.push(free_yaw(wp(p, rot, CLOSED, 1)));
     }
     let (p1, rot1, _) = at(th1);
     // Back off along the hand's own axis, so the fingers slide off the bar without dragging it.
     let back = rot1 * DVec3::NEG_Z;
-    w.push(wp(p1, rot1, PREGRASP, 2));
-    w.push(wp(p1 + back * 0.12, rot1, PREGRASP, 2));
+    w.push(free_yaw(wp(p1, rot1, PREGRASP, 2)));
+    w.push(free_yaw(wp(p1 + back * 0.12, rot1, PREGRASP, 2)));
     w
 }
 
@@ -413,8 +433,13 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     // the robot, and a straight approach would swing the door further open.
     let width = if j == 8 { 0.34 } else { 0.165 };
     let u0 = DQuat::from_rotation_z(th0) * (mt.t * along);
-    let round = pivot + u0 * (width + 0.07) + n0 * 0.06;
+    let mut round = pivot + u0 * (width + 0.07) + n0 * 0.06;
+    if round.z < 0.3 {
+        // Low doors: pass above the island's levers.
+        round.z += 0.12;
+    }
     let mut w = vec![
+        wp(round + mt.n * (VIA - 0.12), rot0, CLOSED, 1),
         wp(round, rot0, CLOSED, 1),
         wp(p0 + n0 * 0.08, rot0, CLOSED, 2),
         wp(p0, rot0, CLOSED, 2),
