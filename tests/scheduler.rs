@@ -197,3 +197,71 @@ fn kill9_worker_and_coordinator_then_complete_exactly_once() {
         assert!(arts > 0);
     });
 }
+
+#[test]
+fn sigterm_drains_a_worker_and_gives_back_its_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let spec = dir.path().join("slow.toml");
+    std::fs::write(
+        &spec,
+        "[campaign]\nname = \"drain\"\n[[bench.stages]]\nname = \"slow\"\ncount = 6\nwork = \"sleep\"\nduration_ms = 3000\n",
+    )
+    .unwrap();
+    let port = free_port();
+    let _coord = serve(
+        &db,
+        port,
+        &["--lease-ttl-s", "30"],
+        &[],
+        &dir.path().join("coord.log"),
+    );
+    wait_ready(port, &[]);
+    let out = cli(port, &["submit", spec.to_str().unwrap()], &[]);
+    let id = stdout(&out).trim().to_string();
+    let mut cmd = std::process::Command::new(worker_bin());
+    cmd.args([
+        "--coordinator",
+        &format!("http://127.0.0.1:{port}"),
+        "--slots",
+        "2",
+        "--prefetch",
+        "2",
+        "--drain-timeout-s",
+        "0.5",
+    ])
+    .args(["--name", "drainer", "--cache-dir"])
+    .arg(dir.path().join("cache"))
+    .stdout(std::process::Stdio::null())
+    .stderr(std::fs::File::create(dir.path().join("drainer.log")).unwrap());
+    let mut w = Proc::spawn(&mut cmd);
+    // wait until it holds leases, then SIGTERM it
+    wait_until(port, &id, Duration::from_secs(20), |v| {
+        v["campaigns"][0]["stages"][0]["leased"].as_u64() == Some(4)
+    });
+    let t = Instant::now();
+    w.terminate();
+    let st = w
+        .wait_exit(Duration::from_secs(10))
+        .expect("worker did not exit after SIGTERM");
+    assert!(st.success(), "worker exit status {st:?}");
+    assert!(
+        t.elapsed() < Duration::from_secs(3),
+        "drain took {:?}",
+        t.elapsed()
+    );
+    // everything it held is ready again at once (no lease expiry needed), and nothing was charged as an attempt
+    let v = wait_until(port, &id, Duration::from_secs(5), |v| {
+        v["campaigns"][0]["stages"][0]["ready"].as_u64() == Some(6)
+    });
+    assert_eq!(v["campaigns"][0]["stages"][0]["leased"], 0);
+    let workers: serde_json::Value =
+        serde_json::from_slice(&cli(port, &["workers", "--json"], &[]).stdout).unwrap();
+    assert_eq!(workers["workers"][0]["state"], "gone", "{workers}");
+    // another worker finishes the campaign
+    let _w2 = worker(port, 6, "finisher", dir.path());
+    let v = wait_until(port, &id, Duration::from_secs(30), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
+    assert_eq!(v["campaigns"][0]["state"], "succeeded");
+}

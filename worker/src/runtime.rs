@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::sync::{Notify, Semaphore, mpsc, watch};
+use tokio::sync::{Notify, mpsc, watch};
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -217,14 +217,13 @@ pub async fn run(
     }
     let (queue_tx, queue_rx) = mpsc::unbounded_channel::<pb::JobLease>();
     let (report_tx, report_rx) = mpsc::unbounded_channel::<Report>();
-    let slots = Arc::new(Semaphore::new(shared.cfg.slots as usize));
+    let stop_flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let leaser = tokio::spawn(lease_loop(shared.clone(), queue_tx, stop_rx.clone()));
     let executor = tokio::spawn(execute_loop(
         shared.clone(),
         queue_rx,
         report_tx,
-        slots.clone(),
-        stop_rx.clone(),
+        stop_flag.clone(),
     ));
     let reporter = tokio::spawn(report_loop(shared.clone(), report_rx));
     let heartbeater = tokio::spawn(heartbeat_loop(shared.clone()));
@@ -232,6 +231,7 @@ pub async fn run(
     shutdown.await;
     tracing::info!("stopping: no new leases; finishing running jobs");
     let _ = stop_tx.send(true);
+    stop_flag.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = leaser.await;
     // give back what has not started
     let queued: Vec<pb::LeaseToken> = {
@@ -378,52 +378,194 @@ async fn lease_loop(
     }
 }
 
+/// A job whose inputs are local, waiting for a slot thread.
+struct ReadyJob {
+    lease: pb::JobLease,
+    token: pb::LeaseToken,
+    params: serde_json::Value,
+    inputs: Vec<crate::artifacts::InputFile>,
+}
+
+/// A job that ran (or was cancelled) on a slot thread.
+struct Finished {
+    lease: pb::JobLease,
+    token: pb::LeaseToken,
+    outcome: Result<jobs::JobOutput, JobError>,
+    busy: f64,
+}
+
+/// Feeds leased jobs to `slots` long-lived job threads. Inputs are downloaded ahead, while earlier jobs run, and a
+/// slot thread takes its next job the moment it finishes one: no round trip and no thread hand-off between jobs.
 async fn execute_loop(
     shared: Arc<Shared>,
     mut queue: mpsc::UnboundedReceiver<pb::JobLease>,
     reports: mpsc::UnboundedSender<Report>,
-    slots: Arc<Semaphore>,
-    stop: watch::Receiver<bool>,
+    stop: Arc<std::sync::atomic::AtomicBool>,
 ) {
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<ReadyJob>();
+    let ready_rx = Arc::new(Mutex::new(ready_rx));
+    let (done_tx, mut done_rx) = mpsc::unbounded_channel::<Finished>();
+    for i in 0..shared.cfg.slots {
+        let (shared, rx, done, stop) = (
+            shared.clone(),
+            ready_rx.clone(),
+            done_tx.clone(),
+            stop.clone(),
+        );
+        let spawned = std::thread::Builder::new()
+            .name(format!("job-slot-{i}"))
+            .spawn(move || slot_loop(&shared, &rx, &done, &stop));
+        if let Err(e) = spawned {
+            tracing::error!(error = %e, "cannot start a job thread");
+        }
+    }
+    let finisher = {
+        let (shared, reports) = (shared.clone(), reports.clone());
+        tokio::spawn(async move {
+            while let Some(f) = done_rx.recv().await {
+                let (shared, reports) = (shared.clone(), reports.clone());
+                tokio::spawn(async move {
+                    if let Some(r) = finish(&shared, f).await {
+                        let _ = reports.send(r);
+                    }
+                });
+            }
+        })
+    };
     while let Some(lease) = queue.recv().await {
-        let Ok(permit) = slots.clone().acquire_owned().await else {
-            return;
-        };
-        if *stop.borrow() {
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
             continue; // stays queued in `held`, and is given back
         }
         let Some(token) = lease.token.clone() else {
             continue;
         };
-        let ctx = {
-            let mut held = shared.lock_held();
-            match held.get_mut(&token.job_id) {
-                Some(h) if h.attempt == token.attempt => {
-                    h.phase = Phase::Running;
-                    h.ctx.clone()
-                }
-                _ => continue, // revoked before it started
-            }
-        };
-        let shared = shared.clone();
-        let reports = reports.clone();
+        let (shared, reports, ready_tx) = (shared.clone(), reports.clone(), ready_tx.clone());
         tokio::spawn(async move {
-            let report = run_one(&shared, lease, token, ctx).await;
-            if let Some(r) = report {
-                let _ = reports.send(r);
+            let fail = |error: String, retryable: bool| {
+                Report::Failed(pb::Failure {
+                    token: Some(token.clone()),
+                    error,
+                    retryable,
+                })
+            };
+            let params: serde_json::Value = match serde_json::from_str(&lease.params_json) {
+                Ok(v) => v,
+                Err(e) => {
+                    return drop(reports.send(fail(format!("parameters are not JSON: {e}"), false)));
+                }
+            };
+            let mut inputs = Vec::with_capacity(lease.inputs.len());
+            for a in &lease.inputs {
+                match shared.artifacts.get(a).await {
+                    Ok(f) => inputs.push(f),
+                    Err(e) => return drop(reports.send(fail(e.to_string(), true))),
+                }
             }
-            drop(permit);
+            if jobs::is_inline(&lease.kind) {
+                let Some(ctx) = start_running(&shared, &token) else {
+                    return;
+                };
+                let start = Instant::now();
+                let input = JobInput {
+                    job_id: &token.job_id,
+                    attempt: token.attempt,
+                    params: &params,
+                    inputs: &inputs,
+                };
+                let outcome = jobs::run(&lease.kind, &input, &ctx);
+                let f = Finished {
+                    lease,
+                    token,
+                    outcome,
+                    busy: start.elapsed().as_secs_f64(),
+                };
+                if let Some(r) = finish(&shared, f).await {
+                    let _ = reports.send(r);
+                }
+            } else {
+                let _ = ready_tx.send(ReadyJob {
+                    lease,
+                    token,
+                    params,
+                    inputs,
+                });
+            }
+        });
+    }
+    drop(ready_tx);
+    let _ = finisher.await;
+}
+
+/// Marks a held job as running and returns its context; `None` when its lease was revoked meanwhile.
+fn start_running(shared: &Shared, token: &pb::LeaseToken) -> Option<JobCtx> {
+    let mut held = shared.lock_held();
+    match held.get_mut(&token.job_id) {
+        Some(h) if h.attempt == token.attempt => {
+            h.phase = Phase::Running;
+            Some(h.ctx.clone())
+        }
+        _ => None,
+    }
+}
+
+/// One job thread: takes the next ready job, runs it at the configured nice value, hands the result back.
+fn slot_loop(
+    shared: &Shared,
+    rx: &Mutex<std::sync::mpsc::Receiver<ReadyJob>>,
+    done: &mpsc::UnboundedSender<Finished>,
+    stop: &std::sync::atomic::AtomicBool,
+) {
+    set_thread_nice(shared.cfg.job_nice);
+    loop {
+        let job = match rx.lock().unwrap_or_else(|e| e.into_inner()).recv() {
+            Ok(j) => j,
+            Err(_) => return,
+        };
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            continue; // stays queued in `held`, and is given back
+        }
+        let Some(ctx) = start_running(shared, &job.token) else {
+            continue;
+        };
+        let start = Instant::now();
+        let input = JobInput {
+            job_id: &job.token.job_id,
+            attempt: job.token.attempt,
+            params: &job.params,
+            inputs: &job.inputs,
+        };
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            jobs::run(&job.lease.kind, &input, &ctx)
+        }))
+        .unwrap_or_else(|p| {
+            let msg = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned());
+            Err(JobError::Retryable(format!(
+                "job panicked: {}",
+                msg.unwrap_or_default()
+            )))
+        });
+        let busy = start.elapsed().as_secs_f64();
+        let _ = done.send(Finished {
+            lease: job.lease,
+            token: job.token,
+            outcome,
+            busy,
         });
     }
 }
 
-/// Downloads inputs, runs the job, uploads outputs; `None` when it was cancelled.
-async fn run_one(
-    shared: &Shared,
-    lease: pb::JobLease,
-    token: pb::LeaseToken,
-    ctx: JobCtx,
-) -> Option<Report> {
+/// Uploads a finished job's outputs and turns it into a report; `None` when it was cancelled.
+async fn finish(shared: &Shared, f: Finished) -> Option<Report> {
+    let us = ((f.busy * 1e6) as u64).max(1);
+    let old = shared.job_us.load(std::sync::atomic::Ordering::Relaxed);
+    let avg = if old == 0 { us } else { (old * 7 + us) / 8 };
+    shared
+        .job_us
+        .store(avg.max(1), std::sync::atomic::Ordering::Relaxed);
+    let token = f.token;
     let fail = |error: String, retryable: bool| {
         Report::Failed(pb::Failure {
             token: Some(token.clone()),
@@ -431,69 +573,16 @@ async fn run_one(
             retryable,
         })
     };
-    let mut inputs = Vec::with_capacity(lease.inputs.len());
-    for a in &lease.inputs {
-        match shared.artifacts.get(a).await {
-            Ok(f) => inputs.push(f),
-            Err(e) => return Some(fail(e.to_string(), true)),
-        }
-    }
-    let params: serde_json::Value = match serde_json::from_str(&lease.params_json) {
-        Ok(v) => v,
-        Err(e) => return Some(fail(format!("parameters are not JSON: {e}"), false)),
-    };
-    let start = Instant::now();
-    let outcome = if jobs::is_inline(&lease.kind) {
-        let input = JobInput {
-            job_id: &token.job_id,
-            attempt: token.attempt,
-            params: &params,
-            inputs: &inputs,
-        };
-        jobs::run(&lease.kind, &input, &ctx)
-    } else {
-        let (kind, job_id, attempt, ctx2) = (
-            lease.kind.clone(),
-            token.job_id.clone(),
-            token.attempt,
-            ctx.clone(),
-        );
-        let nice = shared.cfg.job_nice;
-        let joined = tokio::task::spawn_blocking(move || {
-            set_thread_nice(nice);
-            let input = JobInput {
-                job_id: &job_id,
-                attempt,
-                params: &params,
-                inputs: &inputs,
-            };
-            jobs::run(&kind, &input, &ctx2)
-        })
-        .await;
-        joined.unwrap_or_else(|e| Err(JobError::Retryable(format!("job panicked: {e}"))))
-    };
-    let busy = start.elapsed().as_secs_f64();
-    let us = (busy * 1e6) as u64;
-    let old = shared.job_us.load(std::sync::atomic::Ordering::Relaxed);
-    let avg = if old == 0 {
-        us.max(1)
-    } else {
-        (old * 7 + us) / 8
-    }
-    .max(1);
-    shared
-        .job_us
-        .store(avg, std::sync::atomic::Ordering::Relaxed);
-    match outcome {
+    match f.outcome {
         Ok(out) => {
-            let store = if lease.artifact_store.is_empty() {
+            let store = if f.lease.artifact_store.is_empty() {
                 shared
                     .store_url
                     .lock()
                     .unwrap_or_else(|e| e.into_inner())
                     .clone()
             } else {
-                lease.artifact_store.clone()
+                f.lease.artifact_store.clone()
             };
             let mut refs = Vec::with_capacity(out.artifacts.len());
             for (name, bytes) in out.artifacts {
@@ -511,7 +600,7 @@ async fn run_one(
                     .into_iter()
                     .map(|(name, step, value)| pb::Metric { name, step, value })
                     .collect(),
-                busy_seconds: busy,
+                busy_seconds: f.busy,
             }))
         }
         Err(JobError::Cancelled) => None,
