@@ -475,7 +475,7 @@ impl Kitchen {
                         2000.0,
                         0.6,
                     );
-                    add_bar(b, body, bp, bar, mt.n, Material::Handle);
+                    add_bar(b, body, bp, bar, mt.n, DVec3::Z, 0.05, Material::Handle);
                     DVec3::ZERO
                 },
             ));
@@ -487,7 +487,7 @@ impl Kitchen {
             let (_, d, _) = Mounted::HingeCabinet.size();
             let pivot = mt.point(side * 0.17, d + 0.008, 0.0);
             let center = mt.point(side * 0.0875, d + 0.008, 0.0);
-            let bar = mt.point(side * 0.05, d + 0.054, 0.0);
+            let bar = mt.point(side * 0.06, d + 0.054, 0.0);
             objects.push(add_revolute(
                 &mut b,
                 pivot,
@@ -506,7 +506,7 @@ impl Kitchen {
                         2000.0,
                         0.6,
                     );
-                    add_bar(b, body, bp, bar, mt.n, Material::Handle);
+                    add_bar(b, body, bp, bar, mt.n, mt.t, 0.04, Material::Handle);
                     DVec3::ZERO
                 },
             ));
@@ -516,9 +516,9 @@ impl Kitchen {
         {
             let mt = layout.microwave.mount();
             let (_, d, _) = Mounted::Microwave.size();
-            let pivot = mt.point(-0.17, d + 0.008, 0.0);
+            let pivot = mt.point(-0.15, d + 0.008, 0.0);
             let center = mt.point(0.0, d + 0.008, 0.0);
-            let bar = mt.point(0.13, d + 0.054, 0.0);
+            let bar = mt.point(0.09, d + 0.054, 0.0);
             let v = layout.microwave_variant;
             objects.push(add_revolute(
                 &mut b,
@@ -530,7 +530,7 @@ impl Kitchen {
                     b.part(
                         body,
                         bp,
-                        boxs(0.17, 0.006, 0.095),
+                        boxs(0.15, 0.006, 0.095),
                         center,
                         DQuat::from_rotation_z(mt.yaw()),
                         Material::MicrowaveDoor(v),
@@ -538,7 +538,7 @@ impl Kitchen {
                         800.0,
                         0.6,
                     );
-                    add_bar(b, body, bp, bar, mt.n, Material::Handle);
+                    add_bar(b, body, bp, bar, mt.n, mt.t, 0.04, Material::Handle);
                     DVec3::ZERO
                 },
             ));
@@ -924,30 +924,35 @@ impl Kitchen {
     }
 }
 
+/// A handle bar of half length `half` along `axis`, standing off 0.046 m from its door (normal `n`).
+#[allow(clippy::too_many_arguments)]
 fn add_bar(
     b: &mut Builder,
     body: RigidBodyHandle,
     bp: (DVec3, DQuat),
     bar: DVec3,
     n: DVec3,
+    axis: DVec3,
+    half: f64,
     mat: Material,
 ) {
+    let shape = Shape::Cylinder {
+        radius: 0.008,
+        half_height: half as f32,
+    };
     b.part(
         body,
         bp,
-        Shape::Cylinder {
-            radius: 0.008,
-            half_height: 0.05,
-        },
+        shape,
         bar,
-        y_to(DVec3::Z),
+        y_to(axis),
         mat,
         groups(G_OBJ),
         2000.0,
         0.9,
     );
-    for dz in [-0.045, 0.045] {
-        let c = bar - n * 0.023 + DVec3::Z * dz;
+    for e in [-0.9 * half, 0.9 * half] {
+        let c = bar - n * 0.023 + axis * e;
         let yaw = n.y.atan2(n.x);
         b.part(
             body,

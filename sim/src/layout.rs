@@ -189,7 +189,7 @@ impl Mounted {
         match self {
             Mounted::SlideCabinet => (0.34, 0.20, 0.20),
             Mounted::HingeCabinet => (0.34, 0.20, 0.20),
-            Mounted::Microwave => (0.34, 0.24, 0.20),
+            Mounted::Microwave => (0.30, 0.24, 0.20),
         }
     }
 }
@@ -302,7 +302,7 @@ impl Layout {
         let reach = match m {
             Mounted::SlideCabinet => 0.06,
             Mounted::HingeCabinet => 0.06 + 0.17,
-            Mounted::Microwave => 0.06 + 0.30,
+            Mounted::Microwave => 0.06 + 0.26,
         };
         let mut pts = vec![];
         for &tt in &[-w / 2.0, w / 2.0] {
@@ -376,7 +376,7 @@ impl Layout {
 /// experts): on a side wall's front column (x = 0.52) a door hinged at the corner end swings
 /// into the front wall, so neither the hinge cabinet (one of its doors is hinged there) nor
 /// the microwave on the right wall's front column (hinged on its left, the corner end); on a
-/// side wall's back column (x = 0.18) the microwave's 0.34 m door swings into the robot's
+/// side wall's back column (x = 0.18) the microwave's 0.30 m door swings into the robot's
 /// shoulder. So the microwave goes on the front wall or the left wall's front column.
 pub fn mount_reachable(m: Mounted, s: Slot) -> bool {
     if s.wall == Wall::Front {

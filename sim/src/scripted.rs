@@ -388,7 +388,7 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         let rh = DQuat::from_rotation_z(th * HAND_TURN);
         (
             k.handle_position_at(j, th) - n * 0.01,
-            facing(rh * mt.n, rh * mt.t),
+            facing(rh * mt.n, DVec3::Z),
             n,
         )
     };
@@ -413,16 +413,17 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
 
 fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let (j, mt, pivot, along) = door_geometry(task, k);
-    let radius = if j == 8 { 0.2 } else { 0.1 };
     let sg = sense(task);
+    // Push the door's outer face above the (horizontal) handle bar, fingers side by side.
+    let radius = if j == 8 { 0.2 } else { 0.1 };
     let at = |th: f64| {
         let r = DQuat::from_rotation_z(th);
         let n = r * mt.n;
         let u = r * (mt.t * along);
         let rh = DQuat::from_rotation_z(th * PUSH_HAND_TURN);
         (
-            pivot + u * radius - n * 0.002,
-            facing(rh * mt.n, DVec3::Z),
+            pivot + u * radius - n * 0.002 + DVec3::Z * 0.06,
+            facing(rh * mt.n, rh * mt.t),
             n,
         )
     };
@@ -431,7 +432,7 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     let (p0, rot0, n0) = at(th0);
     // Come round the door's free edge first: the outer face of an open door faces away from
     // the robot, and a straight approach would swing the door further open.
-    let width = if j == 8 { 0.34 } else { 0.165 };
+    let width = if j == 8 { 0.30 } else { 0.165 };
     let u0 = DQuat::from_rotation_z(th0) * (mt.t * along);
     let mut round = pivot + u0 * (width + 0.07) + n0 * 0.06;
     if round.z < 0.3 {

@@ -31,6 +31,12 @@ fn diagnose() {
             if verbose {
                 let st: Vec<usize> = ex.segments().iter().map(|s| s.steps).collect();
                 println!("segments {st:?}");
+                let q0 = env.q_target();
+                for seg in ex.segments().iter().take(2) {
+                    let d: Vec<String> =
+                        (0..9).map(|i| format!("{:.2}", seg.q[i] - q0[i])).collect();
+                    println!("  dq {}", d.join(" "));
+                }
             }
             for step in 0..50 {
                 let a = ex.act(&env);
