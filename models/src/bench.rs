@@ -1,0 +1,154 @@
+//! `worker bench expert`: train experts for a sample of (task, layout) pairs and report, per
+//! pair, success reached, iterations and core-seconds; the last line is
+//! `median_core_s=<f> accepted_frac=<f>` (median over accepted experts' core-seconds).
+
+use crate::config::ExpertConfig;
+use crate::expert::train_expert;
+use cacti_sim::Task;
+use std::fmt;
+
+/// One pair's outcome.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairOutcome {
+    pub task: Task,
+    pub layout_seed: u64,
+    /// Evaluation success of the returned expert (None: training failed, see `error`).
+    pub success: Option<f64>,
+    pub accepted: bool,
+    pub iterations: usize,
+    pub demo_success: Option<f64>,
+    pub core_seconds: f64,
+    pub wall_seconds: f64,
+    pub error: Option<String>,
+}
+
+/// The benchmark's report.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExpertBenchReport {
+    pub pairs: Vec<PairOutcome>,
+    pub threads: usize,
+    /// Median core-seconds over accepted experts (NaN when none was accepted).
+    pub median_core_s: f64,
+    pub accepted_frac: f64,
+}
+
+/// One training layout (seed = task index) for each of the 18 tasks.
+pub fn default_pairs() -> Vec<(Task, u64)> {
+    Task::ALL
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| (t, i as u64))
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Train one expert per pair (seed 0), one after another, each on all of rayon's threads.
+pub fn run_expert_bench(pairs: &[(Task, u64)], cfg: &ExpertConfig) -> ExpertBenchReport {
+    let mut out = Vec::new();
+    for &(task, layout_seed) in pairs {
+        let r = train_expert(cfg, task, layout_seed, 0, &mut |_| true);
+        out.push(match r {
+            Ok(r) => PairOutcome {
+                task,
+                layout_seed,
+                success: Some(r.eval_success),
+                accepted: r.accepted,
+                iterations: r.iterations,
+                demo_success: r.demo_success,
+                core_seconds: r.core_seconds,
+                wall_seconds: r.wall_seconds,
+                error: None,
+            },
+            Err(e) => PairOutcome {
+                task,
+                layout_seed,
+                success: None,
+                accepted: false,
+                iterations: 0,
+                demo_success: None,
+                core_seconds: 0.0,
+                wall_seconds: 0.0,
+                error: Some(e.to_string()),
+            },
+        });
+    }
+    let accepted: Vec<f64> = out
+        .iter()
+        .filter(|p| p.accepted)
+        .map(|p| p.core_seconds)
+        .collect();
+    let accepted_frac = accepted.len() as f64 / out.len().max(1) as f64;
+    ExpertBenchReport {
+        threads: rayon::current_num_threads(),
+        median_core_s: median(accepted),
+        accepted_frac,
+        pairs: out,
+    }
+}
+
+impl fmt::Display for ExpertBenchReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "cacti-models expert benchmark: {} pairs, {} threads; core-s = process CPU seconds",
+            self.pairs.len(),
+            self.threads
+        )?;
+        writeln!(
+            f,
+            "{:<12} {:>7} {:>8} {:>9} {:>6} {:>9} {:>8}",
+            "task", "layout", "success", "accepted", "iters", "core_s", "demo_ok"
+        )?;
+        for p in &self.pairs {
+            let s = p.success.map_or("error".to_string(), |s| format!("{s:.3}"));
+            let d = p
+                .demo_success
+                .map_or("-".to_string(), |s| format!("{s:.2}"));
+            writeln!(
+                f,
+                "{:<12} {:>7} {:>8} {:>9} {:>6} {:>9.1} {:>8}{}",
+                p.task.name(),
+                p.layout_seed,
+                s,
+                p.accepted,
+                p.iterations,
+                p.core_seconds,
+                d,
+                p.error
+                    .as_ref()
+                    .map_or(String::new(), |e| format!("  ({e})"))
+            )?;
+        }
+        write!(
+            f,
+            "median_core_s={:.1} accepted_frac={:.3}",
+            self.median_core_s, self.accepted_frac
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_sample_covers_every_task_and_median_is_right() {
+        let p = default_pairs();
+        assert_eq!(p.len(), 18);
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(vec![]).is_nan());
+    }
+}

@@ -1,0 +1,356 @@
+//! Stage 1 on the real kitchen: train one expert for a (task, layout): optional scripted demos
+//! and behaviour cloning, NPG iterations with rollouts on all cores through the sim's VecEnv,
+//! evaluation with the mean action every k iterations, early stop, and the result (safetensors
+//! weights, learning curve, evaluation success, iterations, core-seconds).
+
+use crate::baseline::Baseline;
+use crate::bc::behaviour_clone;
+use crate::config::ExpertConfig;
+use crate::error::ModelError;
+use crate::npg::{DemoTerm, NpgSettings, npg_iteration};
+use crate::policy::Policy;
+use crate::rng::{Rng, mix};
+use crate::rollout::{BatchEnv, Paths, StepOut, collect};
+use crate::weights::save_policy;
+use cacti_sim::scripted::ScriptedExpert;
+use cacti_sim::{Env, EnvConfig, EnvSpec, OBS_DIM, Task, VecEnv};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// The kitchen's VecEnv as a [`BatchEnv`] (per-environment errors end that episode).
+pub struct KitchenBatch {
+    vec: VecEnv,
+    horizon: usize,
+}
+
+impl KitchenBatch {
+    pub fn new(task: Task, layout_seed: u64, n: usize, config: EnvConfig) -> KitchenBatch {
+        let specs: Vec<EnvSpec> = (0..n)
+            .map(|i| EnvSpec {
+                task,
+                layout_seed,
+                episode_seed: i as u64,
+            })
+            .collect();
+        KitchenBatch {
+            vec: VecEnv::new(&specs, config),
+            horizon: config.horizon,
+        }
+    }
+}
+
+impl BatchEnv for KitchenBatch {
+    fn len(&self) -> usize {
+        self.vec.len()
+    }
+    fn obs_dim(&self) -> usize {
+        OBS_DIM
+    }
+    fn act_dim(&self) -> usize {
+        self.vec.action_dim()
+    }
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+    fn reset(&mut self, seeds: &[u64], obs: &mut [f64]) {
+        self.vec
+            .envs_mut()
+            .par_iter_mut()
+            .zip(seeds.par_iter())
+            .zip(obs.par_chunks_mut(OBS_DIM))
+            .for_each(|((e, &s), o)| o.copy_from_slice(&e.reset(s)));
+    }
+    fn step(&mut self, actions: &[f64], live: &[bool], obs: &mut [f64], out: &mut [StepOut]) {
+        let k = self.vec.action_dim();
+        self.vec
+            .envs_mut()
+            .par_iter_mut()
+            .zip(actions.par_chunks(k))
+            .zip(obs.par_chunks_mut(OBS_DIM))
+            .zip(out.par_iter_mut())
+            .zip(live.par_iter())
+            .for_each(|((((e, a), o), so), &l)| {
+                if !l {
+                    return;
+                }
+                *so = match e.step(a) {
+                    Ok(s) => {
+                        o.copy_from_slice(&s.observation);
+                        StepOut {
+                            reward: s.reward,
+                            success: s.info.success,
+                            failed: false,
+                        }
+                    }
+                    Err(_) => StepOut {
+                        failed: true,
+                        ..StepOut::default()
+                    },
+                };
+            });
+    }
+}
+
+/// Progress after an evaluation or iteration.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IterStats {
+    /// NPG iterations done (0 = after initialisation / behaviour cloning).
+    pub iteration: usize,
+    /// Mean return of this iteration's training rollouts (or of the evaluation at iteration 0).
+    pub mean_return: f64,
+    /// Success of the training (sampled) rollouts.
+    pub train_success: f64,
+    /// Evaluation success (mean action), when evaluated at this iteration.
+    pub eval_success: Option<f64>,
+    pub kl: f64,
+    pub core_seconds: f64,
+}
+
+/// What training an expert produced.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExpertResult {
+    /// The returned policy (the best evaluated one) as safetensors bytes.
+    #[serde(skip)]
+    pub weights: Vec<u8>,
+    pub curve: Vec<IterStats>,
+    /// Evaluation success of the returned policy.
+    pub eval_success: f64,
+    pub accepted: bool,
+    pub iterations: usize,
+    /// Success of the scripted controller on the demo episodes (when demos were used).
+    pub demo_success: Option<f64>,
+    /// Process CPU seconds (user + system) spent, all threads: the core-seconds used.
+    pub core_seconds: f64,
+    pub wall_seconds: f64,
+    pub threads: usize,
+}
+
+/// CPU seconds (user + system) of this process so far.
+pub fn process_cpu_seconds() -> f64 {
+    // SAFETY: getrusage writes into the zeroed struct we pass; RUSAGE_SELF is always valid.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+    if rc != 0 {
+        return 0.0;
+    }
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(ru.ru_utime) + t(ru.ru_stime)
+}
+
+/// Scripted demos: (obs, clean expert actions) of successful episodes, and the scripted success rate.
+pub fn collect_demos(
+    task: Task,
+    layout_seed: u64,
+    seeds: &[u64],
+    action_noise: f64,
+    config: EnvConfig,
+) -> (Vec<f64>, Vec<f64>, f64) {
+    let episodes: Vec<(Vec<f64>, Vec<f64>, bool)> = seeds
+        .par_iter()
+        .map(|&s| {
+            let mut env = Env::new(task, layout_seed, s, config);
+            let mut expert = ScriptedExpert::new(&env);
+            let mut rng = Rng::new(mix(&[s, 0xde30]));
+            let (mut o, mut a) = (Vec::new(), Vec::new());
+            let mut obs = env.observation();
+            for _ in 0..config.horizon {
+                let clean = expert.act(&env);
+                let exec: Vec<f64> = clean
+                    .iter()
+                    .map(|&c| (c + action_noise * rng.normal()).clamp(-1.0, 1.0))
+                    .collect();
+                o.extend_from_slice(&obs);
+                a.extend_from_slice(&clean);
+                match env.step(&exec) {
+                    Ok(st) => obs = st.observation,
+                    Err(_) => return (o, a, false),
+                }
+            }
+            (o, a, env.success())
+        })
+        .collect();
+    let ok = episodes.iter().filter(|e| e.2).count();
+    let (mut obs, mut act) = (Vec::new(), Vec::new());
+    for (o, a, s) in episodes {
+        if s {
+            obs.extend(o);
+            act.extend(a);
+        }
+    }
+    (obs, act, ok as f64 / seeds.len().max(1) as f64)
+}
+
+fn settings(cfg: &ExpertConfig) -> NpgSettings {
+    NpgSettings {
+        gamma: cfg.gamma,
+        gae_lambda: cfg.gae_lambda,
+        cg_iters: cfg.cg_iters,
+        cg_damping: cfg.cg_damping,
+        delta: cfg.delta,
+    }
+}
+
+/// Train an expert for (task, layout). `progress` sees every iteration (and the initial
+/// evaluation); returning false cancels with [`ModelError::Cancelled`].
+pub fn train_expert(
+    cfg: &ExpertConfig,
+    task: Task,
+    layout_seed: u64,
+    seed: u64,
+    progress: &mut dyn FnMut(&IterStats) -> bool,
+) -> Result<ExpertResult, ModelError> {
+    cfg.validate()?;
+    let t0 = Instant::now();
+    let cpu0 = process_cpu_seconds();
+    let core_s = || process_cpu_seconds() - cpu0;
+    let env_cfg = EnvConfig {
+        action_mode: cfg.action_mode.to_sim(),
+        ..EnvConfig::default()
+    };
+    let act_dim = cfg.action_mode.to_sim().dim();
+    let mut rng = Rng::new(mix(&[seed, layout_seed, task.index() as u64, 0x1]));
+    let mut policy = Policy::new(
+        OBS_DIM,
+        act_dim,
+        &cfg.policy_hidden,
+        cfg.init_log_std,
+        cfg.min_log_std,
+        cfg.last_layer_scale,
+        &mut rng,
+    );
+    let mut baseline = Baseline::new(
+        OBS_DIM,
+        &cfg.baseline_hidden,
+        cfg.baseline_lr,
+        cfg.baseline_batch,
+        cfg.baseline_epochs,
+        &mut rng,
+    );
+
+    // Demo-augmented initialisation.
+    let mut demo_success = None;
+    let (mut demo_obs, mut demo_act) = (Vec::new(), Vec::new());
+    if cfg.demo_episodes > 0 {
+        let seeds: Vec<u64> = (0..cfg.demo_episodes as u64)
+            .map(|i| mix(&[seed, 3, i]))
+            .collect();
+        let (o, a, s) = collect_demos(task, layout_seed, &seeds, cfg.demo_action_noise, env_cfg);
+        demo_success = Some(s);
+        demo_obs = o;
+        demo_act = a;
+    }
+    let n_demo = demo_act.len() / act_dim;
+    let mut normalised = false;
+    if n_demo > 0 {
+        if cfg.obs_norm {
+            policy.fit_normalisation(&demo_obs, n_demo);
+            normalised = true;
+        }
+        behaviour_clone(
+            &mut policy,
+            &demo_obs,
+            &demo_act,
+            cfg.bc_epochs,
+            cfg.bc_lr,
+            cfg.bc_batch,
+            &mut rng,
+        );
+        if let Some(l) = cfg.bc_log_std {
+            policy
+                .log_std
+                .iter_mut()
+                .for_each(|v| *v = l.max(cfg.min_log_std));
+        }
+    }
+
+    let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
+    let mut eval_env = KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg);
+    let eval_seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
+        .map(|i| mix(&[seed, 2, i]))
+        .collect();
+    let evaluate =
+        |p: &Policy, env: &mut KitchenBatch| -> Paths { collect(p, env, &eval_seeds, None) };
+
+    let mut curve = Vec::new();
+    let mut best: (f64, Policy) = (-1.0, policy.clone());
+    let mut iterations = 0;
+    let s = settings(cfg);
+    // Evaluate the initial (behaviour-cloned) policy only when there is something to evaluate.
+    if n_demo > 0 {
+        let ev = evaluate(&policy, &mut eval_env);
+        let st = IterStats {
+            iteration: 0,
+            mean_return: ev.mean_return(),
+            train_success: f64::NAN,
+            eval_success: Some(ev.success_rate()),
+            kl: 0.0,
+            core_seconds: core_s(),
+        };
+        best = (ev.success_rate(), policy.clone());
+        curve.push(st);
+        if !progress(&st) {
+            return Err(ModelError::Cancelled(0));
+        }
+    }
+    while best.0 < cfg.stop_success && iterations < cfg.max_iterations {
+        let it = iterations;
+        let seeds: Vec<u64> = (0..cfg.trajectories as u64)
+            .map(|j| mix(&[seed, 1, it as u64, j]))
+            .collect();
+        let mut noise: Vec<Rng> = seeds.iter().map(|&s| Rng::new(mix(&[s, 0xac7]))).collect();
+        let paths = collect(&policy, &mut train_env, &seeds, Some(&mut noise));
+        if paths.samples() == 0 {
+            return Err(ModelError::NoSamples);
+        }
+        if cfg.obs_norm && !normalised {
+            policy.fit_normalisation(&paths.obs, paths.samples());
+            normalised = true;
+        }
+        let weight = cfg.dapg_lambda0 * cfg.dapg_lambda1.powi(it as i32);
+        let demo = (n_demo > 0 && weight > 0.0).then(|| DemoTerm {
+            obs: &demo_obs,
+            act: &demo_act,
+            weight,
+        });
+        let up = npg_iteration(&mut policy, &mut baseline, &paths, demo, &s, &mut rng)?;
+        iterations += 1;
+        let mut st = IterStats {
+            iteration: iterations,
+            mean_return: paths.mean_return(),
+            train_success: paths.success_rate(),
+            eval_success: None,
+            kl: up.kl,
+            core_seconds: 0.0,
+        };
+        if iterations % cfg.eval_every == 0 || iterations == cfg.max_iterations {
+            let ev = evaluate(&policy, &mut eval_env);
+            let sr = ev.success_rate();
+            st.eval_success = Some(sr);
+            if sr >= best.0 {
+                best = (sr, policy.clone());
+            }
+        }
+        st.core_seconds = core_s();
+        curve.push(st);
+        if !progress(&st) {
+            return Err(ModelError::Cancelled(iterations));
+        }
+    }
+    if best.0 < 0.0 {
+        // No evaluation happened (max_iterations = 0 and no demos): evaluate the initial policy.
+        let ev = evaluate(&policy, &mut eval_env);
+        best = (ev.success_rate(), policy.clone());
+    }
+    Ok(ExpertResult {
+        weights: save_policy(&best.1)?,
+        curve,
+        eval_success: best.0,
+        accepted: best.0 >= cfg.success_filter,
+        iterations,
+        demo_success,
+        core_seconds: core_s(),
+        wall_seconds: t0.elapsed().as_secs_f64(),
+        threads: rayon::current_num_threads(),
+    })
+}
