@@ -87,64 +87,30 @@ fn sweep(a: f64, b: f64, step: f64) -> Vec<f64> {
 }
 
 impl ScriptedExpert {
-    /// Plan for the environment's task from its current (reset) state.
+    /// Plan for the environment's task from its current (reset) state: the task's waypoints
+    /// (and the same with the hand half-turned), each chained through IK from several first
+    /// solutions; the chain that is accurate and shortest in control steps wins.
     pub fn new(env: &Env) -> ScriptedExpert {
         let k = env.kitchen();
         let q0 = *env.q_target();
         let plain = plan(env.task(), k);
         let flip = flipped(&plain);
-        let (s_plain, sol_plain) = first_ik(&plain[0].pose, &q0);
-        let (s_flip, sol_flip) = first_ik(&flip[0].pose, &q0);
-        let (waypoints, first) = if s_plain <= s_flip {
-            (plain, sol_plain)
-        } else {
-            (flip, sol_flip)
-        };
         let transit = matches!(
             env.task(),
             Task::KnobOn(_) | Task::KnobOff(_) | Task::LightOn | Task::LightOff
         );
-        let mut segments = Vec::with_capacity(waypoints.len() + 1);
-        let mut prev = q0;
-        let mut worst: f64 = 0.0;
-        for (i, w) in waypoints.iter().enumerate() {
-            let sol = if i == 0 {
-                first
-            } else {
-                robot::solve_ik(
-                    &w.pose,
-                    &prev,
-                    &IkParams {
-                        yaw_weight: w.yaw_weight,
-                        ..ik_params()
-                    },
-                )
-            };
-            if i == 0 && transit {
-                // Transit to the island: turn the base in the compact reset posture first, so
-                // the arm does not sweep low through the side furniture on its way.
-                let mut t = q0;
-                t[0] = sol.q[0];
-                t[6] = sol.q[6];
-                t[7] = w.grip;
-                t[8] = w.grip;
-                segments.push(Segment {
-                    q: t,
-                    steps: steps_between(&q0, &t, 1),
-                });
-                prev = t;
+        let mut best: Option<(f64, Vec<Segment>, f64)> = None;
+        for waypoints in [&plain, &flip] {
+            for first in first_ik_candidates(&waypoints[0].pose, &q0) {
+                let (segments, worst) = chain(waypoints, first, &q0, transit);
+                let steps: usize = segments.iter().map(|s| s.steps).sum();
+                let score = steps as f64 + 2000.0 * (worst - 0.005).max(0.0);
+                if best.as_ref().is_none_or(|(b, _, _)| score < *b) {
+                    best = Some((score, segments, worst));
+                }
             }
-            worst = worst.max(sol.pos_err);
-            let mut q = [0.0; ROBOT_DOF];
-            q[..ARM_DOF].copy_from_slice(&sol.q);
-            q[7] = w.grip;
-            q[8] = w.grip;
-            segments.push(Segment {
-                q,
-                steps: steps_between(&prev, &q, w.min_steps),
-            });
-            prev = q;
         }
+        let (_, segments, worst) = best.expect("at least one candidate plan");
         ScriptedExpert {
             segments,
             seg: 0,
@@ -189,6 +155,51 @@ impl ScriptedExpert {
     }
 }
 
+/// Chain waypoints through IK from a first solution; returns the segments and the worst IK
+/// position error.
+fn chain(
+    waypoints: &[Waypoint],
+    first: robot::IkSolution,
+    q0: &[f64; ROBOT_DOF],
+    transit: bool,
+) -> (Vec<Segment>, f64) {
+    let mut segments = Vec::with_capacity(waypoints.len() + 1);
+    let mut prev = *q0;
+    let mut worst: f64 = 0.0;
+    for (i, w) in waypoints.iter().enumerate() {
+        let sol = if i == 0 {
+            first
+        } else {
+            continuous_ik(&w.pose, &prev, w.yaw_weight)
+        };
+        if i == 0 && transit {
+            // Transit to the island: turn the base in the compact reset posture first, so
+            // the arm does not sweep low through the side furniture on its way.
+            let mut t = *q0;
+            t[0] = sol.q[0];
+            t[6] = sol.q[6];
+            t[7] = w.grip;
+            t[8] = w.grip;
+            segments.push(Segment {
+                q: t,
+                steps: steps_between(q0, &t, 1),
+            });
+            prev = t;
+        }
+        worst = worst.max(sol.pos_err);
+        let mut q = [0.0; ROBOT_DOF];
+        q[..ARM_DOF].copy_from_slice(&sol.q);
+        q[7] = w.grip;
+        q[8] = w.grip;
+        segments.push(Segment {
+            q,
+            steps: steps_between(&prev, &q, w.min_steps),
+        });
+        prev = q;
+    }
+    (segments, worst)
+}
+
 /// Control steps to move from `a` to `b` within the plans' speed limit.
 fn steps_between(a: &[f64; ROBOT_DOF], b: &[f64; ROBOT_DOF], min_steps: usize) -> usize {
     let mut steps = min_steps.max(1);
@@ -198,6 +209,39 @@ fn steps_between(a: &[f64; ROBOT_DOF], b: &[f64; ROBOT_DOF], min_steps: usize) -
         steps = steps.max(need);
     }
     steps
+}
+
+/// IK for a waypoint that follows `prev`: if the plain solution jumps far in joint space (a
+/// different arm configuration, which would sweep the hand off its path), solve again in
+/// small steps from `prev` and keep that one when it jumps less and is accurate enough.
+fn continuous_ik(target: &Frame, prev: &[f64; ROBOT_DOF], yaw_weight: f64) -> robot::IkSolution {
+    let jump = |s: &robot::IkSolution| {
+        (0..ARM_DOF)
+            .map(|i| (s.q[i] - prev[i]).abs())
+            .fold(0.0, f64::max)
+    };
+    let params = IkParams {
+        yaw_weight,
+        ..ik_params()
+    };
+    let plain = robot::solve_ik(target, prev, &params);
+    if jump(&plain) < 0.5 {
+        return plain;
+    }
+    let careful = robot::solve_ik(
+        target,
+        prev,
+        &IkParams {
+            max_step: 0.03,
+            iterations: 400,
+            ..params
+        },
+    );
+    if jump(&careful) < jump(&plain) && careful.pos_err < 0.005 {
+        careful
+    } else {
+        plain
+    }
 }
 
 fn ik_params() -> IkParams {
@@ -210,7 +254,7 @@ fn ik_params() -> IkParams {
 
 /// IK for the first waypoint from a few seeds (turning the base toward the target); the best
 /// solution by error, then by distance from the current configuration.
-fn first_ik(target: &Frame, q0: &[f64; ROBOT_DOF]) -> (f64, robot::IkSolution) {
+fn first_ik_candidates(target: &Frame, q0: &[f64; ROBOT_DOF]) -> Vec<robot::IkSolution> {
     let az = target.pos.y.atan2(target.pos.x);
     let mut seeds = vec![];
     for (dq1, dq7) in [(0.0, 0.0), (0.0, 1.5), (0.0, -1.5), (0.4, 0.0), (-0.4, 0.0)] {
@@ -233,7 +277,7 @@ fn first_ik(target: &Frame, q0: &[f64; ROBOT_DOF]) -> (f64, robot::IkSolution) {
             seeds.push(seed);
         }
     }
-    let mut best: Option<(f64, robot::IkSolution)> = None;
+    let mut found: Vec<(f64, robot::IkSolution)> = vec![];
     for seed in seeds {
         let sol = robot::solve_ik(
             target,
@@ -248,11 +292,16 @@ fn first_ik(target: &Frame, q0: &[f64; ROBOT_DOF]) -> (f64, robot::IkSolution) {
             .map(|i| (sol.q[i] - q0[i]).abs())
             .fold(0.0, f64::max);
         let score = sol.pos_err * 200.0 + sol.rot_err * 20.0 + dist;
-        if best.as_ref().is_none_or(|(b, _)| score < *b) {
-            best = Some((score, sol));
+        let distinct = found
+            .iter()
+            .all(|(_, f)| (0..ARM_DOF).any(|i| (f.q[i] - sol.q[i]).abs() > 0.2));
+        if distinct {
+            found.push((score, sol));
         }
     }
-    best.expect("at least one seed")
+    found.sort_by(|a, b| a.0.total_cmp(&b.0));
+    found.truncate(4);
+    found.into_iter().map(|(_, s)| s).collect()
 }
 
 /// The same plan with the hand turned half a turn about its approach axis (the fingers are
