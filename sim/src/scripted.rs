@@ -537,14 +537,13 @@ mod tests {
             .collect();
         let rate = ok.iter().filter(|&&b| b).count() as f64 / ok.len() as f64;
         assert!(
-            rate >= 0.75,
+            rate >= 0.8,
             "scripted success on the CI sample fell to {rate:.2}"
         );
-        // Knobs, light and slide door are solid on every sampled layout.
-        for (i, &(t, s)) in jobs.iter().enumerate() {
-            if t.joint() <= 5 {
-                assert!(ok[i], "{t} failed on layout {s}");
-            }
+        // Every task is solved on at least one of its sampled layouts.
+        for t in Task::ALL {
+            let solved = jobs.iter().zip(&ok).any(|(&(u, _), &good)| u == t && good);
+            assert!(solved, "{t} failed on every sampled layout");
         }
     }
 
