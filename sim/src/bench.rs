@@ -59,7 +59,11 @@ fn action(t: usize, env: usize, out: &mut [f64]) {
 
 /// Measure one environment on this thread, then a VecEnv on all of rayon's threads.
 pub fn run_sim_bench(seconds_per_phase: f64) -> SimBenchReport {
-    let config = EnvConfig::default();
+    run_sim_bench_with(seconds_per_phase, EnvConfig::default())
+}
+
+/// [`run_sim_bench`] with a given environment configuration (substeps, solver iterations).
+pub fn run_sim_bench_with(seconds_per_phase: f64, config: EnvConfig) -> SimBenchReport {
     // Phase 1: one environment.
     let mut env = Env::new(Task::MicrowaveOpen, 0, 0, config);
     let mut a = [0.0; 9];
@@ -159,22 +163,36 @@ impl fmt::Display for ScriptedReport {
 /// Run the scripted expert on `layouts_per_task` training layouts (seeds 0..n) for every task,
 /// in parallel.
 pub fn run_scripted_bench(layouts_per_task: usize) -> ScriptedReport {
+    run_scripted_bench_with(layouts_per_task, EnvConfig::default()).0
+}
+
+/// [`run_scripted_bench`] with a given configuration; also returns the deepest contact
+/// penetration seen (m) and the number of diverged episodes.
+pub fn run_scripted_bench_with(
+    layouts_per_task: usize,
+    config: EnvConfig,
+) -> (ScriptedReport, f64, usize) {
     let jobs: Vec<(Task, u64)> = Task::ALL
         .iter()
         .flat_map(|&t| (0..layouts_per_task as u64).map(move |s| (t, s)))
         .collect();
-    let results: Vec<(Task, bool)> = jobs
+    let reports: Vec<(Task, scripted::EpisodeReport)> = jobs
         .par_iter()
-        .map(|&(t, s)| (t, scripted::run_episode(t, s, s).0))
+        .map(|&(t, s)| (t, scripted::run_episode_with(t, s, s, config)))
         .collect();
+    let worst = reports
+        .iter()
+        .map(|(_, r)| r.max_penetration)
+        .fold(0.0, f64::max);
+    let diverged = reports.iter().filter(|(_, r)| r.diverged).count();
     let rows = Task::ALL
         .iter()
         .map(|&t| {
-            let ok = results.iter().filter(|(u, good)| *u == t && *good).count();
+            let ok = reports.iter().filter(|(u, r)| *u == t && r.success).count();
             (t, ok, layouts_per_task)
         })
         .collect();
-    ScriptedReport { rows }
+    (ScriptedReport { rows }, worst, diverged)
 }
 
 #[cfg(test)]

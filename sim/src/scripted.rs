@@ -3,7 +3,7 @@
 //! joint-velocity actions. They prove each task is solvable in this physics and serve as a
 //! baseline expert.
 
-use crate::env::{CONTROL_DT, Env, VELOCITY_SCALE};
+use crate::env::{CONTROL_DT, Env, EnvConfig, VELOCITY_SCALE};
 use crate::kitchen::Kitchen;
 use crate::layout::{ISLAND_TOP, Mounted, slide_direction};
 use crate::robot::{self, ARM_DOF, Frame, IkParams, ROBOT_DOF};
@@ -505,17 +505,53 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
 
 /// Run one scripted episode; returns (success, solved steps).
 pub fn run_episode(task: Task, layout_seed: u64, episode_seed: u64) -> (bool, usize) {
-    let mut env = Env::new(task, layout_seed, episode_seed, Default::default());
+    let r = run_episode_with(task, layout_seed, episode_seed, EnvConfig::default());
+    (r.success, r.solved_steps)
+}
+
+/// What one scripted episode did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeReport {
+    pub success: bool,
+    pub solved_steps: usize,
+    /// Deepest contact penetration seen after any control step (m).
+    pub max_penetration: f64,
+    /// The physics diverged (non-finite state).
+    pub diverged: bool,
+}
+
+/// Run one scripted episode with a given environment configuration.
+pub fn run_episode_with(
+    task: Task,
+    layout_seed: u64,
+    episode_seed: u64,
+    config: EnvConfig,
+) -> EpisodeReport {
+    let mut env = Env::new(task, layout_seed, episode_seed, config);
     let mut expert = ScriptedExpert::new(&env);
+    let mut max_penetration: f64 = 0.0;
+    let mut diverged = false;
     for _ in 0..env.config().horizon {
         let a = expert.act(&env);
         match env.step(&a) {
-            Ok(s) if s.info.done => break,
-            Ok(_) => {}
-            Err(_) => return (false, env.solved_steps()),
+            Ok(s) => {
+                max_penetration = max_penetration.max(env.kitchen().max_penetration());
+                if s.info.done {
+                    break;
+                }
+            }
+            Err(_) => {
+                diverged = true;
+                break;
+            }
         }
     }
-    (env.success(), env.solved_steps())
+    EpisodeReport {
+        success: env.success() && !diverged,
+        solved_steps: env.solved_steps(),
+        max_penetration,
+        diverged,
+    }
 }
 
 #[cfg(test)]

@@ -20,3 +20,29 @@ fn scripted_bench_full() {
         r.min_success()
     );
 }
+
+/// Physics substeps per 80 ms control step: speed (one env, one core) and stability (scripted
+/// success, deepest contact penetration, diverged episodes) for each choice.
+#[test]
+#[ignore]
+fn substep_study() {
+    use cacti_sim::EnvConfig;
+    for (substeps, iters) in [(1, 4), (2, 4), (4, 4), (4, 2), (8, 4), (16, 4)] {
+        let config = EnvConfig {
+            substeps,
+            solver_iterations: iters,
+            ..Default::default()
+        };
+        let speed = cacti_sim::bench::run_sim_bench_with(1.5, config);
+        let (r, pen, div) = cacti_sim::bench::run_scripted_bench_with(10, config);
+        let total: usize = r.rows.iter().map(|x| x.1).sum();
+        println!(
+            "substeps={substeps} dt_ms={:.1} solver_iters={iters} steps_per_s_core={:.0} scripted={total}/{} min={:.2} max_penetration_mm={:.1} diverged={div}",
+            80.0 / substeps as f64,
+            speed.steps_per_s_core,
+            r.rows.len() * 10,
+            r.min_success(),
+            pen * 1000.0
+        );
+    }
+}
