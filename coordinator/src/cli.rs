@@ -208,3 +208,48 @@ pub async fn workers(c: &mut Control, json: bool) -> Result<(), CliError> {
     }
     Ok(())
 }
+
+/// `coordinator experts CAMPAIGN`: every stage-1 expert with its success and the filter's verdict, and a summary
+/// per task (accepted / total, median core-seconds of the accepted ones).
+pub async fn experts(c: &mut Control, campaign: &str, json: bool) -> Result<(), CliError> {
+    let mut jobs = Vec::new();
+    loop {
+        let r = c
+            .list_jobs(pb::ListJobsRequest {
+                campaign_id: campaign.to_string(),
+                kind: "train_expert".into(),
+                limit: 10_000,
+                offset: jobs.len() as u32,
+                ..Default::default()
+            })
+            .await?
+            .into_inner();
+        let n = r.jobs.len();
+        jobs.extend(r.jobs);
+        if n == 0 || jobs.len() as u64 >= r.total {
+            break;
+        }
+    }
+    let rows: Vec<serde_json::Value> = jobs
+        .iter()
+        .map(|j| {
+            let p: serde_json::Value = serde_json::from_str(&j.params_json).unwrap_or_default();
+            let r: serde_json::Value = serde_json::from_str(&j.result_json).unwrap_or_default();
+            serde_json::json!({
+                "job": j.id, "task": p["task"], "layout_seed": p["layout_seed"], "seed": p["seed"], "state": j.state,
+                "success": r.get("success"), "accepted": j.gate == "accepted", "iterations": r.get("iterations"),
+                "core_seconds": r.get("core_seconds"), "progress": j.progress,
+            })
+        })
+        .collect();
+    let summary = render::expert_summary(&rows);
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"experts": rows, "summary": summary})
+        );
+    } else {
+        print!("{}", render::experts_table(&rows, &summary));
+    }
+    Ok(())
+}

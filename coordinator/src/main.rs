@@ -73,6 +73,12 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Stage-1 experts of a campaign: success, the filter's verdict, iterations, core-seconds, and a summary per task.
+    Experts {
+        campaign: String,
+        #[arg(long)]
+        json: bool,
+    },
     /// List workers.
     Workers {
         #[arg(long)]
@@ -207,6 +213,7 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             .await
         }
         Cmd::Workers { json } => cli::workers(&mut connect()?, json).await,
+        Cmd::Experts { campaign, json } => cli::experts(&mut connect()?, &campaign, json).await,
         Cmd::Cancel { campaign } => {
             let r = connect()?
                 .cancel(cacti_proto::v1::CancelRequest {

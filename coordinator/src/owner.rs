@@ -5,6 +5,8 @@
 use crate::error::CoordError;
 use crate::job::{Bucket, JobState};
 use crate::plan::Plan;
+use crate::plan::TRAIN_EXPERT;
+use crate::records::{ExpertRow, Write};
 use crate::sched::{
     CompletionReport, Grant, Outcome, Resources, Scheduler, SubmitResult, WorkerState,
 };
@@ -170,6 +172,27 @@ pub fn spawn_owner(sched: Scheduler, writer: Writer) -> (OwnerHandle, tokio::tas
     (OwnerHandle { tx }, handle)
 }
 
+/// The experts-table row of a `train_expert` completion (None when the result lacks the fields).
+fn expert_row(rep: &CompletionReport, now_ms: i64) -> Option<ExpertRow> {
+    let v = &rep.result_value;
+    Some(ExpertRow {
+        job_id: rep.job_id.clone(),
+        task: v.get("task")?.as_str()?.to_string(),
+        layout_seed: v.get("layout_seed")?.as_i64()?,
+        seed: v.get("seed")?.as_i64()?,
+        success: v.get("success")?.as_f64()?,
+        accepted: v.get("accepted")?.as_bool()?,
+        iterations: v.get("iterations")?.as_i64()?,
+        core_seconds: v.get("core_seconds")?.as_f64()?,
+        policy_sha256: rep
+            .artifacts
+            .iter()
+            .find(|a| a.name == "policy")
+            .map(|a| a.sha256.clone()),
+        recorded_ms: now_ms,
+    })
+}
+
 fn not_found(what: &'static str, id: &str) -> CoordError {
     CoordError::NotFound {
         what,
@@ -313,10 +336,26 @@ impl Owner {
                 reports,
                 reply,
             } => {
+                let expert_kind = self.sched.kind_ix(TRAIN_EXPERT);
                 let r = self.worker(&worker).map(|wx| {
                     reports
                         .into_iter()
-                        .map(|rep| self.sched.complete(wx, rep, now))
+                        .map(|rep| {
+                            let is_expert = expert_kind.is_some()
+                                && self.sched.job_ix(&rep.job_id).is_some_and(|ix| {
+                                    Some(self.sched.jobs[ix as usize].kind) == expert_kind
+                                });
+                            let expert = if is_expert {
+                                expert_row(&rep, self.sched.clock.unix_ms(now))
+                            } else {
+                                None
+                            };
+                            let o = self.sched.complete(wx, rep, now);
+                            if let (Outcome::Accepted, Some(row)) = (o, expert) {
+                                self.sched.push_write(Write::Expert(row));
+                            }
+                            o
+                        })
                         .collect::<Vec<_>>()
                 });
                 self.dirty = true;

@@ -75,9 +75,14 @@ pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
     let mut jobs: Vec<PlannedJob> = Vec::new();
     // first job index of each stage, and its count
     let mut ranges: Vec<(String, u32, u32)> = Vec::new();
+    if let Some(c) = &f.collect {
+        stages.push("collect".to_string());
+        plan_collect(c, f.retry.max_attempts, &mut jobs);
+    }
     if let Some(bench) = &f.bench {
         for st in &bench.stages {
             let stage = stages.len() as u16;
+            // bench stages named like the collect stage are refused by validation
             stages.push(st.name.clone());
             let start = jobs.len() as u32;
             plan_bench_stage(
@@ -99,6 +104,49 @@ pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
         artifact_store: f.storage.as_ref().map(|s| s.artifacts.clone()),
         backoff_initial_ms: f.retry.backoff_initial_ms,
         backoff_max_ms: f.retry.backoff_max_ms,
+    }
+}
+
+/// Kind of the stage-1 jobs.
+pub const TRAIN_EXPERT: &str = "train_expert";
+
+fn plan_collect(
+    c: &crate::spec::CollectSection,
+    default_attempts: u32,
+    jobs: &mut Vec<PlannedJob>,
+) {
+    // validated before planning: both resolve
+    let (Ok(tasks), Ok(cfg)) = (crate::spec::collect_tasks(c), crate::spec::expert_config(c))
+    else {
+        return;
+    };
+    let config = serde_json::to_value(&cfg).unwrap_or_default();
+    let gate = Some(Gate {
+        metric: "success".into(),
+        min: c.success_filter,
+    });
+    for task in tasks {
+        for i in 0..c.train_layouts as u64 {
+            let layout_seed = cacti_sim::TRAIN_SEEDS.start + i;
+            for seed in 0..c.seeds as u64 {
+                let params = json!({
+                    "task": task.name(),
+                    "layout_seed": layout_seed,
+                    "seed": seed,
+                    "config": config,
+                })
+                .to_string();
+                jobs.push(PlannedJob {
+                    id: job_id(TRAIN_EXPERT, &params, &[]),
+                    kind: TRAIN_EXPERT.to_string(),
+                    stage: 0,
+                    params_json: params,
+                    deps: vec![],
+                    max_attempts: c.max_attempts.unwrap_or(default_attempts),
+                    gate: gate.clone(),
+                });
+            }
+        }
     }
 }
 

@@ -22,6 +22,21 @@ pub enum Write {
     Worker(WorkerRow),
     Artifact(ArtifactRow),
     Metric(MetricRow),
+    Expert(ExpertRow),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpertRow {
+    pub job_id: String,
+    pub task: String,
+    pub layout_seed: i64,
+    pub seed: i64,
+    pub success: f64,
+    pub accepted: bool,
+    pub iterations: i64,
+    pub core_seconds: f64,
+    pub policy_sha256: Option<String>,
+    pub recorded_ms: i64,
 }
 
 #[derive(Debug, Clone, PartialEq)]

@@ -259,3 +259,116 @@ mod tests {
         assert_eq!(v["campaigns"][0]["state"], "running");
     }
 }
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    })
+}
+
+/// Per task: total, finished, accepted, median core-seconds of accepted experts; and the same overall.
+pub fn expert_summary(rows: &[Value]) -> Value {
+    let mut tasks: Vec<String> = Vec::new();
+    for r in rows {
+        let t = r["task"].as_str().unwrap_or("").to_string();
+        if !tasks.contains(&t) {
+            tasks.push(t);
+        }
+    }
+    let stats = |sel: &dyn Fn(&Value) -> bool| {
+        let rs: Vec<&Value> = rows.iter().filter(|r| sel(r)).collect();
+        let finished = rs.iter().filter(|r| r["state"] == "succeeded").count();
+        let accepted = rs.iter().filter(|r| r["accepted"] == true).count();
+        let core = median(
+            rs.iter()
+                .filter(|r| r["accepted"] == true)
+                .filter_map(|r| r["core_seconds"].as_f64())
+                .collect(),
+        );
+        json!({"total": rs.len(), "finished": finished, "accepted": accepted,
+               "accepted_frac": if finished > 0 { accepted as f64 / finished as f64 } else { 0.0 },
+               "median_core_s": core})
+    };
+    let per_task: Vec<Value> = tasks
+        .iter()
+        .map(|t| {
+            let mut s = stats(&|r: &Value| r["task"] == t.as_str());
+            s["task"] = json!(t);
+            s
+        })
+        .collect();
+    json!({"tasks": per_task, "all": stats(&|_| true)})
+}
+
+pub fn experts_table(rows: &[Value], summary: &Value) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:<14} {:>8} {:>4} {:<10} {:>8} {:<9} {:>6} {:>8}",
+        "task", "layout", "seed", "state", "success", "filter", "iters", "core-s"
+    );
+    let num = |v: &Value, p: usize| {
+        v.as_f64()
+            .map(|x| format!("{x:.p$}"))
+            .unwrap_or_else(|| "-".into())
+    };
+    for r in rows {
+        let verdict = if r["state"] != "succeeded" {
+            ""
+        } else if r["accepted"] == true {
+            "accepted"
+        } else {
+            "rejected"
+        };
+        let _ = writeln!(
+            out,
+            "{:<14} {:>8} {:>4} {:<10} {:>8} {:<9} {:>6} {:>8}",
+            r["task"].as_str().unwrap_or(""),
+            r["layout_seed"],
+            r["seed"],
+            r["state"].as_str().unwrap_or(""),
+            num(&r["success"], 2),
+            verdict,
+            r["iterations"]
+                .as_u64()
+                .map(|x| x.to_string())
+                .unwrap_or_else(|| "-".into()),
+            num(&r["core_seconds"], 1)
+        );
+    }
+    let _ = writeln!(
+        out,
+        "\n{:<14} {:>8} {:>9} {:>14}",
+        "task", "accepted", "finished", "median core-s"
+    );
+    for t in summary["tasks"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .chain(std::iter::once(&summary["all"]))
+    {
+        let _ = writeln!(
+            out,
+            "{:<14} {:>4}/{:<4} {:>9} {:>14}",
+            t["task"].as_str().unwrap_or("all"),
+            t["accepted"],
+            t["total"],
+            t["finished"],
+            num(&t["median_core_s"], 1)
+        );
+    }
+    let _ = writeln!(
+        out,
+        "accepted_frac={:.3} median_core_s={}",
+        summary["all"]["accepted_frac"].as_f64().unwrap_or(0.0),
+        num(&summary["all"]["median_core_s"], 1)
+    );
+    out
+}

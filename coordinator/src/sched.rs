@@ -253,6 +253,11 @@ impl Scheduler {
         k
     }
 
+    /// The interned index of a kind, if any job or worker named it.
+    pub fn kind_ix(&self, kind: &str) -> Option<KindIx> {
+        self.kind_ix.get(kind).copied()
+    }
+
     pub fn job_ix(&self, id: &str) -> Option<JobIx> {
         self.by_id.get(id).copied()
     }

@@ -24,7 +24,52 @@ pub struct CampaignFile {
     #[serde(default)]
     pub retry: RetrySection,
     #[serde(default)]
+    pub collect: Option<CollectSection>,
+    #[serde(default)]
     pub bench: Option<BenchSection>,
+}
+
+/// Stage 1: one NPG expert per (task, training layout, seed), kept iff its evaluation success passes the filter.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSection {
+    /// Task names (`knob1_on`, ...); absent: all 18.
+    #[serde(default)]
+    pub tasks: Option<Vec<String>>,
+    /// Training layouts per task: the first N seeds of the training range.
+    pub train_layouts: u32,
+    /// Held-out layouts per task (the first N seeds of the held-out range), kept for evaluation; not trained on.
+    #[serde(default)]
+    pub heldout_layouts: u32,
+    /// Experts trained per (task, layout), with different seeds.
+    #[serde(default = "default_seeds")]
+    pub seeds: u32,
+    /// Base recipe: `reference` (mjrl NPG with CACTI's settings) or `fast` (scripted demos + BC + NPG).
+    #[serde(default)]
+    pub preset: Preset,
+    /// The 90% filter: an expert is accepted iff its evaluation success is at least this.
+    #[serde(default = "default_success_filter")]
+    pub success_filter: f64,
+    #[serde(default)]
+    pub max_attempts: Option<u32>,
+    /// Overrides of any expert-recipe field on top of the preset (see `cacti_models::ExpertConfig`).
+    #[serde(default)]
+    pub npg: toml::Table,
+}
+
+fn default_seeds() -> u32 {
+    1
+}
+fn default_success_filter() -> f64 {
+    0.90
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    #[default]
+    Reference,
+    Fast,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -257,6 +302,16 @@ fn key_from_message(message: &str) -> Option<String> {
     Some(rest[..end].to_string())
 }
 
+/// The key of the `key = value` line holding a byte offset, for errors about a value.
+fn key_on_line(text: &str, offset: usize) -> Option<String> {
+    let offset = offset.min(text.len());
+    let start = text[..offset].rfind('\n').map(|i| i + 1).unwrap_or(0);
+    let line = text[start..].lines().next()?;
+    let (key, _) = line.split_once('=')?;
+    let key = key.trim();
+    (!key.is_empty() && !key.starts_with('[')).then(|| key.to_string())
+}
+
 impl CampaignSpec {
     /// Parses and validates a campaign file. `file` is only used to name the file in errors.
     pub fn parse(file: &str, text: &str) -> Result<CampaignSpec, SpecError> {
@@ -274,10 +329,16 @@ impl CampaignSpec {
         }
         let parsed: CampaignFile = toml::from_str(text).map_err(|e| {
             let message = e.message().trim().to_string();
+            let key =
+                if message.starts_with("unknown field") || message.starts_with("missing field") {
+                    key_from_message(&message)
+                } else {
+                    e.span().and_then(|s| key_on_line(text, s.start))
+                };
             SpecError {
                 file: file.to_string(),
                 position: e.span().map(|s| line_col(text, s.start)),
-                key: key_from_message(&message),
+                key,
                 message,
             }
         })?;
@@ -333,11 +394,17 @@ impl CampaignSpec {
                 "must be at most one day".into(),
             ));
         }
+        if let Some(c) = &f.collect {
+            validate_collect(c)?;
+        }
         let Some(bench) = &f.bench else {
-            return Err((
-                k(&["campaign"]),
-                "the campaign has no stage: add a [bench] section".into(),
-            ));
+            if f.collect.is_none() {
+                return Err((
+                    k(&["campaign"]),
+                    "the campaign has no stage: add a [collect] or [bench] section".into(),
+                ));
+            }
+            return Ok(());
         };
         if bench.stages.is_empty() {
             return Err((
@@ -366,6 +433,12 @@ impl CampaignSpec {
                 return Err((
                     at("name"),
                     "must be 1 to 64 characters of [A-Za-z0-9_-]".into(),
+                ));
+            }
+            if f.collect.is_some() && st.name == "collect" {
+                return Err((
+                    at("name"),
+                    "`collect` is the name of the [collect] stage".into(),
                 ));
             }
             if seen.contains_key(st.name.as_str()) {
@@ -445,6 +518,111 @@ impl CampaignSpec {
         }
         Ok(())
     }
+}
+
+/// Resolves task names; absent means all 18.
+pub fn collect_tasks(c: &CollectSection) -> Result<Vec<cacti_sim::Task>, (usize, String)> {
+    let Some(names) = &c.tasks else {
+        return Ok(cacti_sim::Task::ALL.to_vec());
+    };
+    let mut out = Vec::new();
+    for (i, n) in names.iter().enumerate() {
+        let Some(t) = cacti_sim::Task::ALL.iter().find(|t| t.name() == *n) else {
+            let known: Vec<String> = cacti_sim::Task::ALL.iter().map(|t| t.name()).collect();
+            return Err((
+                i,
+                format!("unknown task `{n}`: the tasks are {}", known.join(", ")),
+            ));
+        };
+        if out.contains(t) {
+            return Err((i, format!("task `{n}` is listed twice")));
+        }
+        out.push(*t);
+    }
+    Ok(out)
+}
+
+/// The expert recipe of a collect section: the preset with the `[collect.npg]` overrides and the filter applied.
+pub fn expert_config(
+    c: &CollectSection,
+) -> Result<cacti_models::ExpertConfig, (Option<String>, String)> {
+    let base = match c.preset {
+        Preset::Reference => cacti_models::ExpertConfig::reference(),
+        Preset::Fast => cacti_models::ExpertConfig::fast(),
+    };
+    let mut v = serde_json::to_value(&base).map_err(|e| (None, e.to_string()))?;
+    let obj = v
+        .as_object_mut()
+        .ok_or((None, "recipe is not a table".to_string()))?;
+    for (key, value) in &c.npg {
+        if !obj.contains_key(key) {
+            let known: Vec<&String> = obj.keys().collect();
+            return Err((
+                Some(key.clone()),
+                format!(
+                    "unknown recipe field; known fields: {}",
+                    known
+                        .iter()
+                        .map(|k| k.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ));
+        }
+        let json = serde_json::to_value(value).map_err(|e| (Some(key.clone()), e.to_string()))?;
+        obj.insert(key.clone(), json);
+    }
+    obj.insert("success_filter".into(), serde_json::json!(c.success_filter));
+    let cfg: cacti_models::ExpertConfig =
+        serde_json::from_value(v).map_err(|e| (None, e.to_string()))?;
+    cfg.validate()
+        .map_err(|e| (Some(e.field.to_string()), e.reason.clone()))?;
+    Ok(cfg)
+}
+
+fn validate_collect(c: &CollectSection) -> Result<(), (Vec<Seg>, String)> {
+    let at = |key: &str| vec![Seg::Key("collect".into()), Seg::Key(key.into())];
+    if let Err((i, m)) = collect_tasks(c) {
+        let mut p = at("tasks");
+        p.push(Seg::Index(i));
+        return Err((p, m));
+    }
+    if c.tasks.as_ref().is_some_and(|t| t.is_empty()) {
+        return Err((
+            at("tasks"),
+            "lists no task (leave it out for all 18)".into(),
+        ));
+    }
+    if c.train_layouts == 0 || c.train_layouts > 100_000 {
+        return Err((at("train_layouts"), "must be between 1 and 100000".into()));
+    }
+    if c.heldout_layouts > 100_000 {
+        return Err((at("heldout_layouts"), "must be at most 100000".into()));
+    }
+    if c.seeds == 0 || c.seeds > 100 {
+        return Err((at("seeds"), "must be between 1 and 100".into()));
+    }
+    if !(0.0..=1.0).contains(&c.success_filter) {
+        return Err((
+            at("success_filter"),
+            "must be a success rate in [0, 1]".into(),
+        ));
+    }
+    if let Some(m) = c.max_attempts
+        && !(1..=100).contains(&m)
+    {
+        return Err((at("max_attempts"), "must be between 1 and 100".into()));
+    }
+    if let Err((field, m)) = expert_config(c) {
+        let mut p = at("npg");
+        if let Some(f) = field.clone().filter(|f| c.npg.contains_key(f)) {
+            p.push(Seg::Key(f));
+        } else if let Some(f) = field {
+            return Err((at("preset"), format!("recipe field `{f}`: {m}")));
+        }
+        return Err((p, m));
+    }
+    Ok(())
 }
 
 /// Checks that an artifact store URL has a scheme this system can open.
@@ -536,6 +714,40 @@ depends_on = ["a"]
         assert!(e.position.is_some(), "{e}");
         let e = CampaignSpec::parse("x.toml", "[bench]\nstages = []\n").unwrap_err();
         assert_eq!(e.key.as_deref(), Some("campaign"), "{e}");
+    }
+
+    #[test]
+    fn collect_section() {
+        let text = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\", \"light_on\"]\ntrain_layouts = 2\npreset = \"fast\"\n[collect.npg]\ntrajectories = 20\n";
+        let s = CampaignSpec::parse("c.toml", text).unwrap();
+        let c = s.file.collect.as_ref().unwrap();
+        assert_eq!(collect_tasks(c).unwrap().len(), 2);
+        let cfg = expert_config(c).unwrap();
+        assert_eq!(cfg.trajectories, 20);
+        assert_eq!(cfg.success_filter, 0.9);
+        for (from, to, key) in [
+            ("\"light_on\"]", "\"lights_on\"]", "collect.tasks[1]"),
+            (
+                "train_layouts = 2",
+                "train_layouts = 0",
+                "collect.train_layouts",
+            ),
+            (
+                "trajectories = 20",
+                "trajectories = 0",
+                "collect.npg.trajectories",
+            ),
+            (
+                "trajectories = 20",
+                "trajectorys = 20",
+                "collect.npg.trajectorys",
+            ),
+            ("preset = \"fast\"", "preset = \"slow\"", "preset"),
+        ] {
+            let e = CampaignSpec::parse("c.toml", &text.replace(from, to)).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{e}");
+            assert!(e.position.is_some(), "{e}");
+        }
     }
 
     #[test]

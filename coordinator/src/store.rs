@@ -134,6 +134,7 @@ impl Store {
     pub async fn row_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
         let mut out = Vec::new();
         for t in [
+            "experts",
             "campaigns",
             "jobs",
             "job_state",
@@ -201,6 +202,7 @@ async fn write_all(
         vec![],
         vec![],
     );
+    let mut experts = vec![];
     for w in writes {
         match w {
             Write::Campaign(r) => camps.push(r),
@@ -213,6 +215,7 @@ async fn write_all(
             Write::Worker(r) => workers.push(r),
             Write::Artifact(r) => arts.push(r),
             Write::Metric(r) => metrics.push(r),
+            Write::Expert(r) => experts.push(r),
         }
     }
     // order: parents before children, so the database is consistent at every commit
@@ -335,6 +338,26 @@ async fn write_all(
                 .push_bind(r.attempt)
                 .push_bind(r.worker_id.clone())
                 .push_bind(r.detail.clone());
+        },
+    )
+    .await?;
+    insert_rows(
+        tx,
+        "INSERT OR REPLACE INTO experts (job_id, task, layout_seed, seed, success, accepted, iterations, core_seconds, policy_sha256, recorded_ms) ",
+        "",
+        10,
+        &experts,
+        |b, r: &ExpertRow| {
+            b.push_bind(r.job_id.clone())
+                .push_bind(r.task.clone())
+                .push_bind(r.layout_seed)
+                .push_bind(r.seed)
+                .push_bind(r.success)
+                .push_bind(r.accepted)
+                .push_bind(r.iterations)
+                .push_bind(r.core_seconds)
+                .push_bind(r.policy_sha256.clone())
+                .push_bind(r.recorded_ms);
         },
     )
     .await?;

@@ -147,6 +147,14 @@ impl Shared {
     }
 }
 
+/// The machine's cores shared among the slots (at least one each).
+fn threads_per_slot(slots: u32) -> usize {
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    (cores / slots.max(1) as usize).max(1)
+}
+
 /// Sets the calling thread's nice value (Linux: setpriority on the thread id is per thread).
 fn set_thread_nice(nice: i32) {
     // SAFETY: plain syscalls on the calling thread; failure only leaves the priority unchanged.
@@ -451,7 +459,9 @@ async fn execute_loop(
             let params: serde_json::Value = match serde_json::from_str(&lease.params_json) {
                 Ok(v) => v,
                 Err(e) => {
-                    return drop(reports.send(fail(format!("parameters are not JSON: {e}"), false)));
+                    return drop(
+                        reports.send(fail(format!("parameters are not JSON: {e}"), false)),
+                    );
                 }
             };
             let mut inputs = Vec::with_capacity(lease.inputs.len());
@@ -471,6 +481,7 @@ async fn execute_loop(
                     attempt: token.attempt,
                     params: &params,
                     inputs: &inputs,
+                    threads: 1,
                 };
                 let outcome = jobs::run(&lease.kind, &input, &ctx);
                 let f = Finished {
@@ -533,6 +544,7 @@ fn slot_loop(
             attempt: job.token.attempt,
             params: &job.params,
             inputs: &job.inputs,
+            threads: threads_per_slot(shared.cfg.slots),
         };
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             jobs::run(&job.lease.kind, &input, &ctx)

@@ -140,6 +140,7 @@ mod tests {
             attempt: 1,
             params: &params,
             inputs: &[],
+            threads: 1,
         };
         assert!(matches!(
             run(NOOP, &input, &JobCtx::default()),
@@ -151,6 +152,7 @@ mod tests {
             attempt: 1,
             params: &params,
             inputs: &[],
+            threads: 1,
         };
         let ctx = JobCtx::default();
         ctx.cancel();

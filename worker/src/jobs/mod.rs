@@ -2,6 +2,7 @@
 //! through its context and checking it for cancellation; the runtime does all talking to the coordinator.
 
 pub mod bench;
+pub mod expert;
 
 use crate::artifacts::InputFile;
 use crate::error::JobError;
@@ -15,6 +16,8 @@ pub struct JobInput<'a> {
     pub attempt: u32,
     pub params: &'a serde_json::Value,
     pub inputs: &'a [InputFile],
+    /// Threads this job may use (the machine's cores shared among the worker's slots).
+    pub threads: usize,
 }
 
 /// What a successful job returns; the runtime uploads the artifacts.
@@ -75,7 +78,7 @@ impl JobCtx {
 }
 
 /// Every kind this worker can run.
-pub const KINDS: &[&str] = &[bench::NOOP, bench::SLEEP, bench::BUSY];
+pub const KINDS: &[&str] = &[bench::NOOP, bench::SLEEP, bench::BUSY, expert::TRAIN_EXPERT];
 
 /// Whether a kind finishes at once and may run on the async runtime instead of its own thread.
 pub fn is_inline(kind: &str) -> bool {
@@ -85,6 +88,7 @@ pub fn is_inline(kind: &str) -> bool {
 pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     match kind {
         bench::NOOP | bench::SLEEP | bench::BUSY => bench::run(kind, input, ctx),
+        expert::TRAIN_EXPERT => expert::run(input, ctx),
         other => Err(JobError::Fatal(format!(
             "this worker cannot run jobs of kind `{other}` (it knows {})",
             KINDS.join(", ")

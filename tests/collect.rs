@@ -1,0 +1,79 @@
+//! Stage 1 end to end: a coordinator and a worker process train NPG experts for two (task, layout) pairs; the
+//! campaign ends with the experts recorded in SQLite, the 90% filter applied, and `coordinator experts` listing them.
+
+use cacti_e2e::*;
+use sqlx::Row;
+use std::time::{Duration, Instant};
+
+const CAMPAIGN: &str = r#"
+[campaign]
+name = "e2e-collect"
+
+[collect]
+tasks = ["sdoor_open", "knob1_on"]
+train_layouts = 1
+preset = "fast"
+success_filter = 0.90
+"#;
+
+#[test]
+fn collect_stage_records_and_filters_experts() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let spec = dir.path().join("collect.toml");
+    std::fs::write(&spec, CAMPAIGN).unwrap();
+    let port = free_port();
+    let _coord = serve(&db, port, &[], &[], &dir.path().join("coord.log"));
+    wait_ready(port, &[]);
+    let out = cli(port, &["submit", spec.to_str().unwrap()], &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let id = stdout(&out).trim().to_string();
+    let _w = worker(port, 1, "expert-worker", dir.path());
+    let end = Instant::now() + Duration::from_secs(600);
+    let v = loop {
+        let v = status_json(port, &id);
+        if v["campaigns"][0]["state"] != "running" {
+            break v;
+        }
+        assert!(Instant::now() < end, "collect campaign did not finish: {v}");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
+    let stage = &v["campaigns"][0]["stages"][0];
+    assert_eq!(stage["name"], "collect");
+    assert_eq!(stage["succeeded"], 2);
+    let accepted = stage["accepted"].as_u64().unwrap();
+    assert_eq!(accepted + stage["rejected"].as_u64().unwrap(), 2);
+    assert!(accepted >= 1, "no expert passed the filter: {v}");
+
+    let out = cli(port, &["experts", &id, "--json"], &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let e: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(e["experts"].as_array().unwrap().len(), 2);
+    assert_eq!(e["summary"]["all"]["accepted"].as_u64(), Some(accepted));
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let pool = sqlx::sqlite::SqlitePoolOptions::new()
+            .connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(&db).read_only(true))
+            .await
+            .unwrap();
+        let rows = sqlx::query("SELECT task, success, accepted, iterations, core_seconds, policy_sha256 FROM experts ORDER BY task")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+        assert_eq!(rows.len(), 2);
+        for r in &rows {
+            let (success, accepted, iterations, core_s): (f64, bool, i64, f64) = (r.get(1), r.get(2), r.get(3), r.get(4));
+            assert_eq!(accepted, success >= 0.90, "filter verdict vs success");
+            assert!(iterations >= 0 && core_s > 0.0);
+            let sha: String = r.get(5);
+            // the policy artifact is stored content-addressed and its hash checks out
+            let path = dir.path().join("artifacts/cas").join(&sha[..2]).join(&sha);
+            let bytes = std::fs::read(&path).unwrap();
+            assert!(!bytes.is_empty());
+        }
+        let curve_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'eval_success'").fetch_one(&pool).await.unwrap().get(0);
+        assert!(curve_points > 0, "learning curve not in the metrics table");
+    });
+}

@@ -1,0 +1,94 @@
+//! `train_expert` (stage 1, Collect): NPG on one (task, layout, seed) from simulator state. Outputs the policy
+//! (safetensors) and the learning curve (JSON) as artifacts; the result carries the evaluation success that the
+//! stage's 90% gate reads, the iterations and the core-seconds used.
+
+use super::{JobCtx, JobInput, JobOutput};
+use crate::error::JobError;
+use cacti_models::{ExpertConfig, IterStats, ModelError};
+use cacti_sim::Task;
+use serde::Deserialize;
+
+pub const TRAIN_EXPERT: &str = "train_expert";
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Params {
+    task: String,
+    layout_seed: u64,
+    seed: u64,
+    config: ExpertConfig,
+}
+
+pub fn parse_task(name: &str) -> Result<Task, JobError> {
+    Task::ALL
+        .iter()
+        .copied()
+        .find(|t| t.name() == name)
+        .ok_or_else(|| JobError::Fatal(format!("unknown task `{name}`")))
+}
+
+pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
+    let p: Params = serde_json::from_value(input.params.clone())
+        .map_err(|e| JobError::Fatal(format!("bad train_expert parameters: {e}")))?;
+    let task = parse_task(&p.task)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(input.threads.max(1))
+        .thread_name(|i| format!("expert-{i}"))
+        .build()
+        .map_err(|e| {
+            JobError::Retryable(format!(
+                "cannot start {} rollout threads: {e}",
+                input.threads
+            ))
+        })?;
+    let max_iter = p.config.max_iterations.max(1) as f64;
+    let mut progress = |s: &IterStats| {
+        let mut metrics = vec![
+            ("mean_return", s.iteration as i64, s.mean_return),
+            ("train_success", s.iteration as i64, s.train_success),
+        ];
+        if let Some(e) = s.eval_success {
+            metrics.push(("eval_success", s.iteration as i64, e));
+        }
+        let msg = format!(
+            "iteration {} success {:.2}",
+            s.iteration,
+            s.eval_success.unwrap_or(s.train_success)
+        );
+        ctx.report(s.iteration as f64 / max_iter, &msg, &metrics);
+        !ctx.is_cancelled()
+    };
+    let r = pool
+        .install(|| {
+            cacti_models::train_expert(&p.config, task, p.layout_seed, p.seed, &mut progress)
+        })
+        .map_err(|e| match e {
+            ModelError::Cancelled(_) => JobError::Cancelled,
+            ModelError::Config(c) => JobError::Fatal(format!("expert recipe: {c:?}")),
+            other => JobError::Retryable(other.to_string()),
+        })?;
+    let mut metrics = Vec::new();
+    for s in &r.curve {
+        metrics.push(("mean_return".to_string(), s.iteration as i64, s.mean_return));
+        if let Some(e) = s.eval_success {
+            metrics.push(("eval_success".to_string(), s.iteration as i64, e));
+        }
+    }
+    let curve = serde_json::to_vec(&r.curve).map_err(|e| JobError::Fatal(e.to_string()))?;
+    Ok(JobOutput {
+        result: serde_json::json!({
+            "task": p.task,
+            "layout_seed": p.layout_seed,
+            "seed": p.seed,
+            "success": r.eval_success,
+            "accepted": r.accepted,
+            "iterations": r.iterations,
+            "core_seconds": r.core_seconds,
+            "wall_seconds": r.wall_seconds,
+            "threads": r.threads,
+            "demo_success": r.demo_success,
+        }),
+        artifacts: vec![("policy".into(), r.weights), ("curve".into(), curve)],
+        metrics,
+    })
+}
