@@ -536,6 +536,23 @@ mod tests {
     }
 
     #[test]
+    fn end_effector_mode_moves_the_tcp_as_commanded() {
+        let config = EnvConfig {
+            action_mode: ActionMode::EndEffectorDelta,
+            ..Default::default()
+        };
+        let mut env = Env::new(Task::SlideOpen, 3, 0, config);
+        assert_eq!(env.action_dim(), 7);
+        let start = env.kitchen().tcp_position();
+        for _ in 0..5 {
+            env.step(&[1.0, 0.0, -0.5, 0.0, 0.0, 0.0, 1.0]).unwrap();
+        }
+        let moved = env.kitchen().tcp_position() - start;
+        assert!(moved.x > 0.15 && moved.z < -0.07, "{moved}");
+        assert!(moved.y.abs() < 0.05, "{moved}");
+    }
+
+    #[test]
     fn semantic_randomization_moves_goals_with_joints() {
         let t = Task::MicrowaveOpen;
         let opts = ResetOptions::semantic_random(t, 3, 8);
