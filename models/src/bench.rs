@@ -12,8 +12,10 @@ use std::fmt;
 pub struct PairOutcome {
     pub task: Task,
     pub layout_seed: u64,
-    /// Evaluation success of the returned expert (None: training failed, see `error`).
+    /// Evaluation success of the returned expert on fresh episodes (None: training failed).
     pub success: Option<f64>,
+    /// Its success on the episodes it was selected on.
+    pub selection_success: Option<f64>,
     pub accepted: bool,
     pub iterations: usize,
     pub demo_success: Option<f64>,
@@ -64,6 +66,7 @@ pub fn run_expert_bench(pairs: &[(Task, u64)], cfg: &ExpertConfig) -> ExpertBenc
                 task,
                 layout_seed,
                 success: Some(r.eval_success),
+                selection_success: Some(r.selection_success),
                 accepted: r.accepted,
                 iterations: r.iterations,
                 demo_success: r.demo_success,
@@ -75,6 +78,7 @@ pub fn run_expert_bench(pairs: &[(Task, u64)], cfg: &ExpertConfig) -> ExpertBenc
                 task,
                 layout_seed,
                 success: None,
+                selection_success: None,
                 accepted: false,
                 iterations: 0,
                 demo_success: None,
@@ -108,20 +112,24 @@ impl fmt::Display for ExpertBenchReport {
         )?;
         writeln!(
             f,
-            "{:<12} {:>7} {:>8} {:>9} {:>6} {:>9} {:>8}",
-            "task", "layout", "success", "accepted", "iters", "core_s", "demo_ok"
+            "{:<12} {:>7} {:>8} {:>9} {:>9} {:>6} {:>9} {:>8}",
+            "task", "layout", "success", "selected", "accepted", "iters", "core_s", "demo_ok"
         )?;
         for p in &self.pairs {
             let s = p.success.map_or("error".to_string(), |s| format!("{s:.3}"));
+            let sel = p
+                .selection_success
+                .map_or("-".to_string(), |s| format!("{s:.3}"));
             let d = p
                 .demo_success
                 .map_or("-".to_string(), |s| format!("{s:.2}"));
             writeln!(
                 f,
-                "{:<12} {:>7} {:>8} {:>9} {:>6} {:>9.1} {:>8}{}",
+                "{:<12} {:>7} {:>8} {:>9} {:>9} {:>6} {:>9.1} {:>8}{}",
                 p.task.name(),
                 p.layout_seed,
                 s,
+                sel,
                 p.accepted,
                 p.iterations,
                 p.core_seconds,

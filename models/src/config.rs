@@ -75,6 +75,11 @@ pub struct ExpertConfig {
     pub bc_epochs: usize,
     pub bc_lr: f64,
     pub bc_batch: usize,
+    /// DAgger after behaviour cloning: rounds of `dagger_episodes` learner-driven episodes
+    /// labelled by the scripted controller, each followed by `dagger_epochs` on all data.
+    pub dagger_rounds: usize,
+    pub dagger_episodes: usize,
+    pub dagger_epochs: usize,
     /// Log std set after behaviour cloning (None = keep `init_log_std`).
     pub bc_log_std: Option<f64>,
     /// DAPG demo term in the NPG gradient: weight lambda0 * lambda1^iteration (0 = off).
@@ -112,6 +117,9 @@ impl Default for ExpertConfig {
             bc_lr: 1e-3,
             bc_batch: 64,
             bc_log_std: None,
+            dagger_rounds: 0,
+            dagger_episodes: 0,
+            dagger_epochs: 0,
             dapg_lambda0: 0.0,
             dapg_lambda1: 0.95,
         }
@@ -131,20 +139,22 @@ impl ExpertConfig {
         ExpertConfig::default()
     }
 
-    /// The fast preset: scripted demos, noise-injected, behaviour-cloned, then NPG with
-    /// fewer trajectories per iteration and the DAPG demo term; evaluation every 2 iterations.
+    /// The fast preset: 100 scripted demos with action noise 0.1 (labels clean), behaviour
+    /// cloning on normalised observations, then NPG with 40 trajectories per iteration, a lower
+    /// exploration floor (log std -2 instead of -1) and the DAPG demo term; evaluation every 2.
     pub fn fast() -> ExpertConfig {
         ExpertConfig {
             obs_norm: true,
+            min_log_std: -2.0,
             trajectories: 40,
-            max_iterations: 30,
+            max_iterations: 20,
             eval_every: 2,
-            demo_episodes: 32,
-            demo_action_noise: 0.3,
-            bc_epochs: 60,
-            bc_lr: 1e-3,
+            demo_episodes: 100,
+            demo_action_noise: 0.1,
+            bc_epochs: 80,
+            bc_lr: 2e-3,
             bc_batch: 64,
-            bc_log_std: Some(-1.0),
+            bc_log_std: Some(-2.0),
             dapg_lambda0: 0.1,
             dapg_lambda1: 0.95,
             ..ExpertConfig::default()

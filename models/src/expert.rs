@@ -114,7 +114,9 @@ pub struct ExpertResult {
     #[serde(skip)]
     pub weights: Vec<u8>,
     pub curve: Vec<IterStats>,
-    /// Evaluation success of the returned policy.
+    /// Success of the returned policy on the evaluation episodes it was selected on.
+    pub selection_success: f64,
+    /// Success of the returned policy on fresh evaluation episodes (the reported figure).
     pub eval_success: f64,
     pub accepted: bool,
     pub iterations: usize,
@@ -138,13 +140,17 @@ pub fn process_cpu_seconds() -> f64 {
     t(ru.ru_utime) + t(ru.ru_stime)
 }
 
-/// Scripted demos: (obs, clean expert actions) of successful episodes, and the scripted success rate.
+/// Scripted demos: (obs, clean expert actions) and the success rate of the executed episodes.
+/// Without a learner the scripted controller acts (plus noise) and only successful episodes
+/// are kept; with a learner (DAgger) the learner's mean action (plus noise) is executed, every
+/// visited state is labelled with the scripted controller's action, and all are kept.
 pub fn collect_demos(
     task: Task,
     layout_seed: u64,
     seeds: &[u64],
     action_noise: f64,
     config: EnvConfig,
+    learner: Option<&Policy>,
 ) -> (Vec<f64>, Vec<f64>, f64) {
     let episodes: Vec<(Vec<f64>, Vec<f64>, bool)> = seeds
         .par_iter()
@@ -156,7 +162,11 @@ pub fn collect_demos(
             let mut obs = env.observation();
             for _ in 0..config.horizon {
                 let clean = expert.act(&env);
-                let exec: Vec<f64> = clean
+                let driver = match learner {
+                    Some(p) => p.act(&obs),
+                    None => clean.to_vec(),
+                };
+                let exec: Vec<f64> = driver
                     .iter()
                     .map(|&c| (c + action_noise * rng.normal()).clamp(-1.0, 1.0))
                     .collect();
@@ -173,7 +183,7 @@ pub fn collect_demos(
     let ok = episodes.iter().filter(|e| e.2).count();
     let (mut obs, mut act) = (Vec::new(), Vec::new());
     for (o, a, s) in episodes {
-        if s {
+        if s || learner.is_some() {
             obs.extend(o);
             act.extend(a);
         }
@@ -235,7 +245,14 @@ pub fn train_expert(
         let seeds: Vec<u64> = (0..cfg.demo_episodes as u64)
             .map(|i| mix(&[seed, 3, i]))
             .collect();
-        let (o, a, s) = collect_demos(task, layout_seed, &seeds, cfg.demo_action_noise, env_cfg);
+        let (o, a, s) = collect_demos(
+            task,
+            layout_seed,
+            &seeds,
+            cfg.demo_action_noise,
+            env_cfg,
+            None,
+        );
         demo_success = Some(s);
         demo_obs = o;
         demo_act = a;
@@ -256,6 +273,30 @@ pub fn train_expert(
             cfg.bc_batch,
             &mut rng,
         );
+        for round in 0..cfg.dagger_rounds {
+            let seeds: Vec<u64> = (0..cfg.dagger_episodes as u64)
+                .map(|i| mix(&[seed, 4, round as u64, i]))
+                .collect();
+            let (o, a, _) = collect_demos(
+                task,
+                layout_seed,
+                &seeds,
+                cfg.demo_action_noise,
+                env_cfg,
+                Some(&policy),
+            );
+            demo_obs.extend(o);
+            demo_act.extend(a);
+            behaviour_clone(
+                &mut policy,
+                &demo_obs,
+                &demo_act,
+                cfg.dagger_epochs,
+                cfg.bc_lr,
+                cfg.bc_batch,
+                &mut rng,
+            );
+        }
         if let Some(l) = cfg.bc_log_std {
             policy
                 .log_std
@@ -264,6 +305,7 @@ pub fn train_expert(
         }
     }
 
+    let n_demo = demo_act.len() / act_dim;
     let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
     let mut eval_env = KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg);
     let eval_seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
@@ -274,6 +316,9 @@ pub fn train_expert(
 
     let mut curve = Vec::new();
     let mut best: (f64, Policy) = (-1.0, policy.clone());
+    if n_demo == 0 && cfg.max_iterations == 0 {
+        best.0 = evaluate(&policy, &mut eval_env).success_rate();
+    }
     let mut iterations = 0;
     let s = settings(cfg);
     // Evaluate the initial (behaviour-cloned) policy only when there is something to evaluate.
@@ -337,16 +382,18 @@ pub fn train_expert(
             return Err(ModelError::Cancelled(iterations));
         }
     }
-    if best.0 < 0.0 {
-        // No evaluation happened (max_iterations = 0 and no demos): evaluate the initial policy.
-        let ev = evaluate(&policy, &mut eval_env);
-        best = (ev.success_rate(), policy.clone());
-    }
+    // The returned policy was chosen on the selection episodes; its reported success comes from
+    // fresh episodes, so the choice does not bias it.
+    let final_seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
+        .map(|i| mix(&[seed, 5, i]))
+        .collect();
+    let eval_success = collect(&best.1, &mut eval_env, &final_seeds, None).success_rate();
     Ok(ExpertResult {
         weights: save_policy(&best.1)?,
         curve,
-        eval_success: best.0,
-        accepted: best.0 >= cfg.success_filter,
+        selection_success: best.0.max(0.0),
+        eval_success,
+        accepted: eval_success >= cfg.success_filter,
         iterations,
         demo_success,
         core_seconds: core_s(),

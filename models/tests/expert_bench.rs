@@ -1,0 +1,74 @@
+//! Kitchen expert runs (ignored: minutes of CPU). `EXPERT_PAIRS="micro_open:3,light_on:8"`
+//! picks pairs (default: the 18-pair default sample), `EXPERT_PRESET=reference|fast`
+//! the config (default fast), `EXPERT_CONFIG='{"trajectories": 20}'` JSON overrides on top.
+//!
+//! cargo test --release -p cacti-models --test expert_bench -- --ignored --nocapture
+
+use cacti_models::ExpertConfig;
+use cacti_models::bench::{default_pairs, run_expert_bench};
+use cacti_sim::Task;
+
+fn config() -> ExpertConfig {
+    let base = match std::env::var("EXPERT_PRESET").as_deref() {
+        Ok("reference") => ExpertConfig::reference(),
+        _ => ExpertConfig::fast(),
+    };
+    let mut v = serde_json::to_value(base).unwrap();
+    if let Ok(o) = std::env::var("EXPERT_CONFIG") {
+        let o: serde_json::Value = serde_json::from_str(&o).unwrap();
+        for (k, x) in o.as_object().unwrap() {
+            v[k] = x.clone();
+        }
+    }
+    let c: ExpertConfig = serde_json::from_value(v).unwrap();
+    c.validate().unwrap();
+    c
+}
+
+fn pairs() -> Vec<(Task, u64)> {
+    match std::env::var("EXPERT_PAIRS") {
+        Ok(s) => s
+            .split(',')
+            .map(|p| {
+                let (t, l) = p.split_once(':').unwrap();
+                (t.parse().unwrap(), l.parse().unwrap())
+            })
+            .collect(),
+        Err(_) => default_pairs(),
+    }
+}
+
+#[test]
+#[ignore]
+fn expert_bench() {
+    let cfg = config();
+    println!("config: {}", serde_json::to_string(&cfg).unwrap());
+    let report = run_expert_bench(&pairs(), &cfg);
+    println!("{report}");
+}
+
+#[test]
+#[ignore]
+fn expert_curve() {
+    let cfg = config();
+    for (t, l) in pairs() {
+        let r = cacti_models::train_expert(&cfg, t, l, 0, &mut |s| {
+            println!(
+                "{t}:{l} it {:>3} ret {:>8.2} train {:.2} eval {:?} kl {:.4} core_s {:.1}",
+                s.iteration, s.mean_return, s.train_success, s.eval_success, s.kl, s.core_seconds
+            );
+            true
+        })
+        .unwrap();
+        println!(
+            "{t}:{l} => success {:.3} (selected at {:.3}) accepted {} iters {} demo_ok {:?} core_s {:.1} wall_s {:.1}",
+            r.eval_success,
+            r.selection_success,
+            r.accepted,
+            r.iterations,
+            r.demo_success,
+            r.core_seconds,
+            r.wall_seconds
+        );
+    }
+}
