@@ -436,7 +436,7 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         // which keeps the wrist within reach.
         let rh = DQuat::from_rotation_z(th * HAND_TURN);
         (
-            k.handle_position_at(j, th) - n * 0.01,
+            k.handle_position_at(j, th) - n * if j == 8 { 0.03 } else { 0.01 },
             facing(rh * mt.n, DVec3::Z),
             n,
         )
