@@ -53,24 +53,37 @@ impl Cache {
     }
 }
 
-#[inline]
+#[inline(always)]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0f64; 4];
-    let (ca, ra) = a.as_chunks::<4>();
-    let (cb, rb) = b.as_chunks::<4>();
+    let mut acc = [0.0f64; 8];
+    let (ca, ra) = a.as_chunks::<8>();
+    let (cb, rb) = b.as_chunks::<8>();
     for (x, y) in ca.iter().zip(cb) {
-        for k in 0..4 {
+        for k in 0..8 {
             acc[k] += x[k] * y[k];
         }
     }
-    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
     for (x, y) in ra.iter().zip(rb) {
         s += x * y;
     }
     s
 }
 
+/// Whether the AVX2 copies of the kernels can run here (checked once, cached by std).
 #[inline]
+fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[inline(always)]
 fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
     for (yi, xi) in y.iter_mut().zip(x) {
         *yi += alpha * xi;
@@ -145,6 +158,22 @@ impl Mlp {
 
     /// Forward pass over `n` rows of `x` (n x input_dim).
     pub fn forward(&self, x: &[f64], n: usize) -> Cache {
+        #[cfg(target_arch = "x86_64")]
+        if avx2() {
+            // SAFETY: the CPU supports AVX2 (checked above).
+            return unsafe { self.forward_avx2(x, n) };
+        }
+        self.forward_impl(x, n)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn forward_avx2(&self, x: &[f64], n: usize) -> Cache {
+        self.forward_impl(x, n)
+    }
+
+    #[inline(always)]
+    fn forward_impl(&self, x: &[f64], n: usize) -> Cache {
         debug_assert_eq!(x.len(), n * self.input_dim());
         let mut layers: Vec<Vec<f64>> = Vec::with_capacity(self.layer_count());
         for l in 0..self.layer_count() {
@@ -173,6 +202,22 @@ impl Mlp {
 
     /// Reverse mode: accumulate d(sum_r grad_out[r] . out[r]) / d params into `grad`.
     pub fn backward(&self, x: &[f64], cache: &Cache, grad_out: &[f64], grad: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2() {
+            // SAFETY: the CPU supports AVX2 (checked above).
+            return unsafe { self.backward_avx2(x, cache, grad_out, grad) };
+        }
+        self.backward_impl(x, cache, grad_out, grad)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn backward_avx2(&self, x: &[f64], cache: &Cache, grad_out: &[f64], grad: &mut [f64]) {
+        self.backward_impl(x, cache, grad_out, grad)
+    }
+
+    #[inline(always)]
+    fn backward_impl(&self, x: &[f64], cache: &Cache, grad_out: &[f64], grad: &mut [f64]) {
         let n = cache.n;
         let layers = self.layer_count();
         let mut delta = grad_out.to_vec();
@@ -219,6 +264,22 @@ impl Mlp {
     /// Forward mode: the output's directional derivative along parameter direction `v`
     /// (n x output_dim), at the point the cache was computed.
     pub fn jvp(&self, x: &[f64], cache: &Cache, v: &[f64]) -> Vec<f64> {
+        #[cfg(target_arch = "x86_64")]
+        if avx2() {
+            // SAFETY: the CPU supports AVX2 (checked above).
+            return unsafe { self.jvp_avx2(x, cache, v) };
+        }
+        self.jvp_impl(x, cache, v)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn jvp_avx2(&self, x: &[f64], cache: &Cache, v: &[f64]) -> Vec<f64> {
+        self.jvp_impl(x, cache, v)
+    }
+
+    #[inline(always)]
+    fn jvp_impl(&self, x: &[f64], cache: &Cache, v: &[f64]) -> Vec<f64> {
         let n = cache.n;
         let layers = self.layer_count();
         let mut tangent: Vec<f64> = Vec::new();
