@@ -536,6 +536,33 @@ mod tests {
     }
 
     #[test]
+    fn scene_description_tracks_moving_parts_only() {
+        let mut env = Env::new(Task::RightDoorOpen, 8, 0, EnvConfig::default());
+        let before = env.scene();
+        assert!(before.parts.len() > 40);
+        assert!(
+            before
+                .parts
+                .iter()
+                .any(|p| p.material == crate::scene::Material::Knob)
+        );
+        for _ in 0..5 {
+            env.step(&[0.8; 9]).unwrap();
+        }
+        let after = env.scene();
+        assert_eq!(before.parts.len(), after.parts.len());
+        let mut moved = 0;
+        for (a, b) in before.parts.iter().zip(&after.parts) {
+            if !a.dynamic {
+                assert_eq!(a.pose, b.pose, "a static part moved");
+            } else if a.pose != b.pose {
+                moved += 1;
+            }
+        }
+        assert!(moved >= 9, "the arm's parts moved ({moved})");
+    }
+
+    #[test]
     fn end_effector_mode_moves_the_tcp_as_commanded() {
         let config = EnvConfig {
             action_mode: ActionMode::EndEffectorDelta,
