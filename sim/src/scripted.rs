@@ -374,7 +374,7 @@ fn plan_light(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     };
     let rot = down(DVec3::Y);
     let th0 = task.start_value();
-    let th1 = task.goal_value() + sg * 0.1;
+    let th1 = task.goal_value() + sg * if sg > 0.0 { 0.25 } else { 0.1 };
     let mut w = vec![
         wp(at(th0) + DVec3::Z * 0.1, rot, CLOSED, 1),
         wp(at(th0), rot, CLOSED, 2),
