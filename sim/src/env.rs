@@ -536,6 +536,28 @@ mod tests {
     }
 
     #[test]
+    fn hundred_layouts_start_without_interpenetration() {
+        for seed in 0..100 {
+            let task = Task::ALL[seed as usize % Task::COUNT];
+            let mut env = Env::new(task, seed, seed, EnvConfig::default());
+            env.step(&[0.0; 9]).unwrap();
+            let pen = env.kitchen().max_penetration();
+            assert!(
+                pen < 0.003,
+                "layout {seed}: {pen} m of penetration at reset"
+            );
+            // Nothing moved on its own: every object still at its initial value.
+            let d = env.object_dofs();
+            for i in 0..OBJECT_DOF {
+                assert!(
+                    (d[i] - env.initial_dofs()[i]).abs() < 0.01,
+                    "layout {seed} dof {i}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn scene_description_tracks_moving_parts_only() {
         let mut env = Env::new(Task::RightDoorOpen, 8, 0, EnvConfig::default());
         let before = env.scene();
