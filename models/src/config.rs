@@ -75,6 +75,9 @@ pub struct ExpertConfig {
     pub bc_epochs: usize,
     pub bc_lr: f64,
     pub bc_batch: usize,
+    /// Behaviour-cloned candidates (different initialisations and shuffles) tried one after
+    /// another until one evaluates at `stop_success`; the best is kept.
+    pub bc_candidates: usize,
     /// DAgger after behaviour cloning: rounds of `dagger_episodes` learner-driven episodes
     /// labelled by the scripted controller, each followed by `dagger_epochs` on all data.
     pub dagger_rounds: usize,
@@ -117,6 +120,7 @@ impl Default for ExpertConfig {
             bc_lr: 1e-3,
             bc_batch: 64,
             bc_log_std: None,
+            bc_candidates: 1,
             dagger_rounds: 0,
             dagger_episodes: 0,
             dagger_epochs: 0,
@@ -140,15 +144,17 @@ impl ExpertConfig {
     }
 
     /// The fast preset: 100 scripted demos with action noise 0.1 (labels clean), behaviour
-    /// cloning on normalised observations, then NPG with 40 trajectories per iteration, a lower
-    /// exploration floor (log std -2 instead of -1) and the DAPG demo term; evaluation every 2.
+    /// cloning on normalised observations (up to 3 cloned candidates, best kept), then NPG with
+    /// 40 trajectories per iteration, a lower exploration floor (log std -2 instead of -1) and
+    /// the DAPG demo term, up to 30 iterations; evaluation every 2.
     pub fn fast() -> ExpertConfig {
         ExpertConfig {
             obs_norm: true,
             min_log_std: -2.0,
             trajectories: 40,
-            max_iterations: 20,
+            max_iterations: 30,
             eval_every: 2,
+            bc_candidates: 3,
             demo_episodes: 100,
             demo_action_noise: 0.1,
             bc_epochs: 80,
@@ -237,6 +243,9 @@ impl ExpertConfig {
             ));
         }
         positive("bc_lr", self.bc_lr)?;
+        if self.bc_candidates == 0 || self.bc_candidates > 100 {
+            return Err(bad("bc_candidates", "must be in 1..=100"));
+        }
         if self.bc_batch == 0 {
             return Err(bad("bc_batch", "must be >= 1"));
         }

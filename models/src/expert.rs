@@ -201,8 +201,72 @@ fn settings(cfg: &ExpertConfig) -> NpgSettings {
     }
 }
 
-/// Train an expert for (task, layout). `progress` sees every iteration (and the initial
-/// evaluation); returning false cancels with [`ModelError::Cancelled`].
+/// A fresh policy for the config.
+fn new_policy(cfg: &ExpertConfig, act_dim: usize, rng: &mut Rng) -> Policy {
+    Policy::new(
+        OBS_DIM,
+        act_dim,
+        &cfg.policy_hidden,
+        cfg.init_log_std,
+        cfg.min_log_std,
+        cfg.last_layer_scale,
+        rng,
+    )
+}
+
+/// Behaviour cloning (plus DAgger rounds) of a fresh policy on the demos; the demo buffers
+/// grow with DAgger data.
+#[allow(clippy::too_many_arguments)]
+fn clone_policy(
+    cfg: &ExpertConfig,
+    task: Task,
+    layout_seed: u64,
+    seed: u64,
+    candidate: u64,
+    env_cfg: EnvConfig,
+    demo_obs: &mut Vec<f64>,
+    demo_act: &mut Vec<f64>,
+    rng: &mut Rng,
+) -> Policy {
+    let act_dim = env_cfg.action_mode.dim();
+    let mut policy = new_policy(cfg, act_dim, rng);
+    if cfg.obs_norm {
+        policy.fit_normalisation(demo_obs, demo_act.len() / act_dim);
+    }
+    let (e, lr, b) = (cfg.bc_epochs, cfg.bc_lr, cfg.bc_batch);
+    behaviour_clone(&mut policy, demo_obs, demo_act, e, lr, b, rng);
+    for round in 0..cfg.dagger_rounds {
+        let seeds: Vec<u64> = (0..cfg.dagger_episodes as u64)
+            .map(|i| mix(&[seed, 4, candidate, round as u64, i]))
+            .collect();
+        let noise = cfg.demo_action_noise;
+        let (o, a, _) = collect_demos(task, layout_seed, &seeds, noise, env_cfg, Some(&policy));
+        demo_obs.extend(o);
+        demo_act.extend(a);
+        behaviour_clone(
+            &mut policy,
+            demo_obs,
+            demo_act,
+            cfg.dagger_epochs,
+            lr,
+            b,
+            rng,
+        );
+    }
+    if let Some(l) = cfg.bc_log_std {
+        policy
+            .log_std
+            .iter_mut()
+            .for_each(|v| *v = l.max(cfg.min_log_std));
+    }
+    policy
+}
+
+/// Train an expert for (task, layout). `progress` sees every evaluation of a cloned policy
+/// (iteration 0) and every NPG iteration; returning false cancels with
+/// [`ModelError::Cancelled`]. Each evaluation uses fresh episodes; the returned policy is the
+/// best evaluated one, and its reported success comes from another fresh set of episodes that
+/// no decision looked at.
 pub fn train_expert(
     cfg: &ExpertConfig,
     task: Task,
@@ -220,15 +284,6 @@ pub fn train_expert(
     };
     let act_dim = cfg.action_mode.to_sim().dim();
     let mut rng = Rng::new(mix(&[seed, layout_seed, task.index() as u64, 0x1]));
-    let mut policy = Policy::new(
-        OBS_DIM,
-        act_dim,
-        &cfg.policy_hidden,
-        cfg.init_log_std,
-        cfg.min_log_std,
-        cfg.last_layer_scale,
-        &mut rng,
-    );
     let mut baseline = Baseline::new(
         OBS_DIM,
         &cfg.baseline_hidden,
@@ -237,107 +292,85 @@ pub fn train_expert(
         cfg.baseline_epochs,
         &mut rng,
     );
+    let mut eval_env = KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg);
+    let mut evals = 0u64;
+    let mut evaluate = |p: &Policy, env: &mut KitchenBatch| -> Paths {
+        evals += 1;
+        let seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
+            .map(|i| mix(&[seed, 2, evals, i]))
+            .collect();
+        collect(p, env, &seeds, None)
+    };
+    let mut curve = Vec::new();
 
-    // Demo-augmented initialisation.
+    // Demo-augmented initialisation: up to `bc_candidates` cloned policies, kept best.
     let mut demo_success = None;
     let (mut demo_obs, mut demo_act) = (Vec::new(), Vec::new());
     if cfg.demo_episodes > 0 {
         let seeds: Vec<u64> = (0..cfg.demo_episodes as u64)
             .map(|i| mix(&[seed, 3, i]))
             .collect();
-        let (o, a, s) = collect_demos(
-            task,
-            layout_seed,
-            &seeds,
-            cfg.demo_action_noise,
-            env_cfg,
-            None,
-        );
+        let noise = cfg.demo_action_noise;
+        let (o, a, s) = collect_demos(task, layout_seed, &seeds, noise, env_cfg, None);
         demo_success = Some(s);
         demo_obs = o;
         demo_act = a;
     }
-    let n_demo = demo_act.len() / act_dim;
-    let mut normalised = false;
-    if n_demo > 0 {
-        if cfg.obs_norm {
-            policy.fit_normalisation(&demo_obs, n_demo);
-            normalised = true;
-        }
-        behaviour_clone(
-            &mut policy,
-            &demo_obs,
-            &demo_act,
-            cfg.bc_epochs,
-            cfg.bc_lr,
-            cfg.bc_batch,
-            &mut rng,
-        );
-        for round in 0..cfg.dagger_rounds {
-            let seeds: Vec<u64> = (0..cfg.dagger_episodes as u64)
-                .map(|i| mix(&[seed, 4, round as u64, i]))
-                .collect();
-            let (o, a, _) = collect_demos(
+    let mut best: Option<(f64, Policy)> = None;
+    if !demo_act.is_empty() {
+        for c in 0..cfg.bc_candidates.max(1) as u64 {
+            let (mut o, mut a) = (demo_obs.clone(), demo_act.clone());
+            let p = clone_policy(
+                cfg,
                 task,
                 layout_seed,
-                &seeds,
-                cfg.demo_action_noise,
+                seed,
+                c,
                 env_cfg,
-                Some(&policy),
-            );
-            demo_obs.extend(o);
-            demo_act.extend(a);
-            behaviour_clone(
-                &mut policy,
-                &demo_obs,
-                &demo_act,
-                cfg.dagger_epochs,
-                cfg.bc_lr,
-                cfg.bc_batch,
+                &mut o,
+                &mut a,
                 &mut rng,
             );
-        }
-        if let Some(l) = cfg.bc_log_std {
-            policy
-                .log_std
-                .iter_mut()
-                .for_each(|v| *v = l.max(cfg.min_log_std));
+            let ev = evaluate(&p, &mut eval_env);
+            let sr = ev.success_rate();
+            let st = IterStats {
+                iteration: 0,
+                mean_return: ev.mean_return(),
+                train_success: f64::NAN,
+                eval_success: Some(sr),
+                kl: 0.0,
+                core_seconds: core_s(),
+            };
+            curve.push(st);
+            if !progress(&st) {
+                return Err(ModelError::Cancelled(0));
+            }
+            if best.as_ref().is_none_or(|b| sr > b.0) {
+                best = Some((sr, p));
+                if c == 0 || cfg.dagger_rounds > 0 {
+                    demo_obs = o;
+                    demo_act = a;
+                }
+            }
+            if sr >= cfg.stop_success {
+                break;
+            }
         }
     }
-
     let n_demo = demo_act.len() / act_dim;
-    let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
-    let mut eval_env = KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg);
-    let eval_seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
-        .map(|i| mix(&[seed, 2, i]))
-        .collect();
-    let evaluate =
-        |p: &Policy, env: &mut KitchenBatch| -> Paths { collect(p, env, &eval_seeds, None) };
-
-    let mut curve = Vec::new();
-    let mut best: (f64, Policy) = (-1.0, policy.clone());
+    let mut policy = match &best {
+        Some((_, p)) => p.clone(),
+        None => new_policy(cfg, act_dim, &mut rng),
+    };
+    let mut normalised = best.is_some();
+    let mut best = best.unwrap_or((-1.0, policy.clone()));
     if n_demo == 0 && cfg.max_iterations == 0 {
         best.0 = evaluate(&policy, &mut eval_env).success_rate();
     }
+
+    let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
     let mut iterations = 0;
     let s = settings(cfg);
-    // Evaluate the initial (behaviour-cloned) policy only when there is something to evaluate.
-    if n_demo > 0 {
-        let ev = evaluate(&policy, &mut eval_env);
-        let st = IterStats {
-            iteration: 0,
-            mean_return: ev.mean_return(),
-            train_success: f64::NAN,
-            eval_success: Some(ev.success_rate()),
-            kl: 0.0,
-            core_seconds: core_s(),
-        };
-        best = (ev.success_rate(), policy.clone());
-        curve.push(st);
-        if !progress(&st) {
-            return Err(ModelError::Cancelled(0));
-        }
-    }
     while best.0 < cfg.stop_success && iterations < cfg.max_iterations {
         let it = iterations;
         let seeds: Vec<u64> = (0..cfg.trajectories as u64)
@@ -369,8 +402,7 @@ pub fn train_expert(
             core_seconds: 0.0,
         };
         if iterations % cfg.eval_every == 0 || iterations == cfg.max_iterations {
-            let ev = evaluate(&policy, &mut eval_env);
-            let sr = ev.success_rate();
+            let sr = evaluate(&policy, &mut eval_env).success_rate();
             st.eval_success = Some(sr);
             if sr >= best.0 {
                 best = (sr, policy.clone());
@@ -382,8 +414,6 @@ pub fn train_expert(
             return Err(ModelError::Cancelled(iterations));
         }
     }
-    // The returned policy was chosen on the selection episodes; its reported success comes from
-    // fresh episodes, so the choice does not bias it.
     let final_seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
         .map(|i| mix(&[seed, 5, i]))
         .collect();

@@ -72,3 +72,31 @@ fn expert_curve() {
         );
     }
 }
+
+/// Evaluating one policy on the same episode seeds twice gives the same success; on other
+/// seeds, a binomially consistent one.
+#[test]
+#[ignore]
+fn eval_consistency() {
+    use cacti_models::expert::KitchenBatch;
+    use cacti_models::rng::mix;
+    use cacti_models::rollout::collect;
+    let cfg = config();
+    for (t, l) in pairs() {
+        let r = cacti_models::train_expert(&cfg, t, l, 0, &mut |_| true).unwrap();
+        let p = cacti_models::load_policy(&r.weights).unwrap();
+        let mut env = KitchenBatch::new(t, l, 30, Default::default());
+        let mut rates = vec![];
+        for set in [2u64, 5, 2, 6, 7, 8] {
+            let seeds: Vec<u64> = (0..30).map(|i| mix(&[0, set, i])).collect();
+            rates.push(collect(&p, &mut env, &seeds, None).success_rate());
+        }
+        let mut fresh = KitchenBatch::new(t, l, 30, Default::default());
+        let seeds: Vec<u64> = (0..30).map(|i| mix(&[0, 2, i])).collect();
+        let again = collect(&p, &mut fresh, &seeds, None).success_rate();
+        println!(
+            "{t}:{l} selection {:.3} final {:.3} | sets 2,5,2,6,7,8: {rates:?} | set 2 on a new batch {again:.3}",
+            r.selection_success, r.eval_success
+        );
+    }
+}
