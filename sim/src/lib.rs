@@ -39,6 +39,7 @@ pub mod bench;
 pub mod env;
 pub mod kitchen;
 pub mod layout;
+pub mod render;
 pub mod rng;
 pub mod robot;
 pub mod scene;

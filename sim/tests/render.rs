@@ -1,0 +1,171 @@
+//! The renderer on whatever adapter this machine has (Mesa's lavapipe in CI): a frame of a fixed seed shows the
+//! kitchen's objects where their geometry is, is the same on every run, and changes when only the visual seed
+//! changes while the simulated state stays bit-identical.
+
+use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
+use cacti_sim::scene::{Material, SceneDescription};
+use cacti_sim::{Env, EnvConfig, Task};
+
+fn renderer() -> Renderer {
+    Renderer::new(RenderConfig {
+        width: 96,
+        height: 96,
+        cameras: default_cameras(),
+        batch: 8,
+    })
+    .expect("a graphics adapter (CI installs mesa-vulkan-drivers)")
+}
+
+fn scene(task: Task) -> SceneDescription {
+    Env::new(task, 3, 5, EnvConfig::default()).scene()
+}
+
+#[test]
+fn frames_are_stable_and_show_the_objects() {
+    let mut r = renderer();
+    let s = scene(Task::ALL[0]);
+    let v = VisualParams::canonical();
+    let reqs = [
+        FrameRequest {
+            scene: &s,
+            visual: &v,
+            camera: 0,
+        },
+        FrameRequest {
+            scene: &s,
+            visual: &v,
+            camera: 1,
+        },
+    ];
+    let a = r.render(&reqs).unwrap();
+    let b = renderer().render(&reqs).unwrap();
+    assert_eq!(a.len(), 2 * 96 * 96 * 3);
+    assert_eq!(a, b, "the same scene and look render the same pixels");
+    assert_ne!(
+        a[..96 * 96 * 3],
+        a[96 * 96 * 3..],
+        "the two cameras see different views"
+    );
+    // the image is not one flat colour: geometry is drawn, lit and textured
+    let distinct: std::collections::HashSet<&[u8]> = a[..96 * 96 * 3].chunks(3).collect();
+    assert!(
+        distinct.len() > 200,
+        "only {} distinct colours",
+        distinct.len()
+    );
+    // colour regions follow the geometry: paint the kettle and the microwave pure red and see red pixels appear
+    // exactly where they are
+    let target = |m: &Material| matches!(m, Material::Kettle(_) | Material::Microwave(_));
+    let mut red = VisualParams::canonical();
+    for v in 0..3u8 {
+        for m in [Material::Kettle(v), Material::Microwave(v)] {
+            red.surfaces[m.id() as usize].color = [1.0, 0.0, 0.0];
+            red.surfaces[m.id() as usize].specular = 0.0;
+        }
+    }
+    assert!(s.parts.iter().any(|p| target(&p.material)));
+    let mut without = s.clone();
+    without.parts.retain(|p| !target(&p.material));
+    let both = |scene| {
+        [
+            FrameRequest {
+                scene,
+                visual: &red,
+                camera: 0,
+            },
+            FrameRequest {
+                scene,
+                visual: &red,
+                camera: 1,
+            },
+        ]
+    };
+    let with_kettle = r.render(&both(&s)).unwrap();
+    let no_kettle = r.render(&both(&without)).unwrap();
+    let changed = with_kettle
+        .chunks(3)
+        .zip(no_kettle.chunks(3))
+        .filter(|(x, y)| x != y)
+        .count();
+    let reddish = with_kettle
+        .chunks(3)
+        .zip(no_kettle.chunks(3))
+        .filter(|(x, y)| x != y && x[0] > 2 * x[1].max(x[2]).max(10))
+        .count();
+    assert!(changed > 10, "the kettle covers {changed} pixels");
+    assert!(
+        reddish * 2 > changed,
+        "the kettle's pixels are red: {reddish} of {changed}"
+    );
+}
+
+#[test]
+fn visual_seeds_change_pixels_not_state() {
+    let task = Task::ALL[3];
+    let env = Env::new(task, 7, 11, EnvConfig::default());
+    let before = env.observation();
+    let s = env.scene();
+    let mut r = renderer();
+    let (v1, v2) = (VisualParams::random(1), VisualParams::random(2));
+    let f1 = r
+        .render(&[FrameRequest {
+            scene: &s,
+            visual: &v1,
+            camera: 0,
+        }])
+        .unwrap();
+    let f2 = r
+        .render(&[FrameRequest {
+            scene: &s,
+            visual: &v2,
+            camera: 0,
+        }])
+        .unwrap();
+    assert_ne!(f1, f2, "another visual seed looks different");
+    let f1b = r
+        .render(&[FrameRequest {
+            scene: &s,
+            visual: &VisualParams::random(1),
+            camera: 0,
+        }])
+        .unwrap();
+    assert_eq!(f1, f1b, "the same visual seed looks the same");
+    let after = env.observation();
+    assert_eq!(
+        before.map(f64::to_bits),
+        after.map(f64::to_bits),
+        "rendering does not touch the simulation"
+    );
+    assert_eq!(env.scene(), s);
+}
+
+#[test]
+fn bad_configurations_are_refused() {
+    let bad = |w, h, cams: Vec<_>| {
+        Renderer::new(RenderConfig {
+            width: w,
+            height: h,
+            cameras: cams,
+            batch: 4,
+        })
+        .err()
+        .map(|e| e.to_string())
+    };
+    assert!(
+        bad(0, 64, default_cameras())
+            .unwrap()
+            .contains("resolution")
+    );
+    assert!(bad(64, 64, vec![]).unwrap().contains("camera"));
+    let mut r = renderer();
+    let s = scene(Task::ALL[0]);
+    let v = VisualParams::canonical();
+    assert!(
+        r.render(&[FrameRequest {
+            scene: &s,
+            visual: &v,
+            camera: 5
+        }])
+        .is_err()
+    );
+}
