@@ -52,6 +52,10 @@ fn diagnose() {
                         .filter(|&i| i != t.joint() && (d[i] - env.goal()[i]).abs() > 0.02)
                         .map(|i| format!("{}:{:.2}", OBJECT_DOF_NAMES[i], d[i]))
                         .collect();
+                    if std::env::var("Q").is_ok() {
+                        let qs: Vec<String> = q.iter().map(|v| format!("{v:.2}")).collect();
+                        print!("q[{}] ", qs.join(" "));
+                    }
                     print!(
                         "{moved:?} {:?}",
                         env.kitchen()
