@@ -100,7 +100,7 @@ pub struct IterStats {
     /// Mean return of this iteration's training rollouts (or of the evaluation at iteration 0).
     pub mean_return: f64,
     /// Success of the training (sampled) rollouts.
-    pub train_success: f64,
+    pub train_success: Option<f64>,
     /// Evaluation success (mean action), when evaluated at this iteration.
     pub eval_success: Option<f64>,
     pub kl: f64,
@@ -318,7 +318,9 @@ pub fn train_expert(
     }
     let mut best: Option<(f64, Policy)> = None;
     if !demo_act.is_empty() {
-        for c in 0..cfg.bc_candidates.max(1) as u64 {
+        let mut best_data = None;
+        for c in 0..cfg.bc_candidates as u64 {
+            // Each candidate clones from the scripted demos (plus its own DAgger data).
             let (mut o, mut a) = (demo_obs.clone(), demo_act.clone());
             let p = clone_policy(
                 cfg,
@@ -336,7 +338,7 @@ pub fn train_expert(
             let st = IterStats {
                 iteration: 0,
                 mean_return: ev.mean_return(),
-                train_success: f64::NAN,
+                train_success: None,
                 eval_success: Some(sr),
                 kl: 0.0,
                 core_seconds: core_s(),
@@ -347,14 +349,16 @@ pub fn train_expert(
             }
             if best.as_ref().is_none_or(|b| sr > b.0) {
                 best = Some((sr, p));
-                if c == 0 || cfg.dagger_rounds > 0 {
-                    demo_obs = o;
-                    demo_act = a;
-                }
+                best_data = Some((o, a));
             }
             if sr >= cfg.stop_success {
                 break;
             }
+        }
+        // The DAPG term uses the data the kept candidate was cloned on.
+        if let Some((o, a)) = best_data {
+            demo_obs = o;
+            demo_act = a;
         }
     }
     let n_demo = demo_act.len() / act_dim;
@@ -396,7 +400,7 @@ pub fn train_expert(
         let mut st = IterStats {
             iteration: iterations,
             mean_return: paths.mean_return(),
-            train_success: paths.success_rate(),
+            train_success: Some(paths.success_rate()),
             eval_success: None,
             kl: up.kl,
             core_seconds: 0.0,
@@ -430,4 +434,55 @@ pub fn train_expert(
         wall_seconds: t0.elapsed().as_secs_f64(),
         threads: rayon::current_num_threads(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn iteration_stats_round_trip_through_json() {
+        let s = IterStats {
+            iteration: 0,
+            mean_return: -3.5,
+            train_success: None,
+            eval_success: Some(0.9),
+            kl: 0.0,
+            core_seconds: 1.25,
+        };
+        let j = serde_json::to_string(&s).unwrap();
+        assert_eq!(serde_json::from_str::<IterStats>(&j).unwrap(), s);
+    }
+
+    /// A tiny end-to-end run on the kitchen: demos, one cloned candidate, two NPG iterations,
+    /// weights that load back and act deterministically.
+    #[test]
+    fn tiny_training_run_produces_loadable_weights() {
+        let cfg = ExpertConfig {
+            trajectories: 4,
+            max_iterations: 2,
+            eval_rollouts: 3,
+            eval_every: 1,
+            stop_success: 1.0,
+            demo_episodes: 3,
+            bc_epochs: 2,
+            bc_candidates: 1,
+            baseline_epochs: 1,
+            ..ExpertConfig::fast()
+        };
+        let mut seen = vec![];
+        let r = train_expert(&cfg, Task::SlideOpen, 1, 0, &mut |s| {
+            seen.push(s.iteration);
+            true
+        })
+        .unwrap();
+        assert_eq!(r.curve.len(), seen.len());
+        assert!(r.iterations <= 2);
+        let p = crate::load_policy(&r.weights).unwrap();
+        let obs = Env::new(Task::SlideOpen, 1, 0, EnvConfig::default()).observation();
+        assert_eq!(p.act(&obs), p.act(&obs));
+        assert_eq!(p.act(&obs).len(), 9);
+        let cancelled = train_expert(&cfg, Task::SlideOpen, 1, 0, &mut |_| false);
+        assert!(matches!(cancelled, Err(ModelError::Cancelled(0))));
+    }
 }

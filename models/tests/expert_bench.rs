@@ -55,7 +55,12 @@ fn expert_curve() {
         let r = cacti_models::train_expert(&cfg, t, l, 0, &mut |s| {
             println!(
                 "{t}:{l} it {:>3} ret {:>8.2} train {:.2} eval {:?} kl {:.4} core_s {:.1}",
-                s.iteration, s.mean_return, s.train_success, s.eval_success, s.kl, s.core_seconds
+                s.iteration,
+                s.mean_return,
+                s.train_success.unwrap_or(f64::NAN),
+                s.eval_success,
+                s.kl,
+                s.core_seconds
             );
             true
         })
