@@ -610,6 +610,7 @@ async fn finish(shared: &Shared, f: Finished) -> Option<Report> {
                 metrics: out
                     .metrics
                     .into_iter()
+                    .filter(|m| m.2.is_finite())
                     .map(|(name, step, value)| pb::Metric { name, step, value })
                     .collect(),
                 busy_seconds: f.busy,

@@ -43,17 +43,17 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         })?;
     let max_iter = p.config.max_iterations.max(1) as f64;
     let mut progress = |s: &IterStats| {
-        let mut metrics = vec![
-            ("mean_return", s.iteration as i64, s.mean_return),
-            ("train_success", s.iteration as i64, s.train_success),
-        ];
+        let mut metrics = vec![("mean_return", s.iteration as i64, s.mean_return)];
+        if let Some(t) = s.train_success {
+            metrics.push(("train_success", s.iteration as i64, t));
+        }
         if let Some(e) = s.eval_success {
             metrics.push(("eval_success", s.iteration as i64, e));
         }
         let msg = format!(
             "iteration {} success {:.2}",
             s.iteration,
-            s.eval_success.unwrap_or(s.train_success)
+            s.eval_success.or(s.train_success).unwrap_or(0.0)
         );
         ctx.report(s.iteration as f64 / max_iter, &msg, &metrics);
         !ctx.is_cancelled()

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod expert;
+pub mod render;
 
 use crate::artifacts::InputFile;
 use crate::error::JobError;
@@ -48,10 +49,8 @@ impl JobCtx {
         p.fraction = fraction.clamp(0.0, 1.0);
         p.message.clear();
         p.message.push_str(message);
-        p.metrics = metrics
-            .iter()
-            .map(|(n, s, v)| (n.to_string(), *s, *v))
-            .collect();
+        // the coordinator refuses non-finite metrics: a diverging run must not break its own heartbeats
+        p.metrics = metrics.iter().filter(|m| m.2.is_finite()).map(|(n, s, v)| (n.to_string(), *s, *v)).collect();
     }
     /// The latest progress; metrics are handed over once.
     pub fn take_progress(&self) -> Progress {
@@ -78,7 +77,7 @@ impl JobCtx {
 }
 
 /// Every kind this worker can run.
-pub const KINDS: &[&str] = &[bench::NOOP, bench::SLEEP, bench::BUSY, expert::TRAIN_EXPERT];
+pub const KINDS: &[&str] = &[bench::NOOP, bench::SLEEP, bench::BUSY, expert::TRAIN_EXPERT, render::RENDER];
 
 /// Whether a kind finishes at once and may run on the async runtime instead of its own thread.
 pub fn is_inline(kind: &str) -> bool {
@@ -89,6 +88,7 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
     match kind {
         bench::NOOP | bench::SLEEP | bench::BUSY => bench::run(kind, input, ctx),
         expert::TRAIN_EXPERT => expert::run(input, ctx),
+        render::RENDER => render::run(input, ctx),
         other => Err(JobError::Fatal(format!(
             "this worker cannot run jobs of kind `{other}` (it knows {})",
             KINDS.join(", ")

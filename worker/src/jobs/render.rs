@@ -1,0 +1,205 @@
+//! `render` (stage 2, Augment): replays one accepted expert closed-loop in randomized scenes, for a shard of
+//! episodes, and records per step the images of every camera, the robot and object state, the expert's clean
+//! action, the executed (noisy) action and the solved flag, plus each episode's context and seeds.
+//!
+//! The shard is one safetensors file (a well-kept, zero-copy format); see `SHARD_FORMAT` for its tensors.
+
+use super::{JobCtx, JobInput, JobOutput};
+use crate::error::JobError;
+use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
+use cacti_sim::{ActionMode, Env, EnvConfig, OBS_DIM, ResetOptions, Task};
+use safetensors::tensor::{Dtype, TensorView};
+use serde::Deserialize;
+use std::collections::HashMap;
+
+pub const RENDER: &str = "render";
+
+/// The shard layout, also written into the file's metadata as `format`.
+pub const SHARD_FORMAT: &str = "cacti-shard-v1: images u8 [steps, cameras, height, width, 3]; states f32 [steps, obs]; \
+actions f32 [steps, act] (expert, clean); executed f32 [steps, act] (with noise); solved u8 [steps]; \
+episode u32 [steps]; context f32 [episodes, 43]; seeds u64 [episodes, 3] (episode, visual, semantic)";
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderParams {
+    pub task: String,
+    pub layout_seed: u64,
+    pub shard: u64,
+    pub episodes: usize,
+    pub horizon: usize,
+    pub width: u32,
+    pub height: u32,
+    pub cameras: usize,
+    pub visual: bool,
+    pub semantic: bool,
+    pub max_random_joints: usize,
+    pub action_noise: f64,
+    pub action_mode: ActionMode,
+    pub seed: u64,
+}
+
+fn mix(a: u64, b: u64) -> u64 {
+    let mut z = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Standard normal draws from a seed (Box-Muller on SplitMix64).
+struct Gauss(u64);
+
+impl Gauss {
+    fn unit(&mut self) -> f64 {
+        self.0 = mix(self.0, 1);
+        ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+    fn next(&mut self) -> f64 {
+        let (u, v) = (self.unit(), self.unit());
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+}
+
+fn bytes_f32(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
+    let p: RenderParams =
+        serde_json::from_value(input.params.clone()).map_err(|e| JobError::Fatal(format!("bad render parameters: {e}")))?;
+    let task = super::expert::parse_task(&p.task)?;
+    let policy_file = input
+        .inputs
+        .iter()
+        .find(|f| f.name == "policy")
+        .ok_or_else(|| JobError::Fatal("render needs the expert's `policy` artifact as input".into()))?;
+    let bytes = std::fs::read(&policy_file.path).map_err(|e| JobError::Retryable(format!("policy: {e}")))?;
+    let policy = cacti_models::load_policy(&bytes).map_err(|e| JobError::Fatal(format!("policy: {e}")))?;
+    let cameras: Vec<_> = default_cameras().into_iter().take(p.cameras.max(1)).collect();
+    let mut renderer = Renderer::new(RenderConfig { width: p.width, height: p.height, cameras: cameras.clone(), batch: 64 })
+        .map_err(|e| JobError::Fatal(e.to_string()))?;
+    let mut expert = |obs: &[f64]| policy.act(obs);
+    let shard = render_shard(task, &p, &mut expert, &mut renderer, ctx)?;
+    let mut meta = HashMap::new();
+    meta.insert("format".to_string(), SHARD_FORMAT.to_string());
+    meta.insert("task".to_string(), p.task.clone());
+    meta.insert("layout_seed".to_string(), p.layout_seed.to_string());
+    meta.insert("shard".to_string(), p.shard.to_string());
+    meta.insert("adapter".to_string(), renderer.adapter().to_string());
+    let file = shard.serialize(meta)?;
+    let frames = shard.steps * cameras.len();
+    Ok(JobOutput {
+        result: serde_json::json!({
+            "task": p.task, "layout_seed": p.layout_seed, "shard": p.shard, "episodes": p.episodes, "steps": shard.steps,
+            "frames": frames, "bytes": file.len(), "bytes_per_frame": file.len() as f64 / frames.max(1) as f64,
+            "expert_success": shard.successes as f64 / p.episodes.max(1) as f64, "adapter": renderer.adapter(),
+        }),
+        artifacts: vec![("shard".into(), file)],
+        metrics: vec![("expert_success".into(), 0, shard.successes as f64 / p.episodes.max(1) as f64)],
+    })
+}
+
+/// The recorded episodes of one shard, as flat arrays.
+pub struct Shard {
+    pub steps: usize,
+    pub cameras: usize,
+    pub width: u32,
+    pub height: u32,
+    pub act_dim: usize,
+    pub images: Vec<u8>,
+    pub states: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub executed: Vec<f32>,
+    pub solved: Vec<u8>,
+    pub episode: Vec<u32>,
+    pub context: Vec<f32>,
+    pub seeds: Vec<u64>,
+    pub successes: usize,
+}
+
+impl Shard {
+    pub fn serialize(&self, meta: HashMap<String, String>) -> Result<Vec<u8>, JobError> {
+        let e = |x: safetensors::SafeTensorError| JobError::Fatal(format!("shard: {x}"));
+        let n = self.steps;
+        let episodes = self.context.len() / cacti_sim::CONTEXT_DIM;
+        let (states, actions, executed, context) =
+            (bytes_f32(&self.states), bytes_f32(&self.actions), bytes_f32(&self.executed), bytes_f32(&self.context));
+        let episode: Vec<u8> = self.episode.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let seeds: Vec<u8> = self.seeds.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let views = vec![
+            ("images", TensorView::new(Dtype::U8, vec![n, self.cameras, self.height as usize, self.width as usize, 3], &self.images).map_err(e)?),
+            ("states", TensorView::new(Dtype::F32, vec![n, OBS_DIM], &states).map_err(e)?),
+            ("actions", TensorView::new(Dtype::F32, vec![n, self.act_dim], &actions).map_err(e)?),
+            ("executed", TensorView::new(Dtype::F32, vec![n, self.act_dim], &executed).map_err(e)?),
+            ("solved", TensorView::new(Dtype::U8, vec![n], &self.solved).map_err(e)?),
+            ("episode", TensorView::new(Dtype::U32, vec![n], &episode).map_err(e)?),
+            ("context", TensorView::new(Dtype::F32, vec![episodes, cacti_sim::CONTEXT_DIM], &context).map_err(e)?),
+            ("seeds", TensorView::new(Dtype::U64, vec![episodes, 3], &seeds).map_err(e)?),
+        ];
+        safetensors::serialize(views, Some(meta)).map_err(e)
+    }
+}
+
+/// Rolls the expert out with action noise in randomized scenes and renders every step from every camera.
+pub fn render_shard(
+    task: Task,
+    p: &RenderParams,
+    expert: &mut dyn FnMut(&[f64]) -> Vec<f64>,
+    renderer: &mut Renderer,
+    ctx: &JobCtx,
+) -> Result<Shard, JobError> {
+    let cams = renderer.config().cameras.len();
+    let env_cfg = EnvConfig { action_mode: p.action_mode, horizon: p.horizon, ..EnvConfig::default() };
+    let mut env = Env::new(task, p.layout_seed, 0, env_cfg);
+    let act_dim = env.action_dim();
+    let mut s = Shard {
+        steps: 0,
+        cameras: cams,
+        width: p.width,
+        height: p.height,
+        act_dim,
+        images: Vec::new(),
+        states: Vec::new(),
+        actions: Vec::new(),
+        executed: Vec::new(),
+        solved: Vec::new(),
+        episode: Vec::new(),
+        context: Vec::new(),
+        seeds: Vec::new(),
+        successes: 0,
+    };
+    let mut scenes = Vec::with_capacity(p.horizon);
+    for e in 0..p.episodes {
+        ctx.check()?;
+        let base = mix(p.seed, mix(p.shard, e as u64));
+        let (episode_seed, visual_seed, semantic_seed) = (mix(base, 1), mix(base, 2), mix(base, 3));
+        let visual = if p.visual { VisualParams::random(visual_seed) } else { VisualParams::canonical() };
+        let opts = if p.semantic { ResetOptions::semantic_random(task, semantic_seed, p.max_random_joints) } else { ResetOptions::default() };
+        let mut obs = env.reset_with(episode_seed, &opts);
+        s.context.extend(env.context().iter().map(|&x| x as f32));
+        s.seeds.extend([episode_seed, visual_seed, semantic_seed]);
+        let mut noise = Gauss(mix(base, 4));
+        scenes.clear();
+        for _ in 0..p.horizon {
+            scenes.push(env.scene());
+            let clean = expert(&obs);
+            let noisy: Vec<f64> = clean.iter().map(|a| (a + p.action_noise * noise.next()).clamp(-1.0, 1.0)).collect();
+            s.states.extend(obs.iter().map(|&x| x as f32));
+            s.actions.extend(clean.iter().map(|&x| x as f32));
+            s.executed.extend(noisy.iter().map(|&x| x as f32));
+            s.episode.push(e as u32);
+            let step = env.step(&noisy).map_err(|err| JobError::Retryable(format!("simulator: {err}")))?;
+            s.solved.push(u8::from(step.solved));
+            obs = step.observation;
+            s.steps += 1;
+        }
+        if env.success() {
+            s.successes += 1;
+        }
+        let requests: Vec<FrameRequest> =
+            scenes.iter().flat_map(|sc| (0..cams).map(move |c| (sc, c))).map(|(scene, camera)| FrameRequest { scene, visual: &visual, camera }).collect();
+        let frames = renderer.render(&requests).map_err(|err| JobError::Retryable(err.to_string()))?;
+        s.images.extend_from_slice(&frames);
+        ctx.report((e + 1) as f64 / p.episodes as f64, "rendering", &[]);
+    }
+    Ok(s)
+}
