@@ -2,7 +2,7 @@
 //! then a VecEnv on all cores) and the scripted controllers' success over tasks x layouts.
 
 use crate::env::{Env, EnvConfig, Step};
-use crate::scripted;
+use crate::scripted::{self, PlanVariant};
 use crate::task::Task;
 use crate::vec_env::{EnvSpec, VecEnv};
 use rayon::prelude::*;
@@ -129,8 +129,10 @@ pub fn run_sim_bench_with(seconds_per_phase: f64, config: EnvConfig) -> SimBench
 /// Scripted-controller success per task.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ScriptedReport {
-    /// (task, successes, layouts tried)
+    /// (task, successes, layouts tried) of the expert the report is about.
     pub rows: Vec<(Task, usize, usize)>,
+    /// For the searching expert: successes of the single default plan per task (same order).
+    pub single_plan: Option<Vec<usize>>,
 }
 
 impl ScriptedReport {
@@ -145,15 +147,42 @@ impl ScriptedReport {
 
 impl fmt::Display for ScriptedReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "{:<12} {:>9} {:>8}", "task", "successes", "rate")?;
-        for &(t, s, n) in &self.rows {
-            writeln!(
+        match &self.single_plan {
+            Some(_) => writeln!(
                 f,
-                "{:<12} {:>5}/{:<3} {:>8.2}",
+                "{:<12} {:>9} {:>6} {:>12}",
+                "task", "successes", "rate", "single plan"
+            )?,
+            None => writeln!(f, "{:<12} {:>9} {:>6}", "task", "successes", "rate")?,
+        }
+        for (i, &(t, s, n)) in self.rows.iter().enumerate() {
+            write!(
+                f,
+                "{:<12} {:>5}/{:<3} {:>6.2}",
                 t.name(),
                 s,
                 n,
                 s as f64 / n.max(1) as f64
+            )?;
+            if let Some(single) = &self.single_plan {
+                write!(f, " {:>8}/{:<3}", single[i], n)?;
+            }
+            writeln!(f)?;
+        }
+        if let Some(single) = &self.single_plan {
+            let n: usize = self.rows.iter().map(|r| r.2).sum();
+            let total: usize = self.rows.iter().map(|r| r.1).sum();
+            let single_total: usize = single.iter().sum();
+            let single_min = self
+                .rows
+                .iter()
+                .zip(single)
+                .map(|(r, &s)| s as f64 / r.2.max(1) as f64)
+                .fold(1.0, f64::min);
+            writeln!(
+                f,
+                "search over {} plan variants: {total}/{n}; single default plan: {single_total}/{n}, min {single_min:.3}",
+                PlanVariant::ALL.len()
             )?;
         }
         write!(f, "scripted_success_min={:.3}", self.min_success())
@@ -161,9 +190,38 @@ impl fmt::Display for ScriptedReport {
 }
 
 /// Run the scripted expert on `layouts_per_task` training layouts (seeds 0..n) for every task,
-/// in parallel.
+/// in parallel. The expert searches: it tries its plan variants in simulation from the reset
+/// state and keeps the first that succeeds; the report also gives the single default plan's
+/// successes.
 pub fn run_scripted_bench(layouts_per_task: usize) -> ScriptedReport {
-    run_scripted_bench_with(layouts_per_task, EnvConfig::default()).0
+    let jobs: Vec<(Task, u64)> = Task::ALL
+        .iter()
+        .flat_map(|&t| (0..layouts_per_task as u64).map(move |s| (t, s)))
+        .collect();
+    let out: Vec<(Task, Option<usize>)> = jobs
+        .par_iter()
+        .map(|&(t, s)| {
+            (
+                t,
+                scripted::run_episode_best_of(t, s, s, EnvConfig::default()).1,
+            )
+        })
+        .collect();
+    let count = |t: Task, pred: &dyn Fn(Option<usize>) -> bool| {
+        out.iter().filter(|(u, v)| *u == t && pred(*v)).count()
+    };
+    let rows = Task::ALL
+        .iter()
+        .map(|&t| (t, count(t, &|v| v.is_some()), layouts_per_task))
+        .collect();
+    let single = Task::ALL
+        .iter()
+        .map(|&t| count(t, &|v| v == Some(0)))
+        .collect();
+    ScriptedReport {
+        rows,
+        single_plan: Some(single),
+    }
 }
 
 /// [`run_scripted_bench`] with a given configuration; also returns the deepest contact
@@ -192,7 +250,14 @@ pub fn run_scripted_bench_with(
             (t, ok, layouts_per_task)
         })
         .collect();
-    (ScriptedReport { rows }, worst, diverged)
+    (
+        ScriptedReport {
+            rows,
+            single_plan: None,
+        },
+        worst,
+        diverged,
+    )
 }
 
 #[cfg(test)]
@@ -213,6 +278,7 @@ mod tests {
     fn scripted_report_formats_min() {
         let r = ScriptedReport {
             rows: vec![(Task::LightOn, 19, 20), (Task::LightOff, 20, 20)],
+            single_plan: Some(vec![18, 20]),
         };
         assert!((r.min_success() - 0.95).abs() < 1e-12);
         assert!(

@@ -23,6 +23,44 @@ const PUSH_HAND_TURN: f64 = 0.5;
 const PREGRASP: f64 = 0.025;
 const CLOSED: f64 = 0.0;
 
+/// Tunable choices of a plan; [`PlanVariant::ALL`] lists the ones [`run_episode_best_of`]
+/// tries (the first is the default plan).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlanVariant {
+    /// Fraction of a door's rotation the hand follows while pulling it open.
+    pub hand_turn: f64,
+    /// Same while pushing a door closed.
+    pub push_turn: f64,
+}
+
+impl PlanVariant {
+    pub const DEFAULT: PlanVariant = PlanVariant {
+        hand_turn: HAND_TURN,
+        push_turn: PUSH_HAND_TURN,
+    };
+    pub const ALL: [PlanVariant; 4] = [
+        PlanVariant::DEFAULT,
+        PlanVariant {
+            hand_turn: 0.8,
+            push_turn: 0.8,
+        },
+        PlanVariant {
+            hand_turn: 0.3,
+            push_turn: 0.3,
+        },
+        PlanVariant {
+            hand_turn: 1.0,
+            push_turn: 0.65,
+        },
+    ];
+}
+
+impl Default for PlanVariant {
+    fn default() -> Self {
+        PlanVariant::DEFAULT
+    }
+}
+
 /// A TCP pose with a finger opening, reached in at least `min_steps` control steps.
 #[derive(Clone, Copy, Debug)]
 struct Waypoint {
@@ -91,9 +129,14 @@ impl ScriptedExpert {
     /// (and the same with the hand half-turned), each chained through IK from several first
     /// solutions; the chain that is accurate and shortest in control steps wins.
     pub fn new(env: &Env) -> ScriptedExpert {
+        ScriptedExpert::with_variant(env, PlanVariant::DEFAULT)
+    }
+
+    /// Plan with the given variant of the tunable choices.
+    pub fn with_variant(env: &Env, variant: PlanVariant) -> ScriptedExpert {
         let k = env.kitchen();
         let q0 = *env.q_target();
-        let plain = plan(env.task(), k);
+        let plain = plan(env.task(), k, variant);
         let flip = flipped(&plain);
         let transit = matches!(
             env.task(),
@@ -320,14 +363,14 @@ fn flipped(w: &[Waypoint]) -> Vec<Waypoint> {
 }
 
 /// The TCP waypoints of a task.
-fn plan(task: Task, k: &Kitchen) -> Vec<Waypoint> {
+fn plan(task: Task, k: &Kitchen, v: PlanVariant) -> Vec<Waypoint> {
     match task {
         Task::KnobOn(i) | Task::KnobOff(i) => plan_knob(task, i as usize, k),
         Task::LightOn | Task::LightOff => plan_light(task, k),
         Task::SlideOpen | Task::SlideClose => plan_slide(task, k),
-        Task::LeftDoorOpen | Task::RightDoorOpen | Task::MicrowaveOpen => plan_pull(task, k),
+        Task::LeftDoorOpen | Task::RightDoorOpen | Task::MicrowaveOpen => plan_pull(task, k, v),
         Task::LeftDoorClose | Task::RightDoorClose | Task::MicrowaveClose => {
-            plan_push_closed(task, k)
+            plan_push_closed(task, k, v)
         }
     }
 }
@@ -423,7 +466,7 @@ fn door_geometry(task: Task, k: &Kitchen) -> (usize, crate::layout::Mount, DVec3
     (j, mt, pivot, along)
 }
 
-fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
+fn plan_pull(task: Task, k: &Kitchen, v: PlanVariant) -> Vec<Waypoint> {
     let (j, mt, _, _) = door_geometry(task, k);
     let th1 = match j {
         7 => 1.50,
@@ -434,7 +477,7 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         let n = r * mt.n;
         // The hand turns only part of the door angle (the pinch on a vertical bar allows it),
         // which keeps the wrist within reach.
-        let rh = DQuat::from_rotation_z(th * HAND_TURN);
+        let rh = DQuat::from_rotation_z(th * v.hand_turn);
         (
             k.handle_position_at(j, th) - n * if j == 8 { 0.03 } else { 0.01 },
             facing(rh * mt.n, DVec3::Z),
@@ -460,7 +503,7 @@ fn plan_pull(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     w
 }
 
-fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
+fn plan_push_closed(task: Task, k: &Kitchen, v: PlanVariant) -> Vec<Waypoint> {
     let (j, mt, pivot, along) = door_geometry(task, k);
     let sg = sense(task);
     // Push the door's outer face above the (horizontal) handle bar, fingers side by side.
@@ -469,7 +512,7 @@ fn plan_push_closed(task: Task, k: &Kitchen) -> Vec<Waypoint> {
         let r = DQuat::from_rotation_z(th);
         let n = r * mt.n;
         let u = r * (mt.t * along);
-        let rh = DQuat::from_rotation_z(th * PUSH_HAND_TURN);
+        let rh = DQuat::from_rotation_z(th * v.push_turn);
         (
             pivot + u * radius - n * 0.002 + DVec3::Z * 0.06,
             facing(rh * mt.n, rh * mt.t),
@@ -528,18 +571,41 @@ pub fn run_episode_with(
     config: EnvConfig,
 ) -> EpisodeReport {
     let mut env = Env::new(task, layout_seed, episode_seed, config);
-    let mut expert = ScriptedExpert::new(&env);
+    run_plan(&mut env, PlanVariant::DEFAULT)
+}
+
+/// The scripted expert with search: try the plan variants in order from the same reset state
+/// (the simulator as the model) and keep the first that succeeds; returns that episode's
+/// report and the variant's index (or the default plan's report and `None`).
+pub fn run_episode_best_of(
+    task: Task,
+    layout_seed: u64,
+    episode_seed: u64,
+    config: EnvConfig,
+) -> (EpisodeReport, Option<usize>) {
+    let mut env = Env::new(task, layout_seed, episode_seed, config);
+    let start = env.snapshot();
+    let mut first = None;
+    for (i, v) in PlanVariant::ALL.iter().enumerate() {
+        env.restore(&start);
+        let r = run_plan(&mut env, *v);
+        if r.success {
+            return (r, Some(i));
+        }
+        first.get_or_insert(r);
+    }
+    (first.expect("at least one variant"), None)
+}
+
+/// Run a plan variant from the environment's current (reset) state to the horizon.
+fn run_plan(env: &mut Env, variant: PlanVariant) -> EpisodeReport {
+    let mut expert = ScriptedExpert::with_variant(env, variant);
     let mut max_penetration: f64 = 0.0;
     let mut diverged = false;
-    for _ in 0..env.config().horizon {
-        let a = expert.act(&env);
+    while env.t() < env.config().horizon {
+        let a = expert.act(env);
         match env.step(&a) {
-            Ok(s) => {
-                max_penetration = max_penetration.max(env.kitchen().max_penetration());
-                if s.info.done {
-                    break;
-                }
-            }
+            Ok(_) => max_penetration = max_penetration.max(env.kitchen().max_penetration()),
             Err(_) => {
                 diverged = true;
                 break;

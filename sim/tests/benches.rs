@@ -7,8 +7,9 @@ fn sim_bench() {
     println!("{}", cacti_sim::bench::run_sim_bench(3.0));
 }
 
-/// The bar: every task at >= 90% over 20 layouts. (Not yet met for the door-opening
-/// tasks; see the crate docs for the measured table.)
+/// The bar: every task at >= 90% over 20 layouts, for the scripted expert that
+/// searches over its plan variants (the single default plan alone is below the bar on three
+/// door tasks; the table prints both).
 #[test]
 #[ignore]
 fn scripted_bench_full() {
