@@ -10,7 +10,7 @@ use crate::error::ModelError;
 use crate::npg::{DemoTerm, NpgSettings, npg_iteration};
 use crate::policy::Policy;
 use crate::rng::{Rng, mix};
-use crate::rollout::{BatchEnv, Paths, StepOut, collect};
+use crate::rollout::{BatchEnv, StepOut, collect};
 use crate::weights::save_policy;
 use cacti_sim::scripted::ScriptedExpert;
 use cacti_sim::{Env, EnvConfig, EnvSpec, OBS_DIM, Task, VecEnv};
@@ -293,13 +293,25 @@ pub fn train_expert(
         &mut rng,
     );
     let mut eval_env = KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg);
+    // Every evaluation runs on fresh episodes. A success at the stopping threshold is
+    // confirmed on as many fresh episodes again and the pooled rate decides (one 30-episode
+    // evaluation passes too easily by luck). Returns (success, mean return).
     let mut evals = 0u64;
-    let mut evaluate = |p: &Policy, env: &mut KitchenBatch| -> Paths {
-        evals += 1;
-        let seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
-            .map(|i| mix(&[seed, 2, evals, i]))
-            .collect();
-        collect(p, env, &seeds, None)
+    let mut assess = |p: &Policy, env: &mut KitchenBatch| -> (f64, f64) {
+        let mut run = || {
+            evals += 1;
+            let seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
+                .map(|i| mix(&[seed, 2, evals, i]))
+                .collect();
+            let ev = collect(p, env, &seeds, None);
+            (ev.success_rate(), ev.mean_return())
+        };
+        let first = run();
+        if first.0 < cfg.stop_success {
+            return first;
+        }
+        let again = run();
+        (0.5 * (first.0 + again.0), 0.5 * (first.1 + again.1))
     };
     let mut curve = Vec::new();
 
@@ -333,11 +345,10 @@ pub fn train_expert(
                 &mut a,
                 &mut rng,
             );
-            let ev = evaluate(&p, &mut eval_env);
-            let sr = ev.success_rate();
+            let (sr, ret) = assess(&p, &mut eval_env);
             let st = IterStats {
                 iteration: 0,
-                mean_return: ev.mean_return(),
+                mean_return: ret,
                 train_success: None,
                 eval_success: Some(sr),
                 kl: 0.0,
@@ -369,7 +380,7 @@ pub fn train_expert(
     let mut normalised = best.is_some();
     let mut best = best.unwrap_or((-1.0, policy.clone()));
     if n_demo == 0 && cfg.max_iterations == 0 {
-        best.0 = evaluate(&policy, &mut eval_env).success_rate();
+        best.0 = assess(&policy, &mut eval_env).0;
     }
 
     let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
@@ -406,7 +417,7 @@ pub fn train_expert(
             core_seconds: 0.0,
         };
         if iterations % cfg.eval_every == 0 || iterations == cfg.max_iterations {
-            let sr = evaluate(&policy, &mut eval_env).success_rate();
+            let (sr, _) = assess(&policy, &mut eval_env);
             st.eval_success = Some(sr);
             if sr >= best.0 {
                 best = (sr, policy.clone());
