@@ -29,6 +29,13 @@
 //!   translation/rotation deltas through DLS IK, plus a gripper command) is offered for
 //!   stage-1 experiments; it is not the default so experts stay comparable with the paper.
 //!
+//! # Scripted experts
+//! [`scripted`] plans per task (waypoints through IK, followed with reference actions) and
+//! searches over a few plan variants in simulation (snapshot/restore) keeping the first that
+//! succeeds: 350/360 over 18 tasks x 20 layouts, every task >= 0.90; the single default plan
+//! alone scores 340/360 (min 0.80). `cargo test --release -p cacti-sim --test benches
+//! scripted_bench_full -- --ignored --nocapture` prints both.
+//!
 //! # Conventions
 //! World frame = robot base frame: x toward the front wall, y to the robot's left, z up,
 //! counter top at z = 0. Object DoF order: knob1..4, light, slide door, left door, right
