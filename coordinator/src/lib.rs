@@ -8,6 +8,7 @@ pub mod grpc;
 pub mod job;
 pub mod owner;
 pub mod plan;
+pub mod preview;
 pub mod records;
 pub mod render;
 pub mod restore;

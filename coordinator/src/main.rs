@@ -79,6 +79,22 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// PNG contact sheet of rendered frames of a (task, layout) from a campaign's augment stage.
+    Preview {
+        campaign: String,
+        #[arg(long)]
+        task: Option<String>,
+        #[arg(long)]
+        layout: Option<u64>,
+        #[arg(long, default_value = "preview.png")]
+        out: PathBuf,
+        /// Episodes shown (one row per episode and camera).
+        #[arg(long, default_value_t = 2)]
+        episodes: usize,
+        /// One column every this many steps.
+        #[arg(long, default_value_t = 5)]
+        every: usize,
+    },
     /// List workers.
     Workers {
         #[arg(long)]
@@ -213,6 +229,27 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             .await
         }
         Cmd::Workers { json } => cli::workers(&mut connect()?, json).await,
+        Cmd::Preview {
+            campaign,
+            task,
+            layout,
+            out,
+            episodes,
+            every,
+        } => {
+            cacti_coordinator::preview::preview(
+                &mut connect()?,
+                cacti_coordinator::preview::PreviewArgs {
+                    campaign,
+                    task,
+                    layout,
+                    out,
+                    episodes,
+                    every,
+                },
+            )
+            .await
+        }
         Cmd::Experts { campaign, json } => cli::experts(&mut connect()?, &campaign, json).await,
         Cmd::Cancel { campaign } => {
             let r = connect()?

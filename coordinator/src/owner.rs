@@ -594,6 +594,16 @@ impl Owner {
                     error,
                     progress,
                     gate: gate.to_string(),
+                    artifacts: job
+                        .artifacts
+                        .iter()
+                        .map(|a| pb::ArtifactRef {
+                            name: a.name.clone(),
+                            sha256: a.sha256.clone(),
+                            size: a.size,
+                            uri: a.uri.clone(),
+                        })
+                        .collect(),
                 });
             }
         }

@@ -78,6 +78,10 @@ pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
     if let Some(c) = &f.collect {
         stages.push("collect".to_string());
         plan_collect(c, f.retry.max_attempts, &mut jobs);
+        if let Some(a) = &f.augment {
+            stages.push("augment".to_string());
+            plan_augment(a, c, f.retry.max_attempts, &mut jobs);
+        }
     }
     if let Some(bench) = &f.bench {
         for st in &bench.stages {
@@ -146,6 +150,51 @@ fn plan_collect(
                     gate: gate.clone(),
                 });
             }
+        }
+    }
+}
+
+/// Kind of the stage-2 jobs.
+pub const RENDER: &str = "render";
+
+fn plan_augment(
+    a: &crate::spec::AugmentSection,
+    c: &crate::spec::CollectSection,
+    default_attempts: u32,
+    jobs: &mut Vec<PlannedJob>,
+) {
+    let Ok(cfg) = crate::spec::expert_config(c) else {
+        return;
+    };
+    let action_mode = serde_json::to_value(cfg.action_mode.to_sim()).unwrap_or_default();
+    let experts: Vec<u32> = (0..jobs.len() as u32)
+        .filter(|&i| jobs[i as usize].kind == TRAIN_EXPERT)
+        .collect();
+    let shards = a.episodes.div_ceil(a.episodes_per_shard);
+    for e in experts {
+        let p: serde_json::Value =
+            serde_json::from_str(&jobs[e as usize].params_json).unwrap_or_default();
+        for shard in 0..shards {
+            let episodes = a
+                .episodes_per_shard
+                .min(a.episodes - shard * a.episodes_per_shard);
+            let params = json!({
+                "task": p["task"], "layout_seed": p["layout_seed"], "shard": shard, "episodes": episodes,
+                "horizon": a.horizon, "width": a.resolution, "height": a.resolution, "cameras": a.cameras,
+                "visual": a.visual, "semantic": a.semantic, "max_random_joints": a.max_random_joints,
+                "action_noise": a.action_noise, "action_mode": action_mode, "seed": p["seed"],
+            })
+            .to_string();
+            let dep = jobs[e as usize].id.clone();
+            jobs.push(PlannedJob {
+                id: job_id(RENDER, &params, &[&dep]),
+                kind: RENDER.to_string(),
+                stage: 1,
+                params_json: params,
+                deps: vec![e],
+                max_attempts: default_attempts,
+                gate: None,
+            });
         }
     }
 }

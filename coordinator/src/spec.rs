@@ -26,7 +26,66 @@ pub struct CampaignFile {
     #[serde(default)]
     pub collect: Option<CollectSection>,
     #[serde(default)]
+    pub augment: Option<AugmentSection>,
+    #[serde(default)]
     pub bench: Option<BenchSection>,
+}
+
+/// Stage 2: every accepted expert replayed in randomized scenes and rendered, in shards of episodes.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AugmentSection {
+    /// Episodes per (task, layout) (the paper: 50).
+    #[serde(default = "default_episodes")]
+    pub episodes: u32,
+    /// Episodes per render job (one shard each).
+    #[serde(default = "default_episodes_per_shard")]
+    pub episodes_per_shard: u32,
+    #[serde(default = "default_horizon")]
+    pub horizon: u32,
+    /// 1 (left) or 2 (left and right).
+    #[serde(default = "default_cameras")]
+    pub cameras: u32,
+    /// Square frames of this many pixels (the paper: 224).
+    #[serde(default = "default_resolution")]
+    pub resolution: u32,
+    /// Visual randomization: textures, colours, light, camera jitter.
+    #[serde(default = "yes")]
+    pub visual: bool,
+    /// Semantic randomization: non-target joints set in their ranges (goals follow).
+    #[serde(default = "yes")]
+    pub semantic: bool,
+    #[serde(default = "default_random_joints")]
+    pub max_random_joints: u32,
+    /// Standard deviation of the Gaussian noise added to each executed action.
+    #[serde(default = "default_action_noise")]
+    pub action_noise: f64,
+}
+
+fn default_episodes() -> u32 {
+    50
+}
+fn default_episodes_per_shard() -> u32 {
+    10
+}
+fn default_horizon() -> u32 {
+    50
+}
+fn default_cameras() -> u32 {
+    2
+}
+fn default_resolution() -> u32 {
+    128
+}
+fn yes() -> bool {
+    true
+}
+fn default_random_joints() -> u32 {
+    // the paper randomizes up to 10 of 15 object DoFs; our kitchen has 9 jointed objects, one the target's
+    8
+}
+fn default_action_noise() -> f64 {
+    0.1
 }
 
 /// Stage 1: one NPG expert per (task, training layout, seed), kept iff its evaluation success passes the filter.
@@ -396,6 +455,62 @@ impl CampaignSpec {
         }
         if let Some(c) = &f.collect {
             validate_collect(c)?;
+        }
+        if let Some(a) = &f.augment {
+            if f.collect.is_none() {
+                return Err((
+                    k(&["augment"]),
+                    "replays the experts of [collect]: add a [collect] section".into(),
+                ));
+            }
+            let at = |key: &str| k(&["augment", key]);
+            if a.episodes == 0 || a.episodes > 10_000 {
+                return Err((at("episodes"), "must be between 1 and 10000".into()));
+            }
+            if a.episodes_per_shard == 0 || a.episodes_per_shard > a.episodes {
+                return Err((
+                    at("episodes_per_shard"),
+                    "must be between 1 and `episodes`".into(),
+                ));
+            }
+            if a.horizon == 0 || a.horizon > 1000 {
+                return Err((at("horizon"), "must be between 1 and 1000".into()));
+            }
+            if !(1..=2).contains(&a.cameras) {
+                return Err((
+                    at("cameras"),
+                    "must be 1 (left) or 2 (left and right)".into(),
+                ));
+            }
+            if !(16..=512).contains(&a.resolution) {
+                return Err((at("resolution"), "must be between 16 and 512 pixels".into()));
+            }
+            if a.max_random_joints > 8 {
+                return Err((
+                    at("max_random_joints"),
+                    "must be at most 8 (the non-target joints)".into(),
+                ));
+            }
+            if !(0.0..=1.0).contains(&a.action_noise) {
+                return Err((
+                    at("action_noise"),
+                    "must be in [0, 1] (actions live in [-1, 1])".into(),
+                ));
+            }
+            let frames = a.episodes_per_shard as u64
+                * a.horizon as u64
+                * a.cameras as u64
+                * (a.resolution as u64).pow(2)
+                * 3;
+            if frames > 1 << 31 {
+                return Err((
+                    at("episodes_per_shard"),
+                    format!(
+                        "a shard would hold {} MiB of images: use smaller shards",
+                        frames >> 20
+                    ),
+                ));
+            }
         }
         let Some(bench) = &f.bench else {
             if f.collect.is_none() {

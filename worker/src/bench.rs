@@ -39,7 +39,13 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
     use std::time::Instant;
     let cameras = default_cameras();
-    let mut r = Renderer::new(RenderConfig { width: resolution, height: resolution, cameras: cameras.clone(), batch: 64 }).map_err(|e| e.to_string())?;
+    let mut r = Renderer::new(RenderConfig {
+        width: resolution,
+        height: resolution,
+        cameras: cameras.clone(),
+        batch: 64,
+    })
+    .map_err(|e| e.to_string())?;
     let task = cacti_sim::Task::ALL[0];
     let mut env = cacti_sim::Env::new(task, 0, 0, cacti_sim::EnvConfig::default());
     // 1. the renderer alone: 50 kitchen states of a moving arm, 2 cameras, a new random look per episode
@@ -48,7 +54,11 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     let mut wiggle = 0.0f64;
     for _ in 0..50 {
         wiggle += 0.3;
-        let a: Vec<f64> = zero.iter().enumerate().map(|(i, _)| (wiggle + i as f64).sin() * 0.8).collect();
+        let a: Vec<f64> = zero
+            .iter()
+            .enumerate()
+            .map(|(i, _)| (wiggle + i as f64).sin() * 0.8)
+            .collect();
         env.step(&a).map_err(|e| e.to_string())?;
         scenes.push(env.scene());
     }
@@ -58,12 +68,25 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     let mut round = 0;
     while t.elapsed().as_secs_f64() < seconds {
         let look = &looks[round % looks.len()];
-        let reqs: Vec<FrameRequest> = scenes.iter().flat_map(|s| (0..cameras.len()).map(move |c| FrameRequest { scene: s, visual: look, camera: c })).collect();
+        let reqs: Vec<FrameRequest> = scenes
+            .iter()
+            .flat_map(|s| {
+                (0..cameras.len()).map(move |c| FrameRequest {
+                    scene: s,
+                    visual: look,
+                    camera: c,
+                })
+            })
+            .collect();
         frames += r.render(&reqs).map_err(|e| e.to_string())?.len() / r.frame_bytes();
         round += 1;
     }
     let fps = frames as f64 / t.elapsed().as_secs_f64();
-    println!("renderer alone: {frames} frames at {resolution}x{resolution} in {:.2}s = {fps:.0} frames/s ({})", t.elapsed().as_secs_f64(), r.adapter());
+    println!(
+        "renderer alone: {frames} frames at {resolution}x{resolution} in {:.2}s = {fps:.0} frames/s ({})",
+        t.elapsed().as_secs_f64(),
+        r.adapter()
+    );
     // 2. the render job's loop: physics, randomized resets, action noise, recording and rendering, one shard
     let p = crate::jobs::render::RenderParams {
         task: task.name(),
@@ -84,14 +107,28 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     let mut t_step = 0.0f64;
     let mut actor = |obs: &[f64]| {
         let s = Instant::now();
-        let a = obs.iter().take(zero.len()).map(|x| (x * 3.0).sin() * 0.5).collect();
+        let a = obs
+            .iter()
+            .take(zero.len())
+            .map(|x| (x * 3.0).sin() * 0.5)
+            .collect();
         t_step += s.elapsed().as_secs_f64();
         a
     };
     let t = Instant::now();
-    let shard = crate::jobs::render::render_shard(task, &p, &mut actor, &mut r, &crate::jobs::JobCtx::default()).map_err(|e| e.to_string())?;
+    let shard = crate::jobs::render::render_shard(
+        task,
+        &p,
+        &mut actor,
+        &mut r,
+        &crate::jobs::JobCtx::default(),
+    )
+    .map_err(|e| e.to_string())?;
     let wall = t.elapsed().as_secs_f64();
-    let bytes = shard.serialize(std::collections::HashMap::new()).map_err(|e| e.to_string())?.len();
+    let bytes = shard
+        .serialize(std::collections::HashMap::new())
+        .map_err(|e| e.to_string())?
+        .len();
     let n = shard.steps * shard.cameras;
     let fps_all = n as f64 / wall;
     println!(
@@ -110,7 +147,10 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
 
 pub fn run(cmd: BenchCmd) -> Result<(), String> {
     match cmd {
-        BenchCmd::Render { resolution, seconds } => {
+        BenchCmd::Render {
+            resolution,
+            seconds,
+        } => {
             if !(seconds.is_finite() && seconds > 0.0) || resolution == 0 || resolution > 1024 {
                 return Err("--seconds must be positive and --resolution within 1..=1024".into());
             }

@@ -50,7 +50,11 @@ impl JobCtx {
         p.message.clear();
         p.message.push_str(message);
         // the coordinator refuses non-finite metrics: a diverging run must not break its own heartbeats
-        p.metrics = metrics.iter().filter(|m| m.2.is_finite()).map(|(n, s, v)| (n.to_string(), *s, *v)).collect();
+        p.metrics = metrics
+            .iter()
+            .filter(|m| m.2.is_finite())
+            .map(|(n, s, v)| (n.to_string(), *s, *v))
+            .collect();
     }
     /// The latest progress; metrics are handed over once.
     pub fn take_progress(&self) -> Progress {
@@ -77,7 +81,13 @@ impl JobCtx {
 }
 
 /// Every kind this worker can run.
-pub const KINDS: &[&str] = &[bench::NOOP, bench::SLEEP, bench::BUSY, expert::TRAIN_EXPERT, render::RENDER];
+pub const KINDS: &[&str] = &[
+    bench::NOOP,
+    bench::SLEEP,
+    bench::BUSY,
+    expert::TRAIN_EXPERT,
+    render::RENDER,
+];
 
 /// Whether a kind finishes at once and may run on the async runtime instead of its own thread.
 pub fn is_inline(kind: &str) -> bool {

@@ -64,19 +64,31 @@ fn bytes_f32(v: &[f32]) -> Vec<u8> {
 }
 
 pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: RenderParams =
-        serde_json::from_value(input.params.clone()).map_err(|e| JobError::Fatal(format!("bad render parameters: {e}")))?;
+    let p: RenderParams = serde_json::from_value(input.params.clone())
+        .map_err(|e| JobError::Fatal(format!("bad render parameters: {e}")))?;
     let task = super::expert::parse_task(&p.task)?;
     let policy_file = input
         .inputs
         .iter()
         .find(|f| f.name == "policy")
-        .ok_or_else(|| JobError::Fatal("render needs the expert's `policy` artifact as input".into()))?;
-    let bytes = std::fs::read(&policy_file.path).map_err(|e| JobError::Retryable(format!("policy: {e}")))?;
-    let policy = cacti_models::load_policy(&bytes).map_err(|e| JobError::Fatal(format!("policy: {e}")))?;
-    let cameras: Vec<_> = default_cameras().into_iter().take(p.cameras.max(1)).collect();
-    let mut renderer = Renderer::new(RenderConfig { width: p.width, height: p.height, cameras: cameras.clone(), batch: 64 })
-        .map_err(|e| JobError::Fatal(e.to_string()))?;
+        .ok_or_else(|| {
+            JobError::Fatal("render needs the expert's `policy` artifact as input".into())
+        })?;
+    let bytes = std::fs::read(&policy_file.path)
+        .map_err(|e| JobError::Retryable(format!("policy: {e}")))?;
+    let policy =
+        cacti_models::load_policy(&bytes).map_err(|e| JobError::Fatal(format!("policy: {e}")))?;
+    let cameras: Vec<_> = default_cameras()
+        .into_iter()
+        .take(p.cameras.max(1))
+        .collect();
+    let mut renderer = Renderer::new(RenderConfig {
+        width: p.width,
+        height: p.height,
+        cameras: cameras.clone(),
+        batch: 64,
+    })
+    .map_err(|e| JobError::Fatal(e.to_string()))?;
     let mut expert = |obs: &[f64]| policy.act(obs);
     let shard = render_shard(task, &p, &mut expert, &mut renderer, ctx)?;
     let mut meta = HashMap::new();
@@ -94,7 +106,11 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             "expert_success": shard.successes as f64 / p.episodes.max(1) as f64, "adapter": renderer.adapter(),
         }),
         artifacts: vec![("shard".into(), file)],
-        metrics: vec![("expert_success".into(), 0, shard.successes as f64 / p.episodes.max(1) as f64)],
+        metrics: vec![(
+            "expert_success".into(),
+            0,
+            shard.successes as f64 / p.episodes.max(1) as f64,
+        )],
     })
 }
 
@@ -121,19 +137,59 @@ impl Shard {
         let e = |x: safetensors::SafeTensorError| JobError::Fatal(format!("shard: {x}"));
         let n = self.steps;
         let episodes = self.context.len() / cacti_sim::CONTEXT_DIM;
-        let (states, actions, executed, context) =
-            (bytes_f32(&self.states), bytes_f32(&self.actions), bytes_f32(&self.executed), bytes_f32(&self.context));
+        let (states, actions, executed, context) = (
+            bytes_f32(&self.states),
+            bytes_f32(&self.actions),
+            bytes_f32(&self.executed),
+            bytes_f32(&self.context),
+        );
         let episode: Vec<u8> = self.episode.iter().flat_map(|x| x.to_le_bytes()).collect();
         let seeds: Vec<u8> = self.seeds.iter().flat_map(|x| x.to_le_bytes()).collect();
         let views = vec![
-            ("images", TensorView::new(Dtype::U8, vec![n, self.cameras, self.height as usize, self.width as usize, 3], &self.images).map_err(e)?),
-            ("states", TensorView::new(Dtype::F32, vec![n, OBS_DIM], &states).map_err(e)?),
-            ("actions", TensorView::new(Dtype::F32, vec![n, self.act_dim], &actions).map_err(e)?),
-            ("executed", TensorView::new(Dtype::F32, vec![n, self.act_dim], &executed).map_err(e)?),
-            ("solved", TensorView::new(Dtype::U8, vec![n], &self.solved).map_err(e)?),
-            ("episode", TensorView::new(Dtype::U32, vec![n], &episode).map_err(e)?),
-            ("context", TensorView::new(Dtype::F32, vec![episodes, cacti_sim::CONTEXT_DIM], &context).map_err(e)?),
-            ("seeds", TensorView::new(Dtype::U64, vec![episodes, 3], &seeds).map_err(e)?),
+            (
+                "images",
+                TensorView::new(
+                    Dtype::U8,
+                    vec![
+                        n,
+                        self.cameras,
+                        self.height as usize,
+                        self.width as usize,
+                        3,
+                    ],
+                    &self.images,
+                )
+                .map_err(e)?,
+            ),
+            (
+                "states",
+                TensorView::new(Dtype::F32, vec![n, OBS_DIM], &states).map_err(e)?,
+            ),
+            (
+                "actions",
+                TensorView::new(Dtype::F32, vec![n, self.act_dim], &actions).map_err(e)?,
+            ),
+            (
+                "executed",
+                TensorView::new(Dtype::F32, vec![n, self.act_dim], &executed).map_err(e)?,
+            ),
+            (
+                "solved",
+                TensorView::new(Dtype::U8, vec![n], &self.solved).map_err(e)?,
+            ),
+            (
+                "episode",
+                TensorView::new(Dtype::U32, vec![n], &episode).map_err(e)?,
+            ),
+            (
+                "context",
+                TensorView::new(Dtype::F32, vec![episodes, cacti_sim::CONTEXT_DIM], &context)
+                    .map_err(e)?,
+            ),
+            (
+                "seeds",
+                TensorView::new(Dtype::U64, vec![episodes, 3], &seeds).map_err(e)?,
+            ),
         ];
         safetensors::serialize(views, Some(meta)).map_err(e)
     }
@@ -148,7 +204,11 @@ pub fn render_shard(
     ctx: &JobCtx,
 ) -> Result<Shard, JobError> {
     let cams = renderer.config().cameras.len();
-    let env_cfg = EnvConfig { action_mode: p.action_mode, horizon: p.horizon, ..EnvConfig::default() };
+    let env_cfg = EnvConfig {
+        action_mode: p.action_mode,
+        horizon: p.horizon,
+        ..EnvConfig::default()
+    };
     let mut env = Env::new(task, p.layout_seed, 0, env_cfg);
     let act_dim = env.action_dim();
     let mut s = Shard {
@@ -172,8 +232,16 @@ pub fn render_shard(
         ctx.check()?;
         let base = mix(p.seed, mix(p.shard, e as u64));
         let (episode_seed, visual_seed, semantic_seed) = (mix(base, 1), mix(base, 2), mix(base, 3));
-        let visual = if p.visual { VisualParams::random(visual_seed) } else { VisualParams::canonical() };
-        let opts = if p.semantic { ResetOptions::semantic_random(task, semantic_seed, p.max_random_joints) } else { ResetOptions::default() };
+        let visual = if p.visual {
+            VisualParams::random(visual_seed)
+        } else {
+            VisualParams::canonical()
+        };
+        let opts = if p.semantic {
+            ResetOptions::semantic_random(task, semantic_seed, p.max_random_joints)
+        } else {
+            ResetOptions::default()
+        };
         let mut obs = env.reset_with(episode_seed, &opts);
         s.context.extend(env.context().iter().map(|&x| x as f32));
         s.seeds.extend([episode_seed, visual_seed, semantic_seed]);
@@ -182,12 +250,17 @@ pub fn render_shard(
         for _ in 0..p.horizon {
             scenes.push(env.scene());
             let clean = expert(&obs);
-            let noisy: Vec<f64> = clean.iter().map(|a| (a + p.action_noise * noise.next()).clamp(-1.0, 1.0)).collect();
+            let noisy: Vec<f64> = clean
+                .iter()
+                .map(|a| (a + p.action_noise * noise.next()).clamp(-1.0, 1.0))
+                .collect();
             s.states.extend(obs.iter().map(|&x| x as f32));
             s.actions.extend(clean.iter().map(|&x| x as f32));
             s.executed.extend(noisy.iter().map(|&x| x as f32));
             s.episode.push(e as u32);
-            let step = env.step(&noisy).map_err(|err| JobError::Retryable(format!("simulator: {err}")))?;
+            let step = env
+                .step(&noisy)
+                .map_err(|err| JobError::Retryable(format!("simulator: {err}")))?;
             s.solved.push(u8::from(step.solved));
             obs = step.observation;
             s.steps += 1;
@@ -195,9 +268,18 @@ pub fn render_shard(
         if env.success() {
             s.successes += 1;
         }
-        let requests: Vec<FrameRequest> =
-            scenes.iter().flat_map(|sc| (0..cams).map(move |c| (sc, c))).map(|(scene, camera)| FrameRequest { scene, visual: &visual, camera }).collect();
-        let frames = renderer.render(&requests).map_err(|err| JobError::Retryable(err.to_string()))?;
+        let requests: Vec<FrameRequest> = scenes
+            .iter()
+            .flat_map(|sc| (0..cams).map(move |c| (sc, c)))
+            .map(|(scene, camera)| FrameRequest {
+                scene,
+                visual: &visual,
+                camera,
+            })
+            .collect();
+        let frames = renderer
+            .render(&requests)
+            .map_err(|err| JobError::Retryable(err.to_string()))?;
         s.images.extend_from_slice(&frames);
         ctx.report((e + 1) as f64 / p.episodes as f64, "rendering", &[]);
     }
