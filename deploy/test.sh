@@ -19,5 +19,5 @@ if [ ${#need_apt[@]} -gt 0 ]; then
 fi
 
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}"
-cargo build --release --workspace --bins
+# `cargo test --workspace` builds every binary too (the end-to-end tests run them), with the test feature set
 cargo test --release --workspace
