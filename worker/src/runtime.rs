@@ -325,17 +325,31 @@ async fn release(shared: &Shared, tokens: Vec<pb::LeaseToken>, deregister: bool)
     }
 }
 
+/// Leases to hold beyond the running jobs. Short jobs get enough for about 200 ms of queued work (at least
+/// `--prefetch`), so a slot never idles for a round trip to the coordinator; jobs of a second or more get none,
+/// so a worker never hoards long work that an idle worker elsewhere could start.
+fn prefetch(shared: &Shared) -> usize {
+    let slots = shared.cfg.slots as usize;
+    let base = shared.cfg.prefetch as usize;
+    let us = shared.job_us.load(std::sync::atomic::Ordering::Relaxed);
+    match us {
+        0 => base,
+        us if us >= 1_000_000 => 0,
+        us => ((slots as u64 * 200_000).div_ceil(us) as usize).clamp(base, (slots * 16).max(base)),
+    }
+}
+
 async fn lease_loop(
     shared: Arc<Shared>,
     queue: mpsc::UnboundedSender<pb::JobLease>,
     mut stop: watch::Receiver<bool>,
 ) {
-    let capacity = (shared.cfg.slots + shared.cfg.prefetch) as usize;
     let mut tries = 0;
     loop {
         if *stop.borrow() {
             return;
         }
+        let capacity = shared.cfg.slots as usize + prefetch(&shared);
         let free = capacity.saturating_sub(shared.lock_held().len());
         if free == 0 {
             tokio::select! {
