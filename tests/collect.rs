@@ -4,7 +4,7 @@
 
 use cacti_e2e::*;
 use sqlx::Row;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const CAMPAIGN: &str = r#"
 [campaign]
@@ -36,15 +36,9 @@ fn collect_stage_records_and_filters_experts() {
     assert!(out.status.success(), "{}", stderr(&out));
     let id = stdout(&out).trim().to_string();
     let _w = worker(port, 1, "expert-worker", dir.path());
-    let end = Instant::now() + Duration::from_secs(600);
-    let v = loop {
-        let v = status_json(port, &id);
-        if v["campaigns"][0]["state"] != "running" {
-            break v;
-        }
-        assert!(Instant::now() < end, "collect campaign did not finish: {v}");
-        std::thread::sleep(Duration::from_millis(500));
-    };
+    let v = wait_until(port, &id, Duration::from_secs(600), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
     assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
     let stage = &v["campaigns"][0]["stages"][0];
     assert_eq!(stage["name"], "collect");

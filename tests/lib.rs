@@ -145,6 +145,31 @@ pub fn wait_ready(port: u16, env: &[(&str, &str)]) {
     panic!("coordinator on port {port} did not come up");
 }
 
+/// Polls `status --json` of a campaign until `pred` holds; panics with the last status after `timeout`.
+pub fn wait_until(
+    port: u16,
+    id: &str,
+    timeout: Duration,
+    pred: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let end = Instant::now() + timeout;
+    loop {
+        let out = cli(port, &["status", id, "--json"], &[]);
+        if out.status.success() {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            if pred(&v) {
+                return v;
+            }
+        }
+        assert!(
+            Instant::now() < end,
+            "timed out; last status: {}",
+            stdout(&out)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// `status --json` of one campaign.
 pub fn status_json(port: u16, campaign: &str) -> serde_json::Value {
     let out = cli(port, &["status", campaign, "--json"], &[]);

@@ -63,30 +63,6 @@ fn finished(v: &serde_json::Value) -> u64 {
         .sum()
 }
 
-fn wait_until(
-    port: u16,
-    id: &str,
-    timeout: Duration,
-    pred: impl Fn(&serde_json::Value) -> bool,
-) -> serde_json::Value {
-    let end = Instant::now() + timeout;
-    loop {
-        let out = cli(port, &["status", id, "--json"], &[]);
-        if out.status.success() {
-            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-            if pred(&v) {
-                return v;
-            }
-        }
-        assert!(
-            Instant::now() < end,
-            "timed out; last status: {}",
-            stdout(&out)
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
 #[test]
 fn kill9_worker_and_coordinator_then_complete_exactly_once() {
     let dir = tempfile::tempdir().unwrap();
