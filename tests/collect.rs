@@ -27,14 +27,10 @@ cameras = 2
 fn collect_stage_records_and_filters_experts() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("cacti.db");
-    let spec = dir.path().join("collect.toml");
-    std::fs::write(&spec, CAMPAIGN).unwrap();
     let port = free_port();
     let _coord = serve(&db, port, &[], &[], &dir.path().join("coord.log"));
     wait_ready(port, &[]);
-    let out = cli(port, &["submit", spec.to_str().unwrap()], &[]);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let id = stdout(&out).trim().to_string();
+    let id = submit_text(port, dir.path(), "collect.toml", CAMPAIGN);
     let _w = worker(port, 1, "expert-worker", dir.path());
     let v = wait_until(port, &id, Duration::from_secs(600), |v| {
         v["campaigns"][0]["state"] != "running"

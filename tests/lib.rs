@@ -170,6 +170,15 @@ pub fn wait_until(
     }
 }
 
+/// Writes a campaign file into `dir`, submits it with the CLI, and returns the campaign id.
+pub fn submit_text(port: u16, dir: &Path, name: &str, text: &str) -> String {
+    let spec = dir.join(name);
+    std::fs::write(&spec, text).unwrap();
+    let out = cli(port, &["submit", spec.to_str().unwrap()], &[]);
+    assert!(out.status.success(), "submit {name}: {}", stderr(&out));
+    stdout(&out).trim().to_string()
+}
+
 /// `status --json` of one campaign.
 pub fn status_json(port: u16, campaign: &str) -> serde_json::Value {
     let out = cli(port, &["status", campaign, "--json"], &[]);

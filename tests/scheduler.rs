@@ -67,15 +67,12 @@ fn finished(v: &serde_json::Value) -> u64 {
 fn kill9_worker_and_coordinator_then_complete_exactly_once() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("cacti.db");
-    let spec = dir.path().join("campaign.toml");
-    std::fs::write(&spec, CAMPAIGN).unwrap();
     let port = free_port();
     let ttl = ["--lease-ttl-s", "2"];
     let mut coord = serve(&db, port, &ttl, &[], &dir.path().join("coord1.log"));
     wait_ready(port, &[]);
-    let out = cli(port, &["submit", spec.to_str().unwrap()], &[]);
-    assert!(out.status.success(), "submit: {}", stderr(&out));
-    let id = stdout(&out).trim().to_string();
+    let id = submit_text(port, dir.path(), "campaign.toml", CAMPAIGN);
+    let spec = dir.path().join("campaign.toml");
     // resubmitting the same campaign is a no-op
     let again = cli(port, &["submit", spec.to_str().unwrap()], &[]);
     assert_eq!(stdout(&again).trim(), id);

@@ -106,6 +106,17 @@ pub enum Bucket {
 
 pub const BUCKETS: usize = 8;
 
+/// Every name `JobState::name` returns, in lifecycle order.
+pub const STATE_NAMES: [&str; 7] = [
+    "blocked",
+    "ready",
+    "leased",
+    "succeeded",
+    "failed",
+    "skipped",
+    "cancelled",
+];
+
 impl JobState {
     pub fn bucket(&self) -> Bucket {
         match self {

@@ -524,21 +524,11 @@ impl Owner {
         } else {
             vec![self.resolve_campaign(&f.campaign)?]
         };
-        let valid = [
-            "",
-            "blocked",
-            "ready",
-            "leased",
-            "succeeded",
-            "failed",
-            "skipped",
-            "cancelled",
-        ];
-        if !valid.contains(&f.state.as_str()) {
+        if !f.state.is_empty() && !crate::job::STATE_NAMES.contains(&f.state.as_str()) {
             return Err(CoordError::InvalidArgument(format!(
                 "unknown state `{}`: use one of {}",
                 f.state,
-                valid[1..].join(", ")
+                crate::job::STATE_NAMES.join(", ")
             )));
         }
         let mut out = Vec::new();
