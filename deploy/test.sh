@@ -19,5 +19,7 @@ if [ ${#need_apt[@]} -gt 0 ]; then
 fi
 
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}"
-# `cargo test --workspace` builds every binary too (the end-to-end tests run them), with the test feature set
+# the end-to-end tests in tests/ run the real `coordinator` and `worker` binaries; `cargo test` only builds the
+# binaries of the package under test, so build them first (same profile: dependencies build once)
+cargo build --release --workspace --bins
 cargo test --release --workspace
