@@ -665,33 +665,15 @@ pub fn expert_config(
         Preset::Reference => cacti_models::ExpertConfig::reference(),
         Preset::Fast => cacti_models::ExpertConfig::fast(),
     };
-    let mut v = serde_json::to_value(&base).map_err(|e| (None, e.to_string()))?;
-    let obj = v
-        .as_object_mut()
-        .ok_or((None, "recipe is not a table".to_string()))?;
+    let mut overrides = Vec::with_capacity(c.npg.len() + 1);
     for (key, value) in &c.npg {
-        if !obj.contains_key(key) {
-            let known: Vec<&String> = obj.keys().collect();
-            return Err((
-                Some(key.clone()),
-                format!(
-                    "unknown recipe field; known fields: {}",
-                    known
-                        .iter()
-                        .map(|k| k.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                ),
-            ));
-        }
         let json = serde_json::to_value(value).map_err(|e| (Some(key.clone()), e.to_string()))?;
-        obj.insert(key.clone(), json);
+        overrides.push((key.as_str(), json));
     }
-    obj.insert("success_filter".into(), serde_json::json!(c.success_filter));
-    let cfg: cacti_models::ExpertConfig =
-        serde_json::from_value(v).map_err(|e| (None, e.to_string()))?;
-    cfg.validate()
-        .map_err(|e| (Some(e.field.to_string()), e.reason.clone()))?;
+    overrides.push(("success_filter", serde_json::json!(c.success_filter)));
+    let cfg = base
+        .with_overrides(overrides)
+        .map_err(|e| (e.field, e.reason))?;
     Ok(cfg)
 }
 

@@ -3,7 +3,9 @@
 //! `median_core_s=<f> accepted_frac=<f>` (median over accepted experts' core-seconds).
 
 use crate::config::ExpertConfig;
-use crate::expert::train_expert;
+use crate::expert::{KitchenBatch, train_expert};
+use crate::rng::mix;
+use crate::rollout::collect;
 use cacti_sim::Task;
 use std::fmt;
 
@@ -21,6 +23,9 @@ pub struct PairOutcome {
     pub demo_success: Option<f64>,
     pub core_seconds: f64,
     pub wall_seconds: f64,
+    /// Success of the returned expert on `recheck` more fresh episodes (the filter's check of
+    /// itself: how often 30 evaluation episodes mislead), when asked for.
+    pub recheck_success: Option<f64>,
     pub error: Option<String>,
 }
 
@@ -56,13 +61,42 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
-/// Train one expert per pair (seed 0), one after another, each on all of rayon's threads.
-pub fn run_expert_bench(pairs: &[(Task, u64)], cfg: &ExpertConfig) -> ExpertBenchReport {
+/// Success of an expert's weights on `episodes` fresh episodes (seeds no training or
+/// evaluation uses).
+pub fn recheck(
+    weights: &[u8],
+    cfg: &ExpertConfig,
+    task: Task,
+    layout_seed: u64,
+    episodes: usize,
+) -> Result<f64, crate::ModelError> {
+    let policy = crate::load_policy(weights)?;
+    let env_cfg = cacti_sim::EnvConfig {
+        action_mode: cfg.action_mode.to_sim(),
+        ..cacti_sim::EnvConfig::default()
+    };
+    let mut env = KitchenBatch::new(task, layout_seed, episodes, env_cfg);
+    let seeds: Vec<u64> = (0..episodes as u64)
+        .map(|i| mix(&[0x7ec4_ec4, layout_seed, i]))
+        .collect();
+    Ok(collect(&policy, &mut env, &seeds, None).success_rate())
+}
+
+/// Train one expert per pair (seed 0), one after another, each on all of rayon's threads;
+/// `recheck` > 0 evaluates each returned expert on that many more fresh episodes.
+pub fn run_expert_bench(
+    pairs: &[(Task, u64)],
+    cfg: &ExpertConfig,
+    recheck_episodes: usize,
+) -> ExpertBenchReport {
     let mut out = Vec::new();
     for &(task, layout_seed) in pairs {
         let r = train_expert(cfg, task, layout_seed, 0, &mut |_| true);
         out.push(match r {
             Ok(r) => PairOutcome {
+                recheck_success: (recheck_episodes > 0)
+                    .then(|| recheck(&r.weights, cfg, task, layout_seed, recheck_episodes).ok())
+                    .flatten(),
                 task,
                 layout_seed,
                 success: Some(r.eval_success),
@@ -84,6 +118,7 @@ pub fn run_expert_bench(pairs: &[(Task, u64)], cfg: &ExpertConfig) -> ExpertBenc
                 demo_success: None,
                 core_seconds: 0.0,
                 wall_seconds: 0.0,
+                recheck_success: None,
                 error: Some(e.to_string()),
             },
         });
@@ -106,14 +141,14 @@ impl fmt::Display for ExpertBenchReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "cacti-models expert benchmark: {} pairs, {} threads; core-s = process CPU seconds",
+            "cacti-models expert benchmark: {} pairs, {} threads; core-s = CPU seconds of the training's threads",
             self.pairs.len(),
             self.threads
         )?;
         writeln!(
             f,
-            "{:<12} {:>7} {:>8} {:>9} {:>9} {:>6} {:>9} {:>8}",
-            "task", "layout", "success", "selected", "accepted", "iters", "core_s", "demo_ok"
+            "{:<12} {:>7} {:>8} {:>9} {:>9} {:>6} {:>9} {:>8} {:>8}",
+            "task", "layout", "success", "selected", "accepted", "iters", "core_s", "demo_ok", "recheck"
         )?;
         for p in &self.pairs {
             let s = p.success.map_or("error".to_string(), |s| format!("{s:.3}"));
@@ -123,9 +158,12 @@ impl fmt::Display for ExpertBenchReport {
             let d = p
                 .demo_success
                 .map_or("-".to_string(), |s| format!("{s:.2}"));
+            let rc = p
+                .recheck_success
+                .map_or("-".to_string(), |s| format!("{s:.3}"));
             writeln!(
                 f,
-                "{:<12} {:>7} {:>8} {:>9} {:>9} {:>6} {:>9.1} {:>8}{}",
+                "{:<12} {:>7} {:>8} {:>9} {:>9} {:>6} {:>9.1} {:>8} {:>8}{}",
                 p.task.name(),
                 p.layout_seed,
                 s,
@@ -134,6 +172,7 @@ impl fmt::Display for ExpertBenchReport {
                 p.iterations,
                 p.core_seconds,
                 d,
+                rc,
                 p.error
                     .as_ref()
                     .map_or(String::new(), |e| format!("  ({e})"))

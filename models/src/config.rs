@@ -32,6 +32,14 @@ pub struct ConfigError {
     pub reason: String,
 }
 
+/// A recipe override that cannot be applied; `field` names it when one is to blame.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("{}{reason}", field.as_ref().map(|f| format!("`{f}`: ")).unwrap_or_default())]
+pub struct OverrideError {
+    pub field: Option<String>,
+    pub reason: String,
+}
+
 /// Everything that decides how one expert is trained. Defaults are the reference recipe.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -165,6 +173,45 @@ impl ExpertConfig {
             dapg_lambda1: 0.95,
             ..ExpertConfig::default()
         }
+    }
+
+    /// This config with some fields replaced by JSON values (a campaign's `[collect.npg]`, a
+    /// bench's `--set`), then validated. The error names the field: unknown (with the known
+    /// ones listed), of the wrong type, or with a bad value.
+    pub fn with_overrides<'a>(
+        &self,
+        overrides: impl IntoIterator<Item = (&'a str, serde_json::Value)>,
+    ) -> Result<ExpertConfig, OverrideError> {
+        let mut v = serde_json::to_value(self).expect("a config serialises");
+        let obj = v.as_object_mut().expect("a config is a table");
+        for (key, value) in overrides {
+            let Some(slot) = obj.get_mut(key) else {
+                let known: Vec<&str> = obj.keys().map(String::as_str).collect();
+                return Err(OverrideError {
+                    field: Some(key.to_string()),
+                    reason: format!("unknown recipe field; known fields: {}", known.join(", ")),
+                });
+            };
+            // check the type field by field, so the error names the field
+            let mut one = serde_json::Map::new();
+            one.insert(key.to_string(), value.clone());
+            if let Err(e) = serde_json::from_value::<ExpertConfig>(serde_json::Value::Object(one)) {
+                return Err(OverrideError {
+                    field: Some(key.to_string()),
+                    reason: e.to_string(),
+                });
+            }
+            *slot = value;
+        }
+        let cfg: ExpertConfig = serde_json::from_value(v).map_err(|e| OverrideError {
+            field: None,
+            reason: e.to_string(),
+        })?;
+        cfg.validate().map_err(|e| OverrideError {
+            field: Some(e.field.to_string()),
+            reason: e.reason,
+        })?;
+        Ok(cfg)
     }
 
     /// Check every field; the error names the first bad one.
@@ -307,5 +354,28 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(c.validate().unwrap_err().field, "policy_hidden");
+    }
+
+    #[test]
+    fn overrides_replace_fields_and_name_bad_ones() {
+        let base = ExpertConfig::fast();
+        let c = base
+            .with_overrides([("trajectories", serde_json::json!(12))])
+            .unwrap();
+        assert_eq!(c.trajectories, 12);
+        assert_eq!(c.demo_episodes, base.demo_episodes);
+        let e = base
+            .with_overrides([("trajectorys", serde_json::json!(12))])
+            .unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("trajectorys"));
+        assert!(e.reason.contains("known fields"), "{e}");
+        let e = base
+            .with_overrides([("trajectories", serde_json::json!("many"))])
+            .unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("trajectories"));
+        let e = base
+            .with_overrides([("gamma", serde_json::json!(2.0))])
+            .unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("gamma"));
     }
 }

@@ -12,11 +12,18 @@ use crate::policy::Policy;
 use crate::rng::{Rng, mix};
 use crate::rollout::{BatchEnv, StepOut, collect};
 use crate::weights::save_policy;
-use cacti_sim::scripted::ScriptedExpert;
+use cacti_sim::scripted::{PlanVariant, ScriptedExpert};
 use cacti_sim::{Env, EnvConfig, EnvSpec, OBS_DIM, Task, VecEnv};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
+
+/// Evaluation rounds (of `eval_rollouts` episodes each) that confirm a success at the stopping
+/// threshold.
+pub const CONFIRM_ROUNDS: usize = 3;
+
+/// Noiseless scripted episodes that pick the demos' plan variant.
+const DEMO_PROBES: u64 = 6;
 
 /// The kitchen's VecEnv as a [`BatchEnv`] (per-environment errors end that episode).
 pub struct KitchenBatch {
@@ -122,31 +129,47 @@ pub struct ExpertResult {
     pub iterations: usize,
     /// Success of the scripted controller on the demo episodes (when demos were used).
     pub demo_success: Option<f64>,
-    /// Process CPU seconds (user + system) spent, all threads: the core-seconds used.
+    /// CPU seconds (user + system) of the training's threads (see [`pool_cpu_seconds`]).
     pub core_seconds: f64,
     pub wall_seconds: f64,
     pub threads: usize,
 }
 
-/// CPU seconds (user + system) of this process so far.
-pub fn process_cpu_seconds() -> f64 {
-    // SAFETY: getrusage writes into the zeroed struct we pass; RUSAGE_SELF is always valid.
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+/// CPU seconds (user + system) of the calling thread so far.
+pub fn thread_cpu_seconds() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we pass; the clock id is always valid on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
     if rc != 0 {
         return 0.0;
     }
-    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
-    t(ru.ru_utime) + t(ru.ru_stime)
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// CPU seconds used so far by the threads a training runs on: every thread of the current rayon
+/// pool (the job's own pool inside a worker, the global one otherwise) plus the calling thread
+/// when it is not one of them. Other jobs in the same process are not counted, so concurrent
+/// jobs do not inflate each other's core-seconds.
+pub fn pool_cpu_seconds() -> f64 {
+    let pool: f64 = rayon::broadcast(|_| thread_cpu_seconds()).iter().sum();
+    match rayon::current_thread_index() {
+        Some(_) => pool,
+        None => pool + thread_cpu_seconds(),
+    }
 }
 
 /// Scripted demos: (obs, clean expert actions) and the success rate of the executed episodes.
 /// Without a learner the scripted controller acts (plus noise) and only successful episodes
 /// are kept; with a learner (DAgger) the learner's mean action (plus noise) is executed, every
 /// visited state is labelled with the scripted controller's action, and all are kept.
+#[allow(clippy::too_many_arguments)]
 pub fn collect_demos(
     task: Task,
     layout_seed: u64,
+    variant: PlanVariant,
     seeds: &[u64],
     action_noise: f64,
     config: EnvConfig,
@@ -156,7 +179,7 @@ pub fn collect_demos(
         .par_iter()
         .map(|&s| {
             let mut env = Env::new(task, layout_seed, s, config);
-            let mut expert = ScriptedExpert::new(&env);
+            let mut expert = ScriptedExpert::with_variant(&env, variant);
             let mut rng = Rng::new(mix(&[s, 0xde30]));
             let (mut o, mut a) = (Vec::new(), Vec::new());
             let mut obs = env.observation();
@@ -191,6 +214,41 @@ pub fn collect_demos(
     (obs, act, ok as f64 / seeds.len().max(1) as f64)
 }
 
+/// The scripted plan variant the demos of a layout use: the first of [`PlanVariant::ALL`] with
+/// the most noiseless successes on the probe episodes (the default plan when it solves them
+/// all). One variant per layout keeps the demos of one mode, which cloning needs.
+pub fn choose_variant(
+    task: Task,
+    layout_seed: u64,
+    probe_seeds: &[u64],
+    config: EnvConfig,
+) -> PlanVariant {
+    let mut best = (0, PlanVariant::DEFAULT);
+    for v in PlanVariant::ALL {
+        let ok = probe_seeds
+            .par_iter()
+            .filter(|&&s| {
+                let mut env = Env::new(task, layout_seed, s, config);
+                let mut expert = ScriptedExpert::with_variant(&env, v);
+                while env.t() < config.horizon {
+                    let a = expert.act(&env);
+                    if env.step(&a).is_err() {
+                        return false;
+                    }
+                }
+                env.success()
+            })
+            .count();
+        if ok > best.0 {
+            best = (ok, v);
+        }
+        if ok == probe_seeds.len() {
+            break;
+        }
+    }
+    best.1
+}
+
 fn settings(cfg: &ExpertConfig) -> NpgSettings {
     NpgSettings {
         gamma: cfg.gamma,
@@ -221,7 +279,8 @@ fn clone_policy(
     cfg: &ExpertConfig,
     task: Task,
     layout_seed: u64,
-    seed: u64,
+    variant: PlanVariant,
+    pair_seed: u64,
     candidate: u64,
     env_cfg: EnvConfig,
     demo_obs: &mut Vec<f64>,
@@ -237,10 +296,18 @@ fn clone_policy(
     behaviour_clone(&mut policy, demo_obs, demo_act, e, lr, b, rng);
     for round in 0..cfg.dagger_rounds {
         let seeds: Vec<u64> = (0..cfg.dagger_episodes as u64)
-            .map(|i| mix(&[seed, 4, candidate, round as u64, i]))
+            .map(|i| mix(&[pair_seed, 4, candidate, round as u64, i]))
             .collect();
         let noise = cfg.demo_action_noise;
-        let (o, a, _) = collect_demos(task, layout_seed, &seeds, noise, env_cfg, Some(&policy));
+        let (o, a, _) = collect_demos(
+            task,
+            layout_seed,
+            variant,
+            &seeds,
+            noise,
+            env_cfg,
+            Some(&policy),
+        );
         demo_obs.extend(o);
         demo_act.extend(a);
         behaviour_clone(
@@ -276,8 +343,8 @@ pub fn train_expert(
 ) -> Result<ExpertResult, ModelError> {
     cfg.validate()?;
     let t0 = Instant::now();
-    let cpu0 = process_cpu_seconds();
-    let core_s = || process_cpu_seconds() - cpu0;
+    let cpu0 = pool_cpu_seconds();
+    let core_s = || pool_cpu_seconds() - cpu0;
     let env_cfg = EnvConfig {
         action_mode: cfg.action_mode.to_sim(),
         ..EnvConfig::default()
@@ -293,15 +360,19 @@ pub fn train_expert(
         &mut rng,
     );
     let mut eval_env = KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg);
-    // Every evaluation runs on fresh episodes. A success at the stopping threshold is
-    // confirmed on as many fresh episodes again and the pooled rate decides (one 30-episode
-    // evaluation passes too easily by luck). Returns (success, mean return).
+    // Every episode set is drawn for this (task, layout, seed), so experts of a campaign are
+    // judged on independent samples (a set shared by every pair makes their errors correlated).
+    let pair_seed = mix(&[seed, layout_seed, task.index() as u64]);
+    // Every evaluation runs on fresh episodes. A success at the stopping threshold is confirmed
+    // on CONFIRM_ROUNDS x eval_rollouts fresh episodes, and the confirmation alone scores the
+    // policy: the first run is biased upward, since it is what singled the policy out.
+    // Returns (success, mean return).
     let mut evals = 0u64;
     let mut assess = |p: &Policy, env: &mut KitchenBatch| -> (f64, f64) {
         let mut run = || {
             evals += 1;
             let seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
-                .map(|i| mix(&[seed, 2, evals, i]))
+                .map(|i| mix(&[pair_seed, 2, evals, i]))
                 .collect();
             let ev = collect(p, env, &seeds, None);
             (ev.success_rate(), ev.mean_return())
@@ -310,20 +381,28 @@ pub fn train_expert(
         if first.0 < cfg.stop_success {
             return first;
         }
-        let again = run();
-        (0.5 * (first.0 + again.0), 0.5 * (first.1 + again.1))
+        let (mut sr, mut ret) = (0.0, 0.0);
+        for _ in 0..CONFIRM_ROUNDS {
+            let (s, r) = run();
+            sr += s / CONFIRM_ROUNDS as f64;
+            ret += r / CONFIRM_ROUNDS as f64;
+        }
+        (sr, ret)
     };
     let mut curve = Vec::new();
 
     // Demo-augmented initialisation: up to `bc_candidates` cloned policies, kept best.
     let mut demo_success = None;
+    let mut variant = PlanVariant::DEFAULT;
     let (mut demo_obs, mut demo_act) = (Vec::new(), Vec::new());
     if cfg.demo_episodes > 0 {
         let seeds: Vec<u64> = (0..cfg.demo_episodes as u64)
-            .map(|i| mix(&[seed, 3, i]))
+            .map(|i| mix(&[pair_seed, 3, i]))
             .collect();
+        let probe: Vec<u64> = (0..DEMO_PROBES).map(|i| mix(&[pair_seed, 6, i])).collect();
+        variant = choose_variant(task, layout_seed, &probe, env_cfg);
         let noise = cfg.demo_action_noise;
-        let (o, a, s) = collect_demos(task, layout_seed, &seeds, noise, env_cfg, None);
+        let (o, a, s) = collect_demos(task, layout_seed, variant, &seeds, noise, env_cfg, None);
         demo_success = Some(s);
         demo_obs = o;
         demo_act = a;
@@ -338,7 +417,8 @@ pub fn train_expert(
                 cfg,
                 task,
                 layout_seed,
-                seed,
+                variant,
+                pair_seed,
                 c,
                 env_cfg,
                 &mut o,
@@ -389,7 +469,7 @@ pub fn train_expert(
     while best.0 < cfg.stop_success && iterations < cfg.max_iterations {
         let it = iterations;
         let seeds: Vec<u64> = (0..cfg.trajectories as u64)
-            .map(|j| mix(&[seed, 1, it as u64, j]))
+            .map(|j| mix(&[pair_seed, 1, it as u64, j]))
             .collect();
         let mut noise: Vec<Rng> = seeds.iter().map(|&s| Rng::new(mix(&[s, 0xac7]))).collect();
         let paths = collect(&policy, &mut train_env, &seeds, Some(&mut noise));
@@ -430,7 +510,7 @@ pub fn train_expert(
         }
     }
     let final_seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
-        .map(|i| mix(&[seed, 5, i]))
+        .map(|i| mix(&[pair_seed, 5, i]))
         .collect();
     let eval_success = collect(&best.1, &mut eval_env, &final_seeds, None).success_rate();
     Ok(ExpertResult {

@@ -37,7 +37,7 @@ pub mod rng;
 pub mod rollout;
 pub mod weights;
 
-pub use config::{ConfigError, ExpertActionMode, ExpertConfig};
+pub use config::{ConfigError, ExpertActionMode, ExpertConfig, OverrideError};
 pub use error::ModelError;
 pub use expert::{ExpertResult, IterStats, train_expert};
 pub use policy::Policy;

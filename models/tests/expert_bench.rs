@@ -43,7 +43,7 @@ fn pairs() -> Vec<(Task, u64)> {
 fn expert_bench() {
     let cfg = config();
     println!("config: {}", serde_json::to_string(&cfg).unwrap());
-    let report = run_expert_bench(&pairs(), &cfg);
+    let report = run_expert_bench(&pairs(), &cfg, 0);
     println!("{report}");
 }
 

@@ -13,12 +13,22 @@ pub enum BenchCmd {
         /// Recipe: `fast` (scripted demos + BC + NPG) or `reference` (mjrl NPG with CACTI's settings).
         #[arg(long, default_value = "fast")]
         preset: String,
-        /// Layouts per task (the first training seeds).
+        /// Layouts per task: training seeds from `--first-layout` on.
         #[arg(long, default_value_t = 1)]
         layouts: u64,
+        /// Offset of the first layout within the training seeds.
+        #[arg(long, default_value_t = 0)]
+        first_layout: u64,
         /// Only these tasks (comma-separated names); default all 18.
         #[arg(long, value_delimiter = ',')]
         tasks: Vec<String>,
+        /// Recipe overrides, as in a campaign's `[collect.npg]`: `--set dagger_rounds=2` (JSON values; anything
+        /// that is not JSON is a string). Repeatable.
+        #[arg(long = "set", value_name = "FIELD=VALUE")]
+        overrides: Vec<String>,
+        /// Evaluate each returned expert on this many more fresh episodes (0 = no recheck).
+        #[arg(long, default_value_t = 0)]
+        recheck: usize,
     },
     /// Frames per second of the renderer at a resolution: the kitchen alone, then with physics stepping and
     /// shard recording included (the `render` job's loop); also the shard's bytes per frame.
@@ -159,13 +169,27 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
         BenchCmd::Expert {
             preset,
             layouts,
+            first_layout,
             tasks,
+            overrides,
+            recheck,
         } => {
-            let cfg = match preset.as_str() {
+            let base = match preset.as_str() {
                 "fast" => cacti_models::ExpertConfig::fast(),
                 "reference" => cacti_models::ExpertConfig::reference(),
                 other => return Err(format!("unknown --preset `{other}`: use fast or reference")),
             };
+            let mut parsed = Vec::new();
+            for o in &overrides {
+                let (k, v) = o
+                    .split_once('=')
+                    .ok_or_else(|| format!("--set `{o}`: expected FIELD=VALUE"))?;
+                let v = serde_json::from_str(v).unwrap_or_else(|_| serde_json::json!(v));
+                parsed.push((k.trim(), v));
+            }
+            let cfg = base
+                .with_overrides(parsed)
+                .map_err(|e| format!("--set: {e}"))?;
             if layouts == 0 {
                 return Err("--layouts must be at least 1".into());
             }
@@ -178,9 +202,12 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             }
             let pairs: Vec<(cacti_sim::Task, u64)> = chosen
                 .iter()
-                .flat_map(|&t| (0..layouts).map(move |i| (t, cacti_sim::TRAIN_SEEDS.start + i)))
+                .flat_map(|&t| {
+                    (first_layout..first_layout + layouts)
+                        .map(move |i| (t, cacti_sim::TRAIN_SEEDS.start + i))
+                })
                 .collect();
-            let report = cacti_models::bench::run_expert_bench(&pairs, &cfg);
+            let report = cacti_models::bench::run_expert_bench(&pairs, &cfg, recheck);
             println!("{report}");
             Ok(())
         }
