@@ -74,6 +74,7 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     }
     let looks: Vec<VisualParams> = (0..8).map(VisualParams::random).collect();
     let mut frames = 0usize;
+    let mut out = Vec::new();
     let t = Instant::now();
     let mut round = 0;
     while t.elapsed().as_secs_f64() < seconds {
@@ -88,7 +89,9 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
                 })
             })
             .collect();
-        frames += r.render(&reqs).map_err(|e| e.to_string())?.len() / r.frame_bytes();
+        out.clear();
+        r.render_into(&reqs, &mut out).map_err(|e| e.to_string())?;
+        frames += out.len() / r.frame_bytes();
         round += 1;
     }
     let fps = frames as f64 / t.elapsed().as_secs_f64();

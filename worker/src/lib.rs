@@ -10,3 +10,16 @@ pub use runtime::{Summary, WorkerConfig, run};
 pub use cacti_proto::common::{init_logging, read_token, shutdown_signal};
 
 pub mod bench;
+
+/// Tells the allocator to keep freed memory for reuse rather than hand it back to the OS at once. The software
+/// renderer's driver allocates and frees megabytes per submission; with glibc's defaults every batch faulted those
+/// pages in afresh (about 370k page faults in a 2 s `bench render`, a fifth of its CPU time). The cost is that a
+/// worker's resident memory stays near its peak.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator tunables; called first thing in main, before other threads exist.
+    unsafe {
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+    }
+}

@@ -75,6 +75,7 @@ fn hostname() -> String {
 }
 
 fn main() -> ExitCode {
+    cacti_worker::keep_freed_memory();
     cacti_worker::init_logging();
     let cli = Cli::parse();
     if let Some(Cmd::Bench { what }) = cli.cmd {

@@ -72,23 +72,134 @@ pub struct Renderer {
     device: wgpu::Device,
     queue: wgpu::Queue,
     pipeline: wgpu::RenderPipeline,
-    bind_group: wgpu::BindGroup,
-    frames_buf: wgpu::Buffer,
-    insts_buf: wgpu::Buffer,
     vertex_buf: wgpu::Buffer,
     index_buf: wgpu::Buffer,
     meshes: [MeshRange; 3],
-    color: wgpu::Texture,
-    color_view: wgpu::TextureView,
-    depth_view: wgpu::TextureView,
-    readback: wgpu::Buffer,
+    /// Two sets of targets: batch k+1 is set up while batch k is still being rasterized.
+    slots: [Slot; 2],
     cols: u32,
-    rows: u32,
     padded_row: u32,
     adapter: String,
     // per-submission scratch, reused
     frames: Vec<FrameGpu>,
     insts: [Vec<InstGpu>; 3],
+    all: Vec<InstGpu>,
+}
+
+/// What one batch in flight owns: its inputs, its atlas and depth targets, and its readback buffer.
+struct Slot {
+    frames_buf: wgpu::Buffer,
+    insts_buf: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    color: wgpu::Texture,
+    color_view: wgpu::TextureView,
+    depth_view: wgpu::TextureView,
+    readback: wgpu::Buffer,
+}
+
+impl Slot {
+    fn new(
+        device: &wgpu::Device,
+        layout: &wgpu::BindGroupLayout,
+        texs_buf: &wgpu::Buffer,
+        size: wgpu::Extent3d,
+        padded_row: u32,
+    ) -> Slot {
+        let frames_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("frames"),
+            size: (256 * std::mem::size_of::<FrameGpu>()) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let insts_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("instances"),
+            size: (MAX_INSTANCES * std::mem::size_of::<InstGpu>()) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        fn entry(binding: u32, buf: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
+            wgpu::BindGroupEntry {
+                binding,
+                resource: buf.as_entire_binding(),
+            }
+        }
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout,
+            entries: &[
+                entry(0, &frames_buf),
+                entry(1, &insts_buf),
+                entry(2, texs_buf),
+            ],
+        });
+        let target = |label, format, usage| {
+            device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            })
+        };
+        let color = target(
+            "atlas",
+            wgpu::TextureFormat::Rgba8Unorm,
+            wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+        );
+        let depth = target(
+            "depth",
+            wgpu::TextureFormat::Depth32Float,
+            wgpu::TextureUsages::RENDER_ATTACHMENT,
+        );
+        let readback = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: (padded_row * size.height) as u64,
+            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+            mapped_at_creation: false,
+        });
+        Slot {
+            color_view: color.create_view(&Default::default()),
+            depth_view: depth.create_view(&Default::default()),
+            frames_buf,
+            insts_buf,
+            bind_group,
+            color,
+            readback,
+        }
+    }
+}
+
+/// The six planes of a view-projection's frustum (wgpu clip space, depth 0..1), normalised.
+struct Frustum([[f32; 4]; 6]);
+
+impl Frustum {
+    fn from_view_proj(vp: &[[f32; 4]; 4]) -> Frustum {
+        let row = |r: usize| [vp[0][r], vp[1][r], vp[2][r], vp[3][r]];
+        let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+        let add = |a: [f32; 4], b: [f32; 4], k: f32| {
+            let p = [a[0] + k * b[0], a[1] + k * b[1], a[2] + k * b[2], a[3] + k * b[3]];
+            let n = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-12);
+            [p[0] / n, p[1] / n, p[2] / n, p[3] / n]
+        };
+        Frustum([
+            add(r3, r0, 1.0),
+            add(r3, r0, -1.0),
+            add(r3, r1, 1.0),
+            add(r3, r1, -1.0),
+            add(r2, r2, 0.0),
+            add(r3, r2, -1.0),
+        ])
+    }
+
+    /// False when a sphere lies wholly outside one of the planes.
+    fn may_see(&self, c: [f32; 3], radius: f32) -> bool {
+        self.0
+            .iter()
+            .all(|p| p[0] * c[0] + p[1] * c[1] + p[2] * c[2] + p[3] >= -radius)
+    }
 }
 
 fn look_at(eye: [f32; 3], target: [f32; 3]) -> [[f32; 4]; 4] {
@@ -204,21 +315,21 @@ impl Renderer {
             contents: bytemuck::cast_slice(&idx),
             usage: wgpu::BufferUsages::INDEX,
         });
-        let frames_buf = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("frames"),
-            size: (256 * std::mem::size_of::<FrameGpu>()) as u64,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let insts_buf = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("instances"),
-            size: (MAX_INSTANCES * std::mem::size_of::<InstGpu>()) as u64,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
+        let table: Vec<[[f32; 4]; 3]> = (0..16)
+            .map(|i| {
+                super::visual::TEXTURES
+                    .get(i)
+                    .map_or(super::visual::Texture::Plain.weights(), |t| t.weights())
+            })
+            .collect();
+        let texs_buf = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("textures"),
+            contents: bytemuck::cast_slice(&table),
+            usage: wgpu::BufferUsages::STORAGE,
         });
         let storage = |binding| wgpu::BindGroupLayoutEntry {
             binding,
-            visibility: wgpu::ShaderStages::VERTEX | wgpu::ShaderStages::FRAGMENT,
+            visibility: wgpu::ShaderStages::VERTEX,
             ty: wgpu::BindingType::Buffer {
                 ty: wgpu::BufferBindingType::Storage { read_only: true },
                 has_dynamic_offset: false,
@@ -228,21 +339,7 @@ impl Renderer {
         };
         let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: None,
-            entries: &[storage(0), storage(1)],
-        });
-        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: None,
-            layout: &bgl,
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: frames_buf.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: insts_buf.as_entire_binding(),
-                },
-            ],
+            entries: &[storage(0), storage(1), storage(2)],
         });
         let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: None,
@@ -295,54 +392,23 @@ impl Renderer {
             height: rows * cfg.height,
             depth_or_array_layers: 1,
         };
-        let color = device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("atlas"),
-            size,
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba8Unorm,
-            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
-            view_formats: &[],
-        });
-        let depth = device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("depth"),
-            size,
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Depth32Float,
-            usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
-            view_formats: &[],
-        });
         let padded_row = (size.width * 4).div_ceil(256) * 256;
-        let readback = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: (padded_row * size.height) as u64,
-            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
-            mapped_at_creation: false,
-        });
+        let slots = [0, 1].map(|_| Slot::new(&device, &bgl, &texs_buf, size, padded_row));
         Ok(Renderer {
-            color_view: color.create_view(&Default::default()),
-            depth_view: depth.create_view(&Default::default()),
             cfg: RenderConfig { batch, ..cfg },
             device,
             queue,
             pipeline,
-            bind_group,
-            frames_buf,
-            insts_buf,
             vertex_buf,
             index_buf,
             meshes,
-            color,
-            readback,
+            slots,
             cols,
-            rows,
             padded_row,
             adapter: adapter_name,
             frames: Vec::new(),
             insts: [Vec::new(), Vec::new(), Vec::new()],
+            all: Vec::new(),
         })
     }
 
@@ -386,7 +452,24 @@ impl Renderer {
             light_color: [v.light_color[0], v.light_color[1], v.light_color[2], 1.0],
             ambient: [v.ambient[0], v.ambient[1], v.ambient[2], 1.0],
         });
+        let starts = [self.insts[0].len(), self.insts[1].len(), self.insts[2].len()];
+        let frustum = Frustum::from_view_proj(&vp);
         for part in &f.scene.parts {
+            // parts wholly outside the view cost vertex work and nothing else: leave them out
+            let radius = match part.shape {
+                Shape::Box { half_extents: h } => (h[0] * h[0] + h[1] * h[1] + h[2] * h[2]).sqrt(),
+                Shape::Cylinder {
+                    radius: r,
+                    half_height: hh,
+                } => (r * r + hh * hh).sqrt(),
+                Shape::Capsule {
+                    radius: r,
+                    half_height: hh,
+                } => r + hh,
+            };
+            if !frustum.may_see(part.pose.translation, radius) {
+                continue;
+            }
             let s = v
                 .surfaces
                 .get(part.material.id() as usize)
@@ -433,23 +516,63 @@ impl Renderer {
                 }
             }
         }
+        // front to back, so the depth test rejects hidden pixels before they are shaded
+        let d2 = |i: &InstGpu| {
+            let d = [i.t[0] - eye[0], i.t[1] - eye[1], i.t[2] - eye[2]];
+            d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        };
+        for (v, &from) in self.insts.iter_mut().zip(&starts) {
+            v[from..].sort_unstable_by(|a, b| d2(a).total_cmp(&d2(b)));
+        }
         Ok(())
     }
 
     /// Draws the frames, `batch` per submission, and returns them as RGB8, frame after frame, row-major.
     pub fn render(&mut self, requests: &[FrameRequest]) -> Result<Vec<u8>, RenderError> {
-        let mut out = Vec::with_capacity(requests.len() * self.frame_bytes());
-        for chunk in requests.chunks(self.cfg.batch) {
-            self.render_batch(chunk, &mut out)?;
-        }
+        let mut out = Vec::new();
+        self.render_into(requests, &mut out)?;
         Ok(out)
     }
 
-    fn render_batch(
+    /// Like [`Renderer::render`], appending the frames to `out` (reuse it to keep the loop allocation-free).
+    /// Batches are pipelined over the two slots: batch k+1 is set up and submitted before batch k is read back.
+    pub fn render_into(
         &mut self,
-        chunk: &[FrameRequest],
+        requests: &[FrameRequest],
         out: &mut Vec<u8>,
     ) -> Result<(), RenderError> {
+        out.reserve(requests.len() * self.frame_bytes());
+        let mut pending: Option<(usize, usize)> = None;
+        for (i, chunk) in requests.chunks(self.cfg.batch).enumerate() {
+            let slot = i % 2;
+            let ranges = self.prepare(chunk, slot)?;
+            let mut enc = self.device.create_command_encoder(&Default::default());
+            self.encode_pass(&mut enc, slot, chunk.len(), &ranges);
+            if let Some((ps, pn)) = pending {
+                self.encode_copy(&mut enc, ps, pn);
+            }
+            self.queue.submit([enc.finish()]);
+            if let Some((ps, pn)) = pending.take() {
+                self.read_back(ps, pn, out)?;
+            }
+            pending = Some((slot, chunk.len()));
+        }
+        if let Some((ps, pn)) = pending {
+            let mut enc = self.device.create_command_encoder(&Default::default());
+            self.encode_copy(&mut enc, ps, pn);
+            self.queue.submit([enc.finish()]);
+            self.read_back(ps, pn, out)?;
+        }
+        Ok(())
+    }
+
+    /// Builds the batch's frames and instances and uploads them into the slot's buffers; returns, per mesh, the
+    /// range of its instances in the upload, and per frame and mesh, that frame's range within it.
+    fn prepare(
+        &mut self,
+        chunk: &[FrameRequest],
+        slot: usize,
+    ) -> Result<([(u32, u32); 3], Vec<[(u32, u32); 3]>), RenderError> {
         self.frames.clear();
         for v in &mut self.insts {
             v.clear();
@@ -464,81 +587,93 @@ impl Renderer {
             )));
         }
         // instances of each mesh are contiguous; frames are told apart by the index stored in each instance
-        let mut all = Vec::with_capacity(total);
+        self.all.clear();
         let mut ranges = [(0u32, 0u32); 3];
         for (k, v) in self.insts.iter().enumerate() {
-            ranges[k] = (all.len() as u32, (all.len() + v.len()) as u32);
-            all.extend_from_slice(v);
+            ranges[k] = (self.all.len() as u32, (self.all.len() + v.len()) as u32);
+            self.all.extend_from_slice(v);
         }
+        let s = &self.slots[slot];
         self.queue
-            .write_buffer(&self.frames_buf, 0, bytemuck::cast_slice(&self.frames));
+            .write_buffer(&s.frames_buf, 0, bytemuck::cast_slice(&self.frames));
         self.queue
-            .write_buffer(&self.insts_buf, 0, bytemuck::cast_slice(&all));
-        let mut enc = self.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
-                label: Some("frames"),
-                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: &self.color_view,
-                    resolve_target: None,
-                    depth_slice: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(wgpu::Color {
-                            r: 0.55,
-                            g: 0.6,
-                            b: 0.65,
-                            a: 1.0,
-                        }),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })],
-                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
-                    view: &self.depth_view,
-                    depth_ops: Some(wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(1.0),
-                        store: wgpu::StoreOp::Discard,
+            .write_buffer(&s.insts_buf, 0, bytemuck::cast_slice(&self.all));
+        Ok((ranges, self.per_frame_ranges(chunk.len())))
+    }
+
+    fn encode_pass(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        slot: usize,
+        frames: usize,
+        (ranges, per_frame): &([(u32, u32); 3], Vec<[(u32, u32); 3]>),
+    ) {
+        let s = &self.slots[slot];
+        let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
+            label: Some("frames"),
+            color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                view: &s.color_view,
+                resolve_target: None,
+                depth_slice: None,
+                ops: wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(wgpu::Color {
+                        r: 0.55,
+                        g: 0.6,
+                        b: 0.65,
+                        a: 1.0,
                     }),
-                    stencil_ops: None,
+                    store: wgpu::StoreOp::Store,
+                },
+            })],
+            depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                view: &s.depth_view,
+                depth_ops: Some(wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(1.0),
+                    store: wgpu::StoreOp::Discard,
                 }),
-                timestamp_writes: None,
-                occlusion_query_set: None,
-                multiview_mask: None,
-            });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &self.bind_group, &[]);
-            pass.set_vertex_buffer(0, self.vertex_buf.slice(..));
-            pass.set_index_buffer(self.index_buf.slice(..), wgpu::IndexFormat::Uint32);
-            let (w, h) = (self.cfg.width, self.cfg.height);
-            // every frame draws all instances of each mesh, but only its own survive: the vertex shader places
-            // another frame's instances with that frame's camera, and the viewport clips them to its tile
-            // (instances are grouped per frame below so each draw covers exactly its frame's range)
-            let per_frame = self.per_frame_ranges(chunk.len());
-            for fi in 0..chunk.len() {
-                let (c, r) = (fi as u32 % self.cols, fi as u32 / self.cols);
-                pass.set_viewport((c * w) as f32, (r * h) as f32, w as f32, h as f32, 0.0, 1.0);
-                pass.set_scissor_rect(c * w, r * h, w, h);
-                for (k, m) in self.meshes.iter().enumerate() {
-                    let (a, b) = per_frame[fi][k];
-                    if b > a {
-                        let off = ranges[k].0;
-                        pass.draw_indexed(
-                            m.first_index..m.first_index + m.index_count,
-                            m.base_vertex,
-                            off + a..off + b,
-                        );
-                    }
+                stencil_ops: None,
+            }),
+            timestamp_writes: None,
+            occlusion_query_set: None,
+            multiview_mask: None,
+        });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &s.bind_group, &[]);
+        pass.set_vertex_buffer(0, self.vertex_buf.slice(..));
+        pass.set_index_buffer(self.index_buf.slice(..), wgpu::IndexFormat::Uint32);
+        let (w, h) = (self.cfg.width, self.cfg.height);
+        // one draw per frame and mesh over exactly that frame's instances; the viewport places the frame's tile
+        for (fi, per_mesh) in per_frame.iter().enumerate().take(frames) {
+            let (c, r) = (fi as u32 % self.cols, fi as u32 / self.cols);
+            pass.set_viewport((c * w) as f32, (r * h) as f32, w as f32, h as f32, 0.0, 1.0);
+            pass.set_scissor_rect(c * w, r * h, w, h);
+            for (k, m) in self.meshes.iter().enumerate() {
+                let (a, b) = per_mesh[k];
+                if b > a {
+                    let off = ranges[k].0;
+                    pass.draw_indexed(
+                        m.first_index..m.first_index + m.index_count,
+                        m.base_vertex,
+                        off + a..off + b,
+                    );
                 }
             }
         }
+    }
+
+    /// Copies the rows of tiles a batch of `frames` drew into the slot's readback buffer.
+    fn encode_copy(&self, enc: &mut wgpu::CommandEncoder, slot: usize, frames: usize) {
+        let s = &self.slots[slot];
+        let used_rows = (frames as u32).div_ceil(self.cols);
         enc.copy_texture_to_buffer(
             wgpu::TexelCopyTextureInfo {
-                texture: &self.color,
+                texture: &s.color,
                 mip_level: 0,
                 origin: wgpu::Origin3d::ZERO,
                 aspect: wgpu::TextureAspect::All,
             },
             wgpu::TexelCopyBufferInfo {
-                buffer: &self.readback,
+                buffer: &s.readback,
                 layout: wgpu::TexelCopyBufferLayout {
                     offset: 0,
                     bytes_per_row: Some(self.padded_row),
@@ -547,12 +682,19 @@ impl Renderer {
             },
             wgpu::Extent3d {
                 width: self.cols * self.cfg.width,
-                height: self.rows * self.cfg.height,
+                height: used_rows * self.cfg.height,
                 depth_or_array_layers: 1,
             },
         );
-        self.queue.submit([enc.finish()]);
-        let slice = self.readback.slice(..);
+    }
+
+    /// Waits for a slot's copy, appends its `frames` as RGB8 to `out`, and frees the buffer for the next batch.
+    fn read_back(&self, slot: usize, frames: usize, out: &mut Vec<u8>) -> Result<(), RenderError> {
+        let s = &self.slots[slot];
+        let used_rows = (frames as u32).div_ceil(self.cols);
+        let slice = s
+            .readback
+            .slice(..(used_rows * self.cfg.height * self.padded_row) as u64);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
@@ -568,17 +710,22 @@ impl Renderer {
                 .get_mapped_range()
                 .map_err(|e| RenderError::Readback(e.to_string()))?;
             let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
-            for fi in 0..chunk.len() {
+            let start = out.len();
+            out.resize(start + frames * w * h * 3, 0);
+            for (fi, frame) in out[start..].chunks_exact_mut(w * h * 3).enumerate() {
                 let (c, r) = (fi % self.cols as usize, fi / self.cols as usize);
-                for y in 0..h {
+                for (y, dst) in frame.chunks_exact_mut(w * 3).enumerate() {
                     let row = (r * h + y) * self.padded_row as usize + c * w * 4;
-                    for px in data[row..row + w * 4].chunks_exact(4) {
-                        out.extend_from_slice(&px[..3]);
+                    for (d, px) in dst
+                        .chunks_exact_mut(3)
+                        .zip(data[row..row + w * 4].chunks_exact(4))
+                    {
+                        d.copy_from_slice(&px[..3]);
                     }
                 }
             }
         }
-        self.readback.unmap();
+        s.readback.unmap();
         Ok(())
     }
 
@@ -597,5 +744,24 @@ impl Renderer {
             }
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frustum_keeps_what_the_camera_sees_and_drops_what_is_behind_or_beside_it() {
+        let vp = mat_mul(
+            perspective(60f32.to_radians(), 1.0, 0.05, 20.0),
+            look_at([0.0, 0.0, 1.0], [1.0, 0.0, 1.0]),
+        );
+        let f = Frustum::from_view_proj(&vp);
+        assert!(f.may_see([2.0, 0.0, 1.0], 0.1), "straight ahead");
+        assert!(!f.may_see([-2.0, 0.0, 1.0], 0.1), "behind");
+        assert!(!f.may_see([1.0, 5.0, 1.0], 0.1), "far to the side");
+        assert!(f.may_see([1.0, 0.9, 1.0], 0.5), "centre outside, sphere reaching in");
+        assert!(!f.may_see([30.0, 0.0, 1.0], 0.1), "beyond the far plane");
     }
 }

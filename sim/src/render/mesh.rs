@@ -20,7 +20,7 @@ pub struct MeshRange {
 
 pub const CYLINDER_SEGMENTS: usize = 8;
 pub const SPHERE_SEGMENTS: usize = 6;
-pub const SPHERE_RINGS: usize = 4;
+pub const SPHERE_RINGS: usize = 3;
 
 fn push_box(v: &mut Vec<Vertex>, i: &mut Vec<u32>) {
     let faces: [([f32; 3], [f32; 3], [f32; 3]); 6] = [

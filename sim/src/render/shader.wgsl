@@ -24,6 +24,18 @@ struct Inst {
 @group(0) @binding(0) var<storage, read> frames: array<Frame>;
 @group(0) @binding(1) var<storage, read> insts: array<Inst>;
 
+// One procedural texture = weights on a few cheap features of one value noise, so every texture costs the same
+// per pixel and no per-texture branch runs (a software rasterizer runs every branch a vector of pixels takes).
+struct Tex {
+    // x noise frequency, y noise weight, z ring weight, w grout weight
+    a: vec4<f32>,
+    // x stripe frequency, y stripe weight, z checker weight, w speck weight
+    b: vec4<f32>,
+    // x base brightness
+    c: vec4<f32>,
+};
+@group(0) @binding(2) var<storage, read> texs: array<Tex>;
+
 // Everything the fragment stage needs travels as varyings: no storage reads per pixel.
 struct VOut {
     @builtin(position) pos: vec4<f32>,
@@ -34,6 +46,10 @@ struct VOut {
     @location(4) @interpolate(flat) light_dir_spec: vec4<f32>,
     @location(5) @interpolate(flat) light_color_shine: vec4<f32>,
     @location(6) @interpolate(flat) ambient: vec3<f32>,
+    // the texture's weights (see TEX below): noise, rings, grout, stripes, checker, specks, base
+    @location(7) @interpolate(flat) tex_a: vec4<f32>,
+    @location(8) @interpolate(flat) tex_b: vec4<f32>,
+    @location(9) @interpolate(flat) tex_base: f32,
 };
 
 fn rotate(q: vec4<f32>, v: vec3<f32>) -> vec3<f32> {
@@ -56,6 +72,10 @@ fn vs(@location(0) p: vec3<f32>, @location(1) n: vec3<f32>, @builtin(instance_in
     out.light_dir_spec = vec4<f32>(f.light_dir.xyz, inst.mat.x);
     out.light_color_shine = vec4<f32>(f.light_color.rgb, inst.mat.y);
     out.ambient = f.ambient.rgb;
+    let tx = texs[min(u32(inst.s.w), 15u)];
+    out.tex_a = tx.a;
+    out.tex_b = tx.b;
+    out.tex_base = tx.c.x;
     return out;
 }
 
@@ -76,50 +96,34 @@ fn noise(p: vec3<f32>) -> f32 {
     return mix(a, b, u.z);
 }
 
-fn fbm(p: vec3<f32>) -> f32 {
-    return 0.5 * noise(p) + 0.3 * noise(p * 2.03) + 0.2 * noise(p * 4.01);
-}
-
 // Brightness factor of a procedural texture at an object-space point.
-fn pattern(id: u32, p: vec3<f32>) -> f32 {
-    switch id {
-        case 1u: { // wood: rings with a little noise
-            let r = length(p.xy) * 6.0 + fbm(p * 2.0) * 2.0;
-            return 0.75 + 0.3 * smoothstep(0.2, 0.8, fract(r));
-        }
-        case 2u: { return 0.7 + 0.5 * fbm(p * 1.5); } // stone
-        case 3u: { return 0.85 + 0.25 * noise(vec3<f32>(p.x * 40.0, p.y * 0.5, p.z * 0.5)); } // brushed metal
-        case 4u: { // tile: grout lines
-            let g = abs(fract(p) - 0.5);
-            let line = step(0.46, max(max(g.x, g.y), g.z) * f32(min(min(g.x, g.y), g.z) < 0.46));
-            return 1.0 - 0.45 * line;
-        }
-        case 5u: { // checker
-            let c = (i32(floor(p.x)) + i32(floor(p.y)) + i32(floor(p.z))) & 1;
-            return select(0.7, 1.1, c == 0);
-        }
-        case 6u: { return 0.8 + 0.3 * sin(p.x * 3.0 + fbm(p * 1.2) * 6.0); } // marble
-        case 7u: { // fabric: weave
-            let w = sin(p.x * 30.0) * sin(p.y * 30.0 + p.z * 30.0);
-            return 0.85 + 0.15 * w;
-        }
-        case 8u: { return 0.92 + 0.12 * noise(p * 8.0); } // plaster
-        case 9u: { return 0.8 + 0.4 * step(0.72, noise(p * 6.0)); } // granite speckles
-        case 10u: { return select(0.75, 1.05, fract(p.x + p.z) < 0.5); } // stripes
-        default: { return 1.0; }
-    }
+fn pattern(in: VOut) -> f32 {
+    let p = in.tex_pos;
+    let a = in.tex_a;
+    let b = in.tex_b;
+    let n = noise(p * a.x);
+    let ring = smoothstep(0.2, 0.8, fract(length(p.xy) * 6.0 + n * 2.0));
+    let g = abs(fract(p) - 0.5);
+    let grout = step(0.46, max(max(g.x, g.y), g.z));
+    let stripe = sin(p.x * b.x + n * 6.0);
+    let checker = f32((i32(floor(p.x)) + i32(floor(p.y)) + i32(floor(p.z))) & 1);
+    let speck = step(0.72, n);
+    return in.tex_base + a.y * n + a.z * ring - a.w * grout + b.y * stripe + b.z * checker + b.w * speck;
 }
 
 @fragment
 fn fs(in: VOut) -> @location(0) vec4<f32> {
-    let albedo = in.albedo_tex.rgb * pattern(u32(in.albedo_tex.w), in.tex_pos);
+    let albedo = in.albedo_tex.rgb * pattern(in);
     var n = normalize(in.normal);
     let v = normalize(in.to_eye);
     if (dot(n, v) < 0.0) { n = -n; }
     let l = -in.light_dir_spec.xyz;
     let diffuse = max(dot(n, l), 0.0);
     let h = normalize(l + v);
-    let spec = pow(max(dot(n, h), 0.0), in.light_color_shine.w) * in.light_dir_spec.w * step(0.0, diffuse);
+    // Blinn-Phong lobe with Schlick's rational stand-in for pow(x, shininess): one division, no exp/log
+    let x = max(dot(n, h), 0.0);
+    let s = in.light_color_shine.w;
+    let spec = x / (s - s * x + x + 1e-4) * in.light_dir_spec.w * step(0.0, diffuse);
     let c = albedo * (in.ambient + diffuse * in.light_color_shine.rgb) + spec * in.light_color_shine.rgb;
     return vec4<f32>(clamp(c, vec3<f32>(0.0), vec3<f32>(1.0)), 1.0);
 }

@@ -35,6 +35,27 @@ pub const TEXTURES: [Texture; 11] = [
     Texture::Stripes,
 ];
 
+impl Texture {
+    /// The shader's weights for this texture: `[noise frequency, noise, rings, grout]`,
+    /// `[stripe frequency, stripes, checker, specks]`, `[base, -, -, -]` (see `shader.wgsl`'s `pattern`).
+    pub fn weights(self) -> [[f32; 4]; 3] {
+        let w = |a: [f32; 4], b: [f32; 4], base: f32| [a, b, [base, 0.0, 0.0, 0.0]];
+        match self {
+            Texture::Plain => w([1.0, 0.0, 0.0, 0.0], [0.0; 4], 1.0),
+            Texture::Wood => w([2.0, 0.1, 0.3, 0.0], [0.0; 4], 0.7),
+            Texture::Stone => w([1.5, 0.5, 0.0, 0.0], [0.0; 4], 0.7),
+            Texture::BrushedMetal => w([1.0, 0.1, 0.0, 0.0], [40.0, 0.08, 0.0, 0.0], 0.9),
+            Texture::Tile => w([1.0, 0.0, 0.0, 0.45], [0.0; 4], 1.0),
+            Texture::Checker => w([1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -0.4, 0.0], 1.1),
+            Texture::Marble => w([1.2, 0.1, 0.0, 0.0], [3.0, 0.3, 0.0, 0.0], 0.8),
+            Texture::Fabric => w([1.0, 0.0, 0.0, 0.1], [30.0, 0.15, 0.0, 0.0], 0.9),
+            Texture::Plaster => w([8.0, 0.12, 0.0, 0.0], [0.0; 4], 0.92),
+            Texture::Granite => w([6.0, 0.1, 0.0, 0.0], [0.0, 0.0, 0.0, 0.4], 0.75),
+            Texture::Stripes => w([1.0, 0.0, 0.0, 0.0], [6.3, 0.15, 0.0, 0.0], 0.9),
+        }
+    }
+}
+
 /// The look of one material.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Surface {

@@ -277,10 +277,9 @@ pub fn render_shard(
                 camera,
             })
             .collect();
-        let frames = renderer
-            .render(&requests)
+        renderer
+            .render_into(&requests, &mut s.images)
             .map_err(|err| JobError::Retryable(err.to_string()))?;
-        s.images.extend_from_slice(&frames);
         ctx.report((e + 1) as f64 / p.episodes as f64, "rendering", &[]);
     }
     Ok(s)
