@@ -91,7 +91,11 @@ fn collect_stage_records_and_filters_experts() {
         assert_eq!(shards.len() as u64, 2 * accepted);
         for r in shards {
             let sha: String = r.get(0);
-            let bytes = std::fs::read(dir.path().join("artifacts/cas").join(&sha[..2]).join(&sha)).unwrap();
+            let file = std::fs::read(dir.path().join("artifacts/cas").join(&sha[..2]).join(&sha)).unwrap();
+            // shards are zstd-compressed safetensors by default
+            assert_eq!(file[..4], [0x28, 0xb5, 0x2f, 0xfd], "shard is not a zstd frame");
+            let bytes = zstd::decode_all(&file[..]).unwrap();
+            assert!(file.len() * 2 < bytes.len(), "compressed {} of {} bytes", file.len(), bytes.len());
             let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
             assert_eq!(st.tensor("images").unwrap().shape(), &[50, 2, 32, 32, 3]);
             assert_eq!(st.tensor("states").unwrap().shape()[0], 50);

@@ -183,6 +183,7 @@ fn plan_augment(
                 "horizon": a.horizon, "width": a.resolution, "height": a.resolution, "cameras": a.cameras,
                 "visual": a.visual, "semantic": a.semantic, "max_random_joints": a.max_random_joints,
                 "action_noise": a.action_noise, "action_mode": action_mode, "seed": p["seed"],
+                "zstd_level": a.zstd_level,
             })
             .to_string();
             let dep = jobs[e as usize].id.clone();

@@ -77,6 +77,14 @@ pub fn contact_sheet(
     out: &Path,
 ) -> Result<(u32, u32), CliError> {
     let bad = |m: String| CliError::failed(format!("shard: {m}"));
+    // shards are zstd-compressed safetensors unless the campaign set `zstd_level = 0`
+    let plain;
+    let shard = if shard.starts_with(&[0x28, 0xb5, 0x2f, 0xfd]) {
+        plain = zstd::decode_all(shard).map_err(|e| bad(format!("zstd: {e}")))?;
+        &plain[..]
+    } else {
+        shard
+    };
     let st = SafeTensors::deserialize(shard).map_err(|e| bad(e.to_string()))?;
     let images = st.tensor("images").map_err(|e| bad(e.to_string()))?;
     let episode = st.tensor("episode").map_err(|e| bad(e.to_string()))?;

@@ -60,6 +60,13 @@ pub struct AugmentSection {
     /// Standard deviation of the Gaussian noise added to each executed action.
     #[serde(default = "default_action_noise")]
     pub action_noise: f64,
+    /// zstd level the shards are compressed with (1..=19; 0 writes plain safetensors).
+    #[serde(default = "default_zstd_level")]
+    pub zstd_level: i32,
+}
+
+fn default_zstd_level() -> i32 {
+    3
 }
 
 fn default_episodes() -> u32 {
@@ -497,6 +504,12 @@ impl CampaignSpec {
                     "must be in [0, 1] (actions live in [-1, 1])".into(),
                 ));
             }
+            if !(0..=19).contains(&a.zstd_level) {
+                return Err((
+                    at("zstd_level"),
+                    "must be 0 (uncompressed) to 19; 1-3 are fast, higher levels trade time for size".into(),
+                ));
+            }
             let frames = a.episodes_per_shard as u64
                 * a.horizon as u64
                 * a.cameras as u64
@@ -811,6 +824,15 @@ depends_on = ["a"]
         assert!(e.position.is_some(), "{e}");
         let e = CampaignSpec::parse("x.toml", "[bench]\nstages = []\n").unwrap_err();
         assert_eq!(e.key.as_deref(), Some("campaign"), "{e}");
+    }
+
+    #[test]
+    fn augment_zstd_level_is_checked() {
+        let base = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\"]\ntrain_layouts = 1\n[augment]\n";
+        let s = CampaignSpec::parse("c.toml", base).unwrap();
+        assert_eq!(s.file.augment.as_ref().unwrap().zstd_level, 3);
+        let e = CampaignSpec::parse("c.toml", &format!("{base}zstd_level = 25\n")).unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("augment.zstd_level"), "{e}");
     }
 
     #[test]

@@ -73,32 +73,64 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         scenes.push(env.scene());
     }
     let looks: Vec<VisualParams> = (0..8).map(VisualParams::random).collect();
-    let mut frames = 0usize;
-    let mut out = Vec::new();
-    let t = Instant::now();
-    let mut round = 0;
-    while t.elapsed().as_secs_f64() < seconds {
-        let look = &looks[round % looks.len()];
-        let reqs: Vec<FrameRequest> = scenes
-            .iter()
-            .flat_map(|s| {
-                (0..cameras.len()).map(move |c| FrameRequest {
-                    scene: s,
-                    visual: look,
-                    camera: c,
+    // each renderer (its own device) draws the 50 states x 2 cameras over and over for `seconds`
+    let draw = |r: &mut Renderer| -> Result<usize, String> {
+        let mut frames = 0usize;
+        let mut out = Vec::new();
+        let t = Instant::now();
+        let mut round = 0;
+        while t.elapsed().as_secs_f64() < seconds {
+            let look = &looks[round % looks.len()];
+            let reqs: Vec<FrameRequest> = scenes
+                .iter()
+                .flat_map(|s| {
+                    (0..cameras.len()).map(move |c| FrameRequest {
+                        scene: s,
+                        visual: look,
+                        camera: c,
+                    })
                 })
-            })
-            .collect();
-        out.clear();
-        r.render_into(&reqs, &mut out).map_err(|e| e.to_string())?;
-        frames += out.len() / r.frame_bytes();
-        round += 1;
-    }
-    let fps = frames as f64 / t.elapsed().as_secs_f64();
+                .collect();
+            out.clear();
+            r.render_into(&reqs, &mut out).map_err(|e| e.to_string())?;
+            frames += out.len() / r.frame_bytes();
+            round += 1;
+        }
+        Ok(frames)
+    };
+    let t = Instant::now();
+    let frames = draw(&mut r)?;
+    let fps_one = frames as f64 / t.elapsed().as_secs_f64();
     println!(
-        "renderer alone: {frames} frames at {resolution}x{resolution} in {:.2}s = {fps:.0} frames/s ({})",
+        "one renderer: {frames} frames at {resolution}x{resolution} in {:.2}s = {fps_one:.0} frames/s ({})",
         t.elapsed().as_secs_f64(),
         r.adapter()
+    );
+    // as a worker runs them: one renderer per job slot, one slot per core, all drawing at once
+    let parallel = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut renderers = vec![r];
+    for _ in 1..parallel {
+        renderers.push(Renderer::new(renderers[0].config().clone()).map_err(|e| e.to_string())?);
+    }
+    let t = Instant::now();
+    let counts: Vec<Result<usize, String>> = std::thread::scope(|sc| {
+        let handles: Vec<_> = renderers
+            .iter_mut()
+            .map(|r| sc.spawn(|| draw(r)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err("renderer thread panicked".into())))
+            .collect()
+    });
+    let wall = t.elapsed().as_secs_f64();
+    let mut frames = 0;
+    for c in counts {
+        frames += c?;
+    }
+    let fps = frames as f64 / wall;
+    println!(
+        "{parallel} renderers at once (one per core, as {parallel} job slots run): {frames} frames in {wall:.2}s = {fps:.0} frames/s"
     );
     // 2. the render job's loop: physics, randomized resets, action noise, recording and rendering, one shard
     let p = crate::jobs::render::RenderParams {
@@ -116,6 +148,7 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         action_noise: 0.1,
         action_mode: cacti_sim::ActionMode::JointVelocity,
         seed: 1,
+        zstd_level: 3,
     };
     let mut t_step = 0.0f64;
     let mut actor = |obs: &[f64]| {
@@ -133,27 +166,66 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         task,
         &p,
         &mut actor,
-        &mut r,
+        &mut renderers[0],
         &crate::jobs::JobCtx::default(),
     )
     .map_err(|e| e.to_string())?;
     let wall = t.elapsed().as_secs_f64();
-    let bytes = shard
+    // the same loop in every slot at once
+    let dim = zero.len();
+    let t = Instant::now();
+    let counts: Vec<Result<usize, String>> = std::thread::scope(|sc| {
+        let handles: Vec<_> = renderers
+            .iter_mut()
+            .map(|r| {
+                let p = &p;
+                sc.spawn(move || {
+                    let mut act =
+                        |obs: &[f64]| obs.iter().take(dim).map(|x| (x * 3.0).sin() * 0.5).collect();
+                    let ctx = crate::jobs::JobCtx::default();
+                    crate::jobs::render::render_shard(task, p, &mut act, r, &ctx)
+                        .map(|s| s.steps * s.cameras)
+                        .map_err(|e| e.to_string())
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err("render loop panicked".into())))
+            .collect()
+    });
+    let wall_all = t.elapsed().as_secs_f64();
+    let mut frames_all = 0;
+    for c in counts {
+        frames_all += c?;
+    }
+    let fps_all_slots = frames_all as f64 / wall_all;
+    let plain = shard
         .serialize(std::collections::HashMap::new())
+        .map_err(|e| e.to_string())?;
+    let raw = plain.len();
+    let tz = Instant::now();
+    let bytes = crate::jobs::render::encode_shard(plain, p.zstd_level)
         .map_err(|e| e.to_string())?
         .len();
+    let zstd_s = tz.elapsed().as_secs_f64();
     let n = shard.steps * shard.cameras;
     let fps_all = n as f64 / wall;
     println!(
-        "render job loop (physics + randomization + recording + rendering): {n} frames ({} steps x {} cameras) in {wall:.2}s = {fps_all:.0} frames/s; shard {bytes} bytes = {:.0} bytes/frame",
+        "render job loop in {parallel} slots at once: {frames_all} frames in {wall_all:.2}s = {fps_all_slots:.0} frames/s"
+    );
+    println!(
+        "render job loop (physics + randomization + recording + rendering): {n} frames ({} steps x {} cameras) in {wall:.2}s = {fps_all:.0} frames/s; shard {raw} bytes = {:.0} bytes/frame, zstd level {} in {zstd_s:.2}s: {bytes} bytes = {:.0} bytes/frame",
         shard.steps,
         shard.cameras,
+        raw as f64 / n as f64,
+        p.zstd_level,
         bytes as f64 / n as f64
     );
     println!(
-        "frames_per_s={fps:.0} frames_per_s_with_physics={fps_all:.0} bytes_per_frame={:.0} adapter={}",
+        "frames_per_s={fps:.0} frames_per_s_one_renderer={fps_one:.0} frames_per_s_with_physics={fps_all_slots:.0} frames_per_s_with_physics_one_slot={fps_all:.0} bytes_per_frame={:.0} adapter={}",
         bytes as f64 / n as f64,
-        r.adapter().replace(' ', "_")
+        renderers[0].adapter().replace(' ', "_")
     );
     Ok(())
 }

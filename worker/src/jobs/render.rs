@@ -2,7 +2,9 @@
 //! episodes, and records per step the images of every camera, the robot and object state, the expert's clean
 //! action, the executed (noisy) action and the solved flag, plus each episode's context and seeds.
 //!
-//! The shard is one safetensors file (a well-kept, zero-copy format); see `SHARD_FORMAT` for its tensors.
+//! The shard is one safetensors file (a well-kept, zero-copy format; see `SHARD_FORMAT` for its tensors),
+//! compressed as one zstd frame unless the campaign says `zstd_level = 0`. Readers tell the two apart by the
+//! zstd magic number; `zstd -d shard` gives the plain safetensors file back.
 
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
@@ -36,6 +38,20 @@ pub struct RenderParams {
     pub action_noise: f64,
     pub action_mode: ActionMode,
     pub seed: u64,
+    /// zstd level of the written shard (0: plain safetensors).
+    #[serde(default)]
+    pub zstd_level: i32,
+}
+
+/// The first four bytes of every zstd frame.
+pub const ZSTD_MAGIC: [u8; 4] = [0x28, 0xb5, 0x2f, 0xfd];
+
+/// A shard file as written: compressed at `level` (0: as is).
+pub fn encode_shard(plain: Vec<u8>, level: i32) -> Result<Vec<u8>, JobError> {
+    if level == 0 {
+        return Ok(plain);
+    }
+    zstd::bulk::compress(&plain, level).map_err(|e| JobError::Fatal(format!("shard zstd: {e}")))
 }
 
 fn mix(a: u64, b: u64) -> u64 {
@@ -97,12 +113,15 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     meta.insert("layout_seed".to_string(), p.layout_seed.to_string());
     meta.insert("shard".to_string(), p.shard.to_string());
     meta.insert("adapter".to_string(), renderer.adapter().to_string());
-    let file = shard.serialize(meta)?;
+    let plain = shard.serialize(meta)?;
+    let raw_bytes = plain.len();
+    let file = encode_shard(plain, p.zstd_level)?;
     let frames = shard.steps * cameras.len();
     Ok(JobOutput {
         result: serde_json::json!({
             "task": p.task, "layout_seed": p.layout_seed, "shard": p.shard, "episodes": p.episodes, "steps": shard.steps,
             "frames": frames, "bytes": file.len(), "bytes_per_frame": file.len() as f64 / frames.max(1) as f64,
+            "raw_bytes": raw_bytes, "zstd_level": p.zstd_level,
             "expert_success": shard.successes as f64 / p.episodes.max(1) as f64, "adapter": renderer.adapter(),
         }),
         artifacts: vec![("shard".into(), file)],
