@@ -30,8 +30,9 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 0)]
         recheck: usize,
     },
-    /// Frames per second of the renderer at a resolution: the kitchen alone, then with physics stepping and
-    /// shard recording included (the `render` job's loop); also the shard's bytes per frame.
+    /// Frames per second of the renderer at a resolution: the kitchen alone (one renderer, then one per core
+    /// drawing at once, as a worker's job slots do), then with physics stepping and shard recording included
+    /// (the `render` job's loop, one slot and one per core); also the shard's bytes per frame, raw and zstd.
     Render {
         #[arg(long, default_value_t = 128)]
         resolution: u32,
@@ -45,6 +46,20 @@ pub enum BenchCmd {
     },
 }
 
+/// Runs `f` on every renderer at once, a thread each; the results in renderer order.
+fn on_each<T: Send>(
+    renderers: &mut [cacti_sim::render::Renderer],
+    f: &(dyn Fn(&mut cacti_sim::render::Renderer) -> Result<T, String> + Sync),
+) -> Result<Vec<T>, String> {
+    std::thread::scope(|sc| {
+        let handles: Vec<_> = renderers.iter_mut().map(|r| sc.spawn(move || f(r))).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err("bench thread panicked".into())))
+            .collect()
+    })
+}
+
 fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
     use std::time::Instant;
@@ -53,7 +68,8 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         width: resolution,
         height: resolution,
         cameras: cameras.clone(),
-        batch: 64,
+        // one submission per episode (50 steps x 2 cameras), as the render job does
+        batch: cacti_sim::HORIZON * cameras.len(),
     })
     .map_err(|e| e.to_string())?;
     let task = cacti_sim::Task::ALL[0];
@@ -113,21 +129,8 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         renderers.push(Renderer::new(renderers[0].config().clone()).map_err(|e| e.to_string())?);
     }
     let t = Instant::now();
-    let counts: Vec<Result<usize, String>> = std::thread::scope(|sc| {
-        let handles: Vec<_> = renderers
-            .iter_mut()
-            .map(|r| sc.spawn(|| draw(r)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err("renderer thread panicked".into())))
-            .collect()
-    });
+    let frames: usize = on_each(&mut renderers, &draw)?.iter().sum();
     let wall = t.elapsed().as_secs_f64();
-    let mut frames = 0;
-    for c in counts {
-        frames += c?;
-    }
     let fps = frames as f64 / wall;
     println!(
         "{parallel} renderers at once (one per core, as {parallel} job slots run): {frames} frames in {wall:.2}s = {fps:.0} frames/s"
@@ -174,31 +177,15 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     // the same loop in every slot at once
     let dim = zero.len();
     let t = Instant::now();
-    let counts: Vec<Result<usize, String>> = std::thread::scope(|sc| {
-        let handles: Vec<_> = renderers
-            .iter_mut()
-            .map(|r| {
-                let p = &p;
-                sc.spawn(move || {
-                    let mut act =
-                        |obs: &[f64]| obs.iter().take(dim).map(|x| (x * 3.0).sin() * 0.5).collect();
-                    let ctx = crate::jobs::JobCtx::default();
-                    crate::jobs::render::render_shard(task, p, &mut act, r, &ctx)
-                        .map(|s| s.steps * s.cameras)
-                        .map_err(|e| e.to_string())
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err("render loop panicked".into())))
-            .collect()
-    });
+    let job_loop = |r: &mut Renderer| {
+        let mut act = |obs: &[f64]| obs.iter().take(dim).map(|x| (x * 3.0).sin() * 0.5).collect();
+        let ctx = crate::jobs::JobCtx::default();
+        crate::jobs::render::render_shard(task, &p, &mut act, r, &ctx)
+            .map(|s| s.steps * s.cameras)
+            .map_err(|e| e.to_string())
+    };
+    let frames_all: usize = on_each(&mut renderers, &job_loop)?.iter().sum();
     let wall_all = t.elapsed().as_secs_f64();
-    let mut frames_all = 0;
-    for c in counts {
-        frames_all += c?;
-    }
     let fps_all_slots = frames_all as f64 / wall_all;
     let plain = shard
         .serialize(std::collections::HashMap::new())

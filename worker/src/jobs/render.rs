@@ -102,7 +102,8 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         width: p.width,
         height: p.height,
         cameras: cameras.clone(),
-        batch: 64,
+        // one submission per episode
+        batch: (p.horizon * cameras.len()).min(256),
     })
     .map_err(|e| JobError::Fatal(e.to_string()))?;
     let mut expert = |obs: &[f64]| policy.act(obs);
