@@ -1,6 +1,12 @@
 //! The wgpu renderer: offscreen render-to-texture of many frames per submission (tiles of one atlas, one viewport
-//! each), one copy and one readback per submission, RGB8 frames out. Works on real GPUs and on Mesa's software
-//! drivers (lavapipe Vulkan, llvmpipe GL); with neither, it fails with a message naming what to install.
+//! each), one copy and one readback per submission, RGB8 frames out. Two slots of targets let batch k+1 be set up
+//! while batch k is read back. Per frame, parts outside the camera's frustum are left out and the rest drawn front
+//! to back, so the depth test rejects hidden pixels before they are shaded; the fragment shader has no
+//! per-texture branches (see `shader.wgsl`). Works on real GPUs and on Mesa's software drivers (lavapipe Vulkan,
+//! llvmpipe GL); with neither, it fails with a message naming what to install.
+//!
+//! On the software driver one renderer keeps about 1.3 of 2 cores busy (its setup and rasterizer threads take
+//! turns), so a worker gets the rest by running one renderer per job slot.
 
 use super::mesh::{MeshRange, unit_meshes};
 use super::visual::VisualParams;
