@@ -20,6 +20,7 @@ fi
 
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}"
 # the end-to-end tests in tests/ run the real `coordinator` and `worker` binaries; `cargo test` only builds the
-# binaries of the package under test, so build them first (same profile: dependencies build once)
-cargo build --release --workspace --bins
+# binaries of the package under test, so build them first. `--all-targets` resolves features as the test build
+# does, so `cargo test` then compiles nothing again (with `--bins` alone a fresh machine built ~150 crates twice).
+cargo build --release --workspace --all-targets
 cargo test --release --workspace
