@@ -472,6 +472,23 @@ mod tests {
     }
 
     #[test]
+    fn a_reset_env_replays_like_a_fresh_one() {
+        let actions: Vec<Vec<f64>> = (0..30)
+            .map(|t| (0..9).map(|i| ((t * 5 + i) as f64 * 0.61).sin()).collect())
+            .collect();
+        let episode = |env: &mut Env| -> Vec<[f64; OBS_DIM]> {
+            env.reset(42);
+            actions.iter().map(|a| env.step(a).unwrap().observation).collect()
+        };
+        let mut used = Env::new(Task::KnobOff(1), 3, 0, EnvConfig::default());
+        for t in 0..50 {
+            used.step(&[((t as f64) * 0.3).cos(); 9]).unwrap();
+        }
+        let mut fresh = Env::new(Task::KnobOff(1), 3, 0, EnvConfig::default());
+        assert_eq!(episode(&mut used), episode(&mut fresh));
+    }
+
+    #[test]
     fn snapshot_restore_replays_exactly() {
         let mut env = Env::new(Task::KnobOn(1), 4, 2, EnvConfig::default());
         for _ in 0..5 {
