@@ -153,13 +153,17 @@ impl ExpertConfig {
 
     /// The fast preset: 100 scripted demos with action noise 0.1 (labels clean), behaviour
     /// cloning on normalised observations (up to 3 cloned candidates, best kept), then NPG with
-    /// 40 trajectories per iteration, a lower exploration floor (log std -2 instead of -1) and
-    /// the DAPG demo term, up to 30 iterations; evaluation every 2.
+    /// 80 trajectories per iteration, a smaller normalised step (delta 0.02 instead of 0.05: it
+    /// fine-tunes a cloned policy), a lower exploration floor (log std -2 instead of -1) and the
+    /// DAPG demo term, up to 30 iterations; evaluation every 2. (On 36 pairs, every task x
+    /// training layouts 5-6: 34/36 accepted with 80 / 0.02, 31/36 with 40 / 0.05; the two misses
+    /// are layouts the scripted plan cannot solve.)
     pub fn fast() -> ExpertConfig {
         ExpertConfig {
             obs_norm: true,
             min_log_std: -2.0,
-            trajectories: 40,
+            trajectories: 80,
+            delta: 0.02,
             max_iterations: 30,
             eval_every: 2,
             bc_candidates: 3,
