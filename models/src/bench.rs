@@ -148,7 +148,15 @@ impl fmt::Display for ExpertBenchReport {
         writeln!(
             f,
             "{:<12} {:>7} {:>8} {:>9} {:>9} {:>6} {:>9} {:>8} {:>8}",
-            "task", "layout", "success", "selected", "accepted", "iters", "core_s", "demo_ok", "recheck"
+            "task",
+            "layout",
+            "success",
+            "selected",
+            "accepted",
+            "iters",
+            "core_s",
+            "demo_ok",
+            "recheck"
         )?;
         for p in &self.pairs {
             let s = p.success.map_or("error".to_string(), |s| format!("{s:.3}"));

@@ -478,7 +478,10 @@ mod tests {
             .collect();
         let episode = |env: &mut Env| -> Vec<[f64; OBS_DIM]> {
             env.reset(42);
-            actions.iter().map(|a| env.step(a).unwrap().observation).collect()
+            actions
+                .iter()
+                .map(|a| env.step(a).unwrap().observation)
+                .collect()
         };
         let mut used = Env::new(Task::KnobOff(1), 3, 0, EnvConfig::default());
         for t in 0..50 {

@@ -52,10 +52,16 @@ fn on_each<T: Send>(
     f: &(dyn Fn(&mut cacti_sim::render::Renderer) -> Result<T, String> + Sync),
 ) -> Result<Vec<T>, String> {
     std::thread::scope(|sc| {
-        let handles: Vec<_> = renderers.iter_mut().map(|r| sc.spawn(move || f(r))).collect();
+        let handles: Vec<_> = renderers
+            .iter_mut()
+            .map(|r| sc.spawn(move || f(r)))
+            .collect();
         handles
             .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err("bench thread panicked".into())))
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err("bench thread panicked".into()))
+            })
             .collect()
     })
 }
@@ -178,7 +184,12 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
     let dim = zero.len();
     let t = Instant::now();
     let job_loop = |r: &mut Renderer| {
-        let mut act = |obs: &[f64]| obs.iter().take(dim).map(|x| (x * 3.0).sin() * 0.5).collect();
+        let mut act = |obs: &[f64]| {
+            obs.iter()
+                .take(dim)
+                .map(|x| (x * 3.0).sin() * 0.5)
+                .collect()
+        };
         let ctx = crate::jobs::JobCtx::default();
         crate::jobs::render::render_shard(task, &p, &mut act, r, &ctx)
             .map(|s| s.steps * s.cameras)

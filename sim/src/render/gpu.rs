@@ -186,7 +186,12 @@ impl Frustum {
         let row = |r: usize| [vp[0][r], vp[1][r], vp[2][r], vp[3][r]];
         let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
         let add = |a: [f32; 4], b: [f32; 4], k: f32| {
-            let p = [a[0] + k * b[0], a[1] + k * b[1], a[2] + k * b[2], a[3] + k * b[3]];
+            let p = [
+                a[0] + k * b[0],
+                a[1] + k * b[1],
+                a[2] + k * b[2],
+                a[3] + k * b[3],
+            ];
             let n = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-12);
             [p[0] / n, p[1] / n, p[2] / n, p[3] / n]
         };
@@ -458,7 +463,11 @@ impl Renderer {
             light_color: [v.light_color[0], v.light_color[1], v.light_color[2], 1.0],
             ambient: [v.ambient[0], v.ambient[1], v.ambient[2], 1.0],
         });
-        let starts = [self.insts[0].len(), self.insts[1].len(), self.insts[2].len()];
+        let starts = [
+            self.insts[0].len(),
+            self.insts[1].len(),
+            self.insts[2].len(),
+        ];
         let frustum = Frustum::from_view_proj(&vp);
         for part in &f.scene.parts {
             // parts wholly outside the view cost vertex work and nothing else: leave them out
@@ -767,7 +776,10 @@ mod tests {
         assert!(f.may_see([2.0, 0.0, 1.0], 0.1), "straight ahead");
         assert!(!f.may_see([-2.0, 0.0, 1.0], 0.1), "behind");
         assert!(!f.may_see([1.0, 5.0, 1.0], 0.1), "far to the side");
-        assert!(f.may_see([1.0, 0.9, 1.0], 0.5), "centre outside, sphere reaching in");
+        assert!(
+            f.may_see([1.0, 0.9, 1.0], 0.5),
+            "centre outside, sphere reaching in"
+        );
         assert!(!f.may_see([30.0, 0.0, 1.0], 0.1), "beyond the far plane");
     }
 }
