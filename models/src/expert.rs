@@ -12,7 +12,7 @@ use crate::policy::Policy;
 use crate::rng::{Rng, mix};
 use crate::rollout::{BatchEnv, StepOut, collect};
 use crate::weights::save_policy;
-use cacti_sim::scripted::{PlanVariant, ScriptedExpert};
+use cacti_sim::scripted::{PlanVariant, ScriptedExpert, run_episode_variant};
 use cacti_sim::{Env, EnvConfig, EnvSpec, OBS_DIM, Task, VecEnv};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -227,17 +227,7 @@ pub fn choose_variant(
     for v in PlanVariant::ALL {
         let ok = probe_seeds
             .par_iter()
-            .filter(|&&s| {
-                let mut env = Env::new(task, layout_seed, s, config);
-                let mut expert = ScriptedExpert::with_variant(&env, v);
-                while env.t() < config.horizon {
-                    let a = expert.act(&env);
-                    if env.step(&a).is_err() {
-                        return false;
-                    }
-                }
-                env.success()
-            })
+            .filter(|&&s| run_episode_variant(task, layout_seed, s, config, v).success)
             .count();
         if ok > best.0 {
             best = (ok, v);

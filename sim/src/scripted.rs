@@ -570,8 +570,25 @@ pub fn run_episode_with(
     episode_seed: u64,
     config: EnvConfig,
 ) -> EpisodeReport {
+    run_episode_variant(
+        task,
+        layout_seed,
+        episode_seed,
+        config,
+        PlanVariant::DEFAULT,
+    )
+}
+
+/// Run one scripted episode of a given plan variant.
+pub fn run_episode_variant(
+    task: Task,
+    layout_seed: u64,
+    episode_seed: u64,
+    config: EnvConfig,
+    variant: PlanVariant,
+) -> EpisodeReport {
     let mut env = Env::new(task, layout_seed, episode_seed, config);
-    run_plan(&mut env, PlanVariant::DEFAULT)
+    run_plan(&mut env, variant)
 }
 
 /// The scripted expert with search: try the plan variants in order from the same reset state
