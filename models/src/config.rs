@@ -70,9 +70,17 @@ pub struct ExpertConfig {
     pub delta: f64,
     /// Evaluation: rollouts with the mean action, every `eval_every` iterations.
     pub eval_rollouts: usize,
+    /// Rollouts of the final evaluation, on episodes no decision saw: the success the filter
+    /// reads. The reference uses `eval_rollouts` (30); more makes the filter's misjudgements
+    /// of an expert rarer in both directions.
+    pub final_rollouts: usize,
     pub eval_every: usize,
-    /// Stop once evaluation success reaches this.
+    /// Stop once evaluation success reaches this (confirmed on more episodes).
     pub stop_success: f64,
+    /// Fresh attempts (new demos, candidates, training episodes and value baseline) after an
+    /// attempt that ends without reaching `stop_success`; the best-scored attempt's policy is
+    /// returned. 0 = one attempt, the reference.
+    pub restarts: usize,
     /// An expert is accepted at this evaluation success (the stage's filter).
     pub success_filter: f64,
     /// Demo-augmented initialisation (DAPG-style): scripted-controller episodes to record
@@ -119,8 +127,10 @@ impl Default for ExpertConfig {
             cg_damping: 1e-4,
             delta: 0.05,
             eval_rollouts: 30,
+            final_rollouts: 30,
             eval_every: 1,
             stop_success: 0.95,
+            restarts: 0,
             success_filter: 0.90,
             demo_episodes: 0,
             demo_action_noise: 0.0,
@@ -166,6 +176,8 @@ impl ExpertConfig {
             delta: 0.02,
             max_iterations: 30,
             eval_every: 2,
+            final_rollouts: 100,
+            restarts: 1,
             bc_candidates: 3,
             demo_episodes: 100,
             demo_action_noise: 0.1,
@@ -278,10 +290,16 @@ impl ExpertConfig {
         if self.eval_rollouts == 0 {
             return Err(bad("eval_rollouts", "must be >= 1"));
         }
+        if self.final_rollouts == 0 || self.final_rollouts > 100_000 {
+            return Err(bad("final_rollouts", "must be in 1..=100000"));
+        }
         if self.eval_every == 0 {
             return Err(bad("eval_every", "must be >= 1"));
         }
         fraction("stop_success", self.stop_success, false)?;
+        if self.restarts > 10 {
+            return Err(bad("restarts", "must be in 0..=10"));
+        }
         fraction("success_filter", self.success_filter, false)?;
         finite("demo_action_noise", self.demo_action_noise)?;
         if self.demo_action_noise < 0.0 {

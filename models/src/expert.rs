@@ -102,8 +102,12 @@ impl BatchEnv for KitchenBatch {
 /// Progress after an evaluation or iteration.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct IterStats {
-    /// NPG iterations done (0 = after initialisation / behaviour cloning).
+    /// NPG iterations done over all attempts (an attempt's cloned candidates are evaluated at
+    /// the count its previous attempts left: 0 for the first).
     pub iteration: usize,
+    /// Which attempt (0 = the first; see [`ExpertConfig::restarts`]).
+    #[serde(default)]
+    pub attempt: usize,
     /// Mean return of this iteration's training rollouts (or of the evaluation at iteration 0).
     pub mean_return: f64,
     /// Success of the training (sampled) rollouts.
@@ -126,8 +130,12 @@ pub struct ExpertResult {
     /// Success of the returned policy on fresh evaluation episodes (the reported figure).
     pub eval_success: f64,
     pub accepted: bool,
+    /// NPG iterations over all attempts.
     pub iterations: usize,
-    /// Success of the scripted controller on the demo episodes (when demos were used).
+    /// Attempts made (1 + restarts used).
+    pub attempts: usize,
+    /// Success of the scripted controller on the demo episodes of the returned policy's
+    /// attempt (when demos were used).
     pub demo_success: Option<f64>,
     /// CPU seconds (user + system) of the training's threads (see [`pool_cpu_seconds`]).
     pub core_seconds: f64,
@@ -319,11 +327,218 @@ fn clone_policy(
     policy
 }
 
+/// What one attempt at an expert left: its best evaluated policy and that policy's score.
+struct Attempt {
+    score: f64,
+    policy: Policy,
+    demo_success: Option<f64>,
+}
+
+/// Everything an attempt shares with the training it is part of.
+struct Run<'a> {
+    cfg: &'a ExpertConfig,
+    task: Task,
+    layout_seed: u64,
+    env_cfg: EnvConfig,
+    act_dim: usize,
+    rng: Rng,
+    eval_env: KitchenBatch,
+    /// Seed of every evaluation's episode set; evaluations done so far.
+    pair_seed: u64,
+    evals: u64,
+    curve: Vec<IterStats>,
+    /// NPG iterations over all attempts so far.
+    iterations: usize,
+    cpu0: f64,
+    progress: &'a mut dyn FnMut(&IterStats) -> bool,
+}
+
+impl Run<'_> {
+    fn core_s(&self) -> f64 {
+        pool_cpu_seconds() - self.cpu0
+    }
+
+    /// Evaluate a policy on fresh episodes. A success at the stopping threshold is confirmed
+    /// on CONFIRM_ROUNDS x eval_rollouts fresh episodes, and the confirmation alone scores the
+    /// policy: the first run is biased upward, since it is what singled the policy out.
+    /// Returns (success, mean return).
+    fn assess(&mut self, p: &Policy) -> (f64, f64) {
+        let first = self.eval_once(p);
+        if first.0 < self.cfg.stop_success {
+            return first;
+        }
+        let (mut sr, mut ret) = (0.0, 0.0);
+        for _ in 0..CONFIRM_ROUNDS {
+            let (s, r) = self.eval_once(p);
+            sr += s / CONFIRM_ROUNDS as f64;
+            ret += r / CONFIRM_ROUNDS as f64;
+        }
+        (sr, ret)
+    }
+
+    fn eval_once(&mut self, p: &Policy) -> (f64, f64) {
+        self.evals += 1;
+        let seeds: Vec<u64> = (0..self.cfg.eval_rollouts as u64)
+            .map(|i| mix(&[self.pair_seed, 2, self.evals, i]))
+            .collect();
+        let ev = collect(p, &mut self.eval_env, &seeds, None);
+        (ev.success_rate(), ev.mean_return())
+    }
+
+    /// Record a point of the curve; false when the caller cancelled.
+    fn report(&mut self, st: IterStats) -> Result<(), ModelError> {
+        self.curve.push(st);
+        if (self.progress)(&st) {
+            Ok(())
+        } else {
+            Err(ModelError::Cancelled(self.iterations))
+        }
+    }
+
+    /// One attempt: demos and cloned candidates (when the recipe has demos), then NPG until a
+    /// confirmed success at `stop_success` or `max_iterations`. `seed` draws its demo and
+    /// training episodes (evaluations draw from the run's own sequence).
+    fn attempt(&mut self, index: usize, seed: u64) -> Result<Attempt, ModelError> {
+        let cfg = self.cfg;
+        let (task, layout_seed, env_cfg, act_dim) =
+            (self.task, self.layout_seed, self.env_cfg, self.act_dim);
+        let mut baseline = Baseline::new(
+            OBS_DIM,
+            &cfg.baseline_hidden,
+            cfg.baseline_lr,
+            cfg.baseline_batch,
+            cfg.baseline_epochs,
+            &mut self.rng,
+        );
+        // Demo-augmented initialisation: up to `bc_candidates` cloned policies, kept best.
+        let mut demo_success = None;
+        let mut variant = PlanVariant::DEFAULT;
+        let (mut demo_obs, mut demo_act) = (Vec::new(), Vec::new());
+        if cfg.demo_episodes > 0 {
+            let seeds: Vec<u64> = (0..cfg.demo_episodes as u64)
+                .map(|i| mix(&[seed, 3, i]))
+                .collect();
+            let probe: Vec<u64> = (0..DEMO_PROBES).map(|i| mix(&[seed, 6, i])).collect();
+            variant = choose_variant(task, layout_seed, &probe, env_cfg);
+            let noise = cfg.demo_action_noise;
+            let (o, a, s) = collect_demos(task, layout_seed, variant, &seeds, noise, env_cfg, None);
+            demo_success = Some(s);
+            demo_obs = o;
+            demo_act = a;
+        }
+        let mut best: Option<(f64, Policy)> = None;
+        if !demo_act.is_empty() {
+            let mut best_data = None;
+            for c in 0..cfg.bc_candidates as u64 {
+                // Each candidate clones from the scripted demos (plus its own DAgger data).
+                let (mut o, mut a) = (demo_obs.clone(), demo_act.clone());
+                let p = clone_policy(
+                    cfg,
+                    task,
+                    layout_seed,
+                    variant,
+                    seed,
+                    c,
+                    env_cfg,
+                    &mut o,
+                    &mut a,
+                    &mut self.rng,
+                );
+                let (sr, ret) = self.assess(&p);
+                self.report(IterStats {
+                    iteration: self.iterations,
+                    attempt: index,
+                    mean_return: ret,
+                    train_success: None,
+                    eval_success: Some(sr),
+                    kl: 0.0,
+                    core_seconds: self.core_s(),
+                })?;
+                if best.as_ref().is_none_or(|b| sr > b.0) {
+                    best = Some((sr, p));
+                    best_data = Some((o, a));
+                }
+                if sr >= cfg.stop_success {
+                    break;
+                }
+            }
+            // The DAPG term uses the data the kept candidate was cloned on.
+            if let Some((o, a)) = best_data {
+                demo_obs = o;
+                demo_act = a;
+            }
+        }
+        let n_demo = demo_act.len() / act_dim;
+        let mut policy = match &best {
+            Some((_, p)) => p.clone(),
+            None => new_policy(cfg, act_dim, &mut self.rng),
+        };
+        let mut normalised = best.is_some();
+        let mut best = best.unwrap_or((-1.0, policy.clone()));
+        if n_demo == 0 && cfg.max_iterations == 0 {
+            best.0 = self.assess(&policy).0;
+        }
+
+        let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
+        let mut iterations = 0;
+        let s = settings(cfg);
+        while best.0 < cfg.stop_success && iterations < cfg.max_iterations {
+            let it = iterations;
+            let seeds: Vec<u64> = (0..cfg.trajectories as u64)
+                .map(|j| mix(&[seed, 1, it as u64, j]))
+                .collect();
+            let mut noise: Vec<Rng> = seeds.iter().map(|&s| Rng::new(mix(&[s, 0xac7]))).collect();
+            let paths = collect(&policy, &mut train_env, &seeds, Some(&mut noise));
+            if paths.samples() == 0 {
+                return Err(ModelError::NoSamples);
+            }
+            if cfg.obs_norm && !normalised {
+                policy.fit_normalisation(&paths.obs, paths.samples());
+                normalised = true;
+            }
+            let weight = cfg.dapg_lambda0 * cfg.dapg_lambda1.powi(it as i32);
+            let demo = (n_demo > 0 && weight > 0.0).then(|| DemoTerm {
+                obs: &demo_obs,
+                act: &demo_act,
+                weight,
+            });
+            let up = npg_iteration(&mut policy, &mut baseline, &paths, demo, &s, &mut self.rng)?;
+            iterations += 1;
+            self.iterations += 1;
+            let mut st = IterStats {
+                iteration: self.iterations,
+                attempt: index,
+                mean_return: paths.mean_return(),
+                train_success: Some(paths.success_rate()),
+                eval_success: None,
+                kl: up.kl,
+                core_seconds: 0.0,
+            };
+            if iterations % cfg.eval_every == 0 || iterations == cfg.max_iterations {
+                let (sr, _) = self.assess(&policy);
+                st.eval_success = Some(sr);
+                if sr >= best.0 {
+                    best = (sr, policy.clone());
+                }
+            }
+            st.core_seconds = self.core_s();
+            self.report(st)?;
+        }
+        Ok(Attempt {
+            score: best.0,
+            policy: best.1,
+            demo_success,
+        })
+    }
+}
+
 /// Train an expert for (task, layout). `progress` sees every evaluation of a cloned policy
-/// (iteration 0) and every NPG iteration; returning false cancels with
-/// [`ModelError::Cancelled`]. Each evaluation uses fresh episodes; the returned policy is the
-/// best evaluated one, and its reported success comes from another fresh set of episodes that
-/// no decision looked at.
+/// and every NPG iteration; returning false cancels with [`ModelError::Cancelled`]. An attempt
+/// that ends without a confirmed success at `stop_success` is followed by a fresh one (new
+/// demos, candidates and training episodes), up to `restarts` times, unless its scripted demos
+/// all failed (a fresh draw replays the same plan). Each evaluation uses fresh episodes; the
+/// returned policy is the best-scored one over all attempts, and its reported success comes
+/// from another fresh set of episodes that no decision looked at.
 pub fn train_expert(
     cfg: &ExpertConfig,
     task: Task,
@@ -333,187 +548,68 @@ pub fn train_expert(
 ) -> Result<ExpertResult, ModelError> {
     cfg.validate()?;
     let t0 = Instant::now();
-    let cpu0 = pool_cpu_seconds();
-    let core_s = || pool_cpu_seconds() - cpu0;
     let env_cfg = EnvConfig {
         action_mode: cfg.action_mode.to_sim(),
         ..EnvConfig::default()
     };
-    let act_dim = cfg.action_mode.to_sim().dim();
-    let mut rng = Rng::new(mix(&[seed, layout_seed, task.index() as u64, 0x1]));
-    let mut baseline = Baseline::new(
-        OBS_DIM,
-        &cfg.baseline_hidden,
-        cfg.baseline_lr,
-        cfg.baseline_batch,
-        cfg.baseline_epochs,
-        &mut rng,
-    );
-    let mut eval_env = KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg);
     // Every episode set is drawn for this (task, layout, seed), so experts of a campaign are
     // judged on independent samples (a set shared by every pair makes their errors correlated).
     let pair_seed = mix(&[seed, layout_seed, task.index() as u64]);
-    // Every evaluation runs on fresh episodes. A success at the stopping threshold is confirmed
-    // on CONFIRM_ROUNDS x eval_rollouts fresh episodes, and the confirmation alone scores the
-    // policy: the first run is biased upward, since it is what singled the policy out.
-    // Returns (success, mean return).
-    let mut evals = 0u64;
-    let mut assess = |p: &Policy, env: &mut KitchenBatch| -> (f64, f64) {
-        let mut run = || {
-            evals += 1;
-            let seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
-                .map(|i| mix(&[pair_seed, 2, evals, i]))
-                .collect();
-            let ev = collect(p, env, &seeds, None);
-            (ev.success_rate(), ev.mean_return())
-        };
-        let first = run();
-        if first.0 < cfg.stop_success {
-            return first;
-        }
-        let (mut sr, mut ret) = (0.0, 0.0);
-        for _ in 0..CONFIRM_ROUNDS {
-            let (s, r) = run();
-            sr += s / CONFIRM_ROUNDS as f64;
-            ret += r / CONFIRM_ROUNDS as f64;
-        }
-        (sr, ret)
+    let mut run = Run {
+        cfg,
+        task,
+        layout_seed,
+        env_cfg,
+        act_dim: cfg.action_mode.to_sim().dim(),
+        rng: Rng::new(mix(&[seed, layout_seed, task.index() as u64, 0x1])),
+        eval_env: KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg),
+        pair_seed,
+        evals: 0,
+        curve: Vec::new(),
+        iterations: 0,
+        cpu0: pool_cpu_seconds(),
+        progress,
     };
-    let mut curve = Vec::new();
-
-    // Demo-augmented initialisation: up to `bc_candidates` cloned policies, kept best.
-    let mut demo_success = None;
-    let mut variant = PlanVariant::DEFAULT;
-    let (mut demo_obs, mut demo_act) = (Vec::new(), Vec::new());
-    if cfg.demo_episodes > 0 {
-        let seeds: Vec<u64> = (0..cfg.demo_episodes as u64)
-            .map(|i| mix(&[pair_seed, 3, i]))
-            .collect();
-        let probe: Vec<u64> = (0..DEMO_PROBES).map(|i| mix(&[pair_seed, 6, i])).collect();
-        variant = choose_variant(task, layout_seed, &probe, env_cfg);
-        let noise = cfg.demo_action_noise;
-        let (o, a, s) = collect_demos(task, layout_seed, variant, &seeds, noise, env_cfg, None);
-        demo_success = Some(s);
-        demo_obs = o;
-        demo_act = a;
-    }
-    let mut best: Option<(f64, Policy)> = None;
-    if !demo_act.is_empty() {
-        let mut best_data = None;
-        for c in 0..cfg.bc_candidates as u64 {
-            // Each candidate clones from the scripted demos (plus its own DAgger data).
-            let (mut o, mut a) = (demo_obs.clone(), demo_act.clone());
-            let p = clone_policy(
-                cfg,
-                task,
-                layout_seed,
-                variant,
-                pair_seed,
-                c,
-                env_cfg,
-                &mut o,
-                &mut a,
-                &mut rng,
-            );
-            let (sr, ret) = assess(&p, &mut eval_env);
-            let st = IterStats {
-                iteration: 0,
-                mean_return: ret,
-                train_success: None,
-                eval_success: Some(sr),
-                kl: 0.0,
-                core_seconds: core_s(),
-            };
-            curve.push(st);
-            if !progress(&st) {
-                return Err(ModelError::Cancelled(0));
-            }
-            if best.as_ref().is_none_or(|b| sr > b.0) {
-                best = Some((sr, p));
-                best_data = Some((o, a));
-            }
-            if sr >= cfg.stop_success {
-                break;
-            }
-        }
-        // The DAPG term uses the data the kept candidate was cloned on.
-        if let Some((o, a)) = best_data {
-            demo_obs = o;
-            demo_act = a;
-        }
-    }
-    let n_demo = demo_act.len() / act_dim;
-    let mut policy = match &best {
-        Some((_, p)) => p.clone(),
-        None => new_policy(cfg, act_dim, &mut rng),
-    };
-    let mut normalised = best.is_some();
-    let mut best = best.unwrap_or((-1.0, policy.clone()));
-    if n_demo == 0 && cfg.max_iterations == 0 {
-        best.0 = assess(&policy, &mut eval_env).0;
-    }
-
-    let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
-    let mut iterations = 0;
-    let s = settings(cfg);
-    while best.0 < cfg.stop_success && iterations < cfg.max_iterations {
-        let it = iterations;
-        let seeds: Vec<u64> = (0..cfg.trajectories as u64)
-            .map(|j| mix(&[pair_seed, 1, it as u64, j]))
-            .collect();
-        let mut noise: Vec<Rng> = seeds.iter().map(|&s| Rng::new(mix(&[s, 0xac7]))).collect();
-        let paths = collect(&policy, &mut train_env, &seeds, Some(&mut noise));
-        if paths.samples() == 0 {
-            return Err(ModelError::NoSamples);
-        }
-        if cfg.obs_norm && !normalised {
-            policy.fit_normalisation(&paths.obs, paths.samples());
-            normalised = true;
-        }
-        let weight = cfg.dapg_lambda0 * cfg.dapg_lambda1.powi(it as i32);
-        let demo = (n_demo > 0 && weight > 0.0).then(|| DemoTerm {
-            obs: &demo_obs,
-            act: &demo_act,
-            weight,
-        });
-        let up = npg_iteration(&mut policy, &mut baseline, &paths, demo, &s, &mut rng)?;
-        iterations += 1;
-        let mut st = IterStats {
-            iteration: iterations,
-            mean_return: paths.mean_return(),
-            train_success: Some(paths.success_rate()),
-            eval_success: None,
-            kl: up.kl,
-            core_seconds: 0.0,
+    let mut best: Option<Attempt> = None;
+    let mut attempts = 0;
+    while attempts <= cfg.restarts {
+        // The first attempt draws from the pair's seed itself, later ones from derived seeds.
+        let attempt_seed = match attempts {
+            0 => pair_seed,
+            k => mix(&[pair_seed, 7, k as u64]),
         };
-        if iterations % cfg.eval_every == 0 || iterations == cfg.max_iterations {
-            let (sr, _) = assess(&policy, &mut eval_env);
-            st.eval_success = Some(sr);
-            if sr >= best.0 {
-                best = (sr, policy.clone());
-            }
+        let a = run.attempt(attempts, attempt_seed)?;
+        attempts += 1;
+        let (done, hopeless) = (a.score >= cfg.stop_success, a.demo_success == Some(0.0));
+        if best.as_ref().is_none_or(|b| a.score > b.score) {
+            best = Some(a);
         }
-        st.core_seconds = core_s();
-        curve.push(st);
-        if !progress(&st) {
-            return Err(ModelError::Cancelled(iterations));
+        if done || hopeless {
+            break;
         }
     }
-    let final_seeds: Vec<u64> = (0..cfg.eval_rollouts as u64)
+    let best = best.expect("at least one attempt");
+    let final_seeds: Vec<u64> = (0..cfg.final_rollouts as u64)
         .map(|i| mix(&[pair_seed, 5, i]))
         .collect();
-    let eval_success = collect(&best.1, &mut eval_env, &final_seeds, None).success_rate();
+    let eval_success = if cfg.final_rollouts == cfg.eval_rollouts {
+        collect(&best.policy, &mut run.eval_env, &final_seeds, None).success_rate()
+    } else {
+        let mut env = KitchenBatch::new(task, layout_seed, cfg.final_rollouts, env_cfg);
+        collect(&best.policy, &mut env, &final_seeds, None).success_rate()
+    };
     Ok(ExpertResult {
-        weights: save_policy(&best.1)?,
-        curve,
-        selection_success: best.0.max(0.0),
+        weights: save_policy(&best.policy)?,
+        selection_success: best.score.max(0.0),
         eval_success,
         accepted: eval_success >= cfg.success_filter,
-        iterations,
-        demo_success,
-        core_seconds: core_s(),
+        iterations: run.iterations,
+        attempts,
+        demo_success: best.demo_success,
+        core_seconds: run.core_s(),
         wall_seconds: t0.elapsed().as_secs_f64(),
         threads: rayon::current_num_threads(),
+        curve: run.curve,
     })
 }
 
@@ -525,6 +621,7 @@ mod tests {
     fn iteration_stats_round_trip_through_json() {
         let s = IterStats {
             iteration: 0,
+            attempt: 1,
             mean_return: -3.5,
             train_success: None,
             eval_success: Some(0.9),
@@ -543,12 +640,14 @@ mod tests {
             trajectories: 4,
             max_iterations: 2,
             eval_rollouts: 3,
+            final_rollouts: 5,
             eval_every: 1,
             stop_success: 1.0,
             demo_episodes: 3,
             bc_epochs: 2,
             bc_candidates: 1,
             baseline_epochs: 1,
+            restarts: 0,
             ..ExpertConfig::fast()
         };
         let mut seen = vec![];
@@ -565,5 +664,37 @@ mod tests {
         assert_eq!(p.act(&obs).len(), 9);
         let cancelled = train_expert(&cfg, Task::SlideOpen, 1, 0, &mut |_| false);
         assert!(matches!(cancelled, Err(ModelError::Cancelled(0))));
+    }
+
+    /// An attempt that ends short of `stop_success` is followed by `restarts` fresh ones; the
+    /// curve tells the attempts apart and counts iterations over all of them.
+    #[test]
+    fn restarts_follow_an_attempt_that_falls_short() {
+        let cfg = ExpertConfig {
+            trajectories: 4,
+            max_iterations: 1,
+            eval_rollouts: 2,
+            final_rollouts: 2,
+            stop_success: 1.0,
+            restarts: 1,
+            baseline_epochs: 1,
+            ..ExpertConfig::reference()
+        };
+        let r = train_expert(&cfg, Task::LightOn, 2, 0, &mut |_| true).unwrap();
+        assert_eq!((r.attempts, r.iterations), (2, 2));
+        let its: Vec<(usize, usize)> = r.curve.iter().map(|s| (s.attempt, s.iteration)).collect();
+        assert_eq!(its, vec![(0, 1), (1, 2)]);
+        let one = train_expert(
+            &ExpertConfig { restarts: 0, ..cfg },
+            Task::LightOn,
+            2,
+            0,
+            &mut |_| true,
+        )
+        .unwrap();
+        assert_eq!((one.attempts, one.iterations), (1, 1));
+        // the first attempt does not depend on whether restarts are allowed
+        let key = |s: &IterStats| (s.mean_return, s.train_success, s.eval_success, s.kl);
+        assert_eq!(key(&one.curve[0]), key(&r.curve[0]));
     }
 }

@@ -105,3 +105,28 @@ fn eval_consistency() {
         );
     }
 }
+
+/// Success of the noisy scripted demos (the cloning data) per pair and plan variant:
+/// `EXPERT_PAIRS=light_on:2 DEMO_NOISE=0.1 ... --test expert_bench demo_quality`.
+#[test]
+#[ignore]
+fn demo_quality() {
+    use cacti_models::expert::collect_demos;
+    use cacti_sim::scripted::PlanVariant;
+    let noise: f64 = std::env::var("DEMO_NOISE")
+        .map(|s| s.parse().unwrap())
+        .unwrap_or(0.1);
+    let seeds: Vec<u64> = (0..60).collect();
+    for (t, l) in pairs() {
+        let rates: Vec<String> = PlanVariant::ALL
+            .iter()
+            .map(|&v| {
+                let (_, _, clean) =
+                    collect_demos(t, l, v, &seeds[..20], 0.0, Default::default(), None);
+                let (_, _, noisy) = collect_demos(t, l, v, &seeds, noise, Default::default(), None);
+                format!("{clean:.2}/{noisy:.2}")
+            })
+            .collect();
+        println!("{t}:{l} noiseless/noisy per variant: {}", rates.join(" "));
+    }
+}

@@ -22,6 +22,8 @@ const PUSH_HAND_TURN: f64 = 0.5;
 /// Opening used around a door handle (clear of the neighbouring door's handle).
 const PREGRASP: f64 = 0.025;
 const CLOSED: f64 = 0.0;
+/// Control steps the light plan holds the lever at the end of its push.
+const LIGHT_HOLD: usize = 4;
 
 /// Tunable choices of a plan; [`PlanVariant::ALL`] lists the ones [`run_episode_best_of`]
 /// tries (the first is the default plan).
@@ -426,8 +428,9 @@ fn plan_light(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     for th in sweep(th0, th1, 0.3) {
         w.push(wp(at(th), rot, CLOSED, 1));
     }
-    w.push(wp(at(th1), rot, CLOSED, 1));
-    w.push(wp(at(th1) + DVec3::Z * 0.1, rot, CLOSED, 2));
+    // Hold the lever against its limit while it settles (a lever let go at speed bounces back).
+    w.push(wp(at(th1), rot, CLOSED, LIGHT_HOLD));
+    w.push(wp(at(th1) + DVec3::Z * 0.1 + DVec3::X * sg * 0.03, rot, CLOSED, 2));
     w
 }
 

@@ -41,21 +41,27 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                 input.threads
             ))
         })?;
-    let max_iter = p.config.max_iterations.max(1) as f64;
+    // The most iterations the recipe may take, over all its attempts.
+    let budget = (p.config.max_iterations.max(1) * (1 + p.config.restarts)) as f64;
+    // Metrics are keyed by the point's index in the curve: a restart's cloned candidates share
+    // an iteration count with the previous attempt's last iteration.
+    let mut step = 0i64;
     let mut progress = |s: &IterStats| {
-        let mut metrics = vec![("mean_return", s.iteration as i64, s.mean_return)];
+        let mut metrics = vec![("mean_return", step, s.mean_return)];
         if let Some(t) = s.train_success {
-            metrics.push(("train_success", s.iteration as i64, t));
+            metrics.push(("train_success", step, t));
         }
         if let Some(e) = s.eval_success {
-            metrics.push(("eval_success", s.iteration as i64, e));
+            metrics.push(("eval_success", step, e));
         }
+        step += 1;
         let msg = format!(
-            "iteration {} success {:.2}",
+            "attempt {} iteration {} success {:.2}",
+            s.attempt + 1,
             s.iteration,
             s.eval_success.or(s.train_success).unwrap_or(0.0)
         );
-        ctx.report(s.iteration as f64 / max_iter, &msg, &metrics);
+        ctx.report((s.iteration as f64 / budget).min(1.0), &msg, &metrics);
         !ctx.is_cancelled()
     };
     let r = pool
@@ -68,10 +74,11 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             other => JobError::Retryable(other.to_string()),
         })?;
     let mut metrics = Vec::new();
-    for s in &r.curve {
-        metrics.push(("mean_return".to_string(), s.iteration as i64, s.mean_return));
+    for (step, s) in r.curve.iter().enumerate() {
+        let step = step as i64;
+        metrics.push(("mean_return".to_string(), step, s.mean_return));
         if let Some(e) = s.eval_success {
-            metrics.push(("eval_success".to_string(), s.iteration as i64, e));
+            metrics.push(("eval_success".to_string(), step, e));
         }
     }
     let curve = serde_json::to_vec(&r.curve).map_err(|e| JobError::Fatal(e.to_string()))?;
@@ -83,6 +90,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             "success": r.eval_success,
             "accepted": r.accepted,
             "iterations": r.iterations,
+            "attempts": r.attempts,
             "core_seconds": r.core_seconds,
             "wall_seconds": r.wall_seconds,
             "threads": r.threads,
