@@ -343,8 +343,9 @@ impl Layout {
     }
 
     /// Validity: distinct allowed slots, no two objects' (swept) volumes overlapping, nothing
-    /// overlapping the island, the kettle clear of the island. (Reachability is checked by the
-    /// scripted controllers' tests; see `scripted.rs`.)
+    /// overlapping the island, the corners clear ([`Layout::corner_clear`]), the kettle clear
+    /// of the island. (Reachability is checked by the scripted controllers' tests; see
+    /// `scripted.rs`.)
     pub fn is_valid(&self) -> bool {
         let ms = [
             Mounted::SlideCabinet,
@@ -368,7 +369,30 @@ impl Layout {
                 }
             }
         }
-        !self.kettle_box().intersects(&self.island_box())
+        self.corner_clear() && !self.kettle_box().intersects(&self.island_box())
+    }
+
+    /// Whether the arm can get past the hinge cabinet to the side walls' front columns. A hinge
+    /// cabinet on the front wall's column next to a side wall stands in the corner, in the way
+    /// of the arm's links on their way to that side wall's front column (x = 0.52): no slide
+    /// cabinet there, and no microwave at its bottom level. Found with the scripted experts:
+    /// over seeds 0..400 drawn without this rule, sdoor_open failed on all 4 episodes in 33 of
+    /// the 51 such layouts with a slide cabinet (partly in 5 more), micro_open in 6 of the 7
+    /// with a microwave at the bottom.
+    pub fn corner_clear(&self) -> bool {
+        let h = self.hinge_cabinet;
+        if h.wall != Wall::Front {
+            return true;
+        }
+        // Front column 0 is at +y, next to the left wall, whose front column is 1.
+        let (side, front_column) = if h.column == 0 {
+            (Wall::Left, 1)
+        } else {
+            (Wall::Right, 0)
+        };
+        let beside = |s: Slot| s.wall == side && s.column == front_column;
+        !beside(self.slide_cabinet)
+            && !(beside(self.microwave) && self.microwave.level == Level::Bottom)
     }
 }
 
@@ -440,5 +464,33 @@ mod tests {
             slots.insert(l.microwave.index());
         }
         assert!(slots.len() > 8);
+    }
+
+    /// A hinge cabinet in a front corner keeps the slide cabinet off the side wall's front
+    /// column beside it, and the microwave off that column's bottom.
+    #[test]
+    fn front_corner_hinge_cabinet_keeps_its_neighbour_column_clear() {
+        let slot = |wall, column, level| Slot {
+            wall,
+            column,
+            level,
+        };
+        let mut l = Layout::from_seed(0);
+        l.hinge_cabinet = slot(Wall::Front, 0, Level::Middle);
+        l.slide_cabinet = slot(Wall::Left, 1, Level::Top);
+        l.microwave = slot(Wall::Front, 1, Level::Middle);
+        assert!(!l.corner_clear());
+        l.slide_cabinet = slot(Wall::Right, 0, Level::Top);
+        assert!(l.corner_clear());
+        l.microwave = slot(Wall::Left, 1, Level::Bottom);
+        assert!(!l.corner_clear());
+        l.microwave = slot(Wall::Left, 1, Level::Top);
+        assert!(l.corner_clear());
+        l.hinge_cabinet = slot(Wall::Front, 1, Level::Middle);
+        l.microwave = slot(Wall::Front, 0, Level::Middle);
+        assert!(!l.corner_clear());
+        l.hinge_cabinet = slot(Wall::Left, 0, Level::Middle);
+        assert!(l.corner_clear());
+        assert!((0..2000).all(|s| Layout::from_seed(s).corner_clear()));
     }
 }

@@ -430,7 +430,12 @@ fn plan_light(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     }
     // Hold the lever against its limit while it settles (a lever let go at speed bounces back).
     w.push(wp(at(th1), rot, CLOSED, LIGHT_HOLD));
-    w.push(wp(at(th1) + DVec3::Z * 0.1 + DVec3::X * sg * 0.03, rot, CLOSED, 2));
+    w.push(wp(
+        at(th1) + DVec3::Z * 0.1 + DVec3::X * sg * 0.03,
+        rot,
+        CLOSED,
+        2,
+    ));
     w
 }
 
