@@ -77,8 +77,8 @@ pub struct ExpertConfig {
     pub eval_every: usize,
     /// Stop once evaluation success reaches this (confirmed on more episodes).
     pub stop_success: f64,
-    /// Fresh attempts (new demos, candidates, training episodes and value baseline) after an
-    /// attempt that ends without reaching `stop_success`; the best-scored attempt's policy is
+    /// Fresh attempts (new demos, candidates, training episodes, value baseline and final
+    /// episodes) after an attempt whose expert the filter rejects; the first accepted one is
     /// returned. 0 = one attempt, the reference.
     pub restarts: usize,
     /// An expert is accepted at this evaluation success (the stage's filter).

@@ -132,7 +132,7 @@ pub struct ExpertResult {
     pub accepted: bool,
     /// NPG iterations over all attempts.
     pub iterations: usize,
-    /// Attempts made (1 + restarts used).
+    /// Attempts made (1 + restarts used); `core_seconds` and `iterations` cover all of them.
     pub attempts: usize,
     /// Success of the scripted controller on the demo episodes of the returned policy's
     /// attempt (when demos were used).
@@ -533,12 +533,13 @@ impl Run<'_> {
 }
 
 /// Train an expert for (task, layout). `progress` sees every evaluation of a cloned policy
-/// and every NPG iteration; returning false cancels with [`ModelError::Cancelled`]. An attempt
-/// that ends without a confirmed success at `stop_success` is followed by a fresh one (new
-/// demos, candidates and training episodes), up to `restarts` times, unless its scripted demos
-/// all failed (a fresh draw replays the same plan). Each evaluation uses fresh episodes; the
-/// returned policy is the best-scored one over all attempts, and its reported success comes
-/// from another fresh set of episodes that no decision looked at.
+/// and every NPG iteration; returning false cancels with [`ModelError::Cancelled`]. Each
+/// evaluation uses fresh episodes. An attempt's policy (its best evaluated one) is judged by
+/// the filter on `final_rollouts` more episodes that no decision looked at; when the filter
+/// rejects it, a fresh attempt (new demos, candidates, training episodes, value baseline and
+/// final episodes) follows, up to `restarts` times, unless the attempt's scripted demos all
+/// failed (a fresh draw replays the same plan). The result is the first accepted attempt, or
+/// the best-judged one when none is; its success is that attempt's own final evaluation.
 pub fn train_expert(
     cfg: &ExpertConfig,
     task: Task,
@@ -570,34 +571,38 @@ pub fn train_expert(
         cpu0: pool_cpu_seconds(),
         progress,
     };
-    let mut best: Option<Attempt> = None;
+    // (attempt, its final success): the first the filter accepts, else the best-judged one.
+    let mut best: Option<(Attempt, f64)> = None;
+    let mut final_env = (cfg.final_rollouts != cfg.eval_rollouts)
+        .then(|| KitchenBatch::new(task, layout_seed, cfg.final_rollouts, env_cfg));
     let mut attempts = 0;
     while attempts <= cfg.restarts {
-        // The first attempt draws from the pair's seed itself, later ones from derived seeds.
-        let attempt_seed = match attempts {
-            0 => pair_seed,
-            k => mix(&[pair_seed, 7, k as u64]),
+        // The first attempt draws from the pair's seed itself, later ones from derived seeds;
+        // each attempt's final evaluation has episodes of its own.
+        let (attempt_seed, final_key) = match attempts {
+            0 => (pair_seed, vec![pair_seed, 5]),
+            k => (mix(&[pair_seed, 7, k as u64]), vec![pair_seed, 5, k as u64]),
         };
         let a = run.attempt(attempts, attempt_seed)?;
         attempts += 1;
-        let (done, hopeless) = (a.score >= cfg.stop_success, a.demo_success == Some(0.0));
-        if best.as_ref().is_none_or(|b| a.score > b.score) {
-            best = Some(a);
+        let final_seeds: Vec<u64> = (0..cfg.final_rollouts as u64)
+            .map(|i| {
+                let mut key = final_key.clone();
+                key.push(i);
+                mix(&key)
+            })
+            .collect();
+        let env = final_env.as_mut().unwrap_or(&mut run.eval_env);
+        let success = collect(&a.policy, env, &final_seeds, None).success_rate();
+        let hopeless = a.demo_success == Some(0.0);
+        if best.as_ref().is_none_or(|b| success > b.1) {
+            best = Some((a, success));
         }
-        if done || hopeless {
+        if success >= cfg.success_filter || hopeless {
             break;
         }
     }
-    let best = best.expect("at least one attempt");
-    let final_seeds: Vec<u64> = (0..cfg.final_rollouts as u64)
-        .map(|i| mix(&[pair_seed, 5, i]))
-        .collect();
-    let eval_success = if cfg.final_rollouts == cfg.eval_rollouts {
-        collect(&best.policy, &mut run.eval_env, &final_seeds, None).success_rate()
-    } else {
-        let mut env = KitchenBatch::new(task, layout_seed, cfg.final_rollouts, env_cfg);
-        collect(&best.policy, &mut env, &final_seeds, None).success_rate()
-    };
+    let (best, eval_success) = best.expect("at least one attempt");
     Ok(ExpertResult {
         weights: save_policy(&best.policy)?,
         selection_success: best.score.max(0.0),
@@ -666,8 +671,8 @@ mod tests {
         assert!(matches!(cancelled, Err(ModelError::Cancelled(0))));
     }
 
-    /// An attempt that ends short of `stop_success` is followed by `restarts` fresh ones; the
-    /// curve tells the attempts apart and counts iterations over all of them.
+    /// An attempt the filter rejects is followed by `restarts` fresh ones; the curve tells the
+    /// attempts apart and counts iterations over all of them.
     #[test]
     fn restarts_follow_an_attempt_that_falls_short() {
         let cfg = ExpertConfig {
