@@ -165,9 +165,11 @@ impl ExpertConfig {
     /// cloning on normalised observations (up to 3 cloned candidates, best kept), then NPG with
     /// 80 trajectories per iteration, a smaller normalised step (delta 0.02 instead of 0.05: it
     /// fine-tunes a cloned policy), a lower exploration floor (log std -2 instead of -1) and the
-    /// DAPG demo term, up to 30 iterations; evaluation every 2. (On 36 pairs, every task x
-    /// training layouts 5-6: 34/36 accepted with 80 / 0.02, 31/36 with 40 / 0.05; the two misses
-    /// are layouts the scripted plan cannot solve.)
+    /// DAPG demo term, up to 30 iterations; evaluation every 2. The filter reads 100 final
+    /// rollouts instead of 30, and an expert it rejects is trained again once from fresh draws.
+    /// (Sim-10, 180 pairs: 179 accepted, median 11.2 core-s; 36 pairs, every task x training
+    /// layouts 5-6: 36/36, median 11.7 core-s, every accepted expert >= 0.91 on 100 more
+    /// episodes.)
     pub fn fast() -> ExpertConfig {
         ExpertConfig {
             obs_norm: true,
