@@ -93,7 +93,7 @@ fn collect_stage_records_and_filters_experts() {
             let sha: String = r.get(0);
             let file = std::fs::read(dir.path().join("artifacts/cas").join(&sha[..2]).join(&sha)).unwrap();
             // shards are zstd-compressed safetensors by default
-            assert_eq!(file[..4], [0x28, 0xb5, 0x2f, 0xfd], "shard is not a zstd frame");
+            assert_eq!(file[..4], zstd::zstd_safe::MAGICNUMBER.to_le_bytes(), "shard is not a zstd frame");
             let bytes = zstd::decode_all(&file[..]).unwrap();
             assert!(file.len() * 2 < bytes.len(), "compressed {} of {} bytes", file.len(), bytes.len());
             let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();

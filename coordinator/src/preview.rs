@@ -79,7 +79,7 @@ pub fn contact_sheet(
     let bad = |m: String| CliError::failed(format!("shard: {m}"));
     // shards are zstd-compressed safetensors unless the campaign set `zstd_level = 0`
     let plain;
-    let shard = if shard.starts_with(&[0x28, 0xb5, 0x2f, 0xfd]) {
+    let shard = if shard.starts_with(&zstd::zstd_safe::MAGICNUMBER.to_le_bytes()) {
         plain = zstd::decode_all(shard).map_err(|e| bad(format!("zstd: {e}")))?;
         &plain[..]
     } else {

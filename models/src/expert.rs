@@ -343,6 +343,8 @@ struct Run<'a> {
     act_dim: usize,
     rng: Rng,
     eval_env: KitchenBatch,
+    /// The training rollouts' environments (every attempt resets them per episode).
+    train_env: KitchenBatch,
     /// Seed of every evaluation's episode set; evaluations done so far.
     pair_seed: u64,
     evals: u64,
@@ -479,7 +481,6 @@ impl Run<'_> {
             best.0 = self.assess(&policy).0;
         }
 
-        let mut train_env = KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg);
         let mut iterations = 0;
         let s = settings(cfg);
         while best.0 < cfg.stop_success && iterations < cfg.max_iterations {
@@ -488,7 +489,7 @@ impl Run<'_> {
                 .map(|j| mix(&[seed, 1, it as u64, j]))
                 .collect();
             let mut noise: Vec<Rng> = seeds.iter().map(|&s| Rng::new(mix(&[s, 0xac7]))).collect();
-            let paths = collect(&policy, &mut train_env, &seeds, Some(&mut noise));
+            let paths = collect(&policy, &mut self.train_env, &seeds, Some(&mut noise));
             if paths.samples() == 0 {
                 return Err(ModelError::NoSamples);
             }
@@ -564,6 +565,7 @@ pub fn train_expert(
         act_dim: cfg.action_mode.to_sim().dim(),
         rng: Rng::new(mix(&[seed, layout_seed, task.index() as u64, 0x1])),
         eval_env: KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg),
+        train_env: KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg),
         pair_seed,
         evals: 0,
         curve: Vec::new(),
@@ -579,19 +581,22 @@ pub fn train_expert(
     while attempts <= cfg.restarts {
         // The first attempt draws from the pair's seed itself, later ones from derived seeds;
         // each attempt's final evaluation has episodes of its own.
-        let (attempt_seed, final_key) = match attempts {
-            0 => (pair_seed, vec![pair_seed, 5]),
-            k => (mix(&[pair_seed, 7, k as u64]), vec![pair_seed, 5, k as u64]),
+        let k = attempts as u64;
+        let attempt_seed = if k == 0 {
+            pair_seed
+        } else {
+            mix(&[pair_seed, 7, k])
+        };
+        let final_seed = |i: u64| {
+            if k == 0 {
+                mix(&[pair_seed, 5, i])
+            } else {
+                mix(&[pair_seed, 5, k, i])
+            }
         };
         let a = run.attempt(attempts, attempt_seed)?;
         attempts += 1;
-        let final_seeds: Vec<u64> = (0..cfg.final_rollouts as u64)
-            .map(|i| {
-                let mut key = final_key.clone();
-                key.push(i);
-                mix(&key)
-            })
-            .collect();
+        let final_seeds: Vec<u64> = (0..cfg.final_rollouts as u64).map(final_seed).collect();
         let env = final_env.as_mut().unwrap_or(&mut run.eval_env);
         let success = collect(&a.policy, env, &final_seeds, None).success_rate();
         let hopeless = a.demo_success == Some(0.0);

@@ -428,7 +428,8 @@ fn plan_light(task: Task, k: &Kitchen) -> Vec<Waypoint> {
     for th in sweep(th0, th1, 0.3) {
         w.push(wp(at(th), rot, CLOSED, 1));
     }
-    // Hold the lever against its limit while it settles (a lever let go at speed bounces back).
+    // Hold the lever against its limit while it settles (a lever let go at speed bounces back),
+    // then lift away along the push, off the lever's face rather than back across it.
     w.push(wp(at(th1), rot, CLOSED, LIGHT_HOLD));
     w.push(wp(
         at(th1) + DVec3::Z * 0.1 + DVec3::X * sg * 0.03,

@@ -43,9 +43,6 @@ pub struct RenderParams {
     pub zstd_level: i32,
 }
 
-/// The first four bytes of every zstd frame.
-pub const ZSTD_MAGIC: [u8; 4] = [0x28, 0xb5, 0x2f, 0xfd];
-
 /// A shard file as written: compressed at `level` (0: as is).
 pub fn encode_shard(plain: Vec<u8>, level: i32) -> Result<Vec<u8>, JobError> {
     if level == 0 {
