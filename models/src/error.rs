@@ -17,4 +17,7 @@ pub enum ModelError {
     NonFinite(&'static str),
     #[error("cancelled at iteration {0}")]
     Cancelled(usize),
+    /// A tensor operation or a data check of stage 3-4 training failed.
+    #[error("{0}")]
+    Train(String),
 }

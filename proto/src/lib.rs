@@ -1,6 +1,8 @@
 //! The wire API between the coordinator, its workers and its CLI: generated from `proto/cacti.proto`.
 //! Nothing here knows about scheduling or storage; it is only the contract.
 
+pub mod formats;
+
 #[allow(clippy::all, missing_docs)]
 pub mod v1 {
     tonic::include_proto!("cacti.v1");
