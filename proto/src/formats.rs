@@ -80,7 +80,7 @@ impl<'a> Tensors<'a> {
     }
 
     pub fn names(&self) -> Vec<String> {
-        let mut v: Vec<String> = self.st.names().into_iter().cloned().collect();
+        let mut v: Vec<String> = self.st.names().into_iter().map(str::to_string).collect();
         v.sort();
         v
     }
