@@ -300,6 +300,72 @@ deps = "all"
         assert_ne!(small.campaign_id, big.campaign_id);
     }
 
+    /// A small campaign of every stage kind. Its job ids are pinned below: experts and shards from an earlier run on
+    /// a database are reused by id, so no refactor of the planner or of the recipe may change them.
+    const PINNED: &str = r#"
+[campaign]
+name = "pin"
+[collect]
+tasks = ["knob1_on", "light_on"]
+train_layouts = 2
+seeds = 1
+preset = "fast"
+[collect.npg]
+trajectories = 20
+[augment]
+episodes = 3
+episodes_per_shard = 2
+[[bench.stages]]
+name = "a"
+count = 2
+work = "sleep"
+duration_ms = 5
+[[bench.stages]]
+name = "b"
+count = 1
+work = "busy"
+duration_ms = 1
+depends_on = ["a"]
+deps = "all"
+gate_min_score = 0.5
+"#;
+
+    /// Hash of every planned job's (id, kind, stage, params, deps, attempts, gate), in order.
+    fn plan_digest(p: &Plan) -> String {
+        let mut parts: Vec<Vec<u8>> = Vec::new();
+        for j in &p.jobs {
+            parts.push(
+                format!(
+                    "{}|{}|{}|{}|{:?}|{}|{:?}",
+                    j.id, j.kind, j.stage, j.params_json, j.deps, j.max_attempts, j.gate
+                )
+                .into_bytes(),
+            );
+        }
+        let refs: Vec<&[u8]> = parts.iter().map(|v| v.as_slice()).collect();
+        hash_id(&refs)
+    }
+
+    #[test]
+    fn pinned_job_ids_do_not_change() {
+        let p = plan(&spec(PINNED), "pin");
+        let kinds: Vec<&str> = p.jobs.iter().map(|j| j.kind.as_str()).collect();
+        assert_eq!(p.stages, ["collect", "augment", "a", "b"]);
+        assert_eq!(kinds.iter().filter(|k| **k == TRAIN_EXPERT).count(), 4);
+        assert_eq!(kinds.iter().filter(|k| **k == RENDER).count(), 8);
+        let ids: Vec<&str> = p.jobs.iter().map(|j| j.id.as_str()).collect();
+        // the first expert (knob1_on, first training layout), its first shard, and the bench jobs
+        assert_eq!(p.jobs[0].id, "72fdb7370208c39a72bdac7df8f29de7");
+        assert_eq!(p.jobs[4].kind, RENDER);
+        assert_eq!(p.jobs[4].id, "68956cac582fdce1bc9c658ce64e835f");
+        assert_eq!(p.jobs[12].id, "bda81ba7061a3037865f583696abc16e");
+        assert_eq!(p.jobs[14].id, "946a67c90fa6a4e81a6d990ace66fe9c");
+        assert_eq!(plan_digest(&p), "48e925f943371cabe0ef871b73f8b421");
+        // the reference preset's recipe is hashed into its experts' ids too
+        let r = plan(&spec(&PINNED.replace("preset = \"fast\"", "")), "pin");
+        assert_eq!(r.jobs[0].id, "092f175382d7c40d79be327a8c3b3417");
+    }
+
     #[test]
     fn gate_accepts() {
         let g = Gate {
