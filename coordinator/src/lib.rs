@@ -17,5 +17,6 @@ pub mod sched;
 mod sched_tests;
 pub mod server;
 pub mod spec;
+pub mod stage;
 pub mod store;
 pub mod up;

@@ -3,8 +3,10 @@
 //! A job id is a hash of (kind, canonical parameters, ids of the jobs it depends on), so the same work planned twice,
 //! by the same campaign or by a larger one that shares it, is the same job and is never redone.
 
-use crate::spec::{BenchStage, CampaignSpec, DepPattern};
-use serde_json::json;
+use crate::spec::CampaignSpec;
+use crate::stage::PlanCtx;
+pub use crate::stage::augment::RENDER;
+pub use crate::stage::collect::TRAIN_EXPERT;
 use sha2::{Digest, Sha256};
 
 /// A predicate on a finished job's result deciding whether its dependents may run.
@@ -60,7 +62,8 @@ pub fn hash_id(parts: &[&[u8]]) -> String {
     hex::encode(&h.finalize()[..16])
 }
 
-fn job_id(kind: &str, params_json: &str, dep_ids: &[&str]) -> String {
+/// The id of a job: a hash of its kind, its canonical parameters and the ids of the jobs it depends on (in any order).
+pub(crate) fn job_id(kind: &str, params_json: &str, dep_ids: &[&str]) -> String {
     let mut parts: Vec<&[u8]> = vec![kind.as_bytes(), params_json.as_bytes()];
     let mut deps = dep_ids.to_vec();
     deps.sort_unstable();
@@ -68,190 +71,27 @@ fn job_id(kind: &str, params_json: &str, dep_ids: &[&str]) -> String {
     hash_id(&parts)
 }
 
-/// Plans every job of a campaign. The spec has been validated, so every reference resolves.
+/// Plans every job of a campaign: each stage in order (`crate::stage::plan`), into one DAG. The spec has been
+/// validated, so every reference resolves.
 pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
     let f = &spec.file;
-    let mut stages = Vec::new();
-    let mut jobs: Vec<PlannedJob> = Vec::new();
-    // first job index of each stage, and its count
-    let mut ranges: Vec<(String, u32, u32)> = Vec::new();
-    if let Some(c) = &f.collect {
-        stages.push("collect".to_string());
-        plan_collect(c, f.retry.max_attempts, &mut jobs);
-        if let Some(a) = &f.augment {
-            stages.push("augment".to_string());
-            plan_augment(a, c, f.retry.max_attempts, &mut jobs);
-        }
-    }
-    if let Some(bench) = &f.bench {
-        for st in &bench.stages {
-            let stage = stages.len() as u16;
-            // bench stages named like the collect stage are refused by validation
-            stages.push(st.name.clone());
-            let start = jobs.len() as u32;
-            plan_bench_stage(
-                bench.seed,
-                st,
-                stage,
-                f.retry.max_attempts,
-                &ranges,
-                &mut jobs,
-            );
-            ranges.push((st.name.clone(), start, st.count as u32));
-        }
-    }
+    let mut ctx = PlanCtx::new(f.retry.max_attempts);
+    crate::stage::plan(f, &mut ctx);
     Plan {
         campaign_id: hash_id(&[b"campaign", spec_text_normalized.as_bytes()]),
         name: f.campaign.name.clone(),
-        stages,
-        jobs,
+        stages: ctx.stages,
+        jobs: ctx.jobs,
         artifact_store: f.storage.as_ref().map(|s| s.artifacts.clone()),
         backoff_initial_ms: f.retry.backoff_initial_ms,
         backoff_max_ms: f.retry.backoff_max_ms,
     }
 }
 
-/// Kind of the stage-1 jobs.
-pub const TRAIN_EXPERT: &str = "train_expert";
-
-fn plan_collect(
-    c: &crate::spec::CollectSection,
-    default_attempts: u32,
-    jobs: &mut Vec<PlannedJob>,
-) {
-    // validated before planning: both resolve
-    let (Ok(tasks), Ok(cfg)) = (crate::spec::collect_tasks(c), crate::spec::expert_config(c))
-    else {
-        return;
-    };
-    let config = serde_json::to_value(&cfg).unwrap_or_default();
-    let gate = Some(Gate {
-        metric: "success".into(),
-        min: c.success_filter,
-    });
-    for task in tasks {
-        for i in 0..c.train_layouts as u64 {
-            let layout_seed = cacti_sim::TRAIN_SEEDS.start + i;
-            for seed in 0..c.seeds as u64 {
-                let params = json!({
-                    "task": task.name(),
-                    "layout_seed": layout_seed,
-                    "seed": seed,
-                    "config": config,
-                })
-                .to_string();
-                jobs.push(PlannedJob {
-                    id: job_id(TRAIN_EXPERT, &params, &[]),
-                    kind: TRAIN_EXPERT.to_string(),
-                    stage: 0,
-                    params_json: params,
-                    deps: vec![],
-                    max_attempts: c.max_attempts.unwrap_or(default_attempts),
-                    gate: gate.clone(),
-                });
-            }
-        }
-    }
-}
-
-/// Kind of the stage-2 jobs.
-pub const RENDER: &str = "render";
-
-fn plan_augment(
-    a: &crate::spec::AugmentSection,
-    c: &crate::spec::CollectSection,
-    default_attempts: u32,
-    jobs: &mut Vec<PlannedJob>,
-) {
-    let Ok(cfg) = crate::spec::expert_config(c) else {
-        return;
-    };
-    let action_mode = serde_json::to_value(cfg.action_mode.to_sim()).unwrap_or_default();
-    let experts: Vec<u32> = (0..jobs.len() as u32)
-        .filter(|&i| jobs[i as usize].kind == TRAIN_EXPERT)
-        .collect();
-    let shards = a.episodes.div_ceil(a.episodes_per_shard);
-    for e in experts {
-        let p: serde_json::Value =
-            serde_json::from_str(&jobs[e as usize].params_json).unwrap_or_default();
-        for shard in 0..shards {
-            let episodes = a
-                .episodes_per_shard
-                .min(a.episodes - shard * a.episodes_per_shard);
-            let params = json!({
-                "task": p["task"], "layout_seed": p["layout_seed"], "shard": shard, "episodes": episodes,
-                "horizon": a.horizon, "width": a.resolution, "height": a.resolution, "cameras": a.cameras,
-                "visual": a.visual, "semantic": a.semantic, "max_random_joints": a.max_random_joints,
-                "action_noise": a.action_noise, "action_mode": action_mode, "seed": p["seed"],
-                "zstd_level": a.zstd_level,
-            })
-            .to_string();
-            let dep = jobs[e as usize].id.clone();
-            jobs.push(PlannedJob {
-                id: job_id(RENDER, &params, &[&dep]),
-                kind: RENDER.to_string(),
-                stage: 1,
-                params_json: params,
-                deps: vec![e],
-                max_attempts: default_attempts,
-                gate: None,
-            });
-        }
-    }
-}
-
-fn plan_bench_stage(
-    seed: u64,
-    st: &BenchStage,
-    stage: u16,
-    default_attempts: u32,
-    ranges: &[(String, u32, u32)],
-    jobs: &mut Vec<PlannedJob>,
-) {
-    let kind = st.work.kind();
-    let dep_ranges: Vec<(u32, u32)> = st
-        .depends_on
-        .iter()
-        .filter_map(|d| ranges.iter().find(|r| &r.0 == d).map(|r| (r.1, r.2)))
-        .collect();
-    let gate = st.gate_min_score.map(|min| Gate {
-        metric: "score".into(),
-        min,
-    });
-    for i in 0..st.count {
-        let params = json!({
-            "seed": seed,
-            "stage": st.name,
-            "index": i,
-            "duration_ms": st.duration_ms,
-            "fail_prob": st.fail_prob,
-            "artifact_bytes": st.artifact_bytes,
-        })
-        .to_string();
-        let mut deps = Vec::new();
-        for &(start, count) in &dep_ranges {
-            match st.deps {
-                DepPattern::Each => deps.push(start + (i % count as u64) as u32),
-                DepPattern::All => deps.extend(start..start + count),
-            }
-        }
-        let dep_ids: Vec<&str> = deps.iter().map(|&d| jobs[d as usize].id.as_str()).collect();
-        let id = job_id(kind, &params, &dep_ids);
-        jobs.push(PlannedJob {
-            id,
-            kind: kind.to_string(),
-            stage,
-            params_json: params,
-            deps,
-            max_attempts: st.max_attempts.unwrap_or(default_attempts),
-            gate: gate.clone(),
-        });
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
 
     fn spec(text: &str) -> CampaignSpec {
         CampaignSpec::parse("t.toml", text).unwrap()
@@ -353,7 +193,6 @@ gate_min_score = 0.5
         assert_eq!(p.stages, ["collect", "augment", "a", "b"]);
         assert_eq!(kinds.iter().filter(|k| **k == TRAIN_EXPERT).count(), 4);
         assert_eq!(kinds.iter().filter(|k| **k == RENDER).count(), 8);
-        let ids: Vec<&str> = p.jobs.iter().map(|j| j.id.as_str()).collect();
         // the first expert (knob1_on, first training layout), its first shard, and the bench jobs
         assert_eq!(p.jobs[0].id, "72fdb7370208c39a72bdac7df8f29de7");
         assert_eq!(p.jobs[4].kind, RENDER);
@@ -364,6 +203,10 @@ gate_min_score = 0.5
         // the reference preset's recipe is hashed into its experts' ids too
         let r = plan(&spec(&PINNED.replace("preset = \"fast\"", "")), "pin");
         assert_eq!(r.jobs[0].id, "092f175382d7c40d79be327a8c3b3417");
+        // the campaign id hashes the parsed file's JSON: a stage section added later must not serialize when absent
+        let c = crate::grpc::plan_campaign("pin.toml", PINNED).unwrap();
+        assert_eq!(c.campaign_id, "aa60ebcb639fac8b4003877cbfeb7dc8");
+        assert_eq!(plan_digest(&c), plan_digest(&p));
     }
 
     #[test]

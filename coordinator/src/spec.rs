@@ -1,11 +1,14 @@
 //! The campaign file: its TOML shape (serde, unknown keys refused) and the one validation pass that turns a parsed
 //! file into a `CampaignSpec` or a `SpecError` naming file, line, column and the offending key.
 //!
-//! Stage sections (`[collect]`, `[augment]`, ...) are added by the stages' own issues; `[bench]` describes DAGs of
-//! synthetic jobs used to exercise and measure the scheduler.
+//! The file-level sections (`[campaign]`, `[storage]`, `[retry]`) are checked here; each stage's section
+//! (`[collect]`, `[augment]`, `[bench]`, ...) has its type and validation in its own module under `crate::stage`,
+//! which reports a key path ([`Seg`]) that this module turns into file:line:column.
 
+pub use crate::stage::augment::AugmentSection;
+pub use crate::stage::bench::{BenchSection, BenchStage, BenchWork, DepPattern};
+pub use crate::stage::collect::{CollectSection, Preset, collect_tasks, expert_config};
 use serde::{Deserialize, Serialize};
-use std::collections::{HashMap, HashSet};
 use std::fmt;
 
 /// Largest campaign file accepted (bytes).
@@ -29,113 +32,6 @@ pub struct CampaignFile {
     pub augment: Option<AugmentSection>,
     #[serde(default)]
     pub bench: Option<BenchSection>,
-}
-
-/// Stage 2: every accepted expert replayed in randomized scenes and rendered, in shards of episodes.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct AugmentSection {
-    /// Episodes per (task, layout) (the paper: 50).
-    #[serde(default = "default_episodes")]
-    pub episodes: u32,
-    /// Episodes per render job (one shard each).
-    #[serde(default = "default_episodes_per_shard")]
-    pub episodes_per_shard: u32,
-    #[serde(default = "default_horizon")]
-    pub horizon: u32,
-    /// 1 (left) or 2 (left and right).
-    #[serde(default = "default_cameras")]
-    pub cameras: u32,
-    /// Square frames of this many pixels (the paper: 224).
-    #[serde(default = "default_resolution")]
-    pub resolution: u32,
-    /// Visual randomization: textures, colours, light, camera jitter.
-    #[serde(default = "yes")]
-    pub visual: bool,
-    /// Semantic randomization: non-target joints set in their ranges (goals follow).
-    #[serde(default = "yes")]
-    pub semantic: bool,
-    #[serde(default = "default_random_joints")]
-    pub max_random_joints: u32,
-    /// Standard deviation of the Gaussian noise added to each executed action.
-    #[serde(default = "default_action_noise")]
-    pub action_noise: f64,
-    /// zstd level the shards are compressed with (1..=19; 0 writes plain safetensors).
-    #[serde(default = "default_zstd_level")]
-    pub zstd_level: i32,
-}
-
-fn default_zstd_level() -> i32 {
-    3
-}
-
-fn default_episodes() -> u32 {
-    50
-}
-fn default_episodes_per_shard() -> u32 {
-    10
-}
-fn default_horizon() -> u32 {
-    50
-}
-fn default_cameras() -> u32 {
-    2
-}
-fn default_resolution() -> u32 {
-    128
-}
-fn yes() -> bool {
-    true
-}
-fn default_random_joints() -> u32 {
-    // the paper randomizes up to 10 of 15 object DoFs; our kitchen has 9 jointed objects, one the target's
-    8
-}
-fn default_action_noise() -> f64 {
-    0.1
-}
-
-/// Stage 1: one NPG expert per (task, training layout, seed), kept iff its evaluation success passes the filter.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct CollectSection {
-    /// Task names (`knob1_on`, ...); absent: all 18.
-    #[serde(default)]
-    pub tasks: Option<Vec<String>>,
-    /// Training layouts per task: the first N seeds of the training range.
-    pub train_layouts: u32,
-    /// Held-out layouts per task (the first N seeds of the held-out range), kept for evaluation; not trained on.
-    #[serde(default)]
-    pub heldout_layouts: u32,
-    /// Experts trained per (task, layout), with different seeds.
-    #[serde(default = "default_seeds")]
-    pub seeds: u32,
-    /// Base recipe: `reference` (mjrl NPG with CACTI's settings) or `fast` (scripted demos + BC + NPG).
-    #[serde(default)]
-    pub preset: Preset,
-    /// The 90% filter: an expert is accepted iff its evaluation success is at least this.
-    #[serde(default = "default_success_filter")]
-    pub success_filter: f64,
-    #[serde(default)]
-    pub max_attempts: Option<u32>,
-    /// Overrides of any expert-recipe field on top of the preset (see `cacti_models::ExpertConfig`).
-    #[serde(default)]
-    pub npg: toml::Table,
-}
-
-fn default_seeds() -> u32 {
-    1
-}
-fn default_success_filter() -> f64 {
-    0.90
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Preset {
-    #[default]
-    Reference,
-    Fast,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -185,76 +81,6 @@ impl Default for RetrySection {
     }
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct BenchSection {
-    /// Varies every job id: the same file with another seed is a new set of jobs.
-    #[serde(default)]
-    pub seed: u64,
-    pub stages: Vec<BenchStage>,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Hash)]
-#[serde(rename_all = "snake_case")]
-pub enum BenchWork {
-    /// Returns at once: measures the control plane alone.
-    Noop,
-    /// Sleeps for the duration (an I/O-bound job).
-    Sleep,
-    /// Spins on the CPU for the duration (a compute-bound job).
-    Busy,
-}
-
-impl BenchWork {
-    pub fn kind(self) -> &'static str {
-        match self {
-            BenchWork::Noop => "bench.noop",
-            BenchWork::Sleep => "bench.sleep",
-            BenchWork::Busy => "bench.busy",
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Hash, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum DepPattern {
-    /// Job i depends on job i mod n of each named stage.
-    #[default]
-    Each,
-    /// Every job depends on every job of each named stage (fan-in).
-    All,
-}
-
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct BenchStage {
-    pub name: String,
-    pub count: u64,
-    #[serde(default = "default_work")]
-    pub work: BenchWork,
-    #[serde(default)]
-    pub duration_ms: u64,
-    /// Probability that one attempt fails (retryably); drawn deterministically from (job id, attempt).
-    #[serde(default)]
-    pub fail_prob: f64,
-    #[serde(default)]
-    pub depends_on: Vec<String>,
-    #[serde(default)]
-    pub deps: DepPattern,
-    /// Each job writes an artifact of this many bytes; dependents download and verify it.
-    #[serde(default)]
-    pub artifact_bytes: u64,
-    /// Gate: a job is accepted iff its result's `score` (uniform in [0, 1), drawn from its id) is >= this.
-    #[serde(default)]
-    pub gate_min_score: Option<f64>,
-    #[serde(default)]
-    pub max_attempts: Option<u32>,
-}
-
-fn default_work() -> BenchWork {
-    BenchWork::Sleep
-}
-
 /// A campaign file that passed validation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CampaignSpec {
@@ -293,9 +119,14 @@ impl fmt::Display for SpecError {
 
 /// One element of a key path, for locating a key in the source.
 #[derive(Debug, Clone)]
-enum Seg {
+pub(crate) enum Seg {
     Key(String),
     Index(usize),
+}
+
+/// The key path of nested table keys, e.g. `key_path(&["augment", "episodes"])`.
+pub(crate) fn key_path(parts: &[&str]) -> Vec<Seg> {
+    parts.iter().map(|p| Seg::Key(p.to_string())).collect()
 }
 
 fn path_string(path: &[Seg]) -> String {
@@ -422,14 +253,10 @@ impl CampaignSpec {
         &self.file.campaign.name
     }
 
-    /// The one validation pass: every semantic rule, with the key path of the first violation.
+    /// The one validation pass: the file-level rules, then each stage's (`crate::stage::validate`), with the key
+    /// path of the first violation.
     fn validate(&self) -> Result<(), (Vec<Seg>, String)> {
-        let k = |parts: &[&str]| {
-            parts
-                .iter()
-                .map(|p| Seg::Key(p.to_string()))
-                .collect::<Vec<_>>()
-        };
+        let k = key_path;
         let f = &self.file;
         let name = f.campaign.name.trim();
         if name.is_empty() || name.len() > 128 {
@@ -460,279 +287,8 @@ impl CampaignSpec {
                 "must be at most one day".into(),
             ));
         }
-        if let Some(c) = &f.collect {
-            validate_collect(c)?;
-        }
-        if let Some(a) = &f.augment {
-            if f.collect.is_none() {
-                return Err((
-                    k(&["augment"]),
-                    "replays the experts of [collect]: add a [collect] section".into(),
-                ));
-            }
-            let at = |key: &str| k(&["augment", key]);
-            if a.episodes == 0 || a.episodes > 10_000 {
-                return Err((at("episodes"), "must be between 1 and 10000".into()));
-            }
-            if a.episodes_per_shard == 0 || a.episodes_per_shard > a.episodes {
-                return Err((
-                    at("episodes_per_shard"),
-                    "must be between 1 and `episodes`".into(),
-                ));
-            }
-            if a.horizon == 0 || a.horizon > 1000 {
-                return Err((at("horizon"), "must be between 1 and 1000".into()));
-            }
-            if !(1..=2).contains(&a.cameras) {
-                return Err((
-                    at("cameras"),
-                    "must be 1 (left) or 2 (left and right)".into(),
-                ));
-            }
-            if !(16..=512).contains(&a.resolution) {
-                return Err((at("resolution"), "must be between 16 and 512 pixels".into()));
-            }
-            if a.max_random_joints > 8 {
-                return Err((
-                    at("max_random_joints"),
-                    "must be at most 8 (the non-target joints)".into(),
-                ));
-            }
-            if !(0.0..=1.0).contains(&a.action_noise) {
-                return Err((
-                    at("action_noise"),
-                    "must be in [0, 1] (actions live in [-1, 1])".into(),
-                ));
-            }
-            if !(0..=19).contains(&a.zstd_level) {
-                return Err((
-                    at("zstd_level"),
-                    "must be 0 (uncompressed) to 19; 1-3 are fast, higher levels trade time for size".into(),
-                ));
-            }
-            let frames = a.episodes_per_shard as u64
-                * a.horizon as u64
-                * a.cameras as u64
-                * (a.resolution as u64).pow(2)
-                * 3;
-            if frames > 1 << 31 {
-                return Err((
-                    at("episodes_per_shard"),
-                    format!(
-                        "a shard would hold {} MiB of images: use smaller shards",
-                        frames >> 20
-                    ),
-                ));
-            }
-        }
-        let Some(bench) = &f.bench else {
-            if f.collect.is_none() {
-                return Err((
-                    k(&["campaign"]),
-                    "the campaign has no stage: add a [collect] or [bench] section".into(),
-                ));
-            }
-            return Ok(());
-        };
-        if bench.stages.is_empty() {
-            return Err((
-                k(&["bench", "stages"]),
-                "needs at least one [[bench.stages]]".into(),
-            ));
-        }
-        let mut seen: HashMap<&str, usize> = HashMap::new();
-        let (mut jobs, mut edges) = (0u64, 0u64);
-        for (i, st) in bench.stages.iter().enumerate() {
-            let at = |key: &str| {
-                vec![
-                    Seg::Key("bench".into()),
-                    Seg::Key("stages".into()),
-                    Seg::Index(i),
-                    Seg::Key(key.into()),
-                ]
-            };
-            let valid_name = !st.name.is_empty()
-                && st.name.len() <= 64
-                && st
-                    .name
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
-            if !valid_name {
-                return Err((
-                    at("name"),
-                    "must be 1 to 64 characters of [A-Za-z0-9_-]".into(),
-                ));
-            }
-            if f.collect.is_some() && st.name == "collect" {
-                return Err((
-                    at("name"),
-                    "`collect` is the name of the [collect] stage".into(),
-                ));
-            }
-            if seen.contains_key(st.name.as_str()) {
-                return Err((at("name"), format!("stage `{}` is defined twice", st.name)));
-            }
-            if st.count == 0 || st.count > MAX_JOBS {
-                return Err((at("count"), format!("must be between 1 and {MAX_JOBS}")));
-            }
-            if st.duration_ms > 3_600_000 {
-                return Err((
-                    at("duration_ms"),
-                    "must be at most 3600000 (one hour)".into(),
-                ));
-            }
-            if st.work == BenchWork::Noop && st.duration_ms != 0 {
-                return Err((
-                    at("duration_ms"),
-                    "a noop stage takes no duration (use work = \"sleep\" or \"busy\")".into(),
-                ));
-            }
-            if !(0.0..=1.0).contains(&st.fail_prob) {
-                return Err((at("fail_prob"), "must be a probability in [0, 1]".into()));
-            }
-            if st.artifact_bytes > 256 * 1024 * 1024 {
-                return Err((
-                    at("artifact_bytes"),
-                    "must be at most 268435456 (256 MiB)".into(),
-                ));
-            }
-            if let Some(g) = st.gate_min_score
-                && !(0.0..=1.0).contains(&g)
-            {
-                return Err((at("gate_min_score"), "must be in [0, 1]".into()));
-            }
-            if let Some(m) = st.max_attempts
-                && !(1..=100).contains(&m)
-            {
-                return Err((at("max_attempts"), "must be between 1 and 100".into()));
-            }
-            let mut dup = HashSet::new();
-            for (j, d) in st.depends_on.iter().enumerate() {
-                let mut p = at("depends_on");
-                p.push(Seg::Index(j));
-                let Some(&di) = seen.get(d.as_str()) else {
-                    let msg = if bench.stages.iter().any(|s| &s.name == d) {
-                        format!(
-                            "stage `{d}` is defined later: a stage may only depend on stages above it"
-                        )
-                    } else {
-                        format!("no stage is named `{d}`")
-                    };
-                    return Err((p, msg));
-                };
-                if !dup.insert(d) {
-                    return Err((p, format!("stage `{d}` is listed twice")));
-                }
-                let dep_count = bench.stages[di].count;
-                edges += match st.deps {
-                    DepPattern::Each => st.count,
-                    DepPattern::All => st.count.saturating_mul(dep_count),
-                };
-            }
-            jobs += st.count;
-            if jobs > MAX_JOBS {
-                return Err((
-                    at("count"),
-                    format!("the campaign would plan more than {MAX_JOBS} jobs"),
-                ));
-            }
-            if edges > MAX_EDGES {
-                return Err((
-                    at("deps"),
-                    format!("the campaign would plan more than {MAX_EDGES} dependency edges"),
-                ));
-            }
-            seen.insert(&st.name, i);
-        }
-        Ok(())
+        crate::stage::validate(f)
     }
-}
-
-/// Resolves task names; absent means all 18.
-pub fn collect_tasks(c: &CollectSection) -> Result<Vec<cacti_sim::Task>, (usize, String)> {
-    let Some(names) = &c.tasks else {
-        return Ok(cacti_sim::Task::ALL.to_vec());
-    };
-    let mut out = Vec::new();
-    for (i, n) in names.iter().enumerate() {
-        let Some(t) = cacti_sim::Task::ALL.iter().find(|t| t.name() == *n) else {
-            let known: Vec<String> = cacti_sim::Task::ALL.iter().map(|t| t.name()).collect();
-            return Err((
-                i,
-                format!("unknown task `{n}`: the tasks are {}", known.join(", ")),
-            ));
-        };
-        if out.contains(t) {
-            return Err((i, format!("task `{n}` is listed twice")));
-        }
-        out.push(*t);
-    }
-    Ok(out)
-}
-
-/// The expert recipe of a collect section: the preset with the `[collect.npg]` overrides and the filter applied.
-pub fn expert_config(
-    c: &CollectSection,
-) -> Result<cacti_models::ExpertConfig, (Option<String>, String)> {
-    let base = match c.preset {
-        Preset::Reference => cacti_models::ExpertConfig::reference(),
-        Preset::Fast => cacti_models::ExpertConfig::fast(),
-    };
-    let mut overrides = Vec::with_capacity(c.npg.len() + 1);
-    for (key, value) in &c.npg {
-        let json = serde_json::to_value(value).map_err(|e| (Some(key.clone()), e.to_string()))?;
-        overrides.push((key.as_str(), json));
-    }
-    overrides.push(("success_filter", serde_json::json!(c.success_filter)));
-    let cfg = base
-        .with_overrides(overrides)
-        .map_err(|e| (e.field, e.reason))?;
-    Ok(cfg)
-}
-
-fn validate_collect(c: &CollectSection) -> Result<(), (Vec<Seg>, String)> {
-    let at = |key: &str| vec![Seg::Key("collect".into()), Seg::Key(key.into())];
-    if let Err((i, m)) = collect_tasks(c) {
-        let mut p = at("tasks");
-        p.push(Seg::Index(i));
-        return Err((p, m));
-    }
-    if c.tasks.as_ref().is_some_and(|t| t.is_empty()) {
-        return Err((
-            at("tasks"),
-            "lists no task (leave it out for all 18)".into(),
-        ));
-    }
-    if c.train_layouts == 0 || c.train_layouts > 100_000 {
-        return Err((at("train_layouts"), "must be between 1 and 100000".into()));
-    }
-    if c.heldout_layouts > 100_000 {
-        return Err((at("heldout_layouts"), "must be at most 100000".into()));
-    }
-    if c.seeds == 0 || c.seeds > 100 {
-        return Err((at("seeds"), "must be between 1 and 100".into()));
-    }
-    if !(0.0..=1.0).contains(&c.success_filter) {
-        return Err((
-            at("success_filter"),
-            "must be a success rate in [0, 1]".into(),
-        ));
-    }
-    if let Some(m) = c.max_attempts
-        && !(1..=100).contains(&m)
-    {
-        return Err((at("max_attempts"), "must be between 1 and 100".into()));
-    }
-    if let Err((field, m)) = expert_config(c) {
-        let mut p = at("npg");
-        if let Some(f) = field.clone().filter(|f| c.npg.contains_key(f)) {
-            p.push(Seg::Key(f));
-        } else if let Some(f) = field {
-            return Err((at("preset"), format!("recipe field `{f}`: {m}")));
-        }
-        return Err((p, m));
-    }
-    Ok(())
 }
 
 /// Checks that an artifact store URL has a scheme this system can open.
@@ -824,49 +380,6 @@ depends_on = ["a"]
         assert!(e.position.is_some(), "{e}");
         let e = CampaignSpec::parse("x.toml", "[bench]\nstages = []\n").unwrap_err();
         assert_eq!(e.key.as_deref(), Some("campaign"), "{e}");
-    }
-
-    #[test]
-    fn augment_zstd_level_is_checked() {
-        let base = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\"]\ntrain_layouts = 1\n[augment]\n";
-        let s = CampaignSpec::parse("c.toml", base).unwrap();
-        assert_eq!(s.file.augment.as_ref().unwrap().zstd_level, 3);
-        let e = CampaignSpec::parse("c.toml", &format!("{base}zstd_level = 25\n")).unwrap_err();
-        assert_eq!(e.key.as_deref(), Some("augment.zstd_level"), "{e}");
-    }
-
-    #[test]
-    fn collect_section() {
-        let text = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\", \"light_on\"]\ntrain_layouts = 2\npreset = \"fast\"\n[collect.npg]\ntrajectories = 20\n";
-        let s = CampaignSpec::parse("c.toml", text).unwrap();
-        let c = s.file.collect.as_ref().unwrap();
-        assert_eq!(collect_tasks(c).unwrap().len(), 2);
-        let cfg = expert_config(c).unwrap();
-        assert_eq!(cfg.trajectories, 20);
-        assert_eq!(cfg.success_filter, 0.9);
-        for (from, to, key) in [
-            ("\"light_on\"]", "\"lights_on\"]", "collect.tasks[1]"),
-            (
-                "train_layouts = 2",
-                "train_layouts = 0",
-                "collect.train_layouts",
-            ),
-            (
-                "trajectories = 20",
-                "trajectories = 0",
-                "collect.npg.trajectories",
-            ),
-            (
-                "trajectories = 20",
-                "trajectorys = 20",
-                "collect.npg.trajectorys",
-            ),
-            ("preset = \"fast\"", "preset = \"slow\"", "preset"),
-        ] {
-            let e = CampaignSpec::parse("c.toml", &text.replace(from, to)).unwrap_err();
-            assert_eq!(e.key.as_deref(), Some(key), "{e}");
-            assert!(e.position.is_some(), "{e}");
-        }
     }
 
     #[test]

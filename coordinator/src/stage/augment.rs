@@ -1,0 +1,183 @@
+//! Stage 2, augment: every expert of [collect] replayed in randomized scenes and rendered, in shards of episodes
+//! (`render` jobs, each depending on its expert; an expert the filter rejects has its shards filtered out).
+
+use super::PlanCtx;
+use super::collect::{TRAIN_EXPERT, expert_config};
+use crate::spec::{CampaignFile, Seg, key_path};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+/// Kind of the stage-2 jobs.
+pub const RENDER: &str = "render";
+
+/// Stage 2: every accepted expert replayed in randomized scenes and rendered, in shards of episodes.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AugmentSection {
+    /// Episodes per (task, layout) (the paper: 50).
+    #[serde(default = "default_episodes")]
+    pub episodes: u32,
+    /// Episodes per render job (one shard each).
+    #[serde(default = "default_episodes_per_shard")]
+    pub episodes_per_shard: u32,
+    #[serde(default = "default_horizon")]
+    pub horizon: u32,
+    /// 1 (left) or 2 (left and right).
+    #[serde(default = "default_cameras")]
+    pub cameras: u32,
+    /// Square frames of this many pixels (the paper: 224).
+    #[serde(default = "default_resolution")]
+    pub resolution: u32,
+    /// Visual randomization: textures, colours, light, camera jitter.
+    #[serde(default = "yes")]
+    pub visual: bool,
+    /// Semantic randomization: non-target joints set in their ranges (goals follow).
+    #[serde(default = "yes")]
+    pub semantic: bool,
+    #[serde(default = "default_random_joints")]
+    pub max_random_joints: u32,
+    /// Standard deviation of the Gaussian noise added to each executed action.
+    #[serde(default = "default_action_noise")]
+    pub action_noise: f64,
+    /// zstd level the shards are compressed with (1..=19; 0 writes plain safetensors).
+    #[serde(default = "default_zstd_level")]
+    pub zstd_level: i32,
+}
+
+fn default_zstd_level() -> i32 {
+    3
+}
+
+fn default_episodes() -> u32 {
+    50
+}
+fn default_episodes_per_shard() -> u32 {
+    10
+}
+fn default_horizon() -> u32 {
+    50
+}
+fn default_cameras() -> u32 {
+    2
+}
+fn default_resolution() -> u32 {
+    128
+}
+fn yes() -> bool {
+    true
+}
+fn default_random_joints() -> u32 {
+    // the paper randomizes up to 10 of 15 object DoFs; our kitchen has 9 jointed objects, one the target's
+    8
+}
+fn default_action_noise() -> f64 {
+    0.1
+}
+
+pub(crate) fn validate(a: &AugmentSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
+    let k = key_path;
+    if f.collect.is_none() {
+        return Err((
+            k(&["augment"]),
+            "replays the experts of [collect]: add a [collect] section".into(),
+        ));
+    }
+    let at = |key: &str| k(&["augment", key]);
+    if a.episodes == 0 || a.episodes > 10_000 {
+        return Err((at("episodes"), "must be between 1 and 10000".into()));
+    }
+    if a.episodes_per_shard == 0 || a.episodes_per_shard > a.episodes {
+        return Err((
+            at("episodes_per_shard"),
+            "must be between 1 and `episodes`".into(),
+        ));
+    }
+    if a.horizon == 0 || a.horizon > 1000 {
+        return Err((at("horizon"), "must be between 1 and 1000".into()));
+    }
+    if !(1..=2).contains(&a.cameras) {
+        return Err((
+            at("cameras"),
+            "must be 1 (left) or 2 (left and right)".into(),
+        ));
+    }
+    if !(16..=512).contains(&a.resolution) {
+        return Err((at("resolution"), "must be between 16 and 512 pixels".into()));
+    }
+    if a.max_random_joints > 8 {
+        return Err((
+            at("max_random_joints"),
+            "must be at most 8 (the non-target joints)".into(),
+        ));
+    }
+    if !(0.0..=1.0).contains(&a.action_noise) {
+        return Err((
+            at("action_noise"),
+            "must be in [0, 1] (actions live in [-1, 1])".into(),
+        ));
+    }
+    if !(0..=19).contains(&a.zstd_level) {
+        return Err((
+            at("zstd_level"),
+            "must be 0 (uncompressed) to 19; 1-3 are fast, higher levels trade time for size"
+                .into(),
+        ));
+    }
+    let frames = a.episodes_per_shard as u64
+        * a.horizon as u64
+        * a.cameras as u64
+        * (a.resolution as u64).pow(2)
+        * 3;
+    if frames > 1 << 31 {
+        return Err((
+            at("episodes_per_shard"),
+            format!(
+                "a shard would hold {} MiB of images: use smaller shards",
+                frames >> 20
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// One `render` job per shard of each expert's episodes, depending on that expert.
+pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
+    let stage = ctx.begin_stage("augment");
+    let Some(Ok(cfg)) = f.collect.as_ref().map(expert_config) else {
+        return;
+    };
+    let action_mode = serde_json::to_value(cfg.action_mode.to_sim()).unwrap_or_default();
+    let experts = ctx.jobs_of_kind(TRAIN_EXPERT);
+    let shards = a.episodes.div_ceil(a.episodes_per_shard);
+    for e in experts {
+        let p = ctx.params(e);
+        for shard in 0..shards {
+            let episodes = a
+                .episodes_per_shard
+                .min(a.episodes - shard * a.episodes_per_shard);
+            let params = json!({
+                "task": p["task"], "layout_seed": p["layout_seed"], "shard": shard, "episodes": episodes,
+                "horizon": a.horizon, "width": a.resolution, "height": a.resolution, "cameras": a.cameras,
+                "visual": a.visual, "semantic": a.semantic, "max_random_joints": a.max_random_joints,
+                "action_noise": a.action_noise, "action_mode": action_mode, "seed": p["seed"],
+                "zstd_level": a.zstd_level,
+            })
+            .to_string();
+            ctx.add_job(stage, RENDER, params, vec![e], ctx.default_attempts, None);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::spec::CampaignSpec;
+
+    #[test]
+    fn augment_zstd_level_is_checked() {
+        let base = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\"]\ntrain_layouts = 1\n[augment]\n";
+        let s = CampaignSpec::parse("c.toml", base).unwrap();
+        assert_eq!(s.file.augment.as_ref().unwrap().zstd_level, 3);
+        let e = CampaignSpec::parse("c.toml", &format!("{base}zstd_level = 25\n")).unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("augment.zstd_level"), "{e}");
+    }
+}

@@ -1,0 +1,218 @@
+//! Stage 1, collect: one NPG expert per (task, training layout, seed), kept iff its evaluation success passes the
+//! filter (the gate on `success`).
+
+use super::PlanCtx;
+use crate::plan::Gate;
+use crate::spec::{CampaignFile, Seg};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+/// Kind of the stage-1 jobs.
+pub const TRAIN_EXPERT: &str = "train_expert";
+
+/// Stage 1: one NPG expert per (task, training layout, seed), kept iff its evaluation success passes the filter.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSection {
+    /// Task names (`knob1_on`, ...); absent: all 18.
+    #[serde(default)]
+    pub tasks: Option<Vec<String>>,
+    /// Training layouts per task: the first N seeds of the training range.
+    pub train_layouts: u32,
+    /// Held-out layouts per task (the first N seeds of the held-out range), kept for evaluation; not trained on.
+    #[serde(default)]
+    pub heldout_layouts: u32,
+    /// Experts trained per (task, layout), with different seeds.
+    #[serde(default = "default_seeds")]
+    pub seeds: u32,
+    /// Base recipe: `reference` (mjrl NPG with CACTI's settings) or `fast` (scripted demos + BC + NPG).
+    #[serde(default)]
+    pub preset: Preset,
+    /// The 90% filter: an expert is accepted iff its evaluation success is at least this.
+    #[serde(default = "default_success_filter")]
+    pub success_filter: f64,
+    #[serde(default)]
+    pub max_attempts: Option<u32>,
+    /// Overrides of any expert-recipe field on top of the preset (see `cacti_models::ExpertConfig`).
+    #[serde(default)]
+    pub npg: toml::Table,
+}
+
+fn default_seeds() -> u32 {
+    1
+}
+fn default_success_filter() -> f64 {
+    0.90
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    #[default]
+    Reference,
+    Fast,
+}
+
+/// Resolves task names; absent means all 18.
+pub fn collect_tasks(c: &CollectSection) -> Result<Vec<cacti_sim::Task>, (usize, String)> {
+    let Some(names) = &c.tasks else {
+        return Ok(cacti_sim::Task::ALL.to_vec());
+    };
+    let mut out = Vec::new();
+    for (i, n) in names.iter().enumerate() {
+        let Some(t) = cacti_sim::Task::ALL.iter().find(|t| t.name() == *n) else {
+            let known: Vec<String> = cacti_sim::Task::ALL.iter().map(|t| t.name()).collect();
+            return Err((
+                i,
+                format!("unknown task `{n}`: the tasks are {}", known.join(", ")),
+            ));
+        };
+        if out.contains(t) {
+            return Err((i, format!("task `{n}` is listed twice")));
+        }
+        out.push(*t);
+    }
+    Ok(out)
+}
+
+/// The expert recipe of a collect section: the preset with the `[collect.npg]` overrides and the filter applied.
+pub fn expert_config(
+    c: &CollectSection,
+) -> Result<cacti_models::ExpertConfig, (Option<String>, String)> {
+    let base = match c.preset {
+        Preset::Reference => cacti_models::ExpertConfig::reference(),
+        Preset::Fast => cacti_models::ExpertConfig::fast(),
+    };
+    let mut overrides = Vec::with_capacity(c.npg.len() + 1);
+    for (key, value) in &c.npg {
+        let json = serde_json::to_value(value).map_err(|e| (Some(key.clone()), e.to_string()))?;
+        overrides.push((key.as_str(), json));
+    }
+    overrides.push(("success_filter", serde_json::json!(c.success_filter)));
+    let cfg = base
+        .with_overrides(overrides)
+        .map_err(|e| (e.field, e.reason))?;
+    Ok(cfg)
+}
+
+pub(crate) fn validate(c: &CollectSection, _f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
+    let at = |key: &str| vec![Seg::Key("collect".into()), Seg::Key(key.into())];
+    if let Err((i, m)) = collect_tasks(c) {
+        let mut p = at("tasks");
+        p.push(Seg::Index(i));
+        return Err((p, m));
+    }
+    if c.tasks.as_ref().is_some_and(|t| t.is_empty()) {
+        return Err((
+            at("tasks"),
+            "lists no task (leave it out for all 18)".into(),
+        ));
+    }
+    if c.train_layouts == 0 || c.train_layouts > 100_000 {
+        return Err((at("train_layouts"), "must be between 1 and 100000".into()));
+    }
+    if c.heldout_layouts > 100_000 {
+        return Err((at("heldout_layouts"), "must be at most 100000".into()));
+    }
+    if c.seeds == 0 || c.seeds > 100 {
+        return Err((at("seeds"), "must be between 1 and 100".into()));
+    }
+    if !(0.0..=1.0).contains(&c.success_filter) {
+        return Err((
+            at("success_filter"),
+            "must be a success rate in [0, 1]".into(),
+        ));
+    }
+    if let Some(m) = c.max_attempts
+        && !(1..=100).contains(&m)
+    {
+        return Err((at("max_attempts"), "must be between 1 and 100".into()));
+    }
+    if let Err((field, m)) = expert_config(c) {
+        let mut p = at("npg");
+        if let Some(f) = field.clone().filter(|f| c.npg.contains_key(f)) {
+            p.push(Seg::Key(f));
+        } else if let Some(f) = field {
+            return Err((at("preset"), format!("recipe field `{f}`: {m}")));
+        }
+        return Err((p, m));
+    }
+    Ok(())
+}
+
+/// One `train_expert` job per (task, training layout, seed), gated on its evaluation success.
+pub fn plan(c: &CollectSection, _f: &CampaignFile, ctx: &mut PlanCtx) {
+    let stage = ctx.begin_stage("collect");
+    // validated before planning: both resolve
+    let (Ok(tasks), Ok(cfg)) = (collect_tasks(c), expert_config(c)) else {
+        return;
+    };
+    let config = serde_json::to_value(&cfg).unwrap_or_default();
+    let gate = Some(Gate {
+        metric: "success".into(),
+        min: c.success_filter,
+    });
+    let max_attempts = c.max_attempts.unwrap_or(ctx.default_attempts);
+    for task in tasks {
+        for i in 0..c.train_layouts as u64 {
+            let layout_seed = cacti_sim::TRAIN_SEEDS.start + i;
+            for seed in 0..c.seeds as u64 {
+                let params = json!({
+                    "task": task.name(),
+                    "layout_seed": layout_seed,
+                    "seed": seed,
+                    "config": config,
+                })
+                .to_string();
+                ctx.add_job(
+                    stage,
+                    TRAIN_EXPERT,
+                    params,
+                    vec![],
+                    max_attempts,
+                    gate.clone(),
+                );
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spec::CampaignSpec;
+
+    #[test]
+    fn collect_section() {
+        let text = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\", \"light_on\"]\ntrain_layouts = 2\npreset = \"fast\"\n[collect.npg]\ntrajectories = 20\n";
+        let s = CampaignSpec::parse("c.toml", text).unwrap();
+        let c = s.file.collect.as_ref().unwrap();
+        assert_eq!(collect_tasks(c).unwrap().len(), 2);
+        let cfg = expert_config(c).unwrap();
+        assert_eq!(cfg.trajectories, 20);
+        assert_eq!(cfg.success_filter, 0.9);
+        for (from, to, key) in [
+            ("\"light_on\"]", "\"lights_on\"]", "collect.tasks[1]"),
+            (
+                "train_layouts = 2",
+                "train_layouts = 0",
+                "collect.train_layouts",
+            ),
+            (
+                "trajectories = 20",
+                "trajectories = 0",
+                "collect.npg.trajectories",
+            ),
+            (
+                "trajectories = 20",
+                "trajectorys = 20",
+                "collect.npg.trajectorys",
+            ),
+            ("preset = \"fast\"", "preset = \"slow\"", "preset"),
+        ] {
+            let e = CampaignSpec::parse("c.toml", &text.replace(from, to)).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{e}");
+            assert!(e.position.is_some(), "{e}");
+        }
+    }
+}
