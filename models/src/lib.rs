@@ -11,6 +11,9 @@
 //!   (the deterministic mean) to roll an expert out later;
 //! - [`bench::run_expert_bench`] and [`bench::default_pairs`] for `worker bench expert`.
 //!
+//! Stage 3 (Compress) is [`encoder`]: the `small` and `resnet18` visual encoders (frozen inference on our own
+//! CPU kernels, checkpoints by torchvision names) and MoCo v2 training ([`encoder::train_moco`]).
+//!
 //! Kernels: the networks are tiny (54-64-64-9 policy, 58-128-128-1 baseline), so NPG runs on
 //! hand-written f64 kernels ([`mlp`]) with forward-mode JVPs for the exact Gauss-Newton Fisher
 //! product, which candle (reverse mode only) does not offer; `tests/kernels.rs` times both.
@@ -28,6 +31,7 @@ pub mod bc;
 pub mod bench;
 pub mod cg;
 pub mod config;
+pub mod encoder;
 pub mod error;
 pub mod expert;
 pub mod mlp;

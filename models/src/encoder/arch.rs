@@ -1,0 +1,256 @@
+//! The two architectures as data: their convolutions (each followed by a batch norm), how they connect, and the
+//! checkpoint's tensor names and shapes derived from that. The inference engine, the trainer, the random
+//! initialisation and the checkpoint reader all walk this one description.
+
+use crate::rng::{Rng, mix};
+
+/// An encoder architecture.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Arch {
+    /// Ours, for CPU fleets: a stride-4 4x4 patchify stem (3 -> 32) and three stride-2 3x3 stages
+    /// (32 -> 48 -> 96 -> 256), each conv + batch norm + ReLU, then global average pooling: 256 dims,
+    /// about 11 M multiply-adds a frame at 128 x 128.
+    Small,
+    /// torchvision's ResNet-18 without its final layer: 512 dims.
+    Resnet18,
+}
+
+/// Channels of the small encoder: stem, then each stride-2 stage.
+pub const SMALL_CHANNELS: [usize; 4] = [32, 48, 96, 256];
+
+impl Arch {
+    pub const ALL: [Arch; 2] = [Arch::Small, Arch::Resnet18];
+
+    /// Output size.
+    pub fn dim(self) -> usize {
+        match self {
+            Arch::Small => SMALL_CHANNELS[3],
+            Arch::Resnet18 => 512,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Arch::Small => "small",
+            Arch::Resnet18 => "resnet18",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Arch> {
+        Arch::ALL.into_iter().find(|a| a.name() == s)
+    }
+
+    /// Smallest input height and width.
+    pub fn min_input(self) -> usize {
+        match self {
+            Arch::Small => 32,
+            Arch::Resnet18 => 64,
+        }
+    }
+
+    pub(crate) fn topology(self) -> Topology {
+        match self {
+            Arch::Small => small_topology(),
+            Arch::Resnet18 => resnet18_topology(),
+        }
+    }
+}
+
+impl std::fmt::Display for Arch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One convolution without bias (weight `[cout, cin, k, k]`) followed by a batch norm (`.weight`, `.bias`,
+/// `.running_mean`, `.running_var`).
+#[derive(Clone, Debug)]
+pub(crate) struct ConvDesc {
+    pub cin: usize,
+    pub cout: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    /// Index of the weight tensor in the spec; the four batch-norm tensors follow it.
+    pub first: usize,
+}
+
+#[derive(Clone, Debug)]
+pub(crate) enum Unit {
+    /// conv + bn + ReLU
+    Plain(ConvDesc),
+    /// torchvision's BasicBlock: relu(bn2(conv2(relu(bn1(conv1 x)))) + shortcut), the shortcut being
+    /// `downsample` (1x1 conv + bn) where the shape changes.
+    Residual {
+        c1: ConvDesc,
+        c2: ConvDesc,
+        down: Option<ConvDesc>,
+    },
+}
+
+#[derive(Clone, Debug)]
+pub(crate) struct Topology {
+    /// conv + bn + ReLU on the normalised input
+    pub stem: ConvDesc,
+    /// a 3x3 stride-2 max pool (padding 1) after the stem
+    pub maxpool: bool,
+    pub units: Vec<Unit>,
+    /// names and shapes of every tensor, in checkpoint order
+    pub spec: Vec<(String, Vec<usize>)>,
+}
+
+struct Builder {
+    spec: Vec<(String, Vec<usize>)>,
+}
+
+impl Builder {
+    fn conv(
+        &mut self,
+        conv: &str,
+        bn: &str,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> ConvDesc {
+        let first = self.spec.len();
+        self.spec.push((conv.to_string(), vec![cout, cin, k, k]));
+        for s in BN_SUFFIXES {
+            self.spec.push((format!("{bn}.{s}"), vec![cout]));
+        }
+        ConvDesc {
+            cin,
+            cout,
+            k,
+            stride,
+            pad,
+            first,
+        }
+    }
+}
+
+/// The batch-norm tensors of a checkpoint, in order after the conv weight.
+pub(crate) const BN_SUFFIXES: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
+
+/// torchvision's batch-norm epsilon.
+pub(crate) const BN_EPS: f32 = 1e-5;
+
+fn small_topology() -> Topology {
+    let mut b = Builder { spec: Vec::new() };
+    let c = SMALL_CHANNELS;
+    let stem = b.conv("stem.conv.weight", "stem.bn", 3, c[0], 4, 4, 0);
+    let mut units = Vec::new();
+    for i in 1..4 {
+        units.push(Unit::Plain(b.conv(
+            &format!("stage{i}.conv.weight"),
+            &format!("stage{i}.bn"),
+            c[i - 1],
+            c[i],
+            3,
+            2,
+            1,
+        )));
+    }
+    Topology {
+        stem,
+        maxpool: false,
+        units,
+        spec: b.spec,
+    }
+}
+
+fn resnet18_topology() -> Topology {
+    let mut b = Builder { spec: Vec::new() };
+    let stem = b.conv("conv1.weight", "bn1", 3, 64, 7, 2, 3);
+    let mut units = Vec::new();
+    for (li, cin, cout, stride) in [
+        (1, 64, 64, 1),
+        (2, 64, 128, 2),
+        (3, 128, 256, 2),
+        (4, 256, 512, 2),
+    ] {
+        for blk in 0..2 {
+            let bin = if blk == 0 { cin } else { cout };
+            let s = if blk == 0 { stride } else { 1 };
+            let p = format!("layer{li}.{blk}");
+            let c1 = b.conv(
+                &format!("{p}.conv1.weight"),
+                &format!("{p}.bn1"),
+                bin,
+                cout,
+                3,
+                s,
+                1,
+            );
+            let c2 = b.conv(
+                &format!("{p}.conv2.weight"),
+                &format!("{p}.bn2"),
+                cout,
+                cout,
+                3,
+                1,
+                1,
+            );
+            let down = (s != 1 || bin != cout).then(|| {
+                b.conv(
+                    &format!("{p}.downsample.0.weight"),
+                    &format!("{p}.downsample.1"),
+                    bin,
+                    cout,
+                    1,
+                    s,
+                    0,
+                )
+            });
+            units.push(Unit::Residual { c1, c2, down });
+        }
+    }
+    Topology {
+        stem,
+        maxpool: true,
+        units,
+        spec: b.spec,
+    }
+}
+
+impl Topology {
+    /// Every conv in forward order (stem, then per unit c1, c2, downsample).
+    pub fn convs(&self) -> Vec<&ConvDesc> {
+        let mut v = vec![&self.stem];
+        for u in &self.units {
+            match u {
+                Unit::Plain(c) => v.push(c),
+                Unit::Residual { c1, c2, down } => {
+                    v.push(c1);
+                    v.push(c2);
+                    if let Some(d) = down {
+                        v.push(d);
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    /// Seeded random parameters: conv weights Kaiming-normal (fan-out, as torchvision), batch norm the
+    /// identity (weight 1, bias 0, running mean 0, running var 1).
+    pub fn random_params(&self, seed: u64) -> Vec<Vec<f32>> {
+        let mut params: Vec<Vec<f32>> = self
+            .spec
+            .iter()
+            .map(|(_, s)| vec![0.0; s.iter().product()])
+            .collect();
+        for c in self.convs() {
+            let std = (2.0 / (c.cout * c.k * c.k) as f64).sqrt();
+            let mut rng = Rng::new(mix(&[seed, c.first as u64, 0x00e1_c0de]));
+            for v in params[c.first].iter_mut() {
+                *v = (rng.normal() * std) as f32;
+            }
+            params[c.first + 1].fill(1.0);
+            params[c.first + 4].fill(1.0);
+        }
+        params
+    }
+}

@@ -1,0 +1,601 @@
+//! MoCo v2 on candle: a query encoder with trainable batch norm (our own layer: batch statistics per group of
+//! the batch, running statistics kept for the frozen encoder) and our own 3x3 stride-2 max pool (candle's has no
+//! backward pass), a momentum key encoder fed a shuffled batch (shuffle BN, as MoCo does across GPUs), a queue
+//! of negatives, InfoNCE with temperature, an MLP head d -> d -> proj_dim, the MoCo v2 augmentations and SGD
+//! with momentum, weight decay and a cosine schedule.
+
+use super::arch::{ConvDesc, Topology, Unit};
+use super::augment::{AugParams, augment};
+use super::{Arch, Encoder};
+use crate::error::ModelError;
+use crate::rng::{Rng, mix};
+use candle_core::{DType, Device, Tensor, Var};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// MoCo v2 hyperparameters. `Default` is the small-data variant (K 4096, m 0.99, T 0.1);
+/// [`MocoConfig::reference`] the paper's recipe (K 65536, m 0.999, T 0.2).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MocoConfig {
+    /// Negatives in the queue (K).
+    pub queue: usize,
+    /// Momentum of the key encoder (m).
+    pub momentum: f64,
+    /// InfoNCE temperature (T).
+    pub temperature: f64,
+    /// Output of the projection head.
+    pub proj_dim: usize,
+    pub epochs: usize,
+    pub batch: usize,
+    /// Peak learning rate (cosine schedule to 0 over all steps).
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// SGD momentum.
+    pub sgd_momentum: f64,
+    /// Random resized crop: area fraction range.
+    pub crop_scale: [f64; 2],
+    /// Colour jitter strengths: brightness, contrast, saturation, hue.
+    pub jitter: [f64; 4],
+    pub jitter_p: f64,
+    pub grayscale_p: f64,
+    pub blur_p: f64,
+    pub flip_p: f64,
+    /// Training crop resolution (square).
+    pub input: usize,
+    /// Batch norm statistics per group of this many parts of the batch; the key encoder sees the batch
+    /// shuffled across groups (MoCo's shuffle BN, one group per GPU there).
+    pub shuffle_bn_groups: usize,
+}
+
+impl Default for MocoConfig {
+    fn default() -> Self {
+        MocoConfig {
+            queue: 4096,
+            momentum: 0.99,
+            temperature: 0.1,
+            proj_dim: 128,
+            epochs: 10,
+            batch: 128,
+            lr: 0.06,
+            weight_decay: 1e-4,
+            sgd_momentum: 0.9,
+            crop_scale: [0.2, 1.0],
+            jitter: [0.4, 0.4, 0.4, 0.1],
+            jitter_p: 0.8,
+            grayscale_p: 0.2,
+            blur_p: 0.5,
+            flip_p: 0.5,
+            input: 64,
+            shuffle_bn_groups: 4,
+        }
+    }
+}
+
+impl MocoConfig {
+    /// MoCo v2 as published: K 65536, m 0.999, T 0.2, 200 epochs of batch 256 at lr 0.03, 224 px crops.
+    pub fn reference() -> Self {
+        MocoConfig {
+            queue: 65536,
+            momentum: 0.999,
+            temperature: 0.2,
+            epochs: 200,
+            batch: 256,
+            lr: 0.03,
+            input: 224,
+            shuffle_bn_groups: 8,
+            ..MocoConfig::default()
+        }
+    }
+
+    /// Checks every field; the error names the field and says what is wrong.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        fn e(f: &str, m: impl Into<String>) -> Result<(), (String, String)> {
+            Err((f.to_string(), m.into()))
+        }
+        let prob = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
+        if self.queue == 0 || self.queue > 1 << 20 {
+            return e("queue", "must be within 1..=1048576");
+        }
+        if !(self.momentum.is_finite() && self.momentum >= 0.0 && self.momentum < 1.0) {
+            return e("momentum", "must be in [0, 1)");
+        }
+        if !(self.temperature.is_finite() && self.temperature > 0.0 && self.temperature <= 10.0) {
+            return e("temperature", "must be in (0, 10]");
+        }
+        if self.proj_dim == 0 || self.proj_dim > 4096 {
+            return e("proj_dim", "must be within 1..=4096");
+        }
+        if self.epochs == 0 || self.epochs > 10_000 {
+            return e("epochs", "must be within 1..=10000");
+        }
+        if self.batch < 2 || self.batch > 4096 {
+            return e("batch", "must be within 2..=4096");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= 10.0) {
+            return e("lr", "must be in (0, 10]");
+        }
+        if !(self.weight_decay.is_finite() && (0.0..=1.0).contains(&self.weight_decay)) {
+            return e("weight_decay", "must be in [0, 1]");
+        }
+        if !(self.sgd_momentum.is_finite() && self.sgd_momentum >= 0.0 && self.sgd_momentum < 1.0) {
+            return e("sgd_momentum", "must be in [0, 1)");
+        }
+        let [a, b] = self.crop_scale;
+        if !(a.is_finite() && b.is_finite() && a > 0.0 && a <= b && b <= 1.0) {
+            return e("crop_scale", "must be [lo, hi] with 0 < lo <= hi <= 1");
+        }
+        if self.jitter.iter().any(|v| !v.is_finite() || *v < 0.0) {
+            return e("jitter", "strengths must be finite and >= 0");
+        }
+        if self.jitter[0] > 1.0 || self.jitter[1] > 1.0 || self.jitter[2] > 1.0 {
+            return e("jitter", "brightness, contrast and saturation must be <= 1");
+        }
+        if self.jitter[3] > 0.5 {
+            return e("jitter", "hue must be <= 0.5");
+        }
+        for (f, v) in [
+            ("jitter_p", self.jitter_p),
+            ("grayscale_p", self.grayscale_p),
+            ("blur_p", self.blur_p),
+            ("flip_p", self.flip_p),
+        ] {
+            if !prob(v) {
+                return e(f, "must be a probability in [0, 1]");
+            }
+        }
+        if self.input < 32 || self.input > 512 {
+            return e("input", "must be within 32..=512 (resnet18 needs >= 64)");
+        }
+        if self.shuffle_bn_groups == 0 || self.batch % self.shuffle_bn_groups != 0 {
+            return e("shuffle_bn_groups", "must be >= 1 and divide batch");
+        }
+        if self.batch / self.shuffle_bn_groups < 2 {
+            return e("shuffle_bn_groups", "each group needs at least 2 images");
+        }
+        Ok(())
+    }
+
+    fn aug(&self) -> AugParams {
+        AugParams {
+            res: self.input,
+            crop_scale: self.crop_scale,
+            jitter: self.jitter,
+            jitter_p: self.jitter_p,
+            grayscale_p: self.grayscale_p,
+            blur_p: self.blur_p,
+            flip_p: self.flip_p,
+        }
+    }
+}
+
+/// A set of training images, u8 RGB NHWC.
+#[derive(Clone, Debug)]
+pub struct FrameSet {
+    pub images: Vec<u8>,
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+/// Reported every few steps.
+#[derive(Clone, Debug)]
+pub struct MocoProgress {
+    /// 0-based epoch
+    pub epoch: usize,
+    pub epochs: usize,
+    /// steps done so far (all epochs)
+    pub step: usize,
+    /// total steps
+    pub steps: usize,
+    /// mean loss of the steps since the last report
+    pub loss: f64,
+    /// images per second so far (each image is two augmented views)
+    pub img_per_s: f64,
+}
+
+#[derive(Debug)]
+pub struct MocoResult {
+    /// the query encoder, frozen (batch norm with its running statistics)
+    pub encoder: Encoder,
+    /// its checkpoint ([`Encoder::to_safetensors`])
+    pub checkpoint: Vec<u8>,
+    /// mean InfoNCE loss of each epoch
+    pub epoch_losses: Vec<f64>,
+    pub img_per_s: f64,
+    pub steps: usize,
+}
+
+const BN_MOMENTUM: f32 = 0.1;
+const REPORT_EVERY: usize = 5;
+
+/// Batch statistics of one batch norm: (spec index of its conv, mean, unbiased variance), per channel.
+type BnStats = Vec<(usize, Tensor, Tensor)>;
+
+fn bn_train(
+    y: &Tensor,
+    c: &ConvDesc,
+    p: &[Tensor],
+    groups: usize,
+    stats: &mut BnStats,
+) -> candle_core::Result<Tensor> {
+    let (n, ch, h, w) = y.dims4()?;
+    let y5 = y.reshape((groups, n / groups, ch, h, w))?;
+    let mean = y5.mean_keepdim((1, 3, 4))?;
+    let d = y5.broadcast_sub(&mean)?;
+    let var = d.sqr()?.mean_keepdim((1, 3, 4))?;
+    let inv = var
+        .affine(1.0, super::arch::BN_EPS as f64)?
+        .sqrt()?
+        .recip()?;
+    let gamma = p[c.first + 1].reshape((1, 1, ch, 1, 1))?;
+    let beta = p[c.first + 2].reshape((1, 1, ch, 1, 1))?;
+    let out = d
+        .broadcast_mul(&inv)?
+        .broadcast_mul(&gamma)?
+        .broadcast_add(&beta)?
+        .reshape((n, ch, h, w))?;
+    let cnt = ((n / groups) * h * w) as f64;
+    let unbiased = if cnt > 1.0 { cnt / (cnt - 1.0) } else { 1.0 };
+    stats.push((
+        c.first,
+        mean.detach().mean(0)?.flatten_all()?,
+        (var.detach().mean(0)?.flatten_all()? * unbiased)?,
+    ));
+    Ok(out)
+}
+
+fn conv_bn(
+    x: &Tensor,
+    c: &ConvDesc,
+    p: &[Tensor],
+    groups: usize,
+    relu: bool,
+    stats: &mut BnStats,
+) -> candle_core::Result<Tensor> {
+    let y = x.conv2d(&p[c.first], c.pad, c.stride, 1, 1)?;
+    let y = bn_train(&y, c, p, groups, stats)?;
+    if relu { y.relu() } else { Ok(y) }
+}
+
+/// 3x3 stride-2 max pool with padding 1 on non-negative input (after ReLU, so zero padding never wins),
+/// separable, from narrow/reshape/maximum so that it has a backward pass.
+fn maxpool3s2(x: &Tensor) -> candle_core::Result<Tensor> {
+    let pool = |x: &Tensor, dim: usize| -> candle_core::Result<Tensor> {
+        let len = x.dim(dim)?;
+        let out = (len - 1) / 2 + 1;
+        let xp = x.pad_with_zeros(dim, 1, 2 * (out + 1) - 1 - len)?;
+        let mut shape = xp.dims().to_vec();
+        shape[dim] = out + 1;
+        shape.insert(dim + 1, 2);
+        let r = xp.reshape(shape)?;
+        let even = r.narrow(dim + 1, 0, 1)?.squeeze(dim + 1)?;
+        let odd = r.narrow(dim + 1, 1, 1)?.squeeze(dim + 1)?;
+        let a = even.narrow(dim, 0, out)?;
+        let b = odd.narrow(dim, 0, out)?;
+        let c = even.narrow(dim, 1, out)?;
+        a.maximum(&b)?.maximum(&c)
+    };
+    let x = pool(x, 2)?;
+    pool(&x, 3)
+}
+
+fn backbone(
+    topo: &Topology,
+    p: &[Tensor],
+    x: &Tensor,
+    groups: usize,
+    stats: &mut BnStats,
+) -> candle_core::Result<Tensor> {
+    let mut x = conv_bn(x, &topo.stem, p, groups, true, stats)?;
+    if topo.maxpool {
+        x = maxpool3s2(&x)?;
+    }
+    for u in &topo.units {
+        x = match u {
+            Unit::Plain(c) => conv_bn(&x, c, p, groups, true, stats)?,
+            Unit::Residual { c1, c2, down } => {
+                let y = conv_bn(&x, c1, p, groups, true, stats)?;
+                let y = conv_bn(&y, c2, p, groups, false, stats)?;
+                let sc = match down {
+                    Some(d) => conv_bn(&x, d, p, groups, false, stats)?,
+                    None => x.clone(),
+                };
+                (y + sc)?.relu()?
+            }
+        };
+    }
+    x.mean((2, 3))
+}
+
+/// Head d -> d -> proj_dim (ReLU between), then L2 normalisation.
+fn head(p: &[Tensor], f: &Tensor) -> candle_core::Result<Tensor> {
+    let h = f.matmul(&p[0].t()?)?.broadcast_add(&p[1])?.relu()?;
+    let z = h.matmul(&p[2].t()?)?.broadcast_add(&p[3])?;
+    l2norm(&z)
+}
+
+fn l2norm(z: &Tensor) -> candle_core::Result<Tensor> {
+    z.broadcast_div(&z.sqr()?.sum_keepdim(1)?.affine(1.0, 1e-12)?.sqrt()?)
+}
+
+fn is_running(name: &str) -> bool {
+    name.ends_with(".running_mean") || name.ends_with(".running_var")
+}
+
+/// Our errors and candle's inside the training loop (a local type, so that `?` works on both).
+enum TrainErr {
+    Model(ModelError),
+    Candle(candle_core::Error),
+}
+
+impl From<ModelError> for TrainErr {
+    fn from(e: ModelError) -> Self {
+        TrainErr::Model(e)
+    }
+}
+
+impl From<candle_core::Error> for TrainErr {
+    fn from(e: candle_core::Error) -> Self {
+        TrainErr::Candle(e)
+    }
+}
+
+/// Trains MoCo v2 on `frames` and returns the frozen query encoder. Deterministic for a seed given a thread
+/// count (augmentations are seeded per (seed, epoch, step, image, view) and do not depend on threads).
+pub fn train_moco(
+    arch: Arch,
+    cfg: &MocoConfig,
+    frames: &FrameSet,
+    seed: u64,
+    progress: &mut dyn FnMut(&MocoProgress) -> bool,
+) -> Result<MocoResult, ModelError> {
+    match train(arch, cfg, frames, seed, progress) {
+        Ok(r) => Ok(r),
+        Err(TrainErr::Model(e)) => Err(e),
+        Err(TrainErr::Candle(e)) => Err(ModelError::Train(format!("moco (candle): {e}"))),
+    }
+}
+
+fn train(
+    arch: Arch,
+    cfg: &MocoConfig,
+    frames: &FrameSet,
+    seed: u64,
+    progress: &mut dyn FnMut(&MocoProgress) -> bool,
+) -> Result<MocoResult, TrainErr> {
+    cfg.validate()
+        .map_err(|(f, m)| ModelError::MocoConfig(f, m))?;
+    if cfg.input < arch.min_input() {
+        return Err(TrainErr::Model(ModelError::MocoConfig(
+            "input".into(),
+            format!("{arch} needs at least {}", arch.min_input()),
+        )));
+    }
+    let fb = frames.h * frames.w * 3;
+    if frames.n < 2 || frames.h == 0 || frames.w == 0 || frames.images.len() != frames.n * fb {
+        return Err(TrainErr::Model(ModelError::EncoderInput(format!(
+            "frame set of {} bytes for n={} h={} w={}: needs n >= 2 and n*h*w*3 bytes",
+            frames.images.len(),
+            frames.n,
+            frames.h,
+            frames.w
+        ))));
+    }
+    let dev = Device::Cpu;
+    let topo = arch.topology();
+    let ns = topo.spec.len();
+    let d = arch.dim();
+    let pd = cfg.proj_dim;
+    // parameters: backbone (spec order; running statistics kept outside candle), then the head
+    let mut init = topo.random_params(mix(&[seed, 0x0a11]));
+    let mut hrng = Rng::new(mix(&[seed, 0x4ead]));
+    let mut uni = |n: usize, fan_in: usize| -> Vec<f32> {
+        let b = 1.0 / (fan_in as f64).sqrt();
+        (0..n).map(|_| hrng.range(-b, b) as f32).collect()
+    };
+    let head_init = [
+        (uni(d * d, d), vec![d, d]),
+        (uni(d, d), vec![d]),
+        (uni(pd * d, d), vec![pd, d]),
+        (uni(pd, d), vec![pd]),
+    ];
+    let empty = Tensor::zeros(0, DType::F32, &dev)?;
+    let mut qvars: Vec<Option<Var>> = Vec::with_capacity(ns + 4);
+    for (i, (name, shape)) in topo.spec.iter().enumerate() {
+        if is_running(name) {
+            qvars.push(None);
+        } else {
+            let t = Tensor::from_vec(std::mem::take(&mut init[i]), shape.as_slice(), &dev)?;
+            qvars.push(Some(Var::from_tensor(&t)?));
+        }
+    }
+    for (v, s) in head_init {
+        qvars.push(Some(Var::from_tensor(&Tensor::from_vec(v, s, &dev)?)?));
+    }
+    let mut running: Vec<Vec<f32>> = init; // running_mean (0) / running_var (1) stay at their init values
+    let mut key: Vec<Tensor> = qvars
+        .iter()
+        .map(|v| match v {
+            Some(v) => v.as_tensor().detach().copy(),
+            None => Ok(empty.clone()),
+        })
+        .collect::<candle_core::Result<_>>()?;
+    let mut mom: Vec<Option<Tensor>> = vec![None; qvars.len()];
+
+    let b = cfg.batch.min(frames.n);
+    let groups = (1..=cfg.shuffle_bn_groups)
+        .rev()
+        .find(|g| b % g == 0 && b / g >= 2)
+        .unwrap_or(1);
+    let per_epoch = (frames.n / b).max(1);
+    let total = per_epoch * cfg.epochs;
+    let k = cfg.queue;
+    let mut qrng = Rng::new(mix(&[seed, 0x0000_9ee0]));
+    let mut queue: Vec<f32> = (0..k * pd).map(|_| qrng.normal() as f32).collect();
+    for row in queue.chunks_exact_mut(pd) {
+        let n = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        row.iter_mut().for_each(|v| *v /= n);
+    }
+    let mut qptr = 0usize;
+    let aug = cfg.aug();
+    let r = cfg.input;
+    let view = 3 * r * r;
+    let mut xq = vec![0.0f32; b * view];
+    let mut xk = vec![0.0f32; b * view];
+    let t0 = Instant::now();
+    let mut epoch_losses = Vec::with_capacity(cfg.epochs);
+    let mut step = 0usize;
+    let mut since = (0.0f64, 0usize);
+    for epoch in 0..cfg.epochs {
+        let mut erng = Rng::new(mix(&[seed, epoch as u64, 0x0e70c4]));
+        let mut order: Vec<usize> = (0..frames.n).collect();
+        for i in (1..order.len()).rev() {
+            let j = (erng.next_u64() % (i as u64 + 1)) as usize;
+            order.swap(i, j);
+        }
+        let mut esum = 0.0f64;
+        for s in 0..per_epoch {
+            let idx = &order[s * b..((s + 1) * b).min(order.len())];
+            // the key batch is written shuffled: sample i's key view sits at slot pos[i]
+            let mut pos: Vec<u32> = (0..b as u32).collect();
+            let mut prng = Rng::new(mix(&[seed, step as u64, 0x5_4ff1e]));
+            for i in (1..b).rev() {
+                let j = (prng.next_u64() % (i as u64 + 1)) as usize;
+                pos.swap(i, j);
+            }
+            xq.par_chunks_mut(view).enumerate().for_each(|(i, out)| {
+                let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 0]));
+                let src = &frames.images[idx[i] * fb..(idx[i] + 1) * fb];
+                augment(
+                    src,
+                    frames.h,
+                    frames.w,
+                    &aug,
+                    &mut rng,
+                    out,
+                    &mut Vec::new(),
+                );
+            });
+            let mut inv = vec![0usize; b];
+            for (i, &p) in pos.iter().enumerate() {
+                inv[p as usize] = i;
+            }
+            xk.par_chunks_mut(view).enumerate().for_each(|(slot, out)| {
+                let i = inv[slot];
+                let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 1]));
+                let src = &frames.images[idx[i] * fb..(idx[i] + 1) * fb];
+                augment(
+                    src,
+                    frames.h,
+                    frames.w,
+                    &aug,
+                    &mut rng,
+                    out,
+                    &mut Vec::new(),
+                );
+            });
+            let tq = Tensor::from_slice(&xq, (b, 3, r, r), &dev)?;
+            let tk = Tensor::from_slice(&xk, (b, 3, r, r), &dev)?;
+            let qp: Vec<Tensor> = qvars
+                .iter()
+                .map(|v| {
+                    v.as_ref()
+                        .map_or_else(|| empty.clone(), |v| v.as_tensor().clone())
+                })
+                .collect();
+            let mut stats = Vec::new();
+            let fq = backbone(&topo, &qp[..ns], &tq, groups, &mut stats)?;
+            let q = head(&qp[ns..], &fq)?;
+            let mut kstats = Vec::new();
+            let fk = backbone(&topo, &key[..ns], &tk, groups, &mut kstats)?;
+            let kz = head(&key[ns..], &fk)?;
+            let pos_t = Tensor::from_slice(&pos, b, &dev)?;
+            let kz = kz.index_select(&pos_t, 0)?.detach();
+            let queue_t = Tensor::from_slice(&queue, (k, pd), &dev)?;
+            let lpos = (&q * &kz)?.sum_keepdim(1)?;
+            let lneg = q.matmul(&queue_t.t()?)?;
+            let logits = (Tensor::cat(&[lpos, lneg], 1)? * (1.0 / cfg.temperature))?;
+            let ls = candle_nn::ops::log_softmax(&logits, 1)?;
+            let loss = ls.narrow(1, 0, 1)?.mean_all()?.neg()?;
+            let lv = loss.to_scalar::<f32>()? as f64;
+            if !lv.is_finite() {
+                return Err(ModelError::NonFinite("moco loss").into());
+            }
+            let grads = loss.backward()?;
+            let lr =
+                cfg.lr * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / total as f64).cos());
+            for (i, v) in qvars.iter().enumerate() {
+                let Some(v) = v else { continue };
+                let w = v.as_tensor().detach();
+                let g = match grads.get(v.as_tensor()) {
+                    Some(g) => g.detach(),
+                    None => continue,
+                };
+                let dlt = (g + (&w * cfg.weight_decay)?)?;
+                let buf = match &mom[i] {
+                    Some(m) => ((m * cfg.sgd_momentum)? + dlt)?,
+                    None => dlt,
+                };
+                let nw = (&w - (&buf * lr)?)?;
+                v.set(&nw)?;
+                mom[i] = Some(buf);
+                // key = m key + (1 - m) query
+                key[i] = ((&key[i] * cfg.momentum)? + (&nw * (1.0 - cfg.momentum))?)?;
+            }
+            for (first, mean, var) in stats {
+                let mean = mean.to_vec1::<f32>()?;
+                let var = var.to_vec1::<f32>()?;
+                for (rm, m) in running[first + 3].iter_mut().zip(&mean) {
+                    *rm = (1.0 - BN_MOMENTUM) * *rm + BN_MOMENTUM * m;
+                }
+                for (rv, v) in running[first + 4].iter_mut().zip(&var) {
+                    *rv = (1.0 - BN_MOMENTUM) * *rv + BN_MOMENTUM * v;
+                }
+            }
+            let kv = kz.to_vec2::<f32>()?;
+            for row in kv {
+                queue[qptr * pd..(qptr + 1) * pd].copy_from_slice(&row);
+                qptr = (qptr + 1) % k;
+            }
+            esum += lv;
+            since.0 += lv;
+            since.1 += 1;
+            step += 1;
+            if step % REPORT_EVERY == 0 || step == total || s + 1 == per_epoch {
+                let p = MocoProgress {
+                    epoch,
+                    epochs: cfg.epochs,
+                    step,
+                    steps: total,
+                    loss: since.0 / since.1 as f64,
+                    img_per_s: (step * b) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+                };
+                since = (0.0, 0);
+                if !progress(&p) {
+                    return Err(ModelError::Cancelled(step).into());
+                }
+            }
+        }
+        epoch_losses.push(esum / per_epoch as f64);
+    }
+    let mut params = Vec::with_capacity(ns);
+    for (i, (name, _)) in topo.spec.iter().enumerate() {
+        if is_running(name) {
+            params.push(std::mem::take(&mut running[i]));
+        } else {
+            let v = qvars[i].as_ref().expect("trainable tensor has a var");
+            params.push(v.as_tensor().flatten_all()?.to_vec1::<f32>()?);
+        }
+    }
+    let img_per_s = (step * b) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+    let encoder = Encoder::from_params(arch, topo, params);
+    let checkpoint = encoder.to_safetensors()?;
+    Ok(MocoResult {
+        encoder,
+        checkpoint,
+        epoch_losses,
+        img_per_s,
+        steps: step,
+    })
+}

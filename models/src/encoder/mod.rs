@@ -1,0 +1,281 @@
+//! Stage 3's visual encoders: each a name, a fixed output size and a pure function frames -> vectors.
+//!
+//! - [`Arch::Resnet18`]: torchvision's ResNet-18 (its parameter names, so published weights load by name), 512
+//!   dims, no final layer; [`Arch::Small`]: our small fast conv encoder (256 dims).
+//! - [`Encoder::random`]: frozen seeded random weights (the `random:<arch>` baseline);
+//!   [`Encoder::from_safetensors`]: pretrained weights by name; [`train_moco`]: MoCo v2, in-domain on the
+//!   campaign's frames or out-of-domain on the bundled photographs ([`photo_frames`], [`PHOTOS_SOURCE`]).
+//! - [`Encoder::embed`]: u8 RGB frames `[n, h, w, 3]` -> `[n, dim]` f32, ImageNet normalisation of 0-255 input,
+//!   on our own CPU kernels (batch norm folded, NHWC, im2col + `gemm`, fused bias/residual/ReLU).
+//!
+//! Training runs on candle with our own trainable batch norm and max pool (candle's ResNet keeps batch norm
+//! in eval mode and its max pool has no backward pass).
+
+mod arch;
+mod augment;
+mod infer;
+mod moco;
+mod photos;
+
+pub use arch::{Arch, SMALL_CHANNELS};
+pub use infer::{MEAN, STD};
+pub use moco::{FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco};
+pub use photos::{PHOTOS_SOURCE, photo_frames};
+
+use crate::error::ModelError;
+use arch::{BN_SUFFIXES, Topology};
+use infer::{FNet, SCRATCH};
+use rayon::prelude::*;
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use std::sync::{Arc, OnceLock};
+
+/// Key of the one metadata entry of our checkpoints (value: the architecture's name).
+pub const CHECKPOINT_META_KEY: &str = "cacti_encoder";
+
+/// A frozen, inference-ready encoder (batch-norm folded, fast CPU kernels).
+#[derive(Clone)]
+pub struct Encoder {
+    arch: Arch,
+    topo: Arc<Topology>,
+    /// unfolded parameters and running statistics, in the topology's spec order
+    params: Arc<Vec<Vec<f32>>>,
+    net: Arc<FNet>,
+    hash: Arc<OnceLock<String>>,
+}
+
+impl std::fmt::Debug for Encoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Encoder")
+            .field("arch", &self.arch)
+            .field("tensors", &self.params.len())
+            .finish()
+    }
+}
+
+impl Encoder {
+    pub(crate) fn from_params(arch: Arch, topo: Topology, params: Vec<Vec<f32>>) -> Encoder {
+        let net = FNet::build(&topo, &params, arch.dim());
+        Encoder {
+            arch,
+            topo: Arc::new(topo),
+            params: Arc::new(params),
+            net: Arc::new(net),
+            hash: Arc::new(OnceLock::new()),
+        }
+    }
+
+    /// Frozen seeded random weights (Kaiming-normal convs, identity batch norm); deterministic per seed.
+    pub fn random(arch: Arch, seed: u64) -> Encoder {
+        let topo = arch.topology();
+        let params = topo.random_params(seed);
+        Encoder::from_params(arch, topo, params)
+    }
+
+    /// Loads a checkpoint by name (resnet18: torchvision's names; `fc.*` and `*.num_batches_tracked` are
+    /// allowed and ignored). A missing tensor, an unexpected one, a wrong shape, an unsupported dtype or a
+    /// non-finite value is an error naming the tensor. f32, f16, bf16 and f64 are accepted.
+    pub fn from_safetensors(arch: Arch, bytes: &[u8]) -> Result<Encoder, ModelError> {
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+        let topo = arch.topology();
+        let index: std::collections::HashMap<&str, usize> = topo
+            .spec
+            .iter()
+            .enumerate()
+            .map(|(i, (n, _))| (n.as_str(), i))
+            .collect();
+        let mut found: Vec<Option<Vec<f32>>> = vec![None; topo.spec.len()];
+        let mut names: Vec<String> = st.names().into_iter().map(str::to_string).collect();
+        names.sort();
+        for name in &names {
+            let bad = |problem: String| ModelError::CheckpointTensor {
+                tensor: name.clone(),
+                problem,
+            };
+            let Some(&i) = index.get(name.as_str()) else {
+                if allowed_extra(arch, name, &index) {
+                    continue;
+                }
+                return Err(bad(format!(
+                    "unexpected tensor for {arch} (no such parameter in the {arch} layout)"
+                )));
+            };
+            let view = st.tensor(name).map_err(|e| bad(e.to_string()))?;
+            let want = &topo.spec[i].1;
+            if view.shape() != want.as_slice() {
+                return Err(bad(format!(
+                    "shape {:?}, expected {:?}",
+                    view.shape(),
+                    want
+                )));
+            }
+            let data = to_f32(view.dtype(), view.data()).map_err(bad)?;
+            if let Some(j) = data.iter().position(|v| !v.is_finite()) {
+                return Err(bad(format!("non-finite value at flat index {j}")));
+            }
+            if name.ends_with(".running_var") && data.iter().any(|&v| v < 0.0) {
+                return Err(bad("negative running variance".into()));
+            }
+            found[i] = Some(data);
+        }
+        let mut params = Vec::with_capacity(found.len());
+        for (i, f) in found.into_iter().enumerate() {
+            match f {
+                Some(d) => params.push(d),
+                None => {
+                    return Err(ModelError::CheckpointTensor {
+                        tensor: topo.spec[i].0.clone(),
+                        problem: format!("missing (expected shape {:?})", topo.spec[i].1),
+                    });
+                }
+            }
+        }
+        Ok(Encoder::from_params(arch, topo, params))
+    }
+
+    /// The checkpoint: every conv weight and batch-norm tensor (unfolded, with running statistics) as f32,
+    /// under the names [`Encoder::from_safetensors`] reads, and one metadata entry naming the architecture.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>, ModelError> {
+        let bytes: Vec<Vec<u8>> = self
+            .params
+            .iter()
+            .map(|p| p.iter().flat_map(|v| v.to_le_bytes()).collect())
+            .collect();
+        let mut views = Vec::with_capacity(bytes.len());
+        for ((name, shape), b) in self.topo.spec.iter().zip(&bytes) {
+            let v = TensorView::new(Dtype::F32, shape.clone(), b)
+                .map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+            views.push((name.clone(), v));
+        }
+        let meta = std::collections::HashMap::from([(
+            CHECKPOINT_META_KEY.to_string(),
+            self.arch.name().to_string(),
+        )]);
+        safetensors::serialize(views, Some(meta)).map_err(|e| ModelError::Checkpoint(e.to_string()))
+    }
+
+    pub fn arch(&self) -> Arch {
+        self.arch
+    }
+
+    pub fn dim(&self) -> usize {
+        self.arch.dim()
+    }
+
+    /// sha256 hex of the canonical checkpoint bytes ([`Encoder::to_safetensors`]).
+    pub fn weights_hash(&self) -> String {
+        self.hash
+            .get_or_init(|| {
+                use sha2::Digest;
+                let bytes = self
+                    .to_safetensors()
+                    .expect("serializing in-memory f32 tensors cannot fail");
+                hex::encode(sha2::Sha256::digest(&bytes))
+            })
+            .clone()
+    }
+
+    /// The unfolded parameters by name (checkpoint order).
+    pub fn tensors(&self) -> impl Iterator<Item = (&str, &[usize], &[f32])> {
+        self.topo
+            .spec
+            .iter()
+            .zip(self.params.iter())
+            .map(|((n, s), p)| (n.as_str(), s.as_slice(), p.as_slice()))
+    }
+
+    /// Embeds `n` u8 RGB frames `[n, h, w, 3]` (contiguous) into `out` (`[n, dim]`). Uses all threads of the
+    /// current rayon pool: one frame per task when there are at least as many frames as threads, otherwise
+    /// frames one after another with every thread inside the products.
+    pub fn embed(
+        &self,
+        frames: &[u8],
+        n: usize,
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+    ) -> Result<(), ModelError> {
+        let min = self.arch.min_input();
+        if h < min || w < min {
+            return Err(ModelError::EncoderInput(format!(
+                "{}x{} frames: {} needs at least {min}x{min}",
+                h, w, self.arch
+            )));
+        }
+        let fb = h * w * 3;
+        if frames.len() != n * fb {
+            return Err(ModelError::EncoderInput(format!(
+                "{} bytes of frames, expected n*h*w*3 = {n}*{h}*{w}*3 = {}",
+                frames.len(),
+                n * fb
+            )));
+        }
+        let dim = self.dim();
+        if out.len() != n * dim {
+            return Err(ModelError::EncoderInput(format!(
+                "output of {} floats, expected n*dim = {n}*{dim} = {}",
+                out.len(),
+                n * dim
+            )));
+        }
+        let threads = rayon::current_num_threads();
+        let net = &*self.net;
+        if n >= threads || threads == 1 {
+            frames
+                .par_chunks(fb)
+                .zip(out.par_chunks_mut(dim))
+                .for_each(|(img, o)| {
+                    SCRATCH.with(|s| {
+                        net.run_image(img, h, w, o, gemm::Parallelism::None, &mut s.borrow_mut())
+                    })
+                });
+        } else {
+            for (img, o) in frames.chunks(fb).zip(out.chunks_mut(dim)) {
+                SCRATCH.with(|s| {
+                    net.run_image(
+                        img,
+                        h,
+                        w,
+                        o,
+                        gemm::Parallelism::Rayon(threads),
+                        &mut s.borrow_mut(),
+                    )
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+fn allowed_extra(arch: Arch, name: &str, index: &std::collections::HashMap<&str, usize>) -> bool {
+    if let Some(prefix) = name.strip_suffix(".num_batches_tracked") {
+        return index.contains_key(format!("{prefix}.{}", BN_SUFFIXES[2]).as_str());
+    }
+    arch == Arch::Resnet18 && (name == "fc.weight" || name == "fc.bias")
+}
+
+fn to_f32(dtype: Dtype, data: &[u8]) -> Result<Vec<f32>, String> {
+    Ok(match dtype {
+        Dtype::F32 => data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect(),
+        Dtype::F16 => data
+            .chunks_exact(2)
+            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => data
+            .chunks_exact(2)
+            .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        Dtype::F64 => data
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
+            .collect(),
+        other => {
+            return Err(format!(
+                "dtype {other:?} not supported (f32, f16, bf16, f64)"
+            ));
+        }
+    })
+}
