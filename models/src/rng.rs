@@ -1,50 +1,37 @@
-//! A small seeded generator (SplitMix64) with uniform and normal draws, and seed mixing, so that
-//! every random number in training is a pure function of (seed, purpose, index).
+//! A small seeded generator with uniform and normal draws, and seed mixing, so that every random number in training
+//! is a pure function of (seed, purpose, index). The generator and the mix are `cacti_sim::rng`'s (one SplitMix64 in
+//! the workspace); this adds the cached second Box-Muller value, float-based indices and shuffles.
 
-/// SplitMix64: tiny, fast, good enough for initialisation, shuffles and exploration noise.
+use cacti_sim::rng::SplitMix64;
+pub use cacti_sim::rng::mix;
+
+/// SplitMix64 (`cacti_sim::rng`): tiny, fast, good enough for initialisation, shuffles and exploration noise.
 #[derive(Clone, Debug)]
 pub struct Rng {
-    state: u64,
+    inner: SplitMix64,
     spare: Option<f64>,
-}
-
-/// Mix several words into one seed (order-sensitive).
-pub fn mix(words: &[u64]) -> u64 {
-    let mut h = 0x9e37_79b9_7f4a_7c15u64;
-    for &w in words {
-        h = splitmix(h ^ w.wrapping_mul(0xbf58_476d_1ce4_e5b9));
-    }
-    h
-}
-
-fn splitmix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
 }
 
 impl Rng {
     pub fn new(seed: u64) -> Rng {
         Rng {
-            state: seed,
+            inner: SplitMix64::new(seed),
             spare: None,
         }
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        splitmix(self.state.wrapping_sub(0x9e37_79b9_7f4a_7c15))
+        self.inner.next_u64()
     }
 
     /// Uniform in [0, 1).
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        self.inner.next_f64()
     }
 
     /// Uniform in [lo, hi).
     pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.uniform()
+        self.inner.uniform(lo, hi)
     }
 
     /// Standard normal (Box-Muller, both values used).
@@ -52,12 +39,9 @@ impl Rng {
         if let Some(s) = self.spare.take() {
             return s;
         }
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let th = std::f64::consts::TAU * u2;
-        self.spare = Some(r * th.sin());
-        r * th.cos()
+        let (a, b) = self.inner.normal_pair();
+        self.spare = Some(b);
+        a
     }
 
     /// Uniform index below `n` (n > 0).

@@ -129,16 +129,12 @@ pub fn canonical_surface(m: Material) -> Surface {
     }
 }
 
-/// A small deterministic generator (SplitMix64) so a seed always gives the same look.
-struct Draw(u64);
+/// Draws from the workspace's SplitMix64 (`crate::rng`) so a seed always gives the same look.
+struct Draw(crate::rng::SplitMix64);
 
 impl Draw {
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     fn unit(&mut self) -> f32 {
         (self.next() >> 40) as f32 / (1u64 << 24) as f32
@@ -167,7 +163,7 @@ impl VisualParams {
     /// Visual augmentation: textures of surfaces, object colours, light direction, colour and ambient, specular
     /// strength, and a camera jitter of up to 2 cm, all drawn from `seed`.
     pub fn random(seed: u64) -> Self {
-        let mut d = Draw(seed ^ 0xC0FF_EE00_D15E_A5E5);
+        let mut d = Draw(crate::rng::SplitMix64::new(seed ^ 0xC0FF_EE00_D15E_A5E5));
         let mut v = Self::canonical();
         for m in all_materials() {
             let s = &mut v.surfaces[m.id() as usize];

@@ -6,9 +6,11 @@
 //! compressed as one zstd frame unless the campaign says `zstd_level = 0`. Readers tell the two apart by the
 //! zstd magic number; `zstd -d shard` gives the plain safetensors file back.
 
+// seed derivation and action noise: `cacti_sim::rng`'s (the streams the shards were always drawn from)
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
 use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
+use cacti_sim::rng::{MixGauss as Gauss, mix_pair as mix};
 use cacti_sim::{ActionMode, Env, EnvConfig, OBS_DIM, ResetOptions, Task};
 use safetensors::tensor::{Dtype, TensorView};
 use serde::Deserialize;
@@ -49,27 +51,6 @@ pub fn encode_shard(plain: Vec<u8>, level: i32) -> Result<Vec<u8>, JobError> {
         return Ok(plain);
     }
     zstd::bulk::compress(&plain, level).map_err(|e| JobError::Fatal(format!("shard zstd: {e}")))
-}
-
-fn mix(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// Standard normal draws from a seed (Box-Muller on SplitMix64).
-struct Gauss(u64);
-
-impl Gauss {
-    fn unit(&mut self) -> f64 {
-        self.0 = mix(self.0, 1);
-        ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-    fn next(&mut self) -> f64 {
-        let (u, v) = (self.unit(), self.unit());
-        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-    }
 }
 
 fn bytes_f32(v: &[f32]) -> Vec<u8> {
