@@ -28,6 +28,7 @@
 pub mod adam;
 pub mod baseline;
 pub mod bc;
+pub mod bcnet;
 pub mod bench;
 pub mod cg;
 pub mod config;

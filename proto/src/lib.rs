@@ -2,6 +2,7 @@
 //! Nothing here knows about scheduling or storage; it is only the contract.
 
 pub mod formats;
+pub mod learn;
 
 #[allow(clippy::all, missing_docs)]
 pub mod v1 {

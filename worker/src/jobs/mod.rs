@@ -2,8 +2,13 @@
 //! through its context and checking it for cancellation; the runtime does all talking to the coordinator.
 
 pub mod bench;
+pub mod embed;
+pub mod encoder;
+pub mod eval;
 pub mod expert;
 pub mod render;
+pub mod support;
+pub mod train_bc;
 
 use crate::artifacts::InputFile;
 use crate::error::JobError;
@@ -87,6 +92,10 @@ pub const KINDS: &[&str] = &[
     bench::BUSY,
     expert::TRAIN_EXPERT,
     render::RENDER,
+    encoder::TRAIN_ENCODER,
+    embed::EMBED,
+    train_bc::TRAIN_BC,
+    eval::EVAL,
 ];
 
 /// Whether a kind finishes at once and may run on the async runtime instead of its own thread.
@@ -99,6 +108,10 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
         bench::NOOP | bench::SLEEP | bench::BUSY => bench::run(kind, input, ctx),
         expert::TRAIN_EXPERT => expert::run(input, ctx),
         render::RENDER => render::run(input, ctx),
+        encoder::TRAIN_ENCODER => encoder::run(input, ctx),
+        embed::EMBED => embed::run(input, ctx),
+        train_bc::TRAIN_BC => train_bc::run(input, ctx),
+        eval::EVAL => eval::run(input, ctx),
         other => Err(JobError::Fatal(format!(
             "this worker cannot run jobs of kind `{other}` (it knows {})",
             KINDS.join(", ")

@@ -1,0 +1,230 @@
+//! `train_bc` (stage 4, Train): one multi-task, multi-scene BC policy over every shard of a variant. Visual
+//! variants read embedding shards (`embeddings` inputs); the state-based reference reads the episode shards
+//! (`shard` inputs) for their simulator states. Rows stream from the shards (bounded memory); the loss curves go
+//! to the metrics table and the heartbeats; the policy is written as safetensors with metadata naming the
+//! variant, the features, the encoder and its weights' hash.
+
+use super::support::{JobPool, format_err, inputs_named, model_err, parse_params, read};
+use super::{JobCtx, JobInput, JobOutput};
+use crate::artifacts::InputFile;
+use crate::error::JobError;
+use cacti_models::ModelError;
+use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc};
+use cacti_proto::formats::{self, Tensors};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+
+pub const TRAIN_BC: &str = "train_bc";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum Input {
+    State,
+    Embeddings,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Params {
+    variant: String,
+    /// Training layouts per task (the row of the scaling sweep).
+    train_layouts: usize,
+    input: Input,
+    /// Whether the shards were rendered with visual and semantic randomization.
+    augmentation: bool,
+    /// The encoder's campaign name (visual variants), for the checkpoint's metadata.
+    #[serde(default)]
+    encoder: Option<serde_json::Value>,
+    seed: u64,
+    bc: BcConfig,
+}
+
+/// Shards on local disk, decoded into feature rows on demand.
+struct ShardRows<'a> {
+    files: Vec<&'a InputFile>,
+    input: Input,
+    features: Features,
+}
+
+fn train_err(e: impl std::fmt::Display) -> ModelError {
+    ModelError::Train(e.to_string())
+}
+
+/// Reads the shape of the first shard: the features it gives, the action size, the encoder's weights hash.
+fn probe(f: &InputFile, input: Input) -> Result<(Features, usize, Option<String>), JobError> {
+    let bytes = read(f)?;
+    let plain = formats::decompress(&bytes).map_err(format_err("shard"))?;
+    let t = Tensors::parse(&plain).map_err(format_err("shard"))?;
+    let act = t.shape("actions").map_err(format_err("shard"))?;
+    let obs = t.shape("states").map_err(format_err("shard"))?;
+    let ctx = t.shape("context").map_err(format_err("shard"))?;
+    let (Some(&act_dim), Some(&obs_dim), Some(&context_dim)) = (act.get(1), obs.get(1), ctx.get(1))
+    else {
+        return Err(JobError::Fatal(format!(
+            "shard shapes: actions {act:?}, states {obs:?}, context {ctx:?}"
+        )));
+    };
+    let feats = match input {
+        Input::State => Features::State {
+            obs_dim,
+            context_dim,
+        },
+        Input::Embeddings => {
+            let e = t
+                .shape("embeddings")
+                .map_err(format_err("embedding shard"))?;
+            let [_, cameras, dim] = e[..] else {
+                return Err(JobError::Fatal(format!(
+                    "tensor `embeddings` has shape {e:?}"
+                )));
+            };
+            Features::Visual {
+                cameras,
+                dim,
+                context_dim,
+            }
+        }
+    };
+    Ok((
+        feats,
+        act_dim,
+        t.metadata().get("encoder_weights_sha256").cloned(),
+    ))
+}
+
+impl RowSource for ShardRows<'_> {
+    fn shards(&self) -> usize {
+        self.files.len()
+    }
+    fn load(&self, s: usize) -> Result<Rows, ModelError> {
+        let f = self.files[s];
+        let bytes =
+            std::fs::read(&f.path).map_err(|e| train_err(format!("{}: {e}", f.path.display())))?;
+        let plain = formats::decompress(&bytes).map_err(train_err)?;
+        let t = Tensors::parse(&plain).map_err(train_err)?;
+        let (_, states) = t.f32("states").map_err(train_err)?;
+        let (ashape, actions) = t.f32("actions").map_err(train_err)?;
+        let (_, context) = t.f32("context").map_err(train_err)?;
+        let (_, episode) = t.u32("episode").map_err(train_err)?;
+        let steps = episode.len();
+        let obs_dim = states.len() / steps.max(1);
+        let ctx_dim = match self.features {
+            Features::State { context_dim, .. } | Features::Visual { context_dim, .. } => {
+                context_dim
+            }
+        };
+        let emb = match self.input {
+            Input::Embeddings => Some(t.f32("embeddings").map_err(train_err)?.1),
+            Input::State => None,
+        };
+        let per_step = emb.as_ref().map(|e| e.len() / steps.max(1)).unwrap_or(0);
+        let mut rows = Rows {
+            x: Vec::with_capacity(steps * self.features.in_dim()),
+            y: actions,
+            episode,
+        };
+        if ashape.first() != Some(&steps) {
+            return Err(train_err(format!(
+                "shard {s}: actions {ashape:?} for {steps} steps"
+            )));
+        }
+        for i in 0..steps {
+            let e = rows.episode[i] as usize;
+            let c = context.get(e * ctx_dim..(e + 1) * ctx_dim).ok_or_else(|| {
+                train_err(format!(
+                    "shard {s}: step {i} names episode {e} beyond `context`"
+                ))
+            })?;
+            let em = emb.as_ref().map(|v| &v[i * per_step..(i + 1) * per_step]);
+            self.features
+                .push_row(em, &states[i * obs_dim..(i + 1) * obs_dim], c, &mut rows.x)?;
+        }
+        Ok(rows)
+    }
+}
+
+pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
+    let p: Params = parse_params(input, TRAIN_BC)?;
+    p.bc.validate()
+        .map_err(|(f, m)| JobError::Fatal(format!("bc `{f}`: {m}")))?;
+    let name = match p.input {
+        Input::State => "shard",
+        Input::Embeddings => "embeddings",
+    };
+    let files = inputs_named(input.inputs, name);
+    let Some(first) = files.first() else {
+        return Err(JobError::Fatal(format!(
+            "train_bc `{}`: no `{name}` inputs (every shard of the variant was filtered out)",
+            p.variant
+        )));
+    };
+    let (features, act_dim, weights_sha) = probe(first, p.input)?;
+    let src = ShardRows {
+        files: files.clone(),
+        input: p.input,
+        features,
+    };
+    let mut meta = BTreeMap::from([
+        ("variant".to_string(), p.variant.clone()),
+        ("features".to_string(), features.to_meta()),
+        ("shards".to_string(), files.len().to_string()),
+    ]);
+    if let Some(e) = &p.encoder {
+        meta.insert("encoder".into(), e.to_string());
+    }
+    if let Some(h) = &weights_sha {
+        meta.insert("encoder_weights_sha256".into(), h.clone());
+    }
+    let pool = JobPool::new(input, "bc")?;
+    let mut progress = |b: &BcProgress| {
+        let msg = format!(
+            "epoch {}/{} train {:.5} val {:.5} ({:.0} rows/s)",
+            b.epoch, b.epochs, b.train_loss, b.val_loss, b.rows_per_s
+        );
+        let step = b.epoch as i64;
+        ctx.report(
+            b.epoch as f64 / b.epochs as f64,
+            &msg,
+            &[
+                ("bc_train_loss", step, b.train_loss),
+                ("bc_val_loss", step, b.val_loss),
+            ],
+        );
+        !ctx.is_cancelled()
+    };
+    let r = pool
+        .install(|| {
+            train_bc(
+                &p.bc,
+                features.in_dim(),
+                act_dim,
+                &src,
+                p.seed,
+                meta,
+                &mut progress,
+            )
+        })
+        .map_err(model_err("train_bc"))?;
+    let weights = r.policy.to_safetensors().map_err(model_err("policy"))?;
+    let mut metrics = Vec::new();
+    for (e, (t, v)) in r.train_curve.iter().zip(&r.val_curve).enumerate() {
+        metrics.push(("bc_train_loss".to_string(), e as i64 + 1, *t));
+        if v.is_finite() {
+            metrics.push(("bc_val_loss".to_string(), e as i64 + 1, *v));
+        }
+    }
+    let curve =
+        serde_json::to_vec(&serde_json::json!({"train": r.train_curve, "val": r.val_curve}))
+            .map_err(|e| JobError::Fatal(e.to_string()))?;
+    Ok(JobOutput {
+        result: serde_json::json!({
+            "variant": p.variant, "train_layouts": p.train_layouts, "augmentation": p.augmentation, "features": features, "shards": files.len(),
+            "train_rows": r.train_rows, "val_rows": r.val_rows, "streamed": r.streamed,
+            "final_train_loss": r.train_curve.last(), "final_val_loss": r.val_curve.last().filter(|v| v.is_finite()),
+            "rows_per_s": r.rows_per_s, "epochs": r.train_curve.len(),
+            "encoder_weights_sha256": weights_sha, "core_seconds": pool.core_seconds(),
+        }),
+        artifacts: vec![("policy".into(), weights), ("curve".into(), curve)],
+        metrics,
+    })
+}
