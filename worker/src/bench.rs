@@ -44,6 +44,167 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 20)]
         layouts: usize,
     },
+    /// Frames embedded per second by each encoder (small, resnet18) at 128x128 and 224x224 in batches of 32
+    /// (as the `embed` job does), MoCo training images per second on the small encoder, and the ONNX Runtime
+    /// ResNet-18 anchor beside it when `--anchor-python` (a Python with onnx, onnxruntime, numpy) is given.
+    Embed {
+        /// Seconds measured per encoder and resolution.
+        #[arg(long, default_value_t = 4.0)]
+        seconds: f64,
+        /// Python interpreter for the ONNX Runtime anchor (e.g. /work/venv-ort/bin/python); none: no anchor.
+        #[arg(long)]
+        anchor_python: Option<std::path::PathBuf>,
+        /// The anchor script.
+        #[arg(long, default_value = "../shared/anchors/ort_resnet18.py")]
+        anchor_script: std::path::PathBuf,
+        /// Frames of the MoCo measurement (one epoch of the default small-data recipe on photo crops).
+        #[arg(long, default_value_t = 1024)]
+        moco_frames: usize,
+    },
+}
+
+/// Frames per second of `enc` on batches of 32 random frames at `res x res`, measured for `seconds` after a
+/// warm-up batch.
+fn embed_fps(
+    enc: &cacti_models::encoder::Encoder,
+    res: usize,
+    seconds: f64,
+) -> Result<f64, String> {
+    use std::time::Instant;
+    const BATCH: usize = 32;
+    let mut x = 0x2545_f491_4f6c_dd1du64;
+    let frames: Vec<u8> = (0..BATCH * res * res * 3)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 56) as u8
+        })
+        .collect();
+    let mut out = vec![0.0f32; BATCH * enc.dim()];
+    enc.embed(&frames, BATCH, res, res, &mut out)
+        .map_err(|e| e.to_string())?;
+    let t = Instant::now();
+    let mut n = 0usize;
+    while n < 2 * BATCH || t.elapsed().as_secs_f64() < seconds {
+        enc.embed(&frames, BATCH, res, res, &mut out)
+            .map_err(|e| e.to_string())?;
+        n += BATCH;
+    }
+    Ok(n as f64 / t.elapsed().as_secs_f64())
+}
+
+/// Runs the ONNX Runtime anchor; its images/s at 224 and 128.
+fn ort_anchor(
+    python: &std::path::Path,
+    script: &std::path::Path,
+    threads: usize,
+) -> Result<(f64, f64), String> {
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg(threads.to_string())
+        .output()
+        .map_err(|e| format!("{}: {e}", python.display()))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    if !out.status.success() {
+        return Err(format!(
+            "anchor exited with {}: {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ));
+    }
+    let mut r224 = None;
+    let mut r128 = None;
+    for line in text.lines() {
+        println!("  anchor: {line}");
+        let ips = line
+            .split(':')
+            .nth(1)
+            .and_then(|rest| rest.split_whitespace().next())
+            .and_then(|v| v.parse::<f64>().ok());
+        if line.contains("224x224") {
+            r224 = ips;
+        } else if line.contains("128x128") {
+            r128 = ips;
+        }
+    }
+    match (r224, r128) {
+        (Some(a), Some(b)) => Ok((a, b)),
+        _ => Err(format!("could not read the anchor's output: {text}")),
+    }
+}
+
+fn bench_embed(
+    seconds: f64,
+    anchor_python: Option<&std::path::Path>,
+    anchor_script: &std::path::Path,
+    moco_frames: usize,
+) -> Result<(), String> {
+    use cacti_models::encoder::{Arch, Encoder, MocoConfig, photo_frames, train_moco};
+    let threads = rayon::current_num_threads();
+    println!(
+        "embed bench: batch 32, {threads} threads, random weights (speed does not depend on them)"
+    );
+    let mut fps = std::collections::HashMap::new();
+    for arch in Arch::ALL {
+        let enc = Encoder::random(arch, 0);
+        for res in [128usize, 224] {
+            let f = embed_fps(&enc, res, seconds)?;
+            println!("{:>9} {res}x{res}: {f:8.1} frames/s", arch.name());
+            fps.insert((arch, res), f);
+        }
+    }
+    let anchor = match anchor_python {
+        Some(py) => match ort_anchor(py, anchor_script, threads) {
+            Ok(a) => Some(a),
+            Err(e) => {
+                println!("ONNX Runtime anchor not run: {e}");
+                None
+            }
+        },
+        None => {
+            println!("ONNX Runtime anchor not run (no --anchor-python)");
+            None
+        }
+    };
+    if let Some((o224, o128)) = anchor {
+        println!(
+            "resnet18 vs ONNX Runtime (same machine, same run): 128x128 {:.1} / {o128:.1} = {:.2}x, 224x224 {:.1} / {o224:.1} = {:.2}x",
+            fps[&(Arch::Resnet18, 128)],
+            fps[&(Arch::Resnet18, 128)] / o128,
+            fps[&(Arch::Resnet18, 224)],
+            fps[&(Arch::Resnet18, 224)] / o224
+        );
+    }
+    // MoCo: one epoch of the small-data recipe (small encoder, 64 px crops, batch 128) on photo crops
+    let cfg = MocoConfig {
+        epochs: 1,
+        ..MocoConfig::default()
+    };
+    let frames = photo_frames(moco_frames.max(cfg.batch), 96, 1).map_err(|e| e.to_string())?;
+    let res =
+        train_moco(Arch::Small, &cfg, &frames, 1, &mut |_| true).map_err(|e| e.to_string())?;
+    println!(
+        "moco small (input {}, batch {}, K {}): {} steps, {:.1} images/s (two views each) -> an epoch of 20,000 frames in {:.1} min; loss {:.3}",
+        cfg.input,
+        cfg.batch,
+        cfg.queue,
+        res.steps,
+        res.img_per_s,
+        20_000.0 / res.img_per_s / 60.0,
+        res.epoch_losses.last().copied().unwrap_or(f64::NAN)
+    );
+    println!(
+        "small_fps={:.0} resnet18_128_fps={:.1} resnet18_224_fps={:.1} moco_img_per_s={:.1}",
+        fps[&(Arch::Small, 128)],
+        fps[&(Arch::Resnet18, 128)],
+        fps[&(Arch::Resnet18, 224)],
+        res.img_per_s
+    );
+    Ok(())
 }
 
 /// Runs `f` on every renderer at once, a thread each; the results in renderer order.
@@ -291,6 +452,22 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             let report = cacti_sim::bench::run_sim_bench(seconds);
             println!("{report}");
             Ok(())
+        }
+        BenchCmd::Embed {
+            seconds,
+            anchor_python,
+            anchor_script,
+            moco_frames,
+        } => {
+            if !(seconds.is_finite() && seconds > 0.0) {
+                return Err("--seconds must be positive".into());
+            }
+            bench_embed(
+                seconds,
+                anchor_python.as_deref(),
+                &anchor_script,
+                moco_frames,
+            )
         }
         BenchCmd::Scripted { layouts } => {
             if layouts == 0 {
