@@ -365,24 +365,31 @@ impl Scheduler {
 
     /// Decides the state of a job from its dependencies' states: the one rule for submission, restore and retry.
     /// A job runs once every dependency is finished and none failed; dependencies refused by their gate are left
-    /// out, and a job all of whose dependencies were filtered out is filtered out too.
+    /// out. Dependencies are grouped by kind (a job's inputs of one kind are one role: the shards of a fan-in, the
+    /// one encoder of an `embed`): a job with a role all of whose dependencies were filtered out is filtered out
+    /// too. So a fan-in runs on what survived, and an `embed` of a filtered shard is filtered, not run without it.
     pub(crate) fn resolve(&self, deps: &[JobIx]) -> JobState {
         let mut waiting = 0;
-        let mut satisfied = 0;
+        // (kind, whether any dependency of that kind satisfies): jobs have few kinds of dependency
+        let mut roles: Vec<(KindIx, bool)> = Vec::new();
         for &d in deps {
-            let st = &self.jobs[d as usize].state;
+            let job = &self.jobs[d as usize];
+            let st = &job.state;
             if st.dooms_dependents() {
                 return JobState::Skipped(SkipCause::DependencyFailed);
             }
             if !st.is_terminal() {
                 waiting += 1;
-            } else if st.satisfies_dependents() {
-                satisfied += 1;
+            }
+            let ok = st.is_terminal() && st.satisfies_dependents();
+            match roles.iter_mut().find(|r| r.0 == job.kind) {
+                Some(r) => r.1 |= ok,
+                None => roles.push((job.kind, ok)),
             }
         }
         if waiting > 0 {
             JobState::Blocked { waiting }
-        } else if satisfied == 0 && !deps.is_empty() {
+        } else if roles.iter().any(|r| !r.1) {
             JobState::Skipped(SkipCause::Filtered)
         } else {
             JobState::Ready

@@ -480,3 +480,37 @@ async fn leases_survive_a_restart_with_a_grace_period() {
         JobState::Backoff { .. }
     ));
 }
+
+/// Experts (gated) and one encoder feed `embed`-shaped jobs (one expert + the encoder each): the job of a
+/// rejected expert is filtered although its encoder succeeded, instead of running without its shard.
+const ROLES: &str = "[campaign]\nname = \"r\"\n[[bench.stages]]\nname = \"experts\"\ncount = 2\nwork = \"noop\"\ngate_min_score = 0.9\n\
+[[bench.stages]]\nname = \"encoder\"\ncount = 1\nwork = \"sleep\"\nduration_ms = 0\n\
+[[bench.stages]]\nname = \"embed\"\ncount = 2\nwork = \"noop\"\ndepends_on = [\"experts\", \"encoder\"]\n";
+
+#[test]
+fn a_filtered_role_filters_the_job() {
+    let t0 = Instant::now();
+    let mut s = sched(t0);
+    submit(&mut s, ROLES, t0);
+    let w = worker(&mut s, t0);
+    let g = s.lease(w, 3, t0);
+    assert_eq!(g.len(), 3);
+    for l in &g {
+        let score = if l.kind == "bench.noop" && l.params.contains("\"index\":1") {
+            0.1
+        } else {
+            0.95
+        };
+        s.complete(
+            w,
+            done(&l.job_id, 1, serde_json::json!({ "score": score })),
+            t0,
+        );
+    }
+    let embeds: Vec<crate::job::JobIx> = s.campaigns[0].jobs[3..].to_vec();
+    assert_eq!(s.jobs[embeds[0] as usize].state, JobState::Ready);
+    assert_eq!(
+        s.jobs[embeds[1] as usize].state,
+        JobState::Skipped(SkipCause::Filtered)
+    );
+}

@@ -30,6 +30,12 @@ pub struct CampaignFile {
     pub collect: Option<CollectSection>,
     #[serde(default)]
     pub augment: Option<AugmentSection>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compress: Option<crate::stage::compress::CompressSection>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train: Option<crate::stage::train::TrainSection>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval: Option<crate::stage::eval::EvalSection>,
     #[serde(default)]
     pub bench: Option<BenchSection>,
 }

@@ -136,7 +136,10 @@ impl<'a> Tensors<'a> {
                 .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
                 .collect(),
             other => {
-                return Err(tensor_err(name, format!("dtype {other:?}, expected a float")));
+                return Err(tensor_err(
+                    name,
+                    format!("dtype {other:?}, expected a float"),
+                ));
             }
         };
         Ok((t.shape().to_vec(), v))

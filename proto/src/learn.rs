@@ -96,3 +96,147 @@ impl BcConfig {
         lo + (self.lr - lo) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
     }
 }
+
+/// MoCo v2 hyperparameters. `Default` is the small-data variant (K 4096, m 0.99, T 0.1);
+/// [`MocoConfig::reference`] the paper's recipe (K 65536, m 0.999, T 0.2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MocoConfig {
+    /// Negatives in the queue (K).
+    pub queue: usize,
+    /// Momentum of the key encoder (m).
+    pub momentum: f64,
+    /// InfoNCE temperature (T).
+    pub temperature: f64,
+    /// Output of the projection head.
+    pub proj_dim: usize,
+    pub epochs: usize,
+    pub batch: usize,
+    /// Peak learning rate (cosine schedule to 0 over all steps).
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// SGD momentum.
+    pub sgd_momentum: f64,
+    /// Random resized crop: area fraction range.
+    pub crop_scale: [f64; 2],
+    /// Colour jitter strengths: brightness, contrast, saturation, hue.
+    pub jitter: [f64; 4],
+    pub jitter_p: f64,
+    pub grayscale_p: f64,
+    pub blur_p: f64,
+    pub flip_p: f64,
+    /// Training crop resolution (square).
+    pub input: usize,
+    /// Batch norm statistics per group of this many parts of the batch; the key encoder sees the batch
+    /// shuffled across groups (MoCo's shuffle BN, one group per GPU there).
+    pub shuffle_bn_groups: usize,
+}
+
+impl Default for MocoConfig {
+    fn default() -> Self {
+        MocoConfig {
+            queue: 4096,
+            momentum: 0.99,
+            temperature: 0.1,
+            proj_dim: 128,
+            epochs: 10,
+            batch: 128,
+            lr: 0.06,
+            weight_decay: 1e-4,
+            sgd_momentum: 0.9,
+            crop_scale: [0.2, 1.0],
+            jitter: [0.4, 0.4, 0.4, 0.1],
+            jitter_p: 0.8,
+            grayscale_p: 0.2,
+            blur_p: 0.5,
+            flip_p: 0.5,
+            input: 64,
+            shuffle_bn_groups: 4,
+        }
+    }
+}
+
+impl MocoConfig {
+    /// MoCo v2 as published: K 65536, m 0.999, T 0.2, 200 epochs of batch 256 at lr 0.03, 224 px crops.
+    pub fn reference() -> Self {
+        MocoConfig {
+            queue: 65536,
+            momentum: 0.999,
+            temperature: 0.2,
+            epochs: 200,
+            batch: 256,
+            lr: 0.03,
+            input: 224,
+            shuffle_bn_groups: 8,
+            ..MocoConfig::default()
+        }
+    }
+
+    /// Checks every field; the error names the field and says what is wrong.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        fn e(f: &str, m: impl Into<String>) -> Result<(), (String, String)> {
+            Err((f.to_string(), m.into()))
+        }
+        let prob = |v: f64| v.is_finite() && (0.0..=1.0).contains(&v);
+        if self.queue == 0 || self.queue > 1 << 20 {
+            return e("queue", "must be within 1..=1048576");
+        }
+        if !(self.momentum.is_finite() && self.momentum >= 0.0 && self.momentum < 1.0) {
+            return e("momentum", "must be in [0, 1)");
+        }
+        if !(self.temperature.is_finite() && self.temperature > 0.0 && self.temperature <= 10.0) {
+            return e("temperature", "must be in (0, 10]");
+        }
+        if self.proj_dim == 0 || self.proj_dim > 4096 {
+            return e("proj_dim", "must be within 1..=4096");
+        }
+        if self.epochs == 0 || self.epochs > 10_000 {
+            return e("epochs", "must be within 1..=10000");
+        }
+        if self.batch < 2 || self.batch > 4096 {
+            return e("batch", "must be within 2..=4096");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= 10.0) {
+            return e("lr", "must be in (0, 10]");
+        }
+        if !(self.weight_decay.is_finite() && (0.0..=1.0).contains(&self.weight_decay)) {
+            return e("weight_decay", "must be in [0, 1]");
+        }
+        if !(self.sgd_momentum.is_finite() && self.sgd_momentum >= 0.0 && self.sgd_momentum < 1.0) {
+            return e("sgd_momentum", "must be in [0, 1)");
+        }
+        let [a, b] = self.crop_scale;
+        if !(a.is_finite() && b.is_finite() && a > 0.0 && a <= b && b <= 1.0) {
+            return e("crop_scale", "must be [lo, hi] with 0 < lo <= hi <= 1");
+        }
+        if self.jitter.iter().any(|v| !v.is_finite() || *v < 0.0) {
+            return e("jitter", "strengths must be finite and >= 0");
+        }
+        if self.jitter[0] > 1.0 || self.jitter[1] > 1.0 || self.jitter[2] > 1.0 {
+            return e("jitter", "brightness, contrast and saturation must be <= 1");
+        }
+        if self.jitter[3] > 0.5 {
+            return e("jitter", "hue must be <= 0.5");
+        }
+        for (f, v) in [
+            ("jitter_p", self.jitter_p),
+            ("grayscale_p", self.grayscale_p),
+            ("blur_p", self.blur_p),
+            ("flip_p", self.flip_p),
+        ] {
+            if !prob(v) {
+                return e(f, "must be a probability in [0, 1]");
+            }
+        }
+        if self.input < 32 || self.input > 512 {
+            return e("input", "must be within 32..=512 (resnet18 needs >= 64)");
+        }
+        if self.shuffle_bn_groups == 0 || self.batch % self.shuffle_bn_groups != 0 {
+            return e("shuffle_bn_groups", "must be >= 1 and divide batch");
+        }
+        if self.batch / self.shuffle_bn_groups < 2 {
+            return e("shuffle_bn_groups", "each group needs at least 2 images");
+        }
+        Ok(())
+    }
+}

@@ -166,6 +166,24 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             ctx.add_job(stage, RENDER, params, vec![e], ctx.default_attempts, None);
         }
     }
+    // the no-augmentation variant's shards: the same episodes without visual or semantic randomization
+    if super::compress::needs_plain_renders(f) && (a.visual || a.semantic) {
+        let randomized = ctx.jobs_of_kind(RENDER);
+        for r in randomized {
+            let mut p = ctx.params(r);
+            p["visual"] = false.into();
+            p["semantic"] = false.into();
+            let dep = ctx.jobs[r as usize].deps.clone();
+            ctx.add_job(
+                stage,
+                RENDER,
+                p.to_string(),
+                dep,
+                ctx.default_attempts,
+                None,
+            );
+        }
+    }
 }
 
 #[cfg(test)]

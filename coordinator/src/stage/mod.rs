@@ -22,6 +22,9 @@
 pub mod augment;
 pub mod bench;
 pub mod collect;
+pub mod compress;
+pub mod eval;
+pub mod train;
 
 use crate::plan::{Gate, PlannedJob, job_id};
 use crate::spec::{CampaignFile, Seg, key_path};
@@ -33,6 +36,15 @@ pub(crate) fn validate(f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
     }
     if let Some(a) = &f.augment {
         augment::validate(a, f)?;
+    }
+    if let Some(c) = &f.compress {
+        compress::validate(c, f)?;
+    }
+    if let Some(t) = &f.train {
+        train::validate(t, f)?;
+    }
+    if let Some(e) = &f.eval {
+        eval::validate(e, f)?;
     }
     if let Some(b) = &f.bench {
         bench::validate(b, f)?;
@@ -53,6 +65,15 @@ pub(crate) fn plan(f: &CampaignFile, ctx: &mut PlanCtx) {
     }
     if let Some(a) = &f.augment {
         augment::plan(a, f, ctx);
+    }
+    if let Some(c) = &f.compress {
+        compress::plan(c, f, ctx);
+    }
+    if let Some(t) = &f.train {
+        train::plan(t, f, ctx);
+    }
+    if let Some(e) = &f.eval {
+        eval::plan(e, f, ctx);
     }
     if let Some(b) = &f.bench {
         bench::plan(b, f, ctx);
@@ -127,4 +148,42 @@ impl PlanCtx {
     pub fn params(&self, ix: u32) -> serde_json::Value {
         serde_json::from_str(&self.jobs[ix as usize].params_json).unwrap_or_default()
     }
+}
+
+/// A name of the campaign's own (an encoder, a variant): letters, digits, `-` and `_`.
+pub fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.len() <= 64
+        && s.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
+/// A recipe struct with the fields of a TOML table replaced: an unknown field or a value of the wrong type is an
+/// error naming the field (the struct's own `validate` then checks the values).
+pub fn with_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    table: &toml::Table,
+) -> Result<T, (Option<String>, String)> {
+    let mut obj = match serde_json::to_value(base) {
+        Ok(serde_json::Value::Object(m)) => m,
+        _ => return Err((None, "recipe is not a table".into())),
+    };
+    for (key, value) in table {
+        if !obj.contains_key(key) {
+            let mut known: Vec<&str> = obj.keys().map(String::as_str).collect();
+            known.sort_unstable();
+            return Err((
+                Some(key.clone()),
+                format!("unknown field (known: {})", known.join(", ")),
+            ));
+        }
+        let v = serde_json::to_value(value).map_err(|e| (Some(key.clone()), e.to_string()))?;
+        let mut one = obj.clone();
+        one.insert(key.clone(), v.clone());
+        if let Err(e) = serde_json::from_value::<T>(serde_json::Value::Object(one)) {
+            return Err((Some(key.clone()), e.to_string()));
+        }
+        obj.insert(key.clone(), v);
+    }
+    serde_json::from_value(serde_json::Value::Object(obj)).map_err(|e| (None, e.to_string()))
 }

@@ -1,0 +1,338 @@
+//! Stage 5, Evaluate: the `[eval]` section (episodes per pair on training and held-out layouts, pairs per job,
+//! seed), its validation, and its planning: for every `train_bc` policy, `eval` jobs over slices of its training
+//! (task, layout) pairs and of the held-out pairs (the first `[collect] heldout_layouts` seeds of the held-out range,
+//! which no earlier stage touches). Held-out episodes re-sample colour, lighting and texture, as in the paper.
+
+use super::PlanCtx;
+use crate::spec::CampaignFile;
+use crate::spec::{Seg, key_path as at};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+pub const EVAL: &str = "eval";
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EvalSection {
+    /// Episodes per (task, training layout) of the policy (the paper: 10 at Sim-10/50, 5 at Sim-100).
+    #[serde(default = "default_episodes")]
+    pub episodes: u32,
+    /// Episodes per (task, held-out layout).
+    #[serde(default = "default_episodes")]
+    pub held_out_episodes: u32,
+    /// (task, layout) pairs per eval job.
+    #[serde(default = "default_pairs")]
+    pub pairs_per_job: u32,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_episodes() -> u32 {
+    10
+}
+fn default_pairs() -> u32 {
+    6
+}
+
+pub(crate) fn validate(e: &EvalSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
+    if f.train.is_none() {
+        return Err((
+            at(&["eval"]),
+            "evaluates the policies of [train]: add a [train] section".into(),
+        ));
+    }
+    if e.episodes > 10_000 {
+        return Err((at(&["eval", "episodes"]), "must be at most 10000".into()));
+    }
+    if e.held_out_episodes > 10_000 {
+        return Err((
+            at(&["eval", "held_out_episodes"]),
+            "must be at most 10000".into(),
+        ));
+    }
+    if e.episodes == 0 && e.held_out_episodes == 0 {
+        return Err((
+            at(&["eval", "episodes"]),
+            "and held_out_episodes are both 0: nothing to evaluate".into(),
+        ));
+    }
+    if e.pairs_per_job == 0 || e.pairs_per_job > 10_000 {
+        return Err((
+            at(&["eval", "pairs_per_job"]),
+            "must be between 1 and 10000".into(),
+        ));
+    }
+    let held_out = f.collect.as_ref().map(|c| c.heldout_layouts).unwrap_or(0);
+    if e.held_out_episodes > 0 && held_out == 0 {
+        return Err((
+            at(&["eval", "held_out_episodes"]),
+            "asks for held-out episodes but [collect] heldout_layouts is 0".into(),
+        ));
+    }
+    Ok(())
+}
+
+pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
+    let stage = ctx.begin_stage("eval");
+    let attempts = ctx.default_attempts;
+    let (Some(c), Some(a), Some(t)) = (&f.collect, &f.augment, &f.train) else {
+        return;
+    };
+    let Ok(tasks) = super::collect::collect_tasks(c) else {
+        return;
+    };
+    let tasks: Vec<String> = tasks.iter().map(|t| t.name()).collect();
+    let encoders = f
+        .compress
+        .as_ref()
+        .map(|c| c.encoders.clone())
+        .unwrap_or_default();
+    let Ok(cfg) = super::collect::expert_config(c) else {
+        return;
+    };
+    let action_mode = serde_json::to_value(cfg.action_mode.to_sim()).unwrap_or_default();
+    for policy in ctx.jobs_of_kind(super::train::TRAIN_BC) {
+        let p = ctx.params(policy);
+        let n = p["train_layouts"].as_u64().unwrap_or(0);
+        let variant = p["variant"].as_str().unwrap_or_default().to_string();
+        let Some(v) = t.variants.iter().find(|v| v.name == variant) else {
+            continue;
+        };
+        let encoder = v
+            .encoder
+            .as_ref()
+            .and_then(|name| encoders.iter().find(|e| &e.name == name));
+        let mut deps = vec![policy];
+        if let Some(enc) = encoder.filter(|e| e.trained()) {
+            deps.extend(
+                ctx.jobs_of_kind(super::compress::TRAIN_ENCODER)
+                    .into_iter()
+                    .filter(|&j| ctx.params(j)["name"] == enc.name.as_str()),
+            );
+        }
+        let splits = [
+            (
+                "train",
+                e.episodes,
+                cacti_sim::TRAIN_SEEDS.start,
+                n,
+                v.augmentation,
+            ),
+            (
+                "held_out",
+                e.held_out_episodes,
+                cacti_sim::HELD_OUT_SEEDS.start,
+                c.heldout_layouts as u64,
+                true,
+            ),
+        ];
+        for (split, episodes, first_seed, layouts, randomize) in splits {
+            if episodes == 0 || layouts == 0 {
+                continue;
+            }
+            let pairs: Vec<serde_json::Value> = tasks
+                .iter()
+                .flat_map(|task| {
+                    (0..layouts).map(move |i| json!({"task": task, "layout_seed": first_seed + i}))
+                })
+                .collect();
+            for (k, slice) in pairs.chunks(e.pairs_per_job as usize).enumerate() {
+                let params = json!({
+                    "variant": variant, "train_layouts": n, "split": split, "pairs": slice,
+                    "episodes": episodes, "seed": e.seed, "encoder": encoder.map(|x| x.params()),
+                    "width": a.resolution, "height": a.resolution, "cameras": a.cameras, "horizon": a.horizon,
+                    "action_mode": action_mode, "randomize_visuals": randomize, "record": k == 0,
+                });
+                ctx.add_job(
+                    stage,
+                    EVAL,
+                    params.to_string(),
+                    deps.clone(),
+                    attempts,
+                    None,
+                );
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::spec::CampaignSpec;
+    use std::collections::BTreeMap;
+
+    pub(crate) const FULL: &str = r#"
+[campaign]
+name = "full"
+[collect]
+tasks = ["sdoor_open", "knob1_on"]
+train_layouts = 2
+heldout_layouts = 1
+preset = "fast"
+[augment]
+episodes = 2
+episodes_per_shard = 1
+resolution = 32
+[compress]
+[[compress.encoders]]
+name = "in-domain"
+arch = "small"
+weights = "moco"
+frames = 100
+layouts = 1
+[compress.encoders.moco]
+epochs = 1
+[[compress.encoders]]
+name = "out-of-domain"
+arch = "small"
+weights = "photos"
+[[compress.encoders]]
+name = "random"
+arch = "small"
+weights = "random"
+[train]
+train_layouts = [1, 2]
+[train.bc]
+epochs = 3
+[[train.variants]]
+name = "state"
+input = "state"
+[[train.variants]]
+name = "in-domain"
+encoder = "in-domain"
+[[train.variants]]
+name = "out-of-domain"
+encoder = "out-of-domain"
+[[train.variants]]
+name = "random"
+encoder = "random"
+[[train.variants]]
+name = "no-augmentation"
+encoder = "in-domain"
+augmentation = false
+[eval]
+episodes = 2
+held_out_episodes = 3
+pairs_per_job = 2
+"#;
+
+    fn kinds(text: &str) -> (BTreeMap<String, usize>, crate::plan::Plan) {
+        let spec = CampaignSpec::parse("full.toml", text).unwrap();
+        let plan = crate::plan::plan(&spec, text);
+        let mut k = BTreeMap::new();
+        for j in &plan.jobs {
+            *k.entry(j.kind.clone()).or_insert(0) += 1;
+        }
+        (k, plan)
+    }
+
+    #[test]
+    fn every_stage_and_variant_is_planned_and_shared() {
+        let (k, plan) = kinds(FULL);
+        assert_eq!(
+            plan.stages,
+            ["collect", "augment", "compress", "train", "eval"]
+        );
+        // 4 experts; 2 randomized + 2 plain shards each
+        assert_eq!(k["train_expert"], 4);
+        assert_eq!(k["render"], 16);
+        assert_eq!(k["train_encoder"], 2);
+        // in-domain on both shard sets, out-of-domain and random on the randomized ones
+        assert_eq!(k["embed"], 8 + 8 + 8 + 8);
+        // 5 variants x 2 sizes of the sweep
+        assert_eq!(k["train_bc"], 10);
+        // per policy: train pairs 2 tasks x N layouts in jobs of 2, held-out 2 tasks x 1 layout in one job
+        assert_eq!(k["eval"], 5 * (1 + 2) + 5 * 2);
+        let ids: std::collections::HashSet<_> = plan.jobs.iter().map(|j| &j.id).collect();
+        assert_eq!(ids.len(), plan.jobs.len(), "ids are distinct");
+        // MoCo reads the randomized shards of the first layout only (`layouts = 1`)
+        let enc = plan
+            .jobs
+            .iter()
+            .find(|j| j.kind == "train_encoder" && j.params_json.contains("shards"))
+            .unwrap();
+        assert_eq!(enc.deps.len(), 2 * 2);
+        // the sweep's policies read nested subsets: N = 1 uses half of N = 2's shards
+        let state: Vec<_> = plan
+            .jobs
+            .iter()
+            .filter(|j| j.kind == "train_bc" && j.params_json.contains("\"state\""))
+            .collect();
+        assert_eq!(state.len(), 2);
+        assert_eq!(state[0].deps.len() * 2, state[1].deps.len());
+        assert!(state[0].deps.iter().all(|d| state[1].deps.contains(d)));
+        // held-out pairs are drawn from the held-out seed range
+        let held = plan
+            .jobs
+            .iter()
+            .find(|j| j.kind == "eval" && j.params_json.contains("held_out"))
+            .unwrap();
+        let p: serde_json::Value = serde_json::from_str(&held.params_json).unwrap();
+        assert!(p["pairs"][0]["layout_seed"].as_u64().unwrap() >= cacti_sim::HELD_OUT_SEEDS.start);
+        assert_eq!(p["randomize_visuals"], true);
+    }
+
+    #[test]
+    fn a_larger_campaign_reuses_the_smaller_ones_jobs() {
+        let small = FULL
+            .replace("train_layouts = [1, 2]", "train_layouts = [1]")
+            .replace("train_layouts = 2", "train_layouts = 1");
+        let (_, a) = kinds(&small);
+        let (_, b) = kinds(FULL);
+        let big: std::collections::HashSet<_> = b.jobs.iter().map(|j| &j.id).collect();
+        let shared = a.jobs.iter().filter(|j| big.contains(&j.id)).count();
+        // everything but the held-out eval jobs... and those are shared too: same policy, same pairs
+        assert_eq!(
+            shared,
+            a.jobs.len(),
+            "every job of Sim-small is a job of Sim-big"
+        );
+    }
+
+    #[test]
+    fn malformed_sections_name_the_key() {
+        let cases = [
+            (
+                "arch = \"small\"\nweights = \"moco\"",
+                "arch = \"vgg\"\nweights = \"moco\"",
+                "compress.encoders[0].arch",
+            ),
+            (
+                "epochs = 1\n[[compress.encoders]]",
+                "epochs = 1\nbogus = 2\n[[compress.encoders]]",
+                "compress.encoders[0].moco.bogus",
+            ),
+            (
+                "[train.bc]\nepochs = 3",
+                "[train.bc]\nepochs = 0",
+                "train.bc.epochs",
+            ),
+            (
+                "encoder = \"random\"",
+                "encoder = \"nope\"",
+                "train.variants[3].encoder",
+            ),
+            (
+                "train_layouts = [1, 2]",
+                "train_layouts = [1, 7]",
+                "train.train_layouts[1]",
+            ),
+            (
+                "pairs_per_job = 2",
+                "pairs_per_job = 0",
+                "eval.pairs_per_job",
+            ),
+            (
+                "held_out_episodes = 3",
+                "held_out_episodes = 3\nwhat = 1",
+                "what",
+            ),
+        ];
+        for (from, to, key) in cases {
+            assert!(FULL.contains(from), "{from}");
+            let text = FULL.replacen(from, to, 1);
+            let e = CampaignSpec::parse("full.toml", &text).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{e}");
+        }
+    }
+}

@@ -1,0 +1,236 @@
+//! Stage 4, Train: the `[train]` section (variants, the BC network and optimizer, the scaling sweep), its
+//! validation, and its planning: one `train_bc` job per (variant, number of training layouts), fed by the
+//! embedding shards of its encoder (or, for the state-based reference, the episode shards) of the first N layouts.
+
+use super::PlanCtx;
+use crate::spec::CampaignFile;
+use crate::spec::{Seg, key_path as at};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+pub const TRAIN_BC: &str = "train_bc";
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Input {
+    /// Every camera's embedding (the variant names its encoder).
+    #[default]
+    Embeddings,
+    /// The simulator state (the paper's state-based upper reference).
+    State,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSection {
+    /// The scaling sweep: one policy per entry, on the first N training layouts of every task (default: all).
+    #[serde(default)]
+    pub train_layouts: Option<Vec<u32>>,
+    #[serde(default)]
+    pub seed: u64,
+    /// Overrides of the BC fields (hidden, epochs, batch, lr, weight_decay, warmup, final_lr_frac, val_fraction,
+    /// buffer_mb, log_sigma_init).
+    #[serde(default)]
+    pub bc: toml::Table,
+    pub variants: Vec<VariantSection>,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct VariantSection {
+    pub name: String,
+    #[serde(default)]
+    pub input: Input,
+    /// A `[[compress.encoders]]` name (embedding variants).
+    #[serde(default)]
+    pub encoder: Option<String>,
+    /// Train on the randomized shards (true) or on shards rendered without visual and semantic randomization.
+    #[serde(default = "yes")]
+    pub augmentation: bool,
+    /// Overrides of the BC fields for this variant alone.
+    #[serde(default)]
+    pub bc: toml::Table,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl TrainSection {
+    /// The sweep's sizes, smallest first.
+    pub fn layouts(&self, f: &CampaignFile) -> Vec<u32> {
+        let all = f.collect.as_ref().map(|c| c.train_layouts).unwrap_or(0);
+        let mut v = self.train_layouts.clone().unwrap_or_else(|| vec![all]);
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+}
+
+/// The BC hyperparameters of a variant: defaults, the section's overrides, the variant's.
+pub fn bc_config(
+    t: &TrainSection,
+    v: &VariantSection,
+) -> Result<cacti_proto::learn::BcConfig, (Vec<String>, String)> {
+    let base = cacti_proto::learn::BcConfig::default();
+    let cfg = super::with_overrides(&base, &t.bc)
+        .map_err(|(f, m)| (vec!["bc".to_string()].into_iter().chain(f).collect(), m))?;
+    let cfg = super::with_overrides(&cfg, &v.bc).map_err(|(f, m)| {
+        (
+            vec!["variant-bc".to_string()]
+                .into_iter()
+                .chain(f)
+                .collect(),
+            m,
+        )
+    })?;
+    cfg.validate()
+        .map_err(|(f, m)| (vec!["bc".to_string(), f], m))?;
+    Ok(cfg)
+}
+
+pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
+    let Some(c) = &f.collect else {
+        return Err((
+            at(&["train"]),
+            "trains on the campaign's experts' data: add [collect] and [augment]".into(),
+        ));
+    };
+    if f.augment.is_none() {
+        return Err((
+            at(&["train"]),
+            "trains on rendered shards: add an [augment] section".into(),
+        ));
+    }
+    if let Some(sizes) = &t.train_layouts {
+        if sizes.is_empty() {
+            return Err((
+                at(&["train", "train_layouts"]),
+                "lists no size (leave it out for all layouts)".into(),
+            ));
+        }
+        for (i, &n) in sizes.iter().enumerate() {
+            if n == 0 || n > c.train_layouts {
+                let mut p = at(&["train", "train_layouts"]);
+                p.push(Seg::Index(i));
+                return Err((
+                    p,
+                    format!(
+                        "must be between 1 and [collect] train_layouts ({})",
+                        c.train_layouts
+                    ),
+                ));
+            }
+        }
+    }
+    if t.variants.is_empty() {
+        return Err((
+            at(&["train", "variants"]),
+            "lists no variant: add a [[train.variants]] table".into(),
+        ));
+    }
+    let encoders: Vec<&str> = f
+        .compress
+        .as_ref()
+        .map(|c| c.encoders.iter().map(|e| e.name.as_str()).collect())
+        .unwrap_or_default();
+    for (i, v) in t.variants.iter().enumerate() {
+        let p = |key: &str| {
+            vec![
+                Seg::Key("train".into()),
+                Seg::Key("variants".into()),
+                Seg::Index(i),
+                Seg::Key(key.into()),
+            ]
+        };
+        if !super::valid_name(&v.name) {
+            return Err((
+                p("name"),
+                "must be 1 to 64 letters, digits, `-` or `_`".into(),
+            ));
+        }
+        if t.variants[..i].iter().any(|o| o.name == v.name) {
+            return Err((p("name"), format!("`{}` names two variants", v.name)));
+        }
+        match (v.input, &v.encoder) {
+            (Input::State, Some(_)) => {
+                return Err((
+                    p("encoder"),
+                    "a state-based variant reads no encoder".into(),
+                ));
+            }
+            (Input::Embeddings, None) => {
+                return Err((
+                    p("encoder"),
+                    "names no encoder: one of [[compress.encoders]] (or input = \"state\")".into(),
+                ));
+            }
+            (Input::Embeddings, Some(e)) if !encoders.contains(&e.as_str()) => {
+                let known = if encoders.is_empty() {
+                    "none: add a [compress] section".to_string()
+                } else {
+                    encoders.join(", ")
+                };
+                return Err((
+                    p("encoder"),
+                    format!("unknown encoder `{e}` (known: {known})"),
+                ));
+            }
+            _ => {}
+        }
+        if let Err((path, m)) = bc_config(t, v) {
+            let (head, rest) = path
+                .split_first()
+                .map(|(h, r)| (h.as_str(), r))
+                .unwrap_or(("bc", &[]));
+            let mut loc = if head == "variant-bc" {
+                p("bc")
+            } else {
+                at(&["train", "bc"])
+            };
+            if let Some(field) = rest.first() {
+                let table = if head == "variant-bc" { &v.bc } else { &t.bc };
+                if table.contains_key(field) {
+                    loc.push(Seg::Key(field.clone()));
+                }
+            }
+            return Err((loc, m));
+        }
+    }
+    Ok(())
+}
+
+pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
+    let stage = ctx.begin_stage("train");
+    let attempts = ctx.default_attempts;
+    let encoders = f
+        .compress
+        .as_ref()
+        .map(|c| c.encoders.clone())
+        .unwrap_or_default();
+    for n in t.layouts(f) {
+        for v in &t.variants {
+            let Ok(bc) = bc_config(t, v) else { continue };
+            let (input, encoder, deps) = match (v.input, &v.encoder) {
+                (Input::State, _) => (
+                    "state",
+                    serde_json::Value::Null,
+                    super::compress::renders(ctx, f, v.augmentation, n as u64),
+                ),
+                (Input::Embeddings, Some(name)) => {
+                    let Some(e) = encoders.iter().find(|e| &e.name == name) else {
+                        continue;
+                    };
+                    let deps = super::compress::embeds(ctx, name, v.augmentation, n as u64);
+                    ("embeddings", e.params(), deps)
+                }
+                (Input::Embeddings, None) => continue,
+            };
+            let params = json!({
+                "variant": v.name, "train_layouts": n, "input": input, "encoder": encoder,
+                "augmentation": v.augmentation, "seed": t.seed, "bc": bc,
+            });
+            ctx.add_job(stage, TRAIN_BC, params.to_string(), deps, attempts, None);
+        }
+    }
+}
