@@ -2,8 +2,8 @@
 //! read back from a `render` job's shard (downloaded and hash-checked like any artifact).
 
 use crate::cli::{CliError, Control};
+use cacti_proto::formats::{Tensors, decompress};
 use cacti_proto::v1 as pb;
-use safetensors::SafeTensors;
 use std::path::Path;
 
 pub struct PreviewArgs {
@@ -49,7 +49,7 @@ pub async fn preview(c: &mut Control, a: PreviewArgs) -> Result<(), CliError> {
         .find(|x| x.name == "shard")
         .ok_or_else(|| CliError::failed(format!("render job {} has no shard artifact", job.id)))?;
     let cache = std::env::temp_dir().join("cacti-preview-cache");
-    let store = cacti_worker::artifacts::Artifacts::new(cache)
+    let store = cacti_proto::artifacts::Artifacts::new(cache)
         .map_err(|e| CliError::failed(e.to_string()))?;
     let file = store
         .get(shard)
@@ -78,25 +78,13 @@ pub fn contact_sheet(
 ) -> Result<(u32, u32), CliError> {
     let bad = |m: String| CliError::failed(format!("shard: {m}"));
     // shards are zstd-compressed safetensors unless the campaign set `zstd_level = 0`
-    let plain;
-    let shard = if shard.starts_with(&zstd::zstd_safe::MAGICNUMBER.to_le_bytes()) {
-        plain = zstd::decode_all(shard).map_err(|e| bad(format!("zstd: {e}")))?;
-        &plain[..]
-    } else {
-        shard
-    };
-    let st = SafeTensors::deserialize(shard).map_err(|e| bad(e.to_string()))?;
-    let images = st.tensor("images").map_err(|e| bad(e.to_string()))?;
-    let episode = st.tensor("episode").map_err(|e| bad(e.to_string()))?;
-    let shape = images.shape().to_vec();
+    let plain = decompress(shard).map_err(|e| bad(e.to_string()))?;
+    let st = Tensors::parse(&plain).map_err(|e| bad(e.to_string()))?;
+    let (shape, data) = st.u8("images").map_err(|e| bad(e.to_string()))?;
+    let (_, ep) = st.u32("episode").map_err(|e| bad(e.to_string()))?;
     let [steps, cams, fh, fw, 3] = shape[..] else {
         return Err(bad(format!("images has shape {shape:?}")));
     };
-    let ep: Vec<u32> = episode
-        .data()
-        .chunks_exact(4)
-        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect();
     let n_eps = ep
         .iter()
         .copied()
@@ -114,7 +102,6 @@ pub fn contact_sheet(
     let pad = 2usize;
     let (sw, sh) = (cols * (fw + pad) + pad, rows * (fh + pad) + pad);
     let mut sheet = vec![255u8; sw * sh * 3];
-    let data = images.data();
     for e in 0..n_eps {
         let first = ep.iter().position(|&x| x as usize == e).unwrap_or(0);
         for (col, step) in (0..per_ep).step_by(every).enumerate() {

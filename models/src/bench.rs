@@ -2,7 +2,7 @@
 //! pair, success reached, iterations and core-seconds; the last line is
 //! `median_core_s=<f> accepted_frac=<f>` (median over accepted experts' core-seconds).
 
-use crate::config::ExpertConfig;
+use crate::config::{ExpertConfig, ToSim};
 use crate::expert::{KitchenBatch, train_expert};
 use crate::rng::mix;
 use crate::rollout::collect;

@@ -5,7 +5,7 @@
 
 use crate::baseline::Baseline;
 use crate::bc::behaviour_clone;
-use crate::config::ExpertConfig;
+use crate::config::{ExpertConfig, ToSim};
 use crate::error::ModelError;
 use crate::npg::{DemoTerm, NpgSettings, npg_iteration};
 use crate::policy::Policy;

@@ -1,8 +1,12 @@
 //! The wire API between the coordinator, its workers and its CLI: generated from `proto/cacti.proto`.
 //! Nothing here knows about scheduling or storage; it is only the contract.
 
+#[cfg(feature = "store")]
+pub mod artifacts;
+pub mod catalog;
 pub mod formats;
 pub mod learn;
+pub mod recipe;
 
 #[allow(clippy::all, missing_docs)]
 pub mod v1 {

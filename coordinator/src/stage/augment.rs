@@ -146,7 +146,8 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     let Some(Ok(cfg)) = f.collect.as_ref().map(expert_config) else {
         return;
     };
-    let action_mode = serde_json::to_value(cfg.action_mode.to_sim()).unwrap_or_default();
+    // the simulator's name of the action space (`cacti_sim::ActionMode` as serialized; models tests they agree)
+    let action_mode = json!(cfg.action_mode.sim_name());
     let experts = ctx.jobs_of_kind(TRAIN_EXPERT);
     let shards = a.episodes.div_ceil(a.episodes_per_shard);
     for e in experts {

@@ -4,6 +4,8 @@
 use super::PlanCtx;
 use crate::plan::Gate;
 use crate::spec::{CampaignFile, Seg};
+use cacti_proto::catalog::{TASKS, TRAIN_SEEDS};
+use cacti_proto::recipe::ExpertConfig;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
@@ -33,7 +35,7 @@ pub struct CollectSection {
     pub success_filter: f64,
     #[serde(default)]
     pub max_attempts: Option<u32>,
-    /// Overrides of any expert-recipe field on top of the preset (see `cacti_models::ExpertConfig`).
+    /// Overrides of any expert-recipe field on top of the preset (see `cacti_proto::recipe::ExpertConfig`).
     #[serde(default)]
     pub npg: toml::Table,
 }
@@ -53,18 +55,17 @@ pub enum Preset {
     Fast,
 }
 
-/// Resolves task names; absent means all 18.
-pub fn collect_tasks(c: &CollectSection) -> Result<Vec<cacti_sim::Task>, (usize, String)> {
+/// Resolves task names against the catalogue (`cacti_proto::catalog::TASKS`); absent means all 18.
+pub fn collect_tasks(c: &CollectSection) -> Result<Vec<&'static str>, (usize, String)> {
     let Some(names) = &c.tasks else {
-        return Ok(cacti_sim::Task::ALL.to_vec());
+        return Ok(TASKS.to_vec());
     };
     let mut out = Vec::new();
     for (i, n) in names.iter().enumerate() {
-        let Some(t) = cacti_sim::Task::ALL.iter().find(|t| t.name() == *n) else {
-            let known: Vec<String> = cacti_sim::Task::ALL.iter().map(|t| t.name()).collect();
+        let Some(t) = TASKS.iter().find(|t| **t == n.as_str()) else {
             return Err((
                 i,
-                format!("unknown task `{n}`: the tasks are {}", known.join(", ")),
+                format!("unknown task `{n}`: the tasks are {}", TASKS.join(", ")),
             ));
         };
         if out.contains(t) {
@@ -76,12 +77,10 @@ pub fn collect_tasks(c: &CollectSection) -> Result<Vec<cacti_sim::Task>, (usize,
 }
 
 /// The expert recipe of a collect section: the preset with the `[collect.npg]` overrides and the filter applied.
-pub fn expert_config(
-    c: &CollectSection,
-) -> Result<cacti_models::ExpertConfig, (Option<String>, String)> {
+pub fn expert_config(c: &CollectSection) -> Result<ExpertConfig, (Option<String>, String)> {
     let base = match c.preset {
-        Preset::Reference => cacti_models::ExpertConfig::reference(),
-        Preset::Fast => cacti_models::ExpertConfig::fast(),
+        Preset::Reference => ExpertConfig::reference(),
+        Preset::Fast => ExpertConfig::fast(),
     };
     let mut overrides = Vec::with_capacity(c.npg.len() + 1);
     for (key, value) in &c.npg {
@@ -155,10 +154,10 @@ pub fn plan(c: &CollectSection, _f: &CampaignFile, ctx: &mut PlanCtx) {
     let max_attempts = c.max_attempts.unwrap_or(ctx.default_attempts);
     for task in tasks {
         for i in 0..c.train_layouts as u64 {
-            let layout_seed = cacti_sim::TRAIN_SEEDS.start + i;
+            let layout_seed = TRAIN_SEEDS.start + i;
             for seed in 0..c.seeds as u64 {
                 let params = json!({
-                    "task": task.name(),
+                    "task": task,
                     "layout_seed": layout_seed,
                     "seed": seed,
                     "config": config,

@@ -315,7 +315,7 @@ pub fn layout_index(p: &serde_json::Value) -> u64 {
     p["layout_seed"]
         .as_u64()
         .unwrap_or(u64::MAX)
-        .saturating_sub(cacti_sim::TRAIN_SEEDS.start)
+        .saturating_sub(cacti_proto::catalog::TRAIN_SEEDS.start)
 }
 
 /// The `render` jobs of the randomized shard set (`augmented`, as `[augment]` says) or of the plain one (no visual

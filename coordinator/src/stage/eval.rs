@@ -81,7 +81,7 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     let Ok(tasks) = super::collect::collect_tasks(c) else {
         return;
     };
-    let tasks: Vec<String> = tasks.iter().map(|t| t.name()).collect();
+    let tasks: Vec<String> = tasks.iter().map(|t| t.to_string()).collect();
     let encoders = f
         .compress
         .as_ref()
@@ -90,7 +90,7 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     let Ok(cfg) = super::collect::expert_config(c) else {
         return;
     };
-    let action_mode = serde_json::to_value(cfg.action_mode.to_sim()).unwrap_or_default();
+    let action_mode = serde_json::json!(cfg.action_mode.sim_name());
     for policy in ctx.jobs_of_kind(super::train::TRAIN_BC) {
         let p = ctx.params(policy);
         let n = p["train_layouts"].as_u64().unwrap_or(0);
@@ -114,14 +114,14 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             (
                 "train",
                 e.episodes,
-                cacti_sim::TRAIN_SEEDS.start,
+                cacti_proto::catalog::TRAIN_SEEDS.start,
                 n,
                 v.augmentation,
             ),
             (
                 "held_out",
                 e.held_out_episodes,
-                cacti_sim::HELD_OUT_SEEDS.start,
+                cacti_proto::catalog::HELD_OUT_SEEDS.start,
                 c.heldout_layouts as u64,
                 true,
             ),
@@ -268,7 +268,10 @@ pairs_per_job = 2
             .find(|j| j.kind == "eval" && j.params_json.contains("held_out"))
             .unwrap();
         let p: serde_json::Value = serde_json::from_str(&held.params_json).unwrap();
-        assert!(p["pairs"][0]["layout_seed"].as_u64().unwrap() >= cacti_sim::HELD_OUT_SEEDS.start);
+        assert!(
+            p["pairs"][0]["layout_seed"].as_u64().unwrap()
+                >= cacti_proto::catalog::HELD_OUT_SEEDS.start
+        );
         assert_eq!(p["randomize_visuals"], true);
     }
 

@@ -1,0 +1,41 @@
+//! The task catalogue both planes agree on: the 18 task names in their canonical order, the layout seed ranges, the
+//! context size and the episode horizon. `cacti-sim` owns the tasks themselves (and tests that it agrees with this);
+//! the coordinator plans from here without linking the simulator.
+
+use std::ops::Range;
+
+/// The 18 tasks, in the order of `cacti_sim::Task::ALL`.
+pub const TASKS: [&str; 18] = [
+    "knob1_on",
+    "knob2_on",
+    "knob3_on",
+    "knob4_on",
+    "knob1_off",
+    "knob2_off",
+    "knob3_off",
+    "knob4_off",
+    "light_on",
+    "light_off",
+    "sdoor_open",
+    "sdoor_close",
+    "ldoor_open",
+    "ldoor_close",
+    "rdoor_open",
+    "rdoor_close",
+    "micro_open",
+    "micro_close",
+];
+
+/// Layout seeds trained on.
+pub const TRAIN_SEEDS: Range<u64> = 0..1_000_000;
+/// Layout seeds held out for evaluation.
+pub const HELD_OUT_SEEDS: Range<u64> = 1_000_000..2_000_000;
+/// Length of a task's context vector.
+pub const CONTEXT_DIM: usize = 43;
+/// Control steps per episode.
+pub const HORIZON: usize = 50;
+
+/// Position of a task name in [`TASKS`].
+pub fn task_index(name: &str) -> Option<usize> {
+    TASKS.iter().position(|t| *t == name)
+}

@@ -1,0 +1,19 @@
+//! The simulator agrees with the contract crate's task catalogue, which the coordinator plans from without linking
+//! the simulator: names in `Task::ALL` order, layout seed ranges, context size and horizon.
+
+use cacti_proto::catalog;
+use cacti_sim::{CONTEXT_DIM, HELD_OUT_SEEDS, HORIZON, TRAIN_SEEDS, Task};
+
+#[test]
+fn the_simulator_agrees_with_the_catalogue() {
+    let names: Vec<String> = Task::ALL.iter().map(|t| t.name()).collect();
+    assert_eq!(names, catalog::TASKS);
+    for (i, t) in Task::ALL.iter().enumerate() {
+        assert_eq!(catalog::task_index(&t.name()), Some(i));
+        assert_eq!(t.name().parse::<Task>().ok(), Some(*t));
+    }
+    assert_eq!(TRAIN_SEEDS, catalog::TRAIN_SEEDS);
+    assert_eq!(HELD_OUT_SEEDS, catalog::HELD_OUT_SEEDS);
+    assert_eq!(CONTEXT_DIM, catalog::CONTEXT_DIM);
+    assert_eq!(HORIZON, catalog::HORIZON);
+}
