@@ -1,6 +1,6 @@
-//! Frozen inference: batch norm folded into the conv weights, NHWC activations, im2col (none for 1x1 stride-1)
-//! + `gemm`, bias, residual and ReLU fused around the product, one image per rayon task with per-thread scratch
-//! buffers that only grow.
+//! Frozen inference: batch norm folded into the conv weights, NHWC activations over a group of images, 3x3
+//! stride-1 convs by Winograd F(2x2, 3x3), the others by chunked im2col + `gemm`, bias, residual and ReLU fused
+//! around the products; one group per rayon task with per-thread scratch buffers that only grow.
 
 use super::arch::{BN_EPS, ConvDesc, Topology, Unit};
 use std::cell::RefCell;
@@ -19,6 +19,8 @@ pub(crate) struct FConv {
     pub cout: usize,
     pub w: Vec<f32>,
     pub b: Vec<f32>,
+    /// Winograd F(2x2, 3x3) weights for 3x3 stride-1 convs with channels in blocks of 16
+    pub wino: Option<Vec<f32>>,
 }
 
 #[derive(Clone, Debug)]
@@ -37,6 +39,11 @@ pub(crate) struct FNet {
     pub maxpool: bool,
     pub units: Vec<FUnit>,
     pub dim: usize,
+}
+
+/// Winograd for 3x3 stride-1 convs unless `CACTI_ENCODER_WINOGRAD=0` (for comparisons).
+fn winograd_enabled() -> bool {
+    std::env::var("CACTI_ENCODER_WINOGRAD").map_or(true, |v| v != "0")
 }
 
 fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
@@ -62,6 +69,13 @@ fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
             }
         }
     }
+    let wino = (c.k == 3
+        && c.stride == 1
+        && c.pad == 1
+        && c.cin % LANES == 0
+        && c.cout % LANES == 0
+        && winograd_enabled())
+    .then(|| winograd_weights(&fw, c.cin, c.cout));
     FConv {
         k: c.k,
         stride: c.stride,
@@ -70,6 +84,7 @@ fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
         cout: c.cout,
         w: fw,
         b: fb,
+        wino,
     }
 }
 
@@ -95,10 +110,12 @@ impl FNet {
         }
     }
 
-    /// Embeds one u8 RGB image `[h, w, 3]` into `out` (`dim` floats).
-    pub fn run_image(
+    /// Embeds a group of `g` u8 RGB images `[g, h, w, 3]` into `out` (`[g, dim]`), layer by layer over the
+    /// whole group (so that the products of the late, small layers still have many rows).
+    pub fn run_group(
         &self,
-        img: &[u8],
+        imgs: &[u8],
+        g: usize,
         h: usize,
         w: usize,
         out: &mut [f32],
@@ -109,64 +126,76 @@ impl FNet {
         let mut y = std::mem::take(&mut s.bufs[1]);
         let mut t = std::mem::take(&mut s.bufs[2]);
         let mut u = std::mem::take(&mut s.bufs[3]);
-        x.clear();
-        x.reserve(img.len());
-        for px in img.chunks_exact(3) {
+        resize(&mut x, imgs.len());
+        for (o, px) in x.chunks_exact_mut(3).zip(imgs.chunks_exact(3)) {
             for c in 0..3 {
-                x.push((px[c] as f32 * (1.0 / 255.0) - MEAN[c]) / STD[c]);
+                o[c] = px[c] as f32 * (1.0 / (255.0 * STD[c])) - MEAN[c] / STD[c];
             }
         }
-        let (mut ch, mut cw) = (h, w);
-        (ch, cw) = conv(&self.stem, &x, ch, cw, &mut y, None, true, &mut s.col, par);
+        let shape = Shape { g, h, w };
+        let mut sh = conv(&self.stem, &x, shape, &mut y, None, true, s, par);
         std::mem::swap(&mut x, &mut y);
         if self.maxpool {
-            (ch, cw) = maxpool3s2(&x, ch, cw, self.stem.cout, &mut y);
+            sh = maxpool3s2(&x, sh, self.stem.cout, &mut y);
             std::mem::swap(&mut x, &mut y);
         }
         let mut c = self.stem.cout;
         for unit in &self.units {
             match unit {
                 FUnit::Plain(cv) => {
-                    (ch, cw) = conv(cv, &x, ch, cw, &mut y, None, true, &mut s.col, par);
+                    sh = conv(cv, &x, sh, &mut y, None, true, s, par);
                     std::mem::swap(&mut x, &mut y);
                     c = cv.cout;
                 }
                 FUnit::Residual { c1, c2, down } => {
-                    let (oh, ow) = conv(c1, &x, ch, cw, &mut y, None, true, &mut s.col, par);
+                    let osh = conv(c1, &x, sh, &mut y, None, true, s, par);
                     let sc: &[f32] = match down {
                         Some(d) => {
-                            conv(d, &x, ch, cw, &mut t, None, false, &mut s.col, par);
+                            conv(d, &x, sh, &mut t, None, false, s, par);
                             &t
                         }
                         None => &x,
                     };
-                    conv(c2, &y, oh, ow, &mut u, Some(sc), true, &mut s.col, par);
+                    conv(c2, &y, osh, &mut u, Some(sc), true, s, par);
                     std::mem::swap(&mut x, &mut u);
-                    (ch, cw) = (oh, ow);
+                    sh = osh;
                     c = c2.cout;
                 }
             }
         }
         debug_assert_eq!(c, self.dim);
-        out.fill(0.0);
-        for px in x[..ch * cw * c].chunks_exact(c) {
-            for (o, v) in out.iter_mut().zip(px) {
-                *o += v;
+        let hw = sh.h * sh.w;
+        let inv = 1.0 / hw as f32;
+        for (i, o) in out.chunks_exact_mut(c).enumerate().take(g) {
+            o.fill(0.0);
+            for px in x[i * hw * c..(i + 1) * hw * c].chunks_exact(c) {
+                for (ov, v) in o.iter_mut().zip(px) {
+                    *ov += v;
+                }
             }
-        }
-        let inv = 1.0 / (ch * cw) as f32;
-        for o in out.iter_mut() {
-            *o *= inv;
+            for ov in o.iter_mut() {
+                *ov *= inv;
+            }
         }
         s.bufs = [x, y, t, u];
     }
 }
 
-/// Per-thread buffers of the forward pass; they grow to the largest activation seen and stay.
+/// A group of `g` NHWC images of `h x w`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Shape {
+    pub g: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+/// Per-thread buffers of the forward pass; they grow to the largest size seen and stay.
 #[derive(Default)]
 pub(crate) struct Scratch {
     bufs: [Vec<f32>; 4],
     col: Vec<f32>,
+    wv: Vec<f32>,
+    wm: Vec<f32>,
 }
 
 thread_local! {
@@ -179,63 +208,116 @@ fn resize(v: &mut Vec<f32>, n: usize) {
     }
 }
 
-/// `out = act(conv(x) + b + residual)`, NHWC; returns the output's (h, w).
+/// Floats of an im2col chunk (1 MiB: within L2 beside the product's packed panels).
+const COL_CHUNK: usize = 1 << 18;
+
+/// `out = act(conv(x) + b + residual)`, NHWC over the group; returns the output's shape.
 #[allow(clippy::too_many_arguments)]
 fn conv(
     c: &FConv,
     x: &[f32],
-    h: usize,
-    w: usize,
+    sh: Shape,
     out: &mut Vec<f32>,
     residual: Option<&[f32]>,
     relu: bool,
-    col: &mut Vec<f32>,
+    s: &mut Scratch,
     par: gemm::Parallelism,
-) -> (usize, usize) {
-    let oh = (h + 2 * c.pad - c.k) / c.stride + 1;
-    let ow = (w + 2 * c.pad - c.k) / c.stride + 1;
-    let m = oh * ow;
+) -> Shape {
+    if let Some(u) = &c.wino {
+        return conv_winograd(c, u, x, sh, out, residual, relu, s, par);
+    }
+    let oh = (sh.h + 2 * c.pad - c.k) / c.stride + 1;
+    let ow = (sh.w + 2 * c.pad - c.k) / c.stride + 1;
+    let rows = sh.g * oh * ow;
     let kdim = c.k * c.k * c.cin;
-    let lhs: &[f32] = if c.k == 1 && c.stride == 1 && c.pad == 0 {
-        &x[..h * w * c.cin]
+    let direct = c.k == 1 && c.stride == 1 && c.pad == 0;
+    let mc = if direct {
+        rows
     } else {
-        resize(col, m * kdim);
-        im2col(c, x, h, w, oh, ow, &mut col[..m * kdim]);
-        &col[..m * kdim]
+        (COL_CHUNK / kdim).max(32).min(rows.max(1))
     };
-    resize(out, m * c.cout);
-    let dst = &mut out[..m * c.cout];
+    resize(out, rows * c.cout);
+    if !direct {
+        resize(&mut s.col, mc * kdim);
+    }
+    let mut r0 = 0;
+    while r0 < rows {
+        let r1 = (r0 + mc).min(rows);
+        let m = r1 - r0;
+        let dst = &mut out[r0 * c.cout..r1 * c.cout];
+        prefill(dst, &c.b, residual.map(|r| &r[r0 * c.cout..r1 * c.cout]));
+        let lhs: &[f32] = if direct {
+            &x[r0 * kdim..r1 * kdim]
+        } else {
+            im2col(c, x, sh, oh, ow, r0, r1, &mut s.col[..m * kdim]);
+            &s.col[..m * kdim]
+        };
+        matmul(dst, lhs, &c.w, m, kdim, c.cout, true, par);
+        if relu {
+            relu_inplace(dst);
+        }
+        r0 = r1;
+    }
+    Shape {
+        g: sh.g,
+        h: oh,
+        w: ow,
+    }
+}
+
+fn prefill(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>) {
+    let n = b.len();
     match residual {
         Some(r) => {
-            for (row, rr) in dst.chunks_exact_mut(c.cout).zip(r.chunks_exact(c.cout)) {
-                for ((d, b), rv) in row.iter_mut().zip(&c.b).zip(rr) {
-                    *d = b + rv;
+            for (row, rr) in dst.chunks_exact_mut(n).zip(r.chunks_exact(n)) {
+                for ((d, bv), rv) in row.iter_mut().zip(b).zip(rr) {
+                    *d = bv + rv;
                 }
             }
         }
         None => {
-            for row in dst.chunks_exact_mut(c.cout) {
-                row.copy_from_slice(&c.b);
+            for row in dst.chunks_exact_mut(n) {
+                row.copy_from_slice(b);
             }
         }
     }
-    // SAFETY: dst is m x cout row-major, lhs m x kdim row-major, w kdim x cout row-major; all lengths checked
-    // by the slicing above.
+}
+
+fn relu_inplace(v: &mut [f32]) {
+    for x in v.iter_mut() {
+        *x = x.max(0.0);
+    }
+}
+
+/// `dst (m x n) (+)= lhs (m x k) * rhs (k x n)`, all row-major.
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    dst: &mut [f32],
+    lhs: &[f32],
+    rhs: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    accumulate: bool,
+    par: gemm::Parallelism,
+) {
+    assert!(dst.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
+    // SAFETY: the three buffers hold the row-major matrices of the sizes checked just above.
     unsafe {
         gemm::gemm(
             m,
-            c.cout,
-            kdim,
+            n,
+            k,
             dst.as_mut_ptr(),
             1,
-            c.cout as isize,
-            true,
+            n as isize,
+            accumulate,
             lhs.as_ptr(),
             1,
-            kdim as isize,
-            c.w.as_ptr(),
+            k as isize,
+            rhs.as_ptr(),
             1,
-            c.cout as isize,
+            n as isize,
             1.0,
             1.0,
             false,
@@ -244,70 +326,298 @@ fn conv(
             par,
         );
     }
-    if relu {
-        for v in dst.iter_mut() {
-            *v = v.max(0.0);
-        }
-    }
-    (oh, ow)
 }
 
+/// Rows `r0..r1` (output pixels across the group) of the im2col matrix.
 #[allow(clippy::too_many_arguments)]
-fn im2col(c: &FConv, x: &[f32], h: usize, w: usize, oh: usize, ow: usize, col: &mut [f32]) {
+fn im2col(
+    c: &FConv,
+    x: &[f32],
+    sh: Shape,
+    oh: usize,
+    ow: usize,
+    r0: usize,
+    r1: usize,
+    col: &mut [f32],
+) {
+    let (h, w) = (sh.h, sh.w);
     let cin = c.cin;
     let kdim = c.k * c.k * cin;
-    for oy in 0..oh {
-        for ox in 0..ow {
-            let row = &mut col[(oy * ow + ox) * kdim..(oy * ow + ox + 1) * kdim];
-            for ky in 0..c.k {
-                let iy = (oy * c.stride + ky) as isize - c.pad as isize;
-                let seg = &mut row[ky * c.k * cin..(ky + 1) * c.k * cin];
-                if iy < 0 || iy >= h as isize {
-                    seg.fill(0.0);
-                    continue;
-                }
-                let iy = iy as usize;
-                for kx in 0..c.k {
-                    let ix = (ox * c.stride + kx) as isize - c.pad as isize;
-                    let dst = &mut seg[kx * cin..(kx + 1) * cin];
-                    if ix < 0 || ix >= w as isize {
-                        dst.fill(0.0);
-                    } else {
-                        let src = (iy * w + ix as usize) * cin;
-                        dst.copy_from_slice(&x[src..src + cin]);
-                    }
+    for (r, row) in (r0..r1).zip(col.chunks_exact_mut(kdim)) {
+        let img = r / (oh * ow);
+        let p = r % (oh * ow);
+        let (oy, ox) = (p / ow, p % ow);
+        let base = img * h * w * cin;
+        for ky in 0..c.k {
+            let iy = (oy * c.stride + ky) as isize - c.pad as isize;
+            let seg = &mut row[ky * c.k * cin..(ky + 1) * c.k * cin];
+            if iy < 0 || iy >= h as isize {
+                seg.fill(0.0);
+                continue;
+            }
+            let iy = iy as usize;
+            let ix0 = (ox * c.stride) as isize - c.pad as isize;
+            if ix0 >= 0 && ix0 as usize + c.k <= w {
+                // the whole kernel row is inside: one copy of k * cin contiguous floats
+                let src = base + (iy * w + ix0 as usize) * cin;
+                seg.copy_from_slice(&x[src..src + c.k * cin]);
+                continue;
+            }
+            for kx in 0..c.k {
+                let ix = ix0 + kx as isize;
+                let dst = &mut seg[kx * cin..(kx + 1) * cin];
+                if ix < 0 || ix >= w as isize {
+                    dst.fill(0.0);
+                } else {
+                    let src = base + (iy * w + ix as usize) * cin;
+                    dst.copy_from_slice(&x[src..src + cin]);
                 }
             }
         }
     }
 }
 
-/// 3x3 stride-2 max pool with padding 1 (padding never wins), NHWC.
-fn maxpool3s2(x: &[f32], h: usize, w: usize, c: usize, out: &mut Vec<f32>) -> (usize, usize) {
-    let oh = (h + 2 - 3) / 2 + 1;
-    let ow = (w + 2 - 3) / 2 + 1;
-    resize(out, oh * ow * c);
-    for oy in 0..oh {
-        for ox in 0..ow {
-            let o = &mut out[(oy * ow + ox) * c..(oy * ow + ox + 1) * c];
-            o.fill(f32::NEG_INFINITY);
-            for ky in 0..3 {
-                let iy = (oy * 2 + ky) as isize - 1;
+/// Lanes of the Winograd transforms (channels per block); Winograd convs need `cin` and `cout` multiples of it.
+const LANES: usize = 16;
+type Blk = [f32; LANES];
+
+/// Winograd F(2x2, 3x3) weights: `U = G g G^T` per (ci, co), stored as 16 matrices `[cin, cout]`.
+pub(crate) fn winograd_weights(w: &[f32], cin: usize, cout: usize) -> Vec<f32> {
+    const G: [[f64; 3]; 4] = [
+        [1.0, 0.0, 0.0],
+        [0.5, 0.5, 0.5],
+        [0.5, -0.5, 0.5],
+        [0.0, 0.0, 1.0],
+    ];
+    let mut u = vec![0.0f32; 16 * cin * cout];
+    for ci in 0..cin {
+        for co in 0..cout {
+            let g = |ky: usize, kx: usize| w[((ky * 3 + kx) * cin + ci) * cout + co] as f64;
+            for a in 0..4 {
+                for b in 0..4 {
+                    let mut acc = 0.0;
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            acc += G[a][ky] * g(ky, kx) * G[b][kx];
+                        }
+                    }
+                    u[((a * 4 + b) * cin + ci) * cout + co] = acc as f32;
+                }
+            }
+        }
+    }
+    u
+}
+
+/// Floats of a Winograd chunk's transformed input and product (16 x tiles x (cin + cout)).
+const WINO_CHUNK: usize = 1 << 18;
+
+/// 3x3 stride-1 pad-1 conv by Winograd F(2x2, 3x3): 4x4 input tiles (stride 2) -> `B^T d B` (16 matrices
+/// tiles x cin) -> 16 products with `U` -> `A^T m A` (2x2 outputs) + bias (+ residual), ReLU.
+#[allow(clippy::too_many_arguments)]
+fn conv_winograd(
+    c: &FConv,
+    u: &[f32],
+    x: &[f32],
+    sh: Shape,
+    out: &mut Vec<f32>,
+    residual: Option<&[f32]>,
+    relu: bool,
+    s: &mut Scratch,
+    par: gemm::Parallelism,
+) -> Shape {
+    let (h, w, cin, cout) = (sh.h, sh.w, c.cin, c.cout);
+    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let tiles = sh.g * th * tw;
+    let tc = (WINO_CHUNK / (16 * (cin + cout))).max(64).min(tiles.max(1));
+    resize(out, sh.g * h * w * cout);
+    resize(&mut s.wv, 16 * tc * cin);
+    resize(&mut s.wm, 16 * tc * cout);
+    let zero: Blk = [0.0; LANES];
+    let mut t0 = 0;
+    while t0 < tiles {
+        let t1 = (t0 + tc).min(tiles);
+        let m = t1 - t0;
+        // input transform
+        let wv = &mut s.wv[..16 * m * cin];
+        for t in t0..t1 {
+            let img = t / (th * tw);
+            let (ty, tx) = ((t % (th * tw)) / tw, t % tw);
+            let base = img * h * w * cin;
+            let mut src = [usize::MAX; 16];
+            for i in 0..4 {
+                let iy = (2 * ty + i) as isize - 1;
                 if iy < 0 || iy >= h as isize {
                     continue;
                 }
-                for kx in 0..3 {
-                    let ix = (ox * 2 + kx) as isize - 1;
-                    if ix < 0 || ix >= w as isize {
+                for j in 0..4 {
+                    let ix = (2 * tx + j) as isize - 1;
+                    if ix >= 0 && ix < w as isize {
+                        src[i * 4 + j] = base + (iy as usize * w + ix as usize) * cin;
+                    }
+                }
+            }
+            for c0 in (0..cin).step_by(LANES) {
+                let mut d = [zero; 16];
+                for (k, &o) in src.iter().enumerate() {
+                    if o != usize::MAX {
+                        d[k].copy_from_slice(&x[o + c0..o + c0 + LANES]);
+                    }
+                }
+                let v = input_transform(&d);
+                let row = (t - t0) * cin + c0;
+                for (xi, vb) in v.iter().enumerate() {
+                    let at = xi * m * cin + row;
+                    wv[at..at + LANES].copy_from_slice(vb);
+                }
+            }
+        }
+        // 16 products
+        let wm = &mut s.wm[..16 * m * cout];
+        for xi in 0..16 {
+            matmul(
+                &mut wm[xi * m * cout..(xi + 1) * m * cout],
+                &wv[xi * m * cin..(xi + 1) * m * cin],
+                &u[xi * cin * cout..(xi + 1) * cin * cout],
+                m,
+                cin,
+                cout,
+                false,
+                par,
+            );
+        }
+        // output transform
+        for t in t0..t1 {
+            let img = t / (th * tw);
+            let (ty, tx) = ((t % (th * tw)) / tw, t % tw);
+            for c0 in (0..cout).step_by(LANES) {
+                let mut mb = [zero; 16];
+                let row = (t - t0) * cout + c0;
+                for (xi, b) in mb.iter_mut().enumerate() {
+                    let at = xi * m * cout + row;
+                    b.copy_from_slice(&wm[at..at + LANES]);
+                }
+                let y = output_transform(&mb);
+                let bias = &c.b[c0..c0 + LANES];
+                for (i, yrow) in y.chunks_exact(2).enumerate() {
+                    let oy = 2 * ty + i;
+                    if oy >= h {
                         continue;
                     }
-                    let src = (iy as usize * w + ix as usize) * c;
-                    for (ov, v) in o.iter_mut().zip(&x[src..src + c]) {
-                        *ov = ov.max(*v);
+                    for (j, yv) in yrow.iter().enumerate() {
+                        let ox = 2 * tx + j;
+                        if ox >= w {
+                            continue;
+                        }
+                        let o = ((img * h + oy) * w + ox) * cout + c0;
+                        let dst = &mut out[o..o + LANES];
+                        match residual {
+                            Some(r) => {
+                                let rr = &r[o..o + LANES];
+                                for l in 0..LANES {
+                                    let v = yv[l] + bias[l] + rr[l];
+                                    dst[l] = if relu { v.max(0.0) } else { v };
+                                }
+                            }
+                            None => {
+                                for l in 0..LANES {
+                                    let v = yv[l] + bias[l];
+                                    dst[l] = if relu { v.max(0.0) } else { v };
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        t0 = t1;
+    }
+    sh
+}
+
+#[inline(always)]
+fn add(a: &Blk, b: &Blk) -> Blk {
+    std::array::from_fn(|l| a[l] + b[l])
+}
+
+#[inline(always)]
+fn sub(a: &Blk, b: &Blk) -> Blk {
+    std::array::from_fn(|l| a[l] - b[l])
+}
+
+/// `B^T d B` for F(2x2, 3x3), d row-major 4x4.
+#[inline(always)]
+fn input_transform(d: &[Blk; 16]) -> [Blk; 16] {
+    let mut t = [[0.0; LANES]; 16];
+    for j in 0..4 {
+        t[j] = sub(&d[j], &d[8 + j]);
+        t[4 + j] = add(&d[4 + j], &d[8 + j]);
+        t[8 + j] = sub(&d[8 + j], &d[4 + j]);
+        t[12 + j] = sub(&d[4 + j], &d[12 + j]);
+    }
+    let mut v = [[0.0; LANES]; 16];
+    for i in 0..4 {
+        let r = 4 * i;
+        v[r] = sub(&t[r], &t[r + 2]);
+        v[r + 1] = add(&t[r + 1], &t[r + 2]);
+        v[r + 2] = sub(&t[r + 2], &t[r + 1]);
+        v[r + 3] = sub(&t[r + 1], &t[r + 3]);
+    }
+    v
+}
+
+/// `A^T m A` for F(2x2, 3x3): the 2x2 outputs, row-major.
+#[inline(always)]
+fn output_transform(m: &[Blk; 16]) -> [Blk; 4] {
+    let mut s = [[0.0; LANES]; 8];
+    for j in 0..4 {
+        s[j] = add(&add(&m[j], &m[4 + j]), &m[8 + j]);
+        s[4 + j] = sub(&sub(&m[4 + j], &m[8 + j]), &m[12 + j]);
+    }
+    let mut y = [[0.0; LANES]; 4];
+    for i in 0..2 {
+        let r = 4 * i;
+        y[2 * i] = add(&add(&s[r], &s[r + 1]), &s[r + 2]);
+        y[2 * i + 1] = sub(&sub(&s[r + 1], &s[r + 2]), &s[r + 3]);
+    }
+    y
+}
+
+/// 3x3 stride-2 max pool with padding 1 (padding never wins), NHWC over the group.
+fn maxpool3s2(x: &[f32], sh: Shape, c: usize, out: &mut Vec<f32>) -> Shape {
+    let (h, w) = (sh.h, sh.w);
+    let oh = (h + 2 - 3) / 2 + 1;
+    let ow = (w + 2 - 3) / 2 + 1;
+    resize(out, sh.g * oh * ow * c);
+    for img in 0..sh.g {
+        let xi = &x[img * h * w * c..(img + 1) * h * w * c];
+        let oi = &mut out[img * oh * ow * c..(img + 1) * oh * ow * c];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let o = &mut oi[(oy * ow + ox) * c..(oy * ow + ox + 1) * c];
+                o.fill(f32::NEG_INFINITY);
+                for ky in 0..3 {
+                    let iy = (oy * 2 + ky) as isize - 1;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    for kx in 0..3 {
+                        let ix = (ox * 2 + kx) as isize - 1;
+                        if ix < 0 || ix >= w as isize {
+                            continue;
+                        }
+                        let src = (iy as usize * w + ix as usize) * c;
+                        for (ov, v) in o.iter_mut().zip(&xi[src..src + c]) {
+                            *ov = ov.max(*v);
+                        }
                     }
                 }
             }
         }
     }
-    (oh, ow)
+    Shape {
+        g: sh.g,
+        h: oh,
+        w: ow,
+    }
 }

@@ -185,8 +185,8 @@ impl Encoder {
     }
 
     /// Embeds `n` u8 RGB frames `[n, h, w, 3]` (contiguous) into `out` (`[n, dim]`). Uses all threads of the
-    /// current rayon pool: one frame per task when there are at least as many frames as threads, otherwise
-    /// frames one after another with every thread inside the products.
+    /// current rayon pool: the batch split into groups of frames (one rayon task each), layer by layer over each
+    /// group; with fewer frames than threads, one group with every thread inside the products.
     pub fn embed(
         &self,
         frames: &[u8],
@@ -220,28 +220,37 @@ impl Encoder {
         }
         let threads = rayon::current_num_threads();
         let net = &*self.net;
-        if n >= threads || threads == 1 {
+        if n == 0 {
+            return Ok(());
+        }
+        if n >= threads && threads > 1 {
+            // groups of consecutive frames, one rayon task each, single-threaded inside: large enough that the
+            // last layers' products have ~256 rows, small enough that the first layers stay near the caches
+            let last = (h / 32).max(1) * (w / 32).max(1);
+            let g = 256usize.div_ceil(last).clamp(1, n.div_ceil(threads));
             frames
-                .par_chunks(fb)
-                .zip(out.par_chunks_mut(dim))
-                .for_each(|(img, o)| {
+                .par_chunks(g * fb)
+                .zip(out.par_chunks_mut(g * dim))
+                .for_each(|(imgs, o)| {
                     SCRATCH.with(|s| {
-                        net.run_image(img, h, w, o, gemm::Parallelism::None, &mut s.borrow_mut())
+                        net.run_group(
+                            imgs,
+                            imgs.len() / fb,
+                            h,
+                            w,
+                            o,
+                            gemm::Parallelism::None,
+                            &mut s.borrow_mut(),
+                        )
                     })
                 });
         } else {
-            for (img, o) in frames.chunks(fb).zip(out.chunks_mut(dim)) {
-                SCRATCH.with(|s| {
-                    net.run_image(
-                        img,
-                        h,
-                        w,
-                        o,
-                        gemm::Parallelism::Rayon(threads),
-                        &mut s.borrow_mut(),
-                    )
-                });
-            }
+            let par = if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            };
+            SCRATCH.with(|s| net.run_group(frames, n, h, w, out, par, &mut s.borrow_mut()));
         }
         Ok(())
     }
