@@ -11,6 +11,7 @@ pub mod plan;
 pub mod preview;
 pub mod records;
 pub mod render;
+pub mod report;
 pub mod restore;
 pub mod sched;
 #[cfg(test)]

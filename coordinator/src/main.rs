@@ -95,6 +95,17 @@ enum Cmd {
         #[arg(long, default_value_t = 5)]
         every: usize,
     },
+    /// Write a campaign's report (report.md, report.csv, report.json, PNG plots) and print its table.
+    Report {
+        /// Campaign id, id prefix or name.
+        campaign: String,
+        /// Folder to write into (default: reports/<campaign name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print report.json to stdout instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     /// List workers.
     Workers {
         #[arg(long)]
@@ -250,6 +261,11 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             )
             .await
         }
+        Cmd::Report {
+            campaign,
+            out,
+            json,
+        } => cacti_coordinator::report::report(&mut connect()?, &campaign, out, json).await,
         Cmd::Experts { campaign, json } => cli::experts(&mut connect()?, &campaign, json).await,
         Cmd::Cancel { campaign } => {
             let r = connect()?
