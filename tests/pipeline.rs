@@ -1,6 +1,9 @@
-//! Stages 1-2 end to end: a coordinator and a worker process train NPG experts for two (task, layout) pairs; the
-//! campaign records the experts in SQLite with the 90% filter applied, `coordinator experts` lists them, every
-//! accepted expert is replayed and rendered into shards that read back, and `coordinator preview` draws a sheet.
+//! Every stage end to end through real processes: a coordinator and a worker train NPG experts for two (task,
+//! layout) pairs; the campaign records the experts in SQLite with the 90% filter applied, `coordinator experts`
+//! lists them, every accepted expert is replayed and rendered into shards that read back, `coordinator preview`
+//! draws a sheet; MoCo encoders train (on the shards and on the bundled photographs), every shard is embedded
+//! with every encoder into a shard aligned with it; one BC policy per variant trains; evaluation runs on the
+//! training and the held-out layouts; `coordinator report` writes a table with every variant.
 
 use cacti_e2e::*;
 use sqlx::Row;
@@ -8,7 +11,7 @@ use std::time::Duration;
 
 const CAMPAIGN: &str = r#"
 [campaign]
-name = "e2e-collect"
+name = "e2e-pipeline"
 
 [collect]
 tasks = ["sdoor_open", "knob1_on"]
@@ -16,15 +19,79 @@ train_layouts = 1
 preset = "fast"
 success_filter = 0.90
 
+heldout_layouts = 1
+
 [augment]
 episodes = 2
 episodes_per_shard = 1
 resolution = 32
 cameras = 2
+expert_view = "nominal"    # experts see moved non-target joints at their start (they were trained there)
+
+[compress]
+dtype = "f16"
+[[compress.encoders]]
+name = "in-domain"
+arch = "small"
+weights = "moco"
+frames = 128
+[compress.encoders.moco]
+epochs = 1
+batch = 32
+queue = 256
+[[compress.encoders]]
+name = "out-of-domain"
+arch = "small"
+weights = "photos"
+frames = 128
+resolution = 48
+[compress.encoders.moco]
+epochs = 1
+batch = 32
+queue = 256
+[[compress.encoders]]
+name = "random"
+arch = "small"
+weights = "random"
+
+[train]
+[train.bc]
+hidden = [32]
+epochs = 2
+batch = 64
+[[train.variants]]
+name = "state"
+input = "state"
+[[train.variants]]
+name = "in-domain"
+encoder = "in-domain"
+[[train.variants]]
+name = "out-of-domain"
+encoder = "out-of-domain"
+[[train.variants]]
+name = "random"
+encoder = "random"
+[[train.variants]]
+name = "no-augmentation"
+encoder = "in-domain"
+augmentation = false
+
+[eval]
+episodes = 2
+held_out_episodes = 2
+pairs_per_job = 1
 "#;
 
+const VARIANTS: [&str; 5] = [
+    "state",
+    "in-domain",
+    "out-of-domain",
+    "random",
+    "no-augmentation",
+];
+
 #[test]
-fn collect_stage_records_and_filters_experts() {
+fn every_stage_runs_and_the_report_has_every_variant() {
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("cacti.db");
     let port = free_port();
@@ -32,7 +99,7 @@ fn collect_stage_records_and_filters_experts() {
     wait_ready(port, &[]);
     let id = submit_text(port, dir.path(), "collect.toml", CAMPAIGN);
     let _w = worker(port, 1, "expert-worker", dir.path());
-    let v = wait_until(port, &id, Duration::from_secs(600), |v| {
+    let v = wait_until(port, &id, Duration::from_secs(900), |v| {
         v["campaigns"][0]["state"] != "running"
     });
     assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
@@ -44,9 +111,27 @@ fn collect_stage_records_and_filters_experts() {
     let accepted = stage["accepted"].as_u64().unwrap();
     assert_eq!(accepted + stage["rejected"].as_u64().unwrap(), 2);
     assert!(accepted >= 1, "no expert passed the filter: {v}");
-    // two shards per accepted expert; a rejected expert's renders are filtered out, not failed
-    assert_eq!(augment["succeeded"].as_u64(), Some(2 * accepted), "{v}");
-    assert_eq!(augment["skipped"].as_u64(), Some(2 * (2 - accepted)), "{v}");
+    // two shards per accepted expert, randomized and plain (for the no-augmentation variant); a rejected
+    // expert's renders are filtered out, not failed
+    assert_eq!(augment["succeeded"].as_u64(), Some(4 * accepted), "{v}");
+    assert_eq!(augment["skipped"].as_u64(), Some(4 * (2 - accepted)), "{v}");
+    let names: Vec<&str> = v["campaigns"][0]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["collect", "augment", "compress", "train", "eval"]);
+    let compress = &v["campaigns"][0]["stages"][2];
+    // two MoCo encoders; embeddings: in-domain of both shard sets, out-of-domain and random of the randomized ones
+    assert_eq!(
+        compress["succeeded"].as_u64(),
+        Some(2 + 8 * accepted),
+        "{v}"
+    );
+    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 5, "{v}");
+    // every variant on 2 training pairs and 2 held-out pairs, one pair per job
+    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 20, "{v}");
     let sheet = dir.path().join("sheet.png");
     let out = cli(
         port,
@@ -88,7 +173,7 @@ fn collect_stage_records_and_filters_experts() {
             .fetch_all(&pool)
             .await
             .unwrap();
-        assert_eq!(shards.len() as u64, 2 * accepted);
+        assert_eq!(shards.len() as u64, 4 * accepted);
         for r in shards {
             let sha: String = r.get(0);
             let file = std::fs::read(dir.path().join("artifacts/cas").join(&sha[..2]).join(&sha)).unwrap();
@@ -108,5 +193,56 @@ fn collect_stage_records_and_filters_experts() {
         }
         let curve_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'eval_success'").fetch_one(&pool).await.unwrap().get(0);
         assert!(curve_points > 0, "learning curve not in the metrics table");
+        // an embedding shard is aligned with the episode shard it came from
+        let embeds = sqlx::query("SELECT a.sha256 FROM job_artifacts a JOIN jobs j ON j.id = a.job_id WHERE j.kind = 'embed' AND a.name = 'embeddings'")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+        assert_eq!(embeds.len() as u64, 8 * accepted);
+        let cas = |sha: &str| std::fs::read(dir.path().join("artifacts/cas").join(&sha[..2]).join(sha)).unwrap();
+        let plain = |file: Vec<u8>| if file.starts_with(&zstd::zstd_safe::MAGICNUMBER.to_le_bytes()) { zstd::decode_all(&file[..]).unwrap() } else { file };
+        for r in embeds {
+            let sha: String = r.get(0);
+            let e = plain(cas(&sha));
+            let et = safetensors::SafeTensors::deserialize(&e).unwrap();
+            let (_, meta) = safetensors::SafeTensors::read_metadata(&e).unwrap();
+            let meta = meta.metadata().clone().unwrap();
+            assert!(meta["format"].starts_with("cacti-embed-v1"));
+            assert_eq!(meta["encoder_weights_sha256"].len(), 64);
+            let src = plain(cas(&meta["source_shard_sha256"]));
+            let st = safetensors::SafeTensors::deserialize(&src).unwrap();
+            let emb = et.tensor("embeddings").unwrap();
+            assert_eq!(emb.shape()[..2], [50, 2]);
+            assert_eq!(emb.dtype(), safetensors::Dtype::F16);
+            for name in ["states", "actions", "executed", "solved", "episode", "context", "seeds"] {
+                assert_eq!(et.tensor(name).unwrap().data(), st.tensor(name).unwrap().data(), "{name}");
+            }
+        }
+        let bc_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'bc_train_loss'").fetch_one(&pool).await.unwrap().get(0);
+        assert_eq!(bc_points, 5 * 2, "BC loss curves in the metrics table");
     });
+
+    let out_dir = dir.path().join("report");
+    let out = cli(
+        port,
+        &["report", &id, "--out", out_dir.to_str().unwrap()],
+        &[],
+    );
+    assert!(out.status.success(), "report: {}", stderr(&out));
+    let md = std::fs::read_to_string(out_dir.join("report.md")).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    for variant in VARIANTS {
+        assert!(md.contains(variant), "report.md lacks {variant}:\n{md}");
+        assert!(
+            json.to_string().contains(&format!("\"{variant}\"")),
+            "report.json lacks {variant}"
+        );
+    }
+    assert!(
+        std::fs::read_dir(&out_dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .any(|e| e.path().extension().is_some_and(|x| x == "png"))
+    );
 }

@@ -187,6 +187,12 @@ pub async fn up(a: UpArgs) -> Result<(), CliError> {
             }
         };
         cli::status(&mut control, &r.campaign_id, false).await?;
+        if state != "interrupted" {
+            // the report is written whatever the outcome: it says which stages are missing
+            if let Err(e) = crate::report::report(&mut control, &r.campaign_id, None, false).await {
+                eprintln!("report: {}", e.message);
+            }
+        }
         Ok::<String, CliError>(state)
     }
     .await;

@@ -34,6 +34,8 @@ pub const HELD_OUT_SEEDS: Range<u64> = 1_000_000..2_000_000;
 pub const CONTEXT_DIM: usize = 43;
 /// Control steps per episode.
 pub const HORIZON: usize = 50;
+/// An episode is a success when more than this many of its steps are solved.
+pub const SUCCESS_MIN_SOLVED_STEPS: usize = 5;
 
 /// Position of a task name in [`TASKS`].
 pub fn task_index(name: &str) -> Option<usize> {

@@ -16,4 +16,8 @@ fn the_simulator_agrees_with_the_catalogue() {
     assert_eq!(HELD_OUT_SEEDS, catalog::HELD_OUT_SEEDS);
     assert_eq!(CONTEXT_DIM, catalog::CONTEXT_DIM);
     assert_eq!(HORIZON, catalog::HORIZON);
+    assert_eq!(
+        cacti_sim::task::SUCCESS_MIN_SOLVED_STEPS,
+        catalog::SUCCESS_MIN_SOLVED_STEPS
+    );
 }

@@ -319,6 +319,7 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         action_mode: cacti_sim::ActionMode::JointVelocity,
         seed: 1,
         zstd_level: 3,
+        expert_view: crate::jobs::render::ExpertView::Nominal,
     };
     let mut t_step = 0.0f64;
     let mut actor = |obs: &[f64]| {

@@ -10,6 +10,20 @@ use serde_json::json;
 /// Kind of the stage-2 jobs.
 pub const RENDER: &str = "render";
 
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ExpertView {
+    #[default]
+    Full,
+    Nominal,
+}
+
+impl ExpertView {
+    fn is_full(&self) -> bool {
+        *self == ExpertView::Full
+    }
+}
+
 /// Stage 2: every accepted expert replayed in randomized scenes and rendered, in shards of episodes.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -39,6 +53,10 @@ pub struct AugmentSection {
     /// Standard deviation of the Gaussian noise added to each executed action.
     #[serde(default = "default_action_noise")]
     pub action_noise: f64,
+    /// What the experts see during replay when semantic randomization moved non-target joints: `full` (the true
+    /// state) or `nominal` (those joints at their start, as in the experts' training; scene and records unchanged).
+    #[serde(default, skip_serializing_if = "ExpertView::is_full")]
+    pub expert_view: ExpertView,
     /// zstd level the shards are compressed with (1..=19; 0 writes plain safetensors).
     #[serde(default = "default_zstd_level")]
     pub zstd_level: i32,
@@ -156,14 +174,18 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             let episodes = a
                 .episodes_per_shard
                 .min(a.episodes - shard * a.episodes_per_shard);
-            let params = json!({
+            let mut params = json!({
                 "task": p["task"], "layout_seed": p["layout_seed"], "shard": shard, "episodes": episodes,
                 "horizon": a.horizon, "width": a.resolution, "height": a.resolution, "cameras": a.cameras,
                 "visual": a.visual, "semantic": a.semantic, "max_random_joints": a.max_random_joints,
                 "action_noise": a.action_noise, "action_mode": action_mode, "seed": p["seed"],
                 "zstd_level": a.zstd_level,
-            })
-            .to_string();
+            });
+            if a.expert_view != ExpertView::Full {
+                // absent means `full`: the ids of campaigns written before this field stay as they were
+                params["expert_view"] = json!(a.expert_view);
+            }
+            let params = params.to_string();
             ctx.add_job(stage, RENDER, params, vec![e], ctx.default_attempts, None);
         }
     }

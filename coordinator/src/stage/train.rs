@@ -20,6 +20,14 @@ pub enum Input {
     State,
 }
 
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Episodes {
+    #[default]
+    Successful,
+    All,
+}
+
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct TrainSection {
@@ -28,6 +36,10 @@ pub struct TrainSection {
     pub train_layouts: Option<Vec<u32>>,
     #[serde(default)]
     pub seed: u64,
+    /// Which recorded episodes the policies learn from: `successful` (the expert solved the task in them, by the
+    /// reference rule) or `all`.
+    #[serde(default)]
+    pub episodes: Episodes,
     /// Overrides of the BC fields (hidden, epochs, batch, lr, weight_decay, warmup, final_lr_frac, val_fraction,
     /// buffer_mb, log_sigma_init).
     #[serde(default)]
@@ -228,7 +240,7 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             };
             let params = json!({
                 "variant": v.name, "train_layouts": n, "input": input, "encoder": encoder,
-                "augmentation": v.augmentation, "seed": t.seed, "bc": bc,
+                "augmentation": v.augmentation, "episodes": t.episodes, "seed": t.seed, "bc": bc,
             });
             ctx.add_job(stage, TRAIN_BC, params.to_string(), deps, attempts, None);
         }

@@ -43,7 +43,25 @@ pub struct RenderParams {
     /// zstd level of the written shard (0: plain safetensors).
     #[serde(default)]
     pub zstd_level: i32,
+    /// What the expert is shown when semantic randomization moved non-target joints.
+    #[serde(default)]
+    pub expert_view: ExpertView,
 }
+
+/// The observation an expert acts on during replay. Stage-1 experts were trained in the nominal arrangement, where
+/// every non-target joint rests at its start; shown joints moved away from it (inputs they never saw vary), they
+/// fail almost always. `Nominal` shows them the start values of the joints the randomization moved (the scene, the
+/// physics and the recorded states keep the moved joints); `Full` shows the true state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ExpertView {
+    #[default]
+    Full,
+    Nominal,
+}
+
+/// Offset of the object DoFs in the observation (after 9 joint positions and 9 velocities).
+const OBS_OBJECT_DOFS: usize = 18;
 
 /// A shard file as written: compressed at `level` (0: as is).
 pub fn encode_shard(plain: Vec<u8>, level: i32) -> Result<Vec<u8>, JobError> {
@@ -240,6 +258,12 @@ pub fn render_shard(
         } else {
             ResetOptions::default()
         };
+        // the start of every joint in the nominal arrangement, for the expert's view
+        let nominal: Option<Vec<f64>> = (p.expert_view == ExpertView::Nominal
+            && opts.joints.iter().any(Option::is_some))
+        .then(|| {
+            env.reset_with(episode_seed, &ResetOptions::default())[OBS_OBJECT_DOFS..].to_vec()
+        });
         let mut obs = env.reset_with(episode_seed, &opts);
         s.context.extend(env.context().iter().map(|&x| x as f32));
         s.seeds.extend([episode_seed, visual_seed, semantic_seed]);
@@ -247,7 +271,18 @@ pub fn render_shard(
         scenes.clear();
         for _ in 0..p.horizon {
             scenes.push(env.scene());
-            let clean = expert(&obs);
+            let clean = match &nominal {
+                Some(n) => {
+                    let mut view = obs;
+                    for (j, moved) in opts.joints.iter().enumerate() {
+                        if moved.is_some() {
+                            view[OBS_OBJECT_DOFS + j] = n[j];
+                        }
+                    }
+                    expert(&view)
+                }
+                None => expert(&obs),
+            };
             let noisy: Vec<f64> = clean
                 .iter()
                 .map(|a| (a + p.action_noise * noise.next()).clamp(-1.0, 1.0))

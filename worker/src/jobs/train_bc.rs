@@ -23,6 +23,15 @@ enum Input {
     Embeddings,
 }
 
+/// Which recorded episodes become training rows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum Episodes {
+    /// Those the expert solved (the reference rule: more than 5 solved steps).
+    Successful,
+    All,
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct Params {
@@ -32,6 +41,7 @@ struct Params {
     input: Input,
     /// Whether the shards were rendered with visual and semantic randomization.
     augmentation: bool,
+    episodes: Episodes,
     /// The encoder's campaign name (visual variants), for the checkpoint's metadata.
     #[serde(default)]
     encoder: Option<serde_json::Value>,
@@ -44,6 +54,7 @@ struct ShardRows<'a> {
     files: Vec<&'a InputFile>,
     input: Input,
     features: Features,
+    episodes: Episodes,
 }
 
 fn train_err(e: impl std::fmt::Display) -> ModelError {
@@ -106,8 +117,16 @@ impl RowSource for ShardRows<'_> {
         let (ashape, actions) = t.f32("actions").map_err(train_err)?;
         let (_, context) = t.f32("context").map_err(train_err)?;
         let (_, episode) = t.u32("episode").map_err(train_err)?;
+        let (_, solved) = t.u8("solved").map_err(train_err)?;
         let steps = episode.len();
+        if ashape.first() != Some(&steps) || solved.len() != steps {
+            return Err(train_err(format!(
+                "shard {s}: actions {ashape:?} and {} solved flags for {steps} steps",
+                solved.len()
+            )));
+        }
         let obs_dim = states.len() / steps.max(1);
+        let act_dim = actions.len() / steps.max(1);
         let ctx_dim = match self.features {
             Features::State { context_dim, .. } | Features::Visual { context_dim, .. } => {
                 context_dim
@@ -118,18 +137,26 @@ impl RowSource for ShardRows<'_> {
             Input::State => None,
         };
         let per_step = emb.as_ref().map(|e| e.len() / steps.max(1)).unwrap_or(0);
+        // solved steps per episode: more than SUCCESS_MIN_SOLVED_STEPS is a success
+        let n_episodes = episode.iter().map(|&e| e as usize + 1).max().unwrap_or(0);
+        let mut solved_steps = vec![0usize; n_episodes];
+        for (&e, &flag) in episode.iter().zip(solved) {
+            solved_steps[e as usize] += usize::from(flag != 0);
+        }
+        let keep = |e: u32| {
+            self.episodes == Episodes::All
+                || solved_steps[e as usize] > cacti_proto::catalog::SUCCESS_MIN_SOLVED_STEPS
+        };
         let mut rows = Rows {
             x: Vec::with_capacity(steps * self.features.in_dim()),
-            y: actions,
-            episode,
+            y: Vec::with_capacity(steps * act_dim),
+            episode: Vec::with_capacity(steps),
         };
-        if ashape.first() != Some(&steps) {
-            return Err(train_err(format!(
-                "shard {s}: actions {ashape:?} for {steps} steps"
-            )));
-        }
         for i in 0..steps {
-            let e = rows.episode[i] as usize;
+            if !keep(episode[i]) {
+                continue;
+            }
+            let e = episode[i] as usize;
             let c = context.get(e * ctx_dim..(e + 1) * ctx_dim).ok_or_else(|| {
                 train_err(format!(
                     "shard {s}: step {i} names episode {e} beyond `context`"
@@ -138,6 +165,9 @@ impl RowSource for ShardRows<'_> {
             let em = emb.as_ref().map(|v| &v[i * per_step..(i + 1) * per_step]);
             self.features
                 .push_row(em, &states[i * obs_dim..(i + 1) * obs_dim], c, &mut rows.x)?;
+            rows.y
+                .extend_from_slice(&actions[i * act_dim..(i + 1) * act_dim]);
+            rows.episode.push(episode[i]);
         }
         Ok(rows)
     }
@@ -163,6 +193,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         files: files.clone(),
         input: p.input,
         features,
+        episodes: p.episodes,
     };
     let mut meta = BTreeMap::from([
         ("variant".to_string(), p.variant.clone()),
