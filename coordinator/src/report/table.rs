@@ -377,7 +377,28 @@ pub fn markdown(r: &Report) -> String {
     );
     embed(&mut o, r, "bc_loss", "BC loss curves");
     embed(&mut o, r, "moco_loss", "MoCo loss curves");
-    embed(&mut o, r, "episodes", "Evaluated episodes");
+    if r.table
+        .iter()
+        .any(|x| x.train.is_some() || x.held_out.is_some())
+    {
+        let _ = writeln!(o, "## Evaluated episodes\n");
+        embed(&mut o, r, "episodes", "Evaluated episodes");
+        let without: Vec<String> = r
+            .variants
+            .iter()
+            .filter(|v| !r.plot_data.episodes.iter().any(|e| &e.variant == *v))
+            .map(|v| {
+                if v == "state" {
+                    "`state` (a state-based policy renders nothing)".to_string()
+                } else {
+                    format!("`{v}`")
+                }
+            })
+            .collect();
+        if !without.is_empty() {
+            let _ = writeln!(o, "No recorded episode for {}.\n", without.join(", "));
+        }
+    }
     o
 }
 
