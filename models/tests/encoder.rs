@@ -388,14 +388,16 @@ fn resnet18_matches_naive_reference_convolution() {
             .map(|(n, s, d)| (n.as_str(), (s.as_slice(), d.as_slice())))
             .collect(),
     };
-    // non-square, not a multiple of 32: every padding and rounding path
-    let (n, h, w) = (2, 70, 64);
+    // non-square, not a multiple of 32: every padding and rounding path; 8 frames = groups of 4 on 2 threads,
+    // enough tiles for Winograd F(4x4, 3x3) in layer1 and F(2x2, 3x3) after it
+    let (n, h, w) = (8, 70, 64);
     let f = frames(n, h, w, 5);
     let mut out = vec![0.0; n * 512];
     enc.embed(&f, n, h, w, &mut out).unwrap();
     for i in 0..n {
         let reference = resnet18_ref(&r, &f[i * h * w * 3..(i + 1) * h * w * 3], h, w);
         let err = max_rel_err(&out[i * 512..(i + 1) * 512], &reference);
+        eprintln!("resnet18 frame {i}: max error {err:e} x max|ref|");
         assert!(
             err <= TOL,
             "frame {i}: max error {err:e} x max|ref| > {TOL:e}"

@@ -1,5 +1,5 @@
 //! Frozen inference: batch norm folded into the conv weights, NHWC activations over a group of images, 3x3
-//! stride-1 convs by Winograd F(2x2, 3x3), the others by chunked im2col + `gemm`, bias, residual and ReLU fused
+//! stride-1 convs by Winograd (F(4x4, 3x3) where a group has enough tiles, else F(2x2, 3x3)), the others by chunked im2col + `gemm`, bias, residual and ReLU fused
 //! around the products; one group per rayon task with per-thread scratch buffers that only grow.
 
 use super::arch::{BN_EPS, ConvDesc, Topology, Unit};
@@ -19,8 +19,11 @@ pub(crate) struct FConv {
     pub cout: usize,
     pub w: Vec<f32>,
     pub b: Vec<f32>,
-    /// Winograd F(2x2, 3x3) weights for 3x3 stride-1 convs with channels in blocks of 16
-    pub wino: Option<Vec<f32>>,
+    /// a 3x3 stride-1 conv with channels in blocks of 16: Winograd applies
+    pub wino: bool,
+    /// its F(2x2, 3x3) and F(4x4, 3x3) weights, made on first use
+    pub wino2: std::sync::OnceLock<Vec<f32>>,
+    pub wino4: std::sync::OnceLock<Vec<f32>>,
 }
 
 #[derive(Clone, Debug)]
@@ -41,9 +44,29 @@ pub(crate) struct FNet {
     pub dim: usize,
 }
 
-/// Winograd for 3x3 stride-1 convs unless `CACTI_ENCODER_WINOGRAD=0` (for comparisons).
-fn winograd_enabled() -> bool {
-    std::env::var("CACTI_ENCODER_WINOGRAD").map_or(true, |v| v != "0")
+/// Which Winograd variants the 3x3 stride-1 convs may use: `CACTI_ENCODER_WINOGRAD=0` none (im2col), `2` only
+/// F(2x2, 3x3), otherwise (default) F(4x4, 3x3) where a group has enough tiles and F(2x2, 3x3) elsewhere.
+/// Fewest F(4x4, 3x3) tiles in a group for it to beat F(2x2, 3x3) (whose products have 4x the rows);
+/// `CACTI_ENCODER_F4_MIN_TILES` overrides it for measurements.
+fn f4_min_tiles() -> usize {
+    static V: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *V.get_or_init(|| {
+        std::env::var("CACTI_ENCODER_F4_MIN_TILES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(256)
+    })
+}
+
+fn winograd_mode() -> u8 {
+    static V: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
+    *V.get_or_init(
+        || match std::env::var("CACTI_ENCODER_WINOGRAD").as_deref() {
+            Ok("0") => 0,
+            Ok("2") => 2,
+            _ => 4,
+        },
+    )
 }
 
 fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
@@ -69,13 +92,7 @@ fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
             }
         }
     }
-    let wino = (c.k == 3
-        && c.stride == 1
-        && c.pad == 1
-        && c.cin % LANES == 0
-        && c.cout % LANES == 0
-        && winograd_enabled())
-    .then(|| winograd_weights(&fw, c.cin, c.cout));
+    let wino = c.k == 3 && c.stride == 1 && c.pad == 1 && c.cin % LANES == 0 && c.cout % LANES == 0;
     FConv {
         k: c.k,
         stride: c.stride,
@@ -85,6 +102,8 @@ fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
         w: fw,
         b: fb,
         wino,
+        wino2: std::sync::OnceLock::new(),
+        wino4: std::sync::OnceLock::new(),
     }
 }
 
@@ -223,8 +242,18 @@ fn conv(
     s: &mut Scratch,
     par: gemm::Parallelism,
 ) -> Shape {
-    if let Some(u) = &c.wino {
-        return conv_winograd(c, u, x, sh, out, residual, relu, s, par);
+    let mode = if c.wino { winograd_mode() } else { 0 };
+    if mode == 4 && sh.g * sh.h.div_ceil(4) * sh.w.div_ceil(4) >= f4_min_tiles() {
+        let u = c
+            .wino4
+            .get_or_init(|| winograd_weights(&c.w, c.cin, c.cout, &G4));
+        return conv_winograd::<6, 36, 4, 16>(c, u, x, sh, out, residual, relu, s, par, it4, ot4);
+    }
+    if mode != 0 {
+        let u = c
+            .wino2
+            .get_or_init(|| winograd_weights(&c.w, c.cin, c.cout, &G2));
+        return conv_winograd::<4, 16, 2, 4>(c, u, x, sh, out, residual, relu, s, par, it2, ot2);
     }
     let oh = (sh.h + 2 * c.pad - c.k) / c.stride + 1;
     let ow = (sh.w + 2 * c.pad - c.k) / c.stride + 1;
@@ -381,27 +410,42 @@ fn im2col(
 const LANES: usize = 16;
 type Blk = [f32; LANES];
 
-/// Winograd F(2x2, 3x3) weights: `U = G g G^T` per (ci, co), stored as 16 matrices `[cin, cout]`.
-pub(crate) fn winograd_weights(w: &[f32], cin: usize, cout: usize) -> Vec<f32> {
-    const G: [[f64; 3]; 4] = [
-        [1.0, 0.0, 0.0],
-        [0.5, 0.5, 0.5],
-        [0.5, -0.5, 0.5],
-        [0.0, 0.0, 1.0],
-    ];
-    let mut u = vec![0.0f32; 16 * cin * cout];
+const G2: [[f64; 3]; 4] = [
+    [1.0, 0.0, 0.0],
+    [0.5, 0.5, 0.5],
+    [0.5, -0.5, 0.5],
+    [0.0, 0.0, 1.0],
+];
+const G4: [[f64; 3]; 6] = [
+    [0.25, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+
+/// Winograd weights `U = G g G^T` per (ci, co) from folded `[(ky, kx, ci), co]` weights, stored as `a * a`
+/// matrices `[cin, cout]`.
+pub(crate) fn winograd_weights<const A: usize>(
+    w: &[f32],
+    cin: usize,
+    cout: usize,
+    gm: &[[f64; 3]; A],
+) -> Vec<f32> {
+    let mut u = vec![0.0f32; A * A * cin * cout];
     for ci in 0..cin {
         for co in 0..cout {
             let g = |ky: usize, kx: usize| w[((ky * 3 + kx) * cin + ci) * cout + co] as f64;
-            for a in 0..4 {
-                for b in 0..4 {
+            for a in 0..A {
+                for b in 0..A {
                     let mut acc = 0.0;
                     for ky in 0..3 {
                         for kx in 0..3 {
-                            acc += G[a][ky] * g(ky, kx) * G[b][kx];
+                            acc += gm[a][ky] * g(ky, kx) * gm[b][kx];
                         }
                     }
-                    u[((a * 4 + b) * cin + ci) * cout + co] = acc as f32;
+                    u[((a * A + b) * cin + ci) * cout + co] = acc as f32;
                 }
             }
         }
@@ -412,10 +456,11 @@ pub(crate) fn winograd_weights(w: &[f32], cin: usize, cout: usize) -> Vec<f32> {
 /// Floats of a Winograd chunk's transformed input and product (16 x tiles x (cin + cout)).
 const WINO_CHUNK: usize = 1 << 18;
 
-/// 3x3 stride-1 pad-1 conv by Winograd F(2x2, 3x3): 4x4 input tiles (stride 2) -> `B^T d B` (16 matrices
-/// tiles x cin) -> 16 products with `U` -> `A^T m A` (2x2 outputs) + bias (+ residual), ReLU.
+/// 3x3 stride-1 pad-1 conv by Winograd F(M x M, 3x3): A x A input tiles (A = M + 2, stride M) -> `B^T d B`
+/// (N = A * A matrices tiles x cin) -> N products with `U` -> `A^T m A` (M x M outputs, O = M * M) + bias
+/// (+ residual), ReLU.
 #[allow(clippy::too_many_arguments)]
-fn conv_winograd(
+fn conv_winograd<const A: usize, const N: usize, const M: usize, const O: usize>(
     c: &FConv,
     u: &[f32],
     x: &[f32],
@@ -425,46 +470,48 @@ fn conv_winograd(
     relu: bool,
     s: &mut Scratch,
     par: gemm::Parallelism,
+    it: fn(&[Blk; N]) -> [Blk; N],
+    ot: fn(&[Blk; N]) -> [Blk; O],
 ) -> Shape {
     let (h, w, cin, cout) = (sh.h, sh.w, c.cin, c.cout);
-    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
     let tiles = sh.g * th * tw;
-    let tc = (WINO_CHUNK / (16 * (cin + cout))).max(64).min(tiles.max(1));
+    let tc = (WINO_CHUNK / (N * (cin + cout))).max(64).min(tiles.max(1));
     resize(out, sh.g * h * w * cout);
-    resize(&mut s.wv, 16 * tc * cin);
-    resize(&mut s.wm, 16 * tc * cout);
+    resize(&mut s.wv, N * tc * cin);
+    resize(&mut s.wm, N * tc * cout);
     let zero: Blk = [0.0; LANES];
     let mut t0 = 0;
     while t0 < tiles {
         let t1 = (t0 + tc).min(tiles);
         let m = t1 - t0;
         // input transform
-        let wv = &mut s.wv[..16 * m * cin];
+        let wv = &mut s.wv[..N * m * cin];
         for t in t0..t1 {
             let img = t / (th * tw);
             let (ty, tx) = ((t % (th * tw)) / tw, t % tw);
             let base = img * h * w * cin;
-            let mut src = [usize::MAX; 16];
-            for i in 0..4 {
-                let iy = (2 * ty + i) as isize - 1;
+            let mut src = [usize::MAX; N];
+            for i in 0..A {
+                let iy = (M * ty + i) as isize - 1;
                 if iy < 0 || iy >= h as isize {
                     continue;
                 }
-                for j in 0..4 {
-                    let ix = (2 * tx + j) as isize - 1;
+                for j in 0..A {
+                    let ix = (M * tx + j) as isize - 1;
                     if ix >= 0 && ix < w as isize {
-                        src[i * 4 + j] = base + (iy as usize * w + ix as usize) * cin;
+                        src[i * A + j] = base + (iy as usize * w + ix as usize) * cin;
                     }
                 }
             }
             for c0 in (0..cin).step_by(LANES) {
-                let mut d = [zero; 16];
+                let mut d = [zero; N];
                 for (k, &o) in src.iter().enumerate() {
                     if o != usize::MAX {
                         d[k].copy_from_slice(&x[o + c0..o + c0 + LANES]);
                     }
                 }
-                let v = input_transform(&d);
+                let v = it(&d);
                 let row = (t - t0) * cin + c0;
                 for (xi, vb) in v.iter().enumerate() {
                     let at = xi * m * cin + row;
@@ -472,9 +519,9 @@ fn conv_winograd(
                 }
             }
         }
-        // 16 products
-        let wm = &mut s.wm[..16 * m * cout];
-        for xi in 0..16 {
+        // N products
+        let wm = &mut s.wm[..N * m * cout];
+        for xi in 0..N {
             matmul(
                 &mut wm[xi * m * cout..(xi + 1) * m * cout],
                 &wv[xi * m * cin..(xi + 1) * m * cin],
@@ -491,21 +538,21 @@ fn conv_winograd(
             let img = t / (th * tw);
             let (ty, tx) = ((t % (th * tw)) / tw, t % tw);
             for c0 in (0..cout).step_by(LANES) {
-                let mut mb = [zero; 16];
+                let mut mb = [zero; N];
                 let row = (t - t0) * cout + c0;
                 for (xi, b) in mb.iter_mut().enumerate() {
                     let at = xi * m * cout + row;
                     b.copy_from_slice(&wm[at..at + LANES]);
                 }
-                let y = output_transform(&mb);
+                let y = ot(&mb);
                 let bias = &c.b[c0..c0 + LANES];
-                for (i, yrow) in y.chunks_exact(2).enumerate() {
-                    let oy = 2 * ty + i;
+                for (i, yrow) in y.chunks_exact(M).enumerate() {
+                    let oy = M * ty + i;
                     if oy >= h {
                         continue;
                     }
                     for (j, yv) in yrow.iter().enumerate() {
-                        let ox = 2 * tx + j;
+                        let ox = M * tx + j;
                         if ox >= w {
                             continue;
                         }
@@ -546,8 +593,7 @@ fn sub(a: &Blk, b: &Blk) -> Blk {
 }
 
 /// `B^T d B` for F(2x2, 3x3), d row-major 4x4.
-#[inline(always)]
-fn input_transform(d: &[Blk; 16]) -> [Blk; 16] {
+fn it2(d: &[Blk; 16]) -> [Blk; 16] {
     let mut t = [[0.0; LANES]; 16];
     for j in 0..4 {
         t[j] = sub(&d[j], &d[8 + j]);
@@ -567,8 +613,7 @@ fn input_transform(d: &[Blk; 16]) -> [Blk; 16] {
 }
 
 /// `A^T m A` for F(2x2, 3x3): the 2x2 outputs, row-major.
-#[inline(always)]
-fn output_transform(m: &[Blk; 16]) -> [Blk; 4] {
+fn ot2(m: &[Blk; 16]) -> [Blk; 4] {
     let mut s = [[0.0; LANES]; 8];
     for j in 0..4 {
         s[j] = add(&add(&m[j], &m[4 + j]), &m[8 + j]);
@@ -619,5 +664,164 @@ fn maxpool3s2(x: &[f32], sh: Shape, c: usize, out: &mut Vec<f32>) -> Shape {
         g: sh.g,
         h: oh,
         w: ow,
+    }
+}
+
+/// `B^T x` for F(4x4, 3x3) along one line of 6.
+#[inline(always)]
+fn bt6(x: [&Blk; 6]) -> [Blk; 6] {
+    let [d0, d1, d2, d3, d4, d5] = x;
+    [
+        std::array::from_fn(|l| 4.0 * d0[l] - 5.0 * d2[l] + d4[l]),
+        std::array::from_fn(|l| -4.0 * (d1[l] + d2[l]) + d3[l] + d4[l]),
+        std::array::from_fn(|l| 4.0 * (d1[l] - d2[l]) - d3[l] + d4[l]),
+        std::array::from_fn(|l| 2.0 * (d3[l] - d1[l]) - d2[l] + d4[l]),
+        std::array::from_fn(|l| 2.0 * (d1[l] - d3[l]) - d2[l] + d4[l]),
+        std::array::from_fn(|l| 4.0 * d1[l] - 5.0 * d3[l] + d5[l]),
+    ]
+}
+
+/// `A^T x` for F(4x4, 3x3) along one line of 6.
+#[inline(always)]
+fn at6(x: [&Blk; 6]) -> [Blk; 4] {
+    let [m0, m1, m2, m3, m4, m5] = x;
+    [
+        std::array::from_fn(|l| m0[l] + m1[l] + m2[l] + m3[l] + m4[l]),
+        std::array::from_fn(|l| m1[l] - m2[l] + 2.0 * (m3[l] - m4[l])),
+        std::array::from_fn(|l| m1[l] + m2[l] + 4.0 * (m3[l] + m4[l])),
+        std::array::from_fn(|l| m1[l] - m2[l] + 8.0 * (m3[l] - m4[l]) + m5[l]),
+    ]
+}
+
+/// `B^T d B` for F(4x4, 3x3), d row-major 6x6.
+fn it4(d: &[Blk; 36]) -> [Blk; 36] {
+    let mut t = [[0.0; LANES]; 36];
+    for j in 0..6 {
+        let col = bt6([
+            &d[j],
+            &d[6 + j],
+            &d[12 + j],
+            &d[18 + j],
+            &d[24 + j],
+            &d[30 + j],
+        ]);
+        for (i, v) in col.into_iter().enumerate() {
+            t[i * 6 + j] = v;
+        }
+    }
+    let mut v = [[0.0; LANES]; 36];
+    for i in 0..6 {
+        let r = 6 * i;
+        let row = bt6([&t[r], &t[r + 1], &t[r + 2], &t[r + 3], &t[r + 4], &t[r + 5]]);
+        v[r..r + 6].copy_from_slice(&row);
+    }
+    v
+}
+
+/// `A^T m A` for F(4x4, 3x3): the 4x4 outputs, row-major.
+fn ot4(m: &[Blk; 36]) -> [Blk; 16] {
+    let mut t = [[0.0; LANES]; 24];
+    for j in 0..6 {
+        let col = at6([
+            &m[j],
+            &m[6 + j],
+            &m[12 + j],
+            &m[18 + j],
+            &m[24 + j],
+            &m[30 + j],
+        ]);
+        for (i, v) in col.into_iter().enumerate() {
+            t[i * 6 + j] = v;
+        }
+    }
+    let mut y = [[0.0; LANES]; 16];
+    for i in 0..4 {
+        let r = 6 * i;
+        let row = at6([&t[r], &t[r + 1], &t[r + 2], &t[r + 3], &t[r + 4], &t[r + 5]]);
+        y[4 * i..4 * i + 4].copy_from_slice(&row);
+    }
+    y
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both Winograd variants agree with im2col + gemm on a conv with ragged edges and a residual.
+    #[test]
+    fn winograd_variants_match_im2col() {
+        let (cin, cout) = (32, 48);
+        let mut st = 0x1234_5678u64;
+        let mut rnd = || {
+            st = st
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((st >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let w: Vec<f32> = (0..9 * cin * cout).map(|_| rnd() * 0.2).collect();
+        let b: Vec<f32> = (0..cout).map(|_| rnd()).collect();
+        let mut c = FConv {
+            k: 3,
+            stride: 1,
+            pad: 1,
+            cin,
+            cout,
+            w,
+            b,
+            wino: false,
+            wino2: std::sync::OnceLock::new(),
+            wino4: std::sync::OnceLock::new(),
+        };
+        let sh = Shape { g: 3, h: 13, w: 11 };
+        let x: Vec<f32> = (0..sh.g * sh.h * sh.w * cin).map(|_| rnd()).collect();
+        let res: Vec<f32> = (0..sh.g * sh.h * sh.w * cout).map(|_| rnd()).collect();
+        let mut s = Scratch::default();
+        let par = gemm::Parallelism::None;
+        let mut want = Vec::new();
+        conv(&c, &x, sh, &mut want, Some(&res), true, &mut s, par);
+        c.wino = true;
+        let u2 = winograd_weights(&c.w, cin, cout, &G2);
+        let u4 = winograd_weights(&c.w, cin, cout, &G4);
+        let mut o2 = Vec::new();
+        let mut o4 = Vec::new();
+        conv_winograd::<4, 16, 2, 4>(
+            &c,
+            &u2,
+            &x,
+            sh,
+            &mut o2,
+            Some(&res),
+            true,
+            &mut s,
+            par,
+            it2,
+            ot2,
+        );
+        conv_winograd::<6, 36, 4, 16>(
+            &c,
+            &u4,
+            &x,
+            sh,
+            &mut o4,
+            Some(&res),
+            true,
+            &mut s,
+            par,
+            it4,
+            ot4,
+        );
+        let n = sh.g * sh.h * sh.w * cout;
+        let scale = want[..n].iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        for (name, got) in [("F(2x2,3x3)", &o2), ("F(4x4,3x3)", &o4)] {
+            let err = want[..n]
+                .iter()
+                .zip(&got[..n])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                err <= 1e-5 * scale,
+                "{name}: max error {err} (scale {scale})"
+            );
+        }
     }
 }
