@@ -39,6 +39,9 @@ pub(crate) enum FUnit {
 #[derive(Clone, Debug)]
 pub(crate) struct FNet {
     pub stem: FConv,
+    /// for a patchify stem (kernel = stride, no padding: the small encoder's) the stem with the ImageNet
+    /// normalisation folded in, applied to the u8 pixels directly
+    pub patch_stem: Option<FConv>,
     pub maxpool: bool,
     pub units: Vec<FUnit>,
     pub dim: usize,
@@ -123,6 +126,10 @@ impl FNet {
             .collect();
         FNet {
             stem: fold(&topo.stem, params),
+            patch_stem: (topo.stem.k == topo.stem.stride
+                && topo.stem.pad == 0
+                && topo.stem.cin == 3)
+                .then(|| fold_normalisation(fold(&topo.stem, params))),
             maxpool: topo.maxpool,
             units,
             dim,
@@ -145,15 +152,20 @@ impl FNet {
         let mut y = std::mem::take(&mut s.bufs[1]);
         let mut t = std::mem::take(&mut s.bufs[2]);
         let mut u = std::mem::take(&mut s.bufs[3]);
-        resize(&mut x, imgs.len());
-        for (o, px) in x.chunks_exact_mut(3).zip(imgs.chunks_exact(3)) {
-            for c in 0..3 {
-                o[c] = px[c] as f32 * (1.0 / (255.0 * STD[c])) - MEAN[c] / STD[c];
-            }
-        }
         let shape = Shape { g, h, w };
-        let mut sh = conv(&self.stem, &x, shape, &mut y, None, true, s, par);
-        std::mem::swap(&mut x, &mut y);
+        let mut sh = if let Some(st) = &self.patch_stem {
+            patchify_u8(st, imgs, shape, &mut x, s, par)
+        } else {
+            resize(&mut x, imgs.len());
+            for (o, px) in x.chunks_exact_mut(3).zip(imgs.chunks_exact(3)) {
+                for c in 0..3 {
+                    o[c] = px[c] as f32 * (1.0 / (255.0 * STD[c])) - MEAN[c] / STD[c];
+                }
+            }
+            let sh = conv(&self.stem, &x, shape, &mut y, None, true, s, par);
+            std::mem::swap(&mut x, &mut y);
+            sh
+        };
         if self.maxpool {
             sh = maxpool3s2(&x, sh, self.stem.cout, &mut y);
             std::mem::swap(&mut x, &mut y);
@@ -197,6 +209,65 @@ impl FNet {
             }
         }
         s.bufs = [x, y, t, u];
+    }
+}
+
+/// Folds `x / (255 std) - mean / std` into a conv without padding, so that it takes 0-255 pixels.
+fn fold_normalisation(mut c: FConv) -> FConv {
+    for (r, row) in c.w.chunks_exact_mut(c.cout).enumerate() {
+        let ci = r % 3;
+        for (co, v) in row.iter_mut().enumerate() {
+            c.b[co] -= *v * MEAN[ci] / STD[ci];
+            *v /= 255.0 * STD[ci];
+        }
+    }
+    c
+}
+
+/// The patchify stem (conv with kernel = stride, no padding, then ReLU) straight from u8 pixels.
+fn patchify_u8(
+    c: &FConv,
+    imgs: &[u8],
+    sh: Shape,
+    out: &mut Vec<f32>,
+    s: &mut Scratch,
+    par: gemm::Parallelism,
+) -> Shape {
+    let (k, h, w) = (c.k, sh.h, sh.w);
+    let (oh, ow) = (h / k, w / k);
+    let rows = sh.g * oh * ow;
+    let kdim = k * k * 3;
+    let mc = (COL_CHUNK / kdim).max(32).min(rows.max(1));
+    resize(out, rows * c.cout);
+    resize(&mut s.col, mc * kdim);
+    let mut r0 = 0;
+    while r0 < rows {
+        let r1 = (r0 + mc).min(rows);
+        let m = r1 - r0;
+        let col = &mut s.col[..m * kdim];
+        for (r, row) in (r0..r1).zip(col.chunks_exact_mut(kdim)) {
+            let img = r / (oh * ow);
+            let (oy, ox) = ((r % (oh * ow)) / ow, r % ow);
+            for ky in 0..k {
+                let src = ((img * h + oy * k + ky) * w + ox * k) * 3;
+                for (d, v) in row[ky * k * 3..(ky + 1) * k * 3]
+                    .iter_mut()
+                    .zip(&imgs[src..src + k * 3])
+                {
+                    *d = *v as f32;
+                }
+            }
+        }
+        let dst = &mut out[r0 * c.cout..r1 * c.cout];
+        prefill(dst, &c.b, None);
+        matmul(dst, col, &c.w, m, kdim, c.cout, true, par);
+        relu_inplace(dst);
+        r0 = r1;
+    }
+    Shape {
+        g: sh.g,
+        h: oh,
+        w: ow,
     }
 }
 
