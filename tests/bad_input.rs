@@ -7,6 +7,9 @@ use sqlx::Row;
 const GOOD: &str =
     "[campaign]\nname = \"ok\"\n[[bench.stages]]\nname = \"a\"\ncount = 3\nwork = \"noop\"\n";
 
+/// Stages 1-2 on which the stage 3-5 cases build.
+const STAGES: &str = "[campaign]\nname = \"s\"\n[collect]\ntasks = [\"knob1_on\"]\ntrain_layouts = 1\nheldout_layouts = 1\n[augment]\nepisodes = 1\nepisodes_per_shard = 1\nresolution = 64\n";
+
 async fn fingerprint(db: &std::path::Path) -> Vec<(String, i64)> {
     let pool = sqlx::sqlite::SqlitePoolOptions::new()
         .connect_with(
@@ -90,6 +93,34 @@ fn malformed_campaigns_exit_2_and_change_nothing() {
             "storage.artifacts",
         ),
         ("empty", String::new(), "campaign"),
+        (
+            "compress-arch",
+            format!(
+                "{STAGES}[[compress.encoders]]\nname = \"e\"\narch = \"vgg16\"\nweights = \"random\"\n"
+            ),
+            "compress.encoders[0].arch",
+        ),
+        (
+            "compress-moco",
+            format!(
+                "{STAGES}[[compress.encoders]]\nname = \"e\"\narch = \"small\"\nweights = \"moco\"\n[compress.encoders.moco]\nmomentum = 1.5\n"
+            ),
+            "compress.encoders[0].moco.momentum",
+        ),
+        (
+            "train-encoder",
+            format!(
+                "{STAGES}[[compress.encoders]]\nname = \"e\"\narch = \"small\"\nweights = \"random\"\n[train]\n[[train.variants]]\nname = \"v\"\nencoder = \"nope\"\n"
+            ),
+            "train.variants[0].encoder",
+        ),
+        (
+            "eval-pairs",
+            format!(
+                "{STAGES}[[compress.encoders]]\nname = \"e\"\narch = \"small\"\nweights = \"random\"\n[train]\n[[train.variants]]\nname = \"s\"\ninput = \"state\"\n[eval]\npairs_per_job = 0\n"
+            ),
+            "eval.pairs_per_job",
+        ),
     ];
     for (name, text, expect) in cases {
         let path = dir.path().join(format!("{name}.toml"));
