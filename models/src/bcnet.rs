@@ -800,3 +800,43 @@ mod tests {
         assert!((c.lr_at(100, 100) - c.lr * c.final_lr_frac).abs() < 1e-9);
     }
 }
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    struct Wide(usize);
+    impl RowSource for Wide {
+        fn shards(&self) -> usize {
+            4
+        }
+        fn load(&self, s: usize) -> Result<Rows, ModelError> {
+            let mut rng = Rng::new(s as u64);
+            let n = 5000;
+            Ok(Rows {
+                x: (0..n * self.0)
+                    .map(|_| rng.range(-1.0, 1.0) as f32)
+                    .collect(),
+                y: (0..n * 9).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+                episode: (0..n).map(|i| (i / 50) as u32).collect(),
+            })
+        }
+    }
+
+    /// Rows per second of BC training at the Sim-10 visual shape (2 x 256 + 43 + 18 inputs), one thread per
+    /// batch size: `RAYON_NUM_THREADS=1 cargo test --release -p cacti-models --lib bcnet::speed -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn rows_per_second() {
+        for batch in [256, 1024] {
+            let cfg = BcConfig {
+                hidden: vec![256, 256],
+                epochs: 2,
+                batch,
+                ..BcConfig::default()
+            };
+            let r = train_bc(&cfg, 573, 9, &Wide(573), 0, BTreeMap::new(), &mut |_| true).unwrap();
+            println!("batch {batch}: {:.0} rows/s", r.rows_per_s);
+        }
+    }
+}
