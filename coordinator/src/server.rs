@@ -69,6 +69,8 @@ pub struct Running {
     owner_task: tokio::task::JoinHandle<()>,
     writer_task: tokio::task::JoinHandle<crate::store::WriterStats>,
     checkpointer: tokio::task::JoinHandle<()>,
+    /// The exclusive lock on `<db>.lock`, held while this coordinator owns the database.
+    _db_lock: std::fs::File,
 }
 
 impl Running {
@@ -105,6 +107,7 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
             "--lease-ttl must be at least 500ms".into(),
         ));
     }
+    let db_lock = lock_database(&cfg.db)?;
     let store = Store::open(&cfg.db).await?;
     let loaded = store.load().await?;
     let now = tokio::time::Instant::now();
@@ -172,5 +175,53 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
         owner_task,
         writer_task,
         checkpointer,
+        _db_lock: db_lock,
     })
+}
+
+/// One coordinator per database: an exclusive lock on `<db>.lock` (released by the OS when the process ends, however
+/// it ends), so a second coordinator started on the same file is refused instead of two owners writing it.
+fn lock_database(db: &std::path::Path) -> Result<std::fs::File, CoordError> {
+    let mut name = db.as_os_str().to_os_string();
+    name.push(".lock");
+    let path = std::path::PathBuf::from(name);
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| CoordError::InvalidArgument(format!("--db {}: {e}", db.display())))?;
+    }
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| CoordError::InvalidArgument(format!("lock file {}: {e}", path.display())))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(CoordError::InvalidArgument(format!(
+            "database {} is in use by another coordinator (it holds {}): stop that one, or use another --db",
+            db.display(),
+            path.display()
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(CoordError::InvalidArgument(format!(
+            "lock file {}: {e}",
+            path.display()
+        ))),
+    }
+}
+
+#[cfg(test)]
+mod lock_tests {
+    #[test]
+    fn a_second_owner_of_a_database_is_refused_until_the_first_lets_go() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("c.db");
+        let first = super::lock_database(&db).unwrap();
+        let e = super::lock_database(&db).unwrap_err().to_string();
+        assert!(
+            e.contains("in use by another coordinator") && e.contains("c.db.lock"),
+            "{e}"
+        );
+        drop(first);
+        super::lock_database(&db).unwrap();
+    }
 }
