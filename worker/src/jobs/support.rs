@@ -147,8 +147,12 @@ pub fn read(f: &InputFile) -> Result<Vec<u8>, JobError> {
 pub fn model_err(what: &str) -> impl Fn(ModelError) -> JobError + '_ {
     move |e| match e {
         ModelError::Cancelled(_) => JobError::Cancelled,
-        ModelError::Config(_) | ModelError::Weights(_) => JobError::Fatal(format!("{what}: {e}")),
-        other => JobError::Retryable(format!("{what}: {other}")),
+        // a simulator fault or a diverged run may go another way on another attempt
+        ModelError::Sim(_) | ModelError::NoSamples | ModelError::NonFinite(_) => {
+            JobError::Retryable(format!("{what}: {e}"))
+        }
+        // bad configs, checkpoints, inputs and data fail the same way on every attempt
+        other => JobError::Fatal(format!("{what}: {other}")),
     }
 }
 
