@@ -209,16 +209,20 @@ pub async fn workers(c: &mut Control, json: bool) -> Result<(), CliError> {
     Ok(())
 }
 
-/// `coordinator experts CAMPAIGN`: every stage-1 expert with its success and the filter's verdict, and a summary
-/// per task (accepted / total, median core-seconds of the accepted ones).
-pub async fn experts(c: &mut Control, campaign: &str, json: bool) -> Result<(), CliError> {
+/// Every job of a campaign (of one kind, or all kinds when `kind` is empty), `page` jobs per ListJobs call.
+pub async fn list_all_jobs(
+    c: &mut Control,
+    campaign: &str,
+    kind: &str,
+    page: u32,
+) -> Result<Vec<pb::JobInfo>, CliError> {
     let mut jobs = Vec::new();
     loop {
         let r = c
             .list_jobs(pb::ListJobsRequest {
                 campaign_id: campaign.to_string(),
-                kind: "train_expert".into(),
-                limit: 10_000,
+                kind: kind.to_string(),
+                limit: page,
                 offset: jobs.len() as u32,
                 ..Default::default()
             })
@@ -230,6 +234,13 @@ pub async fn experts(c: &mut Control, campaign: &str, json: bool) -> Result<(), 
             break;
         }
     }
+    Ok(jobs)
+}
+
+/// `coordinator experts CAMPAIGN`: every stage-1 expert with its success and the filter's verdict, and a summary
+/// per task (accepted / total, median core-seconds of the accepted ones).
+pub async fn experts(c: &mut Control, campaign: &str, json: bool) -> Result<(), CliError> {
+    let jobs = list_all_jobs(c, campaign, "train_expert", 10_000).await?;
     let rows: Vec<serde_json::Value> = jobs
         .iter()
         .map(|j| {

@@ -20,24 +20,7 @@ const PARALLEL: usize = 16;
 
 /// Every job of the campaign, page by page.
 pub async fn all_jobs(c: &mut Control, campaign_id: &str) -> Result<Vec<pb::JobInfo>, CliError> {
-    let mut jobs = Vec::new();
-    loop {
-        let r = c
-            .list_jobs(pb::ListJobsRequest {
-                campaign_id: campaign_id.to_string(),
-                limit: PAGE,
-                offset: jobs.len() as u32,
-                ..Default::default()
-            })
-            .await?
-            .into_inner();
-        let n = r.jobs.len();
-        jobs.extend(r.jobs);
-        if n == 0 || jobs.len() as u64 >= r.total {
-            break;
-        }
-    }
-    Ok(jobs)
+    crate::cli::list_all_jobs(c, campaign_id, "", PAGE).await
 }
 
 fn record(j: &pb::JobInfo) -> JobRecord {
