@@ -1027,12 +1027,13 @@ impl Scheduler {
         }
     }
 
-    /// Cancels every unfinished job of a campaign; workers holding them are told on their next heartbeat.
+    /// Cancels every unfinished job of a campaign that no other running campaign shares; workers holding them are
+    /// told on their next heartbeat. The campaign ends (cancelled) once the shared ones finish.
     pub fn cancel(&mut self, c: u32, now: Instant) -> u64 {
         self.campaigns[c as usize].cancel_requested = true;
         let mut cancelled = Vec::new();
         for ix in self.campaigns[c as usize].jobs.clone() {
-            if self.jobs[ix as usize].state.is_terminal() {
+            if self.jobs[ix as usize].state.is_terminal() || self.needed_elsewhere(ix, c) {
                 continue;
             }
             if let JobState::Leased(l) = self.jobs[ix as usize].state.clone() {
@@ -1043,7 +1044,8 @@ impl Scheduler {
             self.job_event(ix, now, "cancelled", None, None);
             cancelled.push(ix);
         }
-        // jobs of other campaigns that waited on these are skipped
+        // jobs that waited on these (of this campaign: another campaign's dependencies are its own members) are
+        // skipped
         for &ix in &cancelled {
             self.on_terminal(ix, now);
         }
@@ -1051,6 +1053,15 @@ impl Scheduler {
             self.finish_campaign(c, now);
         }
         cancelled.len() as u64
+    }
+
+    /// Whether a campaign other than `c` that is still running (and not being cancelled) has job `ix`: cancelling
+    /// `c` leaves such a job to run, since the other campaign (and everything it shares) still needs it.
+    fn needed_elsewhere(&self, ix: JobIx, c: u32) -> bool {
+        self.jobs[ix as usize].memberships.iter().any(|&(o, _)| {
+            let camp = &self.campaigns[o as usize];
+            o != c && camp.state == CampaignState::Running && !camp.cancel_requested
+        })
     }
 
     /// Sets failed, skipped and cancelled jobs of a campaign back to run, with a fresh attempt budget.

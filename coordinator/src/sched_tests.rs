@@ -349,6 +349,44 @@ fn cancel_revokes_leases_and_ends_the_campaign() {
 }
 
 #[test]
+fn cancelling_a_campaign_leaves_the_jobs_another_running_campaign_shares() {
+    let t0 = Instant::now();
+    let mut s = sched(t0);
+    let r = submit(&mut s, TWO, t0);
+    let bigger = TWO.replace("name = \"t\"", "name = \"t2\"").replace(
+        "count = 2\nwork = \"noop\"\n[[",
+        "count = 3\nwork = \"noop\"\n[[",
+    );
+    let r2 = submit(&mut s, &bigger, t0);
+    assert_eq!(r2.jobs_new, 1);
+    let (c, c2) = (
+        s.campaign(&r.campaign_id).unwrap(),
+        s.campaign(&r2.campaign_id).unwrap(),
+    );
+    assert_eq!(s.cancel(c2, t0), 1, "only a2 is t2's alone");
+    assert!(
+        s.campaigns[c as usize].jobs.iter().all(|&ix| !matches!(
+            s.jobs[ix as usize].state,
+            JobState::Cancelled | JobState::Skipped(_)
+        )),
+        "t's jobs are untouched"
+    );
+    assert_eq!(
+        s.campaigns[c2 as usize].state,
+        CampaignState::Running,
+        "until the shared jobs end"
+    );
+    let w = worker(&mut s, t0);
+    for _ in 0..4 {
+        for g in s.lease(w, 10, t0) {
+            s.complete(w, done(&g.job_id, 1, serde_json::json!({})), t0);
+        }
+    }
+    assert_eq!(s.campaigns[c as usize].state, CampaignState::Succeeded);
+    assert_eq!(s.campaigns[c2 as usize].state, CampaignState::Cancelled);
+}
+
+#[test]
 fn backoff_grows_and_is_capped() {
     let t0 = Instant::now();
     let mut s = sched(t0);

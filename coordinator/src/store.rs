@@ -38,6 +38,84 @@ const MAX_VARS: usize = 30_000;
 pub struct Store {
     pool: SqlitePool,
     checkpoint_pool: SqlitePool,
+    wal: std::sync::Arc<WalCounters>,
+}
+
+/// Past this size the checkpointer truncates the WAL even while the writer is busy.
+pub const WAL_SOFT_LIMIT: u64 = 64 << 20;
+
+/// The WAL's cost as the checkpointer saw it.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct WalStats {
+    /// Frames appended to the WAL since the store was opened (summed over WAL resets).
+    pub frames_written: u64,
+    /// Bytes those frames took (page size + 24-byte frame header each).
+    pub bytes_written: u64,
+    /// Largest WAL the checkpointer observed, in frames and in bytes.
+    pub peak_frames: u64,
+    pub peak_bytes: u64,
+    /// Checkpoints that truncated the WAL.
+    pub truncations: u64,
+}
+
+#[derive(Default)]
+struct WalCounters {
+    page_size: std::sync::atomic::AtomicU64,
+    /// Frames counted in earlier WAL generations (before a truncation).
+    done_frames: std::sync::atomic::AtomicU64,
+    /// Frames of the current generation as last seen.
+    current_frames: std::sync::atomic::AtomicU64,
+    peak_frames: std::sync::atomic::AtomicU64,
+    truncations: std::sync::atomic::AtomicU64,
+}
+
+impl WalCounters {
+    fn snapshot(&self) -> WalStats {
+        use std::sync::atomic::Ordering::Relaxed;
+        let frame = self.page_size.load(Relaxed) + 24;
+        let frames = self.done_frames.load(Relaxed) + self.current_frames.load(Relaxed);
+        let peak = self.peak_frames.load(Relaxed);
+        WalStats {
+            frames_written: frames,
+            bytes_written: frames * frame,
+            peak_frames: peak,
+            peak_bytes: peak * frame,
+            truncations: self.truncations.load(Relaxed),
+        }
+    }
+}
+
+/// One round of the checkpointer: a passive copy, then a truncation when caught up or over the soft limit.
+async fn checkpoint_once(pool: &SqlitePool, stats: &WalCounters) -> Result<(), sqlx::Error> {
+    use std::sync::atomic::Ordering::Relaxed;
+    if stats.page_size.load(Relaxed) == 0 {
+        let ps: i64 = sqlx::query_scalar("PRAGMA page_size")
+            .fetch_one(pool)
+            .await?;
+        stats.page_size.store(ps.max(0) as u64, Relaxed);
+    }
+    let (_busy, log, done): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
+        .fetch_one(pool)
+        .await?;
+    let (log, done) = (log.max(0) as u64, done.max(0) as u64);
+    stats.current_frames.store(log, Relaxed);
+    stats.peak_frames.fetch_max(log, Relaxed);
+    let frame = stats.page_size.load(Relaxed) + 24;
+    if log > 0 && (done == log || log * frame > WAL_SOFT_LIMIT) {
+        let (busy, log2, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+            .fetch_one(pool)
+            .await?;
+        if busy == 0 {
+            // at least the frames the passive call saw (a few appended in between may go uncounted); the WAL
+            // now starts again from zero
+            let seen = (log2.max(0) as u64).max(log);
+            stats.peak_frames.fetch_max(seen, Relaxed);
+            stats.done_frames.fetch_add(seen, Relaxed);
+            stats.current_frames.store(0, Relaxed);
+            stats.truncations.fetch_add(1, Relaxed);
+        }
+    }
+    Ok(())
 }
 
 fn opts_for_checkpoints(path: &Path) -> SqliteConnectOptions {
@@ -47,7 +125,11 @@ fn opts_for_checkpoints(path: &Path) -> SqliteConnectOptions {
         .synchronous(SqliteSynchronous::Full)
         .busy_timeout(Duration::from_secs(10))
         .pragma("wal_autocheckpoint", "0")
+        .pragma("journal_size_limit", JOURNAL_SIZE_LIMIT)
 }
+
+/// A WAL left behind by a checkpoint is cut back to this many bytes (a safety net beside the truncations).
+const JOURNAL_SIZE_LIMIT: &str = "67108864";
 
 impl Store {
     /// Opens (creating if needed) the database file, in WAL mode with full fsync on commit, and migrates it.
@@ -75,7 +157,8 @@ impl Store {
             .pragma("cache_size", "-262144")
             .pragma("temp_store", "memory")
             // checkpoints run on their own connection (see `spawn_checkpointer`), not inside the writer's commits
-            .pragma("wal_autocheckpoint", "0");
+            .pragma("wal_autocheckpoint", "0")
+            .pragma("journal_size_limit", JOURNAL_SIZE_LIMIT);
         // one connection: the writer is the only writer, and one connection keeps one warm page cache
         let pool = SqlitePoolOptions::new()
             .max_connections(1)
@@ -97,25 +180,32 @@ impl Store {
         Ok(Store {
             pool,
             checkpoint_pool,
+            wal: Default::default(),
         })
     }
 
     /// Copies committed WAL frames into the database file every `every`, on its own connection and thread, so the
-    /// writer never pays for it; it truncates the WAL when it has caught up.
+    /// writer never pays for the bulk of it. When the copy has caught up, or the WAL has grown past
+    /// [`WAL_SOFT_LIMIT`] (a writer that never pauses), it truncates the WAL to zero bytes
+    /// (`wal_checkpoint(TRUNCATE)`: a brief wait for the writer, and the few frames left are copied first), so the
+    /// WAL stays bounded for a campaign that runs for days. `stats` counts the frames written and the peak size.
     pub fn spawn_checkpointer(&self, every: Duration) -> tokio::task::JoinHandle<()> {
         let pool = self.checkpoint_pool.clone();
+        let stats = self.wal.clone();
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(every);
             loop {
                 tick.tick().await;
-                if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
-                    .execute(&pool)
-                    .await
-                {
+                if let Err(e) = checkpoint_once(&pool, &stats).await {
                     tracing::warn!(error = %e, "wal checkpoint failed");
                 }
             }
         })
+    }
+
+    /// What the WAL has cost so far: frames appended (each a page plus a 24-byte header) and its peak size.
+    pub fn wal_stats(&self) -> WalStats {
+        self.wal.snapshot()
     }
 
     pub fn pool(&self) -> &SqlitePool {
@@ -633,5 +723,43 @@ mod tests {
             .unwrap()
             .get(0);
         assert_eq!(cache, -262144);
+    }
+
+    #[tokio::test]
+    async fn the_checkpointer_truncates_the_wal_once_caught_up() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("x.db");
+        let s = Store::open(&db).await.unwrap();
+        for step in 0..2000i64 {
+            sqlx::query(
+                "INSERT INTO metrics (job_id, name, step, value) VALUES ('j', 'loss', ?, 1.0)",
+            )
+            .bind(step)
+            .execute(s.pool())
+            .await
+            .unwrap();
+        }
+        let wal = dir.path().join("x.db-wal");
+        assert!(std::fs::metadata(&wal).unwrap().len() > 0);
+        checkpoint_once(&s.checkpoint_pool, &s.wal).await.unwrap();
+        assert_eq!(std::fs::metadata(&wal).unwrap().len(), 0, "WAL truncated");
+        let st = s.wal_stats();
+        assert!(st.frames_written >= 2000, "{st:?}");
+        assert_eq!(st.truncations, 1);
+        assert_eq!(st.bytes_written, st.frames_written * (4096 + 24));
+        // the data is in the database file and the writer carries on
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM metrics")
+            .fetch_one(s.pool())
+            .await
+            .unwrap();
+        assert_eq!(n, 2000);
+        sqlx::query(
+            "INSERT INTO metrics (job_id, name, step, value) VALUES ('j', 'loss', -1, 1.0)",
+        )
+        .execute(s.pool())
+        .await
+        .unwrap();
+        checkpoint_once(&s.checkpoint_pool, &s.wal).await.unwrap();
+        assert_eq!(s.wal_stats().truncations, 2);
     }
 }
