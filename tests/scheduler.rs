@@ -238,3 +238,66 @@ fn sigterm_drains_a_worker_and_gives_back_its_jobs() {
     });
     assert_eq!(v["campaigns"][0]["state"], "succeeded");
 }
+
+#[test]
+fn sigterm_while_the_coordinator_is_down_drops_expired_reports_and_exits() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let spec = dir.path().join("slow.toml");
+    std::fs::write(
+        &spec,
+        "[campaign]\nname = \"orphan\"\n[[bench.stages]]\nname = \"slow\"\ncount = 2\nwork = \"sleep\"\nduration_ms = 1500\n",
+    )
+    .unwrap();
+    let port = free_port();
+    let coord_log = dir.path().join("coord.log");
+    let mut coord = serve(&db, port, &["--lease-ttl-s", "2"], &[], &coord_log);
+    wait_ready(port, &[]);
+    let id = stdout(&cli(port, &["submit", spec.to_str().unwrap()], &[]))
+        .trim()
+        .to_string();
+    let mut cmd = std::process::Command::new(worker_bin());
+    cmd.args([
+        "--coordinator",
+        &format!("http://127.0.0.1:{port}"),
+        "--slots",
+        "2",
+        "--drain-timeout-s",
+        "60",
+    ])
+    .args(["--name", "orphan", "--cache-dir"])
+    .arg(dir.path().join("cache"))
+    .stdout(std::process::Stdio::null())
+    .stderr(std::fs::File::create(dir.path().join("orphan.log")).unwrap());
+    let mut w = Proc::spawn(&mut cmd);
+    wait_until(port, &id, Duration::from_secs(20), |v| {
+        v["campaigns"][0]["stages"][0]["leased"].as_u64() == Some(2)
+    });
+    // the grant is durable before its answer is sent: give the answer time to reach the worker
+    std::thread::sleep(Duration::from_millis(400));
+    // the coordinator dies, then the worker is told to stop: its jobs finish, their reports cannot land, and once
+    // the leases are past their deadline it gives up on them instead of waiting out the 60 s drain
+    coord.kill9();
+    let t = Instant::now();
+    w.terminate();
+    let st = w
+        .wait_exit(Duration::from_secs(30))
+        .expect("worker did not exit after SIGTERM with its coordinator down");
+    let took = t.elapsed();
+    assert!(st.success(), "worker exit status {st:?}");
+    assert!(took < Duration::from_secs(15), "drain took {took:?}");
+    let log = std::fs::read_to_string(dir.path().join("orphan.log")).unwrap();
+    assert!(log.contains("dropped results"), "{log}");
+    assert!(log.contains("dropped=2"), "{log}");
+    println!(
+        "drain with the coordinator down: exited after {took:?}, dropped 2 unacknowledged results"
+    );
+    // a new coordinator on the same database runs the two jobs again elsewhere
+    let _coord = serve(&db, port, &["--lease-ttl-s", "2"], &[], &coord_log);
+    wait_ready(port, &[]);
+    let _w2 = worker(port, 2, "finisher", dir.path());
+    let v = wait_until(port, &id, Duration::from_secs(30), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
+    assert_eq!(v["campaigns"][0]["state"], "succeeded");
+}

@@ -22,6 +22,9 @@ struct Cli {
     /// File holding the access token (default: the CACTI_TOKEN variable).
     #[arg(long, global = true)]
     token_file: Option<PathBuf>,
+    /// Log lines as `text` (coloured only on a terminal) or `json` (one object per line).
+    #[arg(long, global = true, default_value = "text")]
+    log_format: cacti_proto::common::LogFormat,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -315,8 +318,8 @@ async fn run(cli: Cli) -> Result<(), CliError> {
 }
 
 fn main() -> ExitCode {
-    cacti_proto::common::init_logging();
     let cli = Cli::parse();
+    cacti_proto::common::init_logging(cli.log_format);
     let rt = match tokio::runtime::Runtime::new() {
         Ok(rt) => rt,
         Err(e) => {

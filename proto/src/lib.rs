@@ -104,15 +104,41 @@ pub mod common {
         }
     }
 
-    /// Installs the log subscriber (RUST_LOG, default info) writing to stderr.
-    pub fn init_logging() {
+    /// How log lines are written: human-readable text, or one JSON object per line (for log shippers).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+    pub enum LogFormat {
+        #[default]
+        Text,
+        Json,
+    }
+
+    impl std::str::FromStr for LogFormat {
+        type Err = String;
+        fn from_str(s: &str) -> Result<Self, String> {
+            match s {
+                "text" => Ok(LogFormat::Text),
+                "json" => Ok(LogFormat::Json),
+                other => Err(format!(
+                    "unknown log format `{other}`: use `text` or `json`"
+                )),
+            }
+        }
+    }
+
+    /// Installs the log subscriber (RUST_LOG, default info) writing to stderr. Colour only when stderr is a
+    /// terminal, so files and pipes get plain text.
+    pub fn init_logging(format: LogFormat) {
+        use std::io::IsTerminal;
         let filter = tracing_subscriber::EnvFilter::try_from_default_env()
             .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-        let _ = tracing_subscriber::fmt()
+        let b = tracing_subscriber::fmt()
             .with_env_filter(filter)
             .with_writer(std::io::stderr)
-            .with_target(false)
-            .try_init();
+            .with_target(false);
+        let _ = match format {
+            LogFormat::Text => b.with_ansi(std::io::stderr().is_terminal()).try_init(),
+            LogFormat::Json => b.json().with_current_span(false).try_init(),
+        };
     }
 
     /// Resolves when the process gets SIGTERM or SIGINT.

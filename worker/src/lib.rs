@@ -7,7 +7,7 @@ pub mod runtime;
 
 pub use runtime::{Summary, WorkerConfig, run};
 
-pub use cacti_proto::common::{init_logging, read_token, shutdown_signal};
+pub use cacti_proto::common::{LogFormat, init_logging, read_token, shutdown_signal};
 
 pub mod bench;
 

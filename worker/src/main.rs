@@ -16,6 +16,9 @@ struct Cli {
     cmd: Option<Cmd>,
     #[command(flatten)]
     run: RunArgs,
+    /// Log lines as `text` (coloured only on a terminal) or `json` (one object per line).
+    #[arg(long, global = true, default_value = "text")]
+    log_format: cacti_worker::LogFormat,
 }
 
 #[derive(clap::Args)]
@@ -76,8 +79,8 @@ fn hostname() -> String {
 
 fn main() -> ExitCode {
     cacti_worker::keep_freed_memory();
-    cacti_worker::init_logging();
     let cli = Cli::parse();
+    cacti_worker::init_logging(cli.log_format);
     if let Some(Cmd::Bench { what }) = cli.cmd {
         return match cacti_worker::bench::run(what) {
             Ok(()) => ExitCode::SUCCESS,

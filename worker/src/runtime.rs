@@ -37,6 +37,8 @@ pub struct Summary {
     pub failed: u64,
     pub released: u64,
     pub stale: u64,
+    /// Results that never reached the coordinator before the worker stopped (their jobs run again elsewhere).
+    pub dropped: u64,
 }
 
 pub type Client = WorkerServiceClient<cacti_proto::client::AuthChannel>;
@@ -45,12 +47,16 @@ pub type Client = WorkerServiceClient<cacti_proto::client::AuthChannel>;
 enum Phase {
     Queued,
     Running,
+    /// Finished; its completion or failure is on its way to the coordinator.
+    Reporting,
 }
 
 struct Held {
     attempt: u32,
     ctx: JobCtx,
     phase: Phase,
+    /// The lease's deadline (unix ms) as last granted or renewed: past it, a report would be refused as stale.
+    deadline_ms: u64,
 }
 
 enum Report {
@@ -241,6 +247,7 @@ pub async fn run(
     let _ = stop_tx.send(true);
     stop_flag.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = leaser.await;
+    tracing::debug!("lease loop stopped");
     // give back what has not started
     let queued: Vec<pb::LeaseToken> = {
         let mut held = shared.lock_held();
@@ -259,16 +266,27 @@ pub async fn run(
             .collect()
     };
     release(&shared, queued, false).await;
-    // let running jobs finish
+    tracing::debug!(held = shared.lock_held().len(), "draining");
+    // let running jobs finish and their reports land; stop waiting early when all that is left are reports whose
+    // leases have expired (the coordinator is unreachable and would refuse them as stale anyway)
     let deadline = Instant::now() + shared.cfg.drain_timeout;
-    while Instant::now() < deadline && !shared.lock_held().is_empty() {
+    while Instant::now() < deadline {
+        if only_expired_reports(&shared.lock_held(), unix_ms()) {
+            break;
+        }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+    let (mut unfinished, mut unreported) = (Vec::new(), Vec::new());
     let rest: Vec<pb::LeaseToken> = {
         let mut held = shared.lock_held();
         held.drain()
             .map(|(id, h)| {
                 h.ctx.cancel();
+                if h.phase == Phase::Reporting {
+                    unreported.push(id.clone());
+                } else {
+                    unfinished.push(id.clone());
+                }
                 pb::LeaseToken {
                     job_id: id,
                     attempt: h.attempt,
@@ -276,11 +294,25 @@ pub async fn run(
             })
             .collect()
     };
-    if !rest.is_empty() {
+    if !unfinished.is_empty() {
         tracing::warn!(
-            jobs = rest.len(),
+            jobs = unfinished.len(),
+            ids = %unfinished.join(","),
             "drain timeout: giving back unfinished jobs"
         );
+    }
+    if !unreported.is_empty() {
+        unreported.sort();
+        tracing::warn!(
+            jobs = unreported.len(),
+            ids = %unreported.join(","),
+            "dropped results the coordinator never acknowledged (their leases expire and the jobs run again)"
+        );
+        shared
+            .summary
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .dropped += unreported.len() as u64;
     }
     release(&shared, rest, true).await;
     executor.abort();
@@ -291,9 +323,24 @@ pub async fn run(
         succeeded = s.succeeded,
         failed = s.failed,
         released = s.released,
+        dropped = s.dropped,
         "worker stopped"
     );
     Ok(s)
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+/// Whether nothing is left to wait for in a drain: no job queued or running, and every pending report belongs to
+/// a lease already past its deadline.
+fn only_expired_reports(held: &HashMap<String, Held>, now_ms: u64) -> bool {
+    held.values()
+        .all(|h| h.phase == Phase::Reporting && h.deadline_ms < now_ms)
 }
 
 async fn release(shared: &Shared, tokens: Vec<pb::LeaseToken>, deregister: bool) {
@@ -379,6 +426,7 @@ async fn lease_loop(
                             attempt: t.attempt,
                             ctx: JobCtx::default(),
                             phase: Phase::Queued,
+                            deadline_ms: l.deadline_unix_ms,
                         },
                     );
                     let _ = queue.send(l);
@@ -448,7 +496,7 @@ async fn execute_loop(
                 let (shared, reports) = (shared.clone(), reports.clone());
                 tokio::spawn(async move {
                     if let Some(r) = finish(&shared, f).await {
-                        let _ = reports.send(r);
+                        send_report(&shared, &reports, r);
                     }
                 });
             }
@@ -473,8 +521,10 @@ async fn execute_loop(
             let params: serde_json::Value = match serde_json::from_str(&lease.params_json) {
                 Ok(v) => v,
                 Err(e) => {
-                    return drop(
-                        reports.send(fail(format!("parameters are not JSON: {e}"), false)),
+                    return send_report(
+                        &shared,
+                        &reports,
+                        fail(format!("parameters are not JSON: {e}"), false),
                     );
                 }
             };
@@ -482,7 +532,7 @@ async fn execute_loop(
             for a in &lease.inputs {
                 match shared.artifacts.get(a).await {
                     Ok(f) => inputs.push(f),
-                    Err(e) => return drop(reports.send(fail(e.to_string(), true))),
+                    Err(e) => return send_report(&shared, &reports, fail(e.to_string(), true)),
                 }
             }
             if jobs::is_inline(&lease.kind) {
@@ -505,7 +555,7 @@ async fn execute_loop(
                     busy: start.elapsed().as_secs_f64(),
                 };
                 if let Some(r) = finish(&shared, f).await {
-                    let _ = reports.send(r);
+                    send_report(&shared, &reports, r);
                 }
             } else {
                 let _ = ready_tx.send(ReadyJob {
@@ -636,6 +686,21 @@ async fn finish(shared: &Shared, f: Finished) -> Option<Report> {
     }
 }
 
+/// Queues a job's report for the coordinator; from here on the job counts as finished, its report pending.
+fn send_report(shared: &Shared, reports: &mpsc::UnboundedSender<Report>, r: Report) {
+    let token = match &r {
+        Report::Done(c) => c.token.as_ref(),
+        Report::Failed(f) => f.token.as_ref(),
+    };
+    if let Some(t) = token
+        && let Some(h) = shared.lock_held().get_mut(&t.job_id)
+        && h.attempt == t.attempt
+    {
+        h.phase = Phase::Reporting;
+    }
+    let _ = reports.send(r);
+}
+
 async fn report_loop(shared: Arc<Shared>, mut reports: mpsc::UnboundedReceiver<Report>) {
     let mut batch = Vec::with_capacity(1024);
     while reports.recv_many(&mut batch, 1024).await > 0 {
@@ -747,13 +812,25 @@ async fn heartbeat_loop(shared: Arc<Shared>) {
                 }
             })
             .collect();
+        let sent: Vec<pb::LeaseToken> = progress.iter().filter_map(|p| p.token.clone()).collect();
         let req = pb::HeartbeatRequest {
             worker_id: shared.id(),
             progress,
         };
         match shared.client.clone().heartbeat(req).await {
             Ok(r) => {
-                let revoked = r.into_inner().revoked;
+                let r = r.into_inner();
+                if r.deadline_unix_ms > 0 {
+                    let mut held = shared.lock_held();
+                    for p in &sent {
+                        if let Some(h) = held.get_mut(&p.job_id)
+                            && h.attempt == p.attempt
+                        {
+                            h.deadline_ms = h.deadline_ms.max(r.deadline_unix_ms);
+                        }
+                    }
+                }
+                let revoked = r.revoked;
                 if !revoked.is_empty() {
                     let mut held = shared.lock_held();
                     for t in revoked {
