@@ -301,3 +301,74 @@ fn sigterm_while_the_coordinator_is_down_drops_expired_reports_and_exits() {
     });
     assert_eq!(v["campaigns"][0]["state"], "succeeded");
 }
+
+#[test]
+fn a_backup_taken_while_serving_restores_and_the_campaign_carries_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let port = free_port();
+    let log = dir.path().join("coord.log");
+    let mut coord = serve(&db, port, &["--lease-ttl-s", "2"], &[], &log);
+    wait_ready(port, &[]);
+    let id = submit_text(
+        port,
+        dir.path(),
+        "b.toml",
+        "[campaign]\nname = \"backup\"\n[[bench.stages]]\nname = \"a\"\ncount = 60\nwork = \"sleep\"\nduration_ms = 50\n\
+         [[bench.stages]]\nname = \"b\"\ncount = 20\nwork = \"sleep\"\nduration_ms = 50\ndepends_on = [\"a\"]\n",
+    );
+    let w = worker(port, 2, "w1", dir.path());
+    let before = wait_until(port, &id, Duration::from_secs(30), |v| {
+        v["campaigns"][0]["stages"][0]["succeeded"].as_u64() >= Some(10)
+    });
+    // the copy is taken while jobs complete
+    let copy = dir.path().join("copy.db");
+    let out = cli(
+        port,
+        &[
+            "backup",
+            "--db",
+            db.to_str().unwrap(),
+            copy.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(out.status.success(), "backup: {}", stderr(&out));
+    let again = cli(
+        port,
+        &[
+            "backup",
+            "--db",
+            db.to_str().unwrap(),
+            copy.to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(!again.status.success());
+    assert!(stderr(&again).contains("exists"), "{}", stderr(&again));
+    drop(w);
+    coord.kill9();
+    // a coordinator on the copy (same artifacts) finishes the campaign
+    std::fs::rename(&copy, dir.path().join("restored.db")).unwrap();
+    let restored = dir.path().join("restored.db");
+    // (leases the copy holds expire after one TTL and run again)
+    let _coord = serve(
+        &restored,
+        port,
+        &["--lease-ttl-s", "2"],
+        &[],
+        &dir.path().join("restored.log"),
+    );
+    wait_ready(port, &[]);
+    let v = status_json(port, &id);
+    assert!(
+        v["campaigns"][0]["stages"][0]["succeeded"].as_u64()
+            >= before["campaigns"][0]["stages"][0]["succeeded"].as_u64(),
+        "the copy keeps what had succeeded when it was taken: {v}"
+    );
+    let _w2 = worker(port, 4, "w2", dir.path());
+    let v = wait_until(port, &id, Duration::from_secs(60), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
+    assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
+}

@@ -49,6 +49,14 @@ enum Cmd {
     },
     /// Check a campaign file without submitting it.
     Validate { file: PathBuf },
+    /// Write a consistent copy of the database while the coordinator serves (`serve --db OUT` restores from it).
+    Backup {
+        /// The live database file.
+        #[arg(long, default_value = "cacti-data/cacti.db")]
+        db: PathBuf,
+        /// Where the copy goes (must not exist).
+        out: PathBuf,
+    },
     /// Submit a campaign file; prints its id.
     Submit { file: PathBuf },
     /// One-shot status table of campaigns (or one campaign).
@@ -186,6 +194,19 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             tracing::info!("shutting down");
             let stats = running.stop().await;
             tracing::info!(commits = stats.commits, rows = stats.rows, "stopped");
+            Ok(())
+        }
+        Cmd::Backup { db, out } => {
+            let t = std::time::Instant::now();
+            let bytes = cacti_coordinator::store::backup(&db, &out)
+                .await
+                .map_err(|e| CliError::failed(e.to_string()))?;
+            println!(
+                "{} -> {}: {bytes} bytes in {:.2}s",
+                db.display(),
+                out.display(),
+                t.elapsed().as_secs_f64()
+            );
             Ok(())
         }
         Cmd::Validate { file } => {

@@ -27,6 +27,53 @@ pub enum StoreError {
     WriterGone,
     #[error("corrupt row in {table}: {detail}")]
     Corrupt { table: &'static str, detail: String },
+    #[error("backup to {path}: {detail}")]
+    Backup { path: String, detail: String },
+}
+
+/// Writes a consistent copy of the database at `db` to `out` (`VACUUM INTO`: one read transaction, so it is safe
+/// while a coordinator serves from `db` and writes go on; the copy is compact and has no WAL). `out` must not exist.
+/// Returns the copy's size in bytes.
+pub async fn backup(db: &Path, out: &Path) -> Result<u64, StoreError> {
+    let bad = |detail: String| StoreError::Backup {
+        path: out.display().to_string(),
+        detail,
+    };
+    if !db.is_file() {
+        return Err(StoreError::Open {
+            path: db.display().to_string(),
+            source: sqlx::Error::Io(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                "no database file here",
+            )),
+        });
+    }
+    if out.exists() {
+        return Err(bad("the file exists; choose a new name".into()));
+    }
+    let target = out
+        .to_str()
+        .ok_or_else(|| bad("the path is not UTF-8".into()))?;
+    let opts = SqliteConnectOptions::new()
+        .filename(db)
+        .busy_timeout(Duration::from_secs(30));
+    let pool = SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(opts)
+        .await
+        .map_err(|e| StoreError::Open {
+            path: db.display().to_string(),
+            source: e,
+        })?;
+    sqlx::query("VACUUM INTO ?")
+        .bind(target)
+        .execute(&pool)
+        .await
+        .map_err(|e| bad(e.to_string()))?;
+    pool.close().await;
+    std::fs::metadata(out)
+        .map(|m| m.len())
+        .map_err(|e| bad(e.to_string()))
 }
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
