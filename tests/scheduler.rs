@@ -372,3 +372,77 @@ fn a_backup_taken_while_serving_restores_and_the_campaign_carries_on() {
     });
     assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
 }
+
+/// GET `path` over plain HTTP/1.1; returns (status line, body).
+fn http_get(port: u16, path: &str) -> (String, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    let (head, body) = text.split_once("\r\n\r\n").unwrap();
+    (head.lines().next().unwrap().to_string(), body.to_string())
+}
+
+#[test]
+fn the_metrics_endpoint_is_scraped_and_parsed() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let (port, mport) = (free_port(), free_port());
+    let maddr = format!("127.0.0.1:{mport}");
+    let _coord = serve(
+        &db,
+        port,
+        &["--metrics-listen", &maddr],
+        &[],
+        &dir.path().join("coord.log"),
+    );
+    wait_ready(port, &[]);
+    let id = submit_text(
+        port,
+        dir.path(),
+        "m.toml",
+        "[campaign]\nname = \"metrics\"\n[[bench.stages]]\nname = \"collect\"\ncount = 20\nwork = \"noop\"\nartifact_bytes = 100\n",
+    );
+    let _w = worker(port, 2, "w1", dir.path());
+    wait_until(port, &id, Duration::from_secs(30), |v| {
+        v["campaigns"][0]["state"] == "succeeded"
+    });
+    let (status, body) = http_get(mport, "/metrics");
+    assert!(status.contains("200"), "{status}");
+    // parse every sample line: name{labels} value
+    let mut samples = std::collections::HashMap::new();
+    for line in body
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+    {
+        let (name, value) = line.rsplit_once(' ').unwrap();
+        let v: f64 = value
+            .parse()
+            .unwrap_or_else(|_| panic!("bad value in `{line}`"));
+        assert!(name.starts_with("cacti_"), "one prefix: {line}");
+        samples.insert(name.to_string(), v);
+    }
+    for line in body.lines().filter(|l| l.starts_with("# TYPE")) {
+        let mut f = line.split_whitespace().skip(2);
+        let (name, kind) = (f.next().unwrap(), f.next().unwrap());
+        if kind == "counter" {
+            assert!(
+                body.contains(&format!("{name}_total ")),
+                "counters end in _total: {name}"
+            );
+        }
+    }
+    assert_eq!(
+        samples["cacti_jobs{kind=\"bench.noop\",state=\"succeeded\"}"],
+        20.0
+    );
+    assert!(samples["cacti_job_completions_total"] >= 20.0);
+    assert!(samples["cacti_leases_total"] >= 20.0);
+    assert_eq!(samples["cacti_workers_alive"], 1.0);
+    assert_eq!(samples["cacti_artifacts_stored_bytes_total"], 2000.0);
+    assert!(samples["cacti_db_commit_duration_seconds_count"] >= 1.0);
+    assert!(samples["cacti_lease_duration_seconds_count"] >= 1.0);
+    assert!(body.ends_with("# EOF\n"));
+    assert!(http_get(mport, "/other").0.contains("404"));
+}

@@ -100,6 +100,7 @@ pub async fn run(a: BenchArgs) -> Result<(), CliError> {
         token: None,
         lease_ttl: Duration::from_secs(30),
         insecure: false,
+        metrics_listen: None,
     };
     let running = server::start(cfg)
         .await

@@ -23,6 +23,7 @@ pub const MAX_RESULT_BYTES: usize = 1024 * 1024;
 #[derive(Clone)]
 pub struct WorkerSvc {
     pub owner: OwnerHandle,
+    pub metrics: Arc<crate::metrics::Metrics>,
     pub lease_ttl: Duration,
     pub artifact_store: Arc<str>,
 }
@@ -94,6 +95,13 @@ fn outcome(o: Outcome) -> i32 {
     }
 }
 
+impl WorkerSvc {
+    fn count_stale(&self, os: &[Outcome]) {
+        let stale = os.iter().filter(|o| **o != Outcome::Accepted).count();
+        self.metrics.stale_reports.inc_by(stale as u64);
+    }
+}
+
 fn outcomes(os: Vec<Outcome>) -> Vec<i32> {
     os.into_iter().map(outcome).collect()
 }
@@ -155,6 +163,7 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
         let worker = worker_id(&r.worker_id)?;
         let max = r.max_jobs.clamp(1, MAX_LEASE_BATCH);
         let wait = Duration::from_millis(r.wait_ms.min(MAX_WAIT_MS) as u64);
+        let t = std::time::Instant::now();
         let grants = self
             .owner
             .call(|reply| Command::Lease {
@@ -164,6 +173,11 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
                 reply,
             })
             .await?;
+        if !grants.is_empty() {
+            self.metrics
+                .lease_seconds
+                .observe(t.elapsed().as_secs_f64());
+        }
         let leases = grants
             .into_iter()
             .map(|g| pb::JobLease {
@@ -264,6 +278,7 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
                 reply,
             })
             .await?;
+        self.count_stale(&os);
         Ok(Response::new(pb::CompleteResponse {
             outcomes: outcomes(os),
         }))
@@ -295,6 +310,7 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
                 reply,
             })
             .await?;
+        self.count_stale(&os);
         Ok(Response::new(pb::FailResponse {
             outcomes: outcomes(os),
         }))

@@ -6,6 +6,7 @@ pub mod cli;
 pub mod error;
 pub mod grpc;
 pub mod job;
+pub mod metrics;
 pub mod owner;
 pub mod plan;
 pub mod preview;

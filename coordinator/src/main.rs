@@ -46,6 +46,9 @@ enum Cmd {
         /// Allow a non-loopback listen address without a token.
         #[arg(long)]
         insecure: bool,
+        /// Serve Prometheus metrics at http://ADDR/metrics.
+        #[arg(long)]
+        metrics_listen: Option<String>,
     },
     /// Check a campaign file without submitting it.
     Validate { file: PathBuf },
@@ -165,6 +168,7 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             artifacts,
             lease_ttl_s,
             insecure,
+            metrics_listen,
         } => {
             let listen = listen
                 .parse()
@@ -185,6 +189,13 @@ async fn run(cli: Cli) -> Result<(), CliError> {
                 token,
                 lease_ttl: seconds("--lease-ttl-s", lease_ttl_s)?,
                 insecure,
+                metrics_listen: metrics_listen
+                    .map(|m| {
+                        m.parse().map_err(|e| {
+                            CliError::bad_input(format!("--metrics-listen `{m}`: {e}"))
+                        })
+                    })
+                    .transpose()?,
             };
             let running = server::start(cfg).await.map_err(|e| match e {
                 cacti_coordinator::error::CoordError::InvalidArgument(m) => CliError::bad_input(m),

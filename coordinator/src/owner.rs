@@ -121,6 +121,9 @@ pub enum Command {
         campaign: String,
         reply: Reply<u64>,
     },
+    Metrics {
+        reply: Reply<crate::metrics::Snapshot>,
+    },
 }
 
 /// Handle used by the gRPC services to reach the owner task.
@@ -139,6 +142,11 @@ impl OwnerHandle {
             .map_err(|_| CoordError::ShuttingDown)?;
         let durable = rx.await.map_err(|_| CoordError::ShuttingDown)??;
         durable.wait().await
+    }
+
+    /// The scheduler's figures for a metrics scrape (nothing to commit).
+    pub async fn metrics_snapshot(&self) -> Result<crate::metrics::Snapshot, CoordError> {
+        self.call(|reply| Command::Metrics { reply }).await
     }
 }
 
@@ -407,6 +415,13 @@ impl Owner {
                 tracing::info!(campaign = %r.campaign_id, created = r.created, jobs = r.jobs_total, new = r.jobs_new, "campaign submitted");
                 self.dirty = true;
                 self.reply(reply, Ok(r));
+            }
+            Command::Metrics { reply } => {
+                let value = self.sched.metrics_snapshot();
+                let _ = reply.send(Ok(Durable {
+                    value,
+                    commit: None,
+                }));
             }
             Command::Status { campaign, reply } => {
                 let r = self.status(&campaign);

@@ -1055,6 +1055,42 @@ impl Scheduler {
         cancelled.len() as u64
     }
 
+    /// Jobs by kind and state, ready jobs per stage of the running campaigns, live workers: the gauges of a
+    /// metrics scrape. One pass over the jobs (a few ms at a million).
+    pub fn metrics_snapshot(&self) -> crate::metrics::Snapshot {
+        let mut by: HashMap<(u16, &'static str), u64> = HashMap::new();
+        for j in &self.jobs {
+            *by.entry((j.kind as u16, j.state.name())).or_default() += 1;
+        }
+        let mut jobs: Vec<((String, String), u64)> = by
+            .into_iter()
+            .map(|((k, st), n)| ((self.kinds[k as usize].clone(), st.to_string()), n))
+            .collect();
+        jobs.sort();
+        let mut ready: std::collections::BTreeMap<String, u64> = Default::default();
+        let mut running = 0;
+        for c in &self.campaigns {
+            if c.state != CampaignState::Running {
+                continue;
+            }
+            running += 1;
+            for (stage, counts) in c.stages.iter().zip(&c.counts) {
+                *ready.entry(stage.clone()).or_default() +=
+                    counts[crate::job::Bucket::Ready as usize];
+            }
+        }
+        crate::metrics::Snapshot {
+            jobs,
+            ready_by_stage: ready.into_iter().collect(),
+            workers_alive: self
+                .workers
+                .iter()
+                .filter(|w| w.state == WorkerState::Active)
+                .count() as u64,
+            campaigns_running: running,
+        }
+    }
+
     /// Whether a campaign other than `c` that is still running (and not being cancelled) has job `ix`: cancelling
     /// `c` leaves such a job to run, since the other campaign (and everything it shares) still needs it.
     fn needed_elsewhere(&self, ix: JobIx, c: u32) -> bool {

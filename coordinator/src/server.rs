@@ -25,6 +25,8 @@ pub struct ServeConfig {
     pub token: Option<String>,
     pub lease_ttl: Duration,
     pub insecure: bool,
+    /// Where Prometheus scrapes `/metrics` (plain HTTP); none: no metrics endpoint.
+    pub metrics_listen: Option<SocketAddr>,
 }
 
 /// Refuses every RPC that does not carry the configured token.
@@ -69,6 +71,9 @@ pub struct Running {
     owner_task: tokio::task::JoinHandle<()>,
     writer_task: tokio::task::JoinHandle<crate::store::WriterStats>,
     checkpointer: tokio::task::JoinHandle<()>,
+    /// Where `/metrics` is served, when it is.
+    pub metrics_addr: Option<SocketAddr>,
+    metrics_task: Option<tokio::task::JoinHandle<()>>,
     /// The exclusive lock on `<db>.lock`, held while this coordinator owns the database.
     _db_lock: std::fs::File,
 }
@@ -80,6 +85,10 @@ impl Running {
             let _ = tx.send(());
         }
         let _ = self.server.await;
+        if let Some(t) = self.metrics_task.take() {
+            t.abort();
+            let _ = t.await;
+        }
         drop(self.owner);
         let _ = self.owner_task.await;
         let stats = self.writer_task.await.unwrap_or_default();
@@ -119,8 +128,30 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
     let sched = Scheduler::restore(Clock::system(now), sched_cfg, rand::random(), loaded, now)?;
     tracing::info!(db = %cfg.db.display(), jobs, campaigns, "state rebuilt from the database");
     let checkpointer = store.spawn_checkpointer(Duration::from_millis(500));
-    let (writer, writer_task) = spawn_writer(store);
+    let metrics = Arc::new(crate::metrics::Metrics::new());
+    let (writer, writer_task) = spawn_writer(store.clone(), metrics.clone());
     let (owner, owner_task) = spawn_owner(sched, writer);
+    let metrics_task = match cfg.metrics_listen {
+        Some(a) => {
+            let l = tokio::net::TcpListener::bind(a).await.map_err(|e| {
+                CoordError::InvalidArgument(format!("cannot listen on --metrics-listen {a}: {e}"))
+            })?;
+            let at = l
+                .local_addr()
+                .map_err(|e| CoordError::InvalidArgument(e.to_string()))?;
+            tracing::info!(addr = %at, "metrics at http://{at}/metrics");
+            Some((
+                at,
+                tokio::spawn(crate::metrics::serve(
+                    l,
+                    metrics.clone(),
+                    owner.clone(),
+                    store.clone(),
+                )),
+            ))
+        }
+        None => None,
+    };
 
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
@@ -133,6 +164,7 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
     let auth = Auth::new(cfg.token.as_deref());
     let worker = pb::worker_service_server::WorkerServiceServer::new(WorkerSvc {
         owner: owner.clone(),
+        metrics: metrics.clone(),
         lease_ttl: cfg.lease_ttl,
         artifact_store: cfg.artifacts.as_str().into(),
     })
@@ -175,6 +207,8 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
         owner_task,
         writer_task,
         checkpointer,
+        metrics_addr: metrics_task.as_ref().map(|m| m.0),
+        metrics_task: metrics_task.map(|m| m.1),
         _db_lock: db_lock,
     })
 }

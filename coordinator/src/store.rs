@@ -538,7 +538,10 @@ pub struct WriterStats {
 
 /// Starts the one writer task. A failed commit is fatal: the coordinator's memory is then ahead of its
 /// database, so the process exits and a restart rebuilds from what was committed.
-pub fn spawn_writer(store: Store) -> (Writer, tokio::task::JoinHandle<WriterStats>) {
+pub fn spawn_writer(
+    store: Store,
+    metrics: std::sync::Arc<crate::metrics::Metrics>,
+) -> (Writer, tokio::task::JoinHandle<WriterStats>) {
     let (tx, mut rx) = mpsc::unbounded_channel::<Batch>();
     let handle = tokio::spawn(async move {
         let mut stats = WriterStats::default();
@@ -551,11 +554,15 @@ pub fn spawn_writer(store: Store) -> (Writer, tokio::task::JoinHandle<WriterStat
             for b in batches.iter_mut() {
                 writes.append(&mut b.writes);
             }
+            let t = std::time::Instant::now();
             let result = if writes.is_empty() {
                 Ok(())
             } else {
                 store.write(&writes).await
             };
+            if result.is_ok() && !writes.is_empty() {
+                metrics.observe_commit(&writes, t.elapsed().as_secs_f64());
+            }
             match &result {
                 Ok(()) => {
                     if !writes.is_empty() {

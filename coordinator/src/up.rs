@@ -147,6 +147,7 @@ pub async fn up(a: UpArgs) -> Result<(), CliError> {
         token: None,
         lease_ttl: a.lease_ttl,
         insecure: false,
+        metrics_listen: None,
     };
     let running = server::start(cfg)
         .await
