@@ -578,6 +578,17 @@ impl Scheduler {
             None,
             Some(format!("{} jobs, {} new", plan.jobs.len(), new_jobs)),
         );
+        // jobs it shares with a cancelled campaign were never finished: this campaign runs them (a failure, by
+        // contrast, is a result, and stays until `retry`)
+        let revived = self.reset_jobs(c, now, |st| {
+            matches!(
+                st,
+                JobState::Cancelled | JobState::Skipped(SkipCause::DependencyFailed)
+            )
+        });
+        if revived > 0 {
+            tracing::info!(campaign = %id, jobs = revived, "cancelled jobs it shares run again");
+        }
         if self.campaigns[c as usize].open == 0 {
             self.finish_campaign(c, now);
         }
@@ -1103,16 +1114,24 @@ impl Scheduler {
     /// Sets failed, skipped and cancelled jobs of a campaign back to run, with a fresh attempt budget.
     pub fn retry(&mut self, c: u32, now: Instant) -> u64 {
         self.campaigns[c as usize].cancel_requested = false;
+        self.reset_jobs(c, now, |st| {
+            matches!(
+                st,
+                JobState::Failed { .. }
+                    | JobState::Skipped(SkipCause::DependencyFailed)
+                    | JobState::Cancelled
+            )
+        })
+    }
+
+    /// Sets the jobs of campaign `c` whose state `pick` selects back to run (ready or blocked on their
+    /// dependencies), with a fresh attempt budget; a job whose dependencies still rule it out stays as it is.
+    fn reset_jobs(&mut self, c: u32, now: Instant, pick: impl Fn(&JobState) -> bool) -> u64 {
         let mut n = 0;
         // a campaign's jobs are in creation order, which is topological: dependencies come first
         for ix in self.campaigns[c as usize].jobs.clone() {
             let job = &self.jobs[ix as usize];
-            if !matches!(
-                job.state,
-                JobState::Failed { .. }
-                    | JobState::Skipped(SkipCause::DependencyFailed)
-                    | JobState::Cancelled
-            ) {
+            if !pick(&job.state) {
                 continue;
             }
             let next = self.resolve(&job.deps.clone());

@@ -387,6 +387,29 @@ fn cancelling_a_campaign_leaves_the_jobs_another_running_campaign_shares() {
 }
 
 #[test]
+fn a_new_campaign_runs_the_jobs_it_shares_with_a_cancelled_one() {
+    let t0 = Instant::now();
+    let mut s = sched(t0);
+    let r = submit(&mut s, TWO, t0);
+    let c = s.campaign(&r.campaign_id).unwrap();
+    assert_eq!(s.cancel(c, t0), 4);
+    let bigger = TWO.replace("name = \"t\"", "name = \"t2\"").replace(
+        "count = 2\nwork = \"noop\"\n[[",
+        "count = 3\nwork = \"noop\"\n[[",
+    );
+    let r2 = submit(&mut s, &bigger, t0);
+    let c2 = s.campaign(&r2.campaign_id).unwrap();
+    let w = worker(&mut s, t0);
+    for _ in 0..4 {
+        for g in s.lease(w, 10, t0) {
+            s.complete(w, done(&g.job_id, 1, serde_json::json!({})), t0);
+        }
+    }
+    assert_eq!(s.campaigns[c2 as usize].state, CampaignState::Succeeded);
+    assert_eq!(s.campaigns[c as usize].state, CampaignState::Cancelled);
+}
+
+#[test]
 fn backoff_grows_and_is_capped() {
     let t0 = Instant::now();
     let mut s = sched(t0);
