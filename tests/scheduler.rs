@@ -2,8 +2,9 @@
 //! coordinator are killed with SIGKILL mid-run and the coordinator is restarted on the same database. The campaign
 //! completes, every job succeeds exactly once in the event log, and `status --json` agrees with the database.
 
+mod consistency;
+
 use cacti_e2e::*;
-use sqlx::Row;
 use std::time::{Duration, Instant};
 
 const CAMPAIGN: &str = r#"
@@ -107,68 +108,20 @@ fn kill9_worker_and_coordinator_then_complete_exactly_once() {
         "worker c did not drain and exit"
     );
 
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    rt.block_on(async {
-        let pool = sqlx::sqlite::SqlitePoolOptions::new()
-            .connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(&db).read_only(true))
-            .await
-            .unwrap();
-        let total: i64 = sqlx::query("SELECT COUNT(*) FROM campaign_jobs WHERE campaign_id = ?")
-            .bind(&id)
-            .fetch_one(&pool)
-            .await
-            .unwrap()
-            .get(0);
-        assert_eq!(total, 600);
-        // no job succeeded twice
-        let doubles: i64 = sqlx::query(
-            "SELECT COUNT(*) FROM (SELECT job_id FROM events WHERE kind = 'succeeded' GROUP BY job_id HAVING COUNT(*) > 1)",
-        )
-        .fetch_one(&pool)
-        .await
-        .unwrap()
-        .get(0);
-        assert_eq!(doubles, 0, "a job succeeded twice");
-        // every job the state says succeeded has exactly one success event, and the others none
-        let rows = sqlx::query(
-            "SELECT s.state, COUNT(*), SUM((SELECT COUNT(*) FROM events e WHERE e.job_id = s.job_id AND e.kind = 'succeeded')) \
-             FROM job_state s JOIN campaign_jobs cj ON cj.job_id = s.job_id WHERE cj.campaign_id = ? GROUP BY s.state",
-        )
-        .bind(&id)
-        .fetch_all(&pool)
-        .await
-        .unwrap();
-        let mut by_state = std::collections::HashMap::new();
-        for r in rows {
-            let (state, n, successes): (String, i64, i64) = (r.get(0), r.get(1), r.get(2));
-            if state == "succeeded" {
-                assert_eq!(n, successes, "succeeded jobs vs success events");
-            } else {
-                assert_eq!(successes, 0, "{state} jobs with success events");
-            }
-            by_state.insert(state, n);
-        }
-        // status --json agrees with the database
-        let stages = v["campaigns"][0]["stages"].as_array().unwrap();
-        let sum = |k: &str| stages.iter().map(|s| s[k].as_i64().unwrap()).sum::<i64>();
-        assert_eq!(sum("total"), 600);
-        assert_eq!(sum("succeeded"), *by_state.get("succeeded").unwrap_or(&0));
-        assert_eq!(sum("skipped"), *by_state.get("skipped").unwrap_or(&0));
-        assert_eq!(sum("failed"), 0);
-        assert_eq!(*by_state.get("failed").unwrap_or(&0), 0);
-        // the kill left traces: a lease expired or was retried, and the gate filtered some experts
-        let expired: i64 = sqlx::query("SELECT COUNT(*) FROM events WHERE kind = 'expired'")
-            .fetch_one(&pool)
-            .await
-            .unwrap()
-            .get(0);
-        assert!(expired > 0, "the killed worker's leases never expired");
-        let rejected = stages[0]["rejected"].as_i64().unwrap();
-        assert!(rejected > 0 && sum("skipped") > 0, "gate: rejected {rejected}, skipped {}", sum("skipped"));
-        // artifacts of augment jobs were recorded with their hashes
-        let arts: i64 = sqlx::query("SELECT COUNT(*) FROM artifacts").fetch_one(&pool).await.unwrap().get(0);
-        assert!(arts > 0);
-    });
+    let c = consistency::check(&db, &dir.path().join("artifacts"), &id, &v);
+    assert_eq!(c.jobs, 600);
+    assert_eq!(*c.by_state.get("failed").unwrap_or(&0), 0);
+    // the kill left traces: a lease expired or was retried, and the gate filtered some experts
+    assert!(c.expired > 0, "the killed worker's leases never expired");
+    let stages = v["campaigns"][0]["stages"].as_array().unwrap();
+    let skipped: i64 = stages.iter().map(|s| s["skipped"].as_i64().unwrap()).sum();
+    let rejected = stages[0]["rejected"].as_i64().unwrap();
+    assert!(
+        rejected > 0 && skipped > 0,
+        "gate: rejected {rejected}, skipped {skipped}"
+    );
+    // artifacts of augment jobs were recorded, and their stored bytes match their hashes
+    assert!(c.artifacts > 0);
 }
 
 #[test]
@@ -371,17 +324,6 @@ fn a_backup_taken_while_serving_restores_and_the_campaign_carries_on() {
         v["campaigns"][0]["state"] != "running"
     });
     assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
-}
-
-/// GET `path` over plain HTTP/1.1; returns (status line, body).
-fn http_get(port: u16, path: &str) -> (String, String) {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-    write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
-    let (head, body) = text.split_once("\r\n\r\n").unwrap();
-    (head.lines().next().unwrap().to_string(), body.to_string())
 }
 
 #[test]

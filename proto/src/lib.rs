@@ -66,8 +66,11 @@ pub mod client {
             .map_err(|e| bad(e.to_string()))?
             .connect_timeout(Duration::from_secs(3))
             .tcp_nodelay(true)
-            .http2_keep_alive_interval(Duration::from_secs(20))
-            .keep_alive_timeout(Duration::from_secs(10));
+            // a silent connection (a partition that drops packets) is noticed within ~10 s and replaced, so calls
+            // waiting on it fail over instead of hanging until the kernel gives up
+            .http2_keep_alive_interval(Duration::from_secs(5))
+            .keep_alive_timeout(Duration::from_secs(5))
+            .keep_alive_while_idle(true);
         let injector = match token {
             Some(t) => Some(
                 format!("Bearer {t}")

@@ -91,6 +91,22 @@ fn is_transient(s: &tonic::Status) -> bool {
     )
 }
 
+/// How long a call may go unanswered before it is given up (and, where transient, retried): a request lost on a
+/// connection that stays up (a partition that healed mid-request) would otherwise wait forever.
+const CALL_TIMEOUT: Duration = Duration::from_secs(10);
+
+async fn within<T>(
+    limit: Duration,
+    call: impl std::future::Future<Output = Result<T, tonic::Status>>,
+) -> Result<T, tonic::Status> {
+    match tokio::time::timeout(limit, call).await {
+        Ok(r) => r,
+        Err(_) => Err(tonic::Status::deadline_exceeded(format!(
+            "no answer from the coordinator in {limit:?}"
+        ))),
+    }
+}
+
 async fn backoff(attempt: &mut u32) {
     let ms = (100u64 << (*attempt).min(6)).min(5_000);
     *attempt += 1;
@@ -131,7 +147,7 @@ impl Shared {
         };
         let mut tries = 0;
         loop {
-            match self.client.clone().register(req.clone()).await {
+            match within(CALL_TIMEOUT, self.client.clone().register(req.clone())).await {
                 Ok(r) => {
                     let r = r.into_inner();
                     tracing::info!(worker = %r.worker_id, store = %r.artifact_store, "registered");
@@ -354,7 +370,7 @@ async fn release(shared: &Shared, tokens: Vec<pb::LeaseToken>, deregister: bool)
         deregister,
     };
     for _ in 0..3 {
-        match shared.client.clone().release(req.clone()).await {
+        match within(CALL_TIMEOUT, shared.client.clone().release(req.clone())).await {
             Ok(_) => {
                 shared
                     .summary
@@ -411,7 +427,7 @@ async fn lease_loop(
         };
         let mut client = shared.client.clone();
         let res = tokio::select! {
-            r = client.lease(req) => r,
+            r = within(shared.cfg.lease_wait + CALL_TIMEOUT, client.lease(req)) => r,
             _ = stop.changed() => return,
         };
         match res {
@@ -726,7 +742,11 @@ async fn report_loop(shared: Arc<Shared>, mut reports: mpsc::UnboundedReceiver<R
             };
             stale += send_until_answered(&shared, |mut c| {
                 let req = req.clone();
-                async move { c.complete(req).await.map(|r| r.into_inner().outcomes) }
+                async move {
+                    within(CALL_TIMEOUT, c.complete(req))
+                        .await
+                        .map(|r| r.into_inner().outcomes)
+                }
             })
             .await;
         }
@@ -737,7 +757,11 @@ async fn report_loop(shared: Arc<Shared>, mut reports: mpsc::UnboundedReceiver<R
             };
             stale += send_until_answered(&shared, |mut c| {
                 let req = req.clone();
-                async move { c.fail(req).await.map(|r| r.into_inner().outcomes) }
+                async move {
+                    within(CALL_TIMEOUT, c.fail(req))
+                        .await
+                        .map(|r| r.into_inner().outcomes)
+                }
             })
             .await;
         }
@@ -817,7 +841,12 @@ async fn heartbeat_loop(shared: Arc<Shared>) {
             worker_id: shared.id(),
             progress,
         };
-        match shared.client.clone().heartbeat(req).await {
+        match within(
+            interval.max(Duration::from_secs(1)) * 2,
+            shared.client.clone().heartbeat(req),
+        )
+        .await
+        {
             Ok(r) => {
                 let r = r.into_inner();
                 if r.deadline_unix_ms > 0 {

@@ -1,0 +1,209 @@
+//! The fault suite: a real coordinator and real workers on a DAG with artifacts, one fault injected per case, each
+//! ending with the same checks (`consistency::check`): the campaign finished, no job succeeded twice in the event
+//! log, job states agree with the events, every stored artifact's bytes match its hash, and `status --json` agrees
+//! with the database. Each case prints what was injected and what was lost (must be 0).
+
+mod consistency;
+
+use cacti_e2e::*;
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+const DAG: &str = "[campaign]\nname = \"faults\"\n[retry]\nmax_attempts = 6\nbackoff_initial_ms = 100\nbackoff_max_ms = 400\n\
+[[bench.stages]]\nname = \"collect\"\ncount = 120\nwork = \"sleep\"\nduration_ms = 250\nartifact_bytes = 512\n\
+[[bench.stages]]\nname = \"train\"\ncount = 20\nwork = \"sleep\"\nduration_ms = 50\ndepends_on = [\"collect\"]\nartifact_bytes = 256\n";
+
+fn signal(p: &Proc, sig: &str) {
+    let ok = std::process::Command::new("kill")
+        .arg(format!("-{sig}"))
+        .arg(p.child.id().to_string())
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill -{sig}");
+}
+
+fn leased(v: &serde_json::Value) -> u64 {
+    v["campaigns"][0]["stages"][0]["leased"]
+        .as_u64()
+        .unwrap_or(0)
+}
+
+fn wait_done(port: u16, id: &str) -> serde_json::Value {
+    let v = wait_until(port, id, Duration::from_secs(120), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
+    assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
+    v
+}
+
+fn no_panic_in(dir: &std::path::Path) {
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "log") {
+            let text = std::fs::read_to_string(&p).unwrap_or_default();
+            assert!(
+                !text.contains("panicked"),
+                "panic in {}:\n{text}",
+                p.display()
+            );
+        }
+    }
+}
+
+/// Worker attempts leased after `since_ms` by the worker named `name`.
+fn leases_after(db: &std::path::Path, name: &str, since_ms: i64) -> i64 {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        use sqlx::Row;
+        let pool = sqlx::sqlite::SqlitePoolOptions::new()
+            .connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(db).read_only(true))
+            .await
+            .unwrap();
+        sqlx::query(
+            "SELECT COUNT(*) FROM attempts a JOIN workers w ON w.id = a.worker_id WHERE w.name = ? AND a.leased_ms > ?",
+        )
+        .bind(name)
+        .bind(since_ms)
+        .fetch_one(&pool)
+        .await
+        .unwrap()
+        .get(0)
+    })
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64
+}
+
+#[test]
+fn a_zombie_worker_frozen_past_its_ttl_is_fenced_and_carries_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let port = free_port();
+    let _coord = serve(
+        &db,
+        port,
+        &["--lease-ttl-s", "2"],
+        &[],
+        &dir.path().join("coord.log"),
+    );
+    wait_ready(port, &[]);
+    let id = submit_text(port, dir.path(), "dag.toml", DAG);
+    let zombie = worker(port, 4, "zombie", dir.path());
+    wait_until(port, &id, Duration::from_secs(20), |v| leased(v) >= 4);
+    std::thread::sleep(Duration::from_millis(300));
+    signal(&zombie, "STOP");
+    let _healthy = worker(port, 4, "healthy", dir.path());
+    // frozen for 2 TTLs: its leases expire and its jobs run on the healthy worker
+    std::thread::sleep(Duration::from_secs(4));
+    let thawed_at = now_ms();
+    signal(&zombie, "CONT");
+    let v = wait_done(port, &id);
+    let c = consistency::check(&db, &dir.path().join("artifacts"), &id, &v);
+    assert!(c.expired >= 1, "the frozen worker's leases never expired");
+    let fresh = leases_after(&db, "zombie", thawed_at);
+    assert!(fresh > 0, "the thawed worker got no fresh lease");
+    no_panic_in(dir.path());
+    println!(
+        "zombie: injected SIGSTOP for 4 s (TTL 2 s) on a worker holding 4 leases; {} leases expired; thawed, it took {fresh} fresh leases; {} jobs, {} artifacts verified; lost 0",
+        c.expired, c.jobs, c.artifacts
+    );
+}
+
+/// A TCP proxy that forwards both ways until `blackhole` is set; then it reads and drops every byte, so the
+/// connections stay open and silent, like a network partition that drops packets.
+fn proxy(upstream: u16, blackhole: Arc<AtomicBool>) -> u16 {
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = l.local_addr().unwrap().port();
+    std::thread::spawn(move || {
+        for c in l.incoming().flatten() {
+            let Ok(u) = TcpStream::connect(("127.0.0.1", upstream)) else {
+                continue;
+            };
+            for (mut from, mut to) in [(c.try_clone().unwrap(), u.try_clone().unwrap()), (u, c)] {
+                let bh = blackhole.clone();
+                std::thread::spawn(move || {
+                    let mut buf = [0u8; 16384];
+                    loop {
+                        match from.read(&mut buf) {
+                            Ok(0) | Err(_) => break,
+                            Ok(n) => {
+                                if !bh.load(Ordering::Relaxed) && to.write_all(&buf[..n]).is_err() {
+                                    break;
+                                }
+                            }
+                        }
+                    }
+                    let _ = to.shutdown(std::net::Shutdown::Both);
+                });
+            }
+        }
+    });
+    port
+}
+
+#[test]
+fn a_partitioned_worker_loses_its_leases_and_its_late_reports_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let port = free_port();
+    let mport = free_port();
+    let maddr = format!("127.0.0.1:{mport}");
+    let _coord = serve(
+        &db,
+        port,
+        &["--lease-ttl-s", "2", "--metrics-listen", &maddr],
+        &[],
+        &dir.path().join("coord.log"),
+    );
+    wait_ready(port, &[]);
+    // enough work that some is left when the partition heals
+    let id = submit_text(
+        port,
+        dir.path(),
+        "dag.toml",
+        &DAG.replace("count = 120", "count = 360"),
+    );
+    let cut = Arc::new(AtomicBool::new(false));
+    let via = proxy(port, cut.clone());
+    let _far = worker(via, 4, "far", dir.path());
+    wait_until(port, &id, Duration::from_secs(20), |v| leased(v) >= 4);
+    std::thread::sleep(Duration::from_millis(300));
+    cut.store(true, Ordering::Relaxed);
+    let t = Instant::now();
+    let _near = worker(port, 4, "near", dir.path());
+    // its leases expire and the jobs run on the worker that can reach the coordinator
+    std::thread::sleep(Duration::from_secs(4));
+    let healed_at = now_ms();
+    cut.store(false, Ordering::Relaxed);
+    let v = wait_done(port, &id);
+    let c = consistency::check(&db, &dir.path().join("artifacts"), &id, &v);
+    assert!(
+        c.expired >= 1,
+        "the partitioned worker's leases never expired"
+    );
+    let (_, body) = http_get(mport, "/metrics");
+    let stale = metric(&body, "cacti_stale_reports_total").unwrap();
+    let far_log = std::fs::read_to_string(dir.path().join("far.log")).unwrap_or_default();
+    assert!(
+        stale >= 1.0,
+        "the healed worker's late reports were not refused; its log:\n{far_log}"
+    );
+    let fresh = leases_after(&db, "far", healed_at);
+    assert!(fresh > 0, "the healed worker never leased again");
+    no_panic_in(dir.path());
+    println!(
+        "partition: black-holed a worker's connection for {:.1} s (TTL 2 s) while it held 4 leases; {} leases expired; healed, {stale} late reports refused as stale and it took {fresh} fresh leases; {} jobs, {} artifacts verified; lost 0",
+        t.elapsed().as_secs_f64().min(4.0),
+        c.expired,
+        c.jobs,
+        c.artifacts
+    );
+}
