@@ -207,3 +207,69 @@ fn a_partitioned_worker_loses_its_leases_and_its_late_reports_are_refused() {
         c.artifacts
     );
 }
+
+fn finished(v: &serde_json::Value) -> u64 {
+    v["campaigns"][0]["stages"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|s| s["succeeded"].as_u64().unwrap_or(0) + s["skipped"].as_u64().unwrap_or(0))
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
+#[test]
+fn repeated_kill9_of_workers_and_the_coordinator_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let port = free_port();
+    let ttl = ["--lease-ttl-s", "2"];
+    let mut coord = serve(&db, port, &ttl, &[], &dir.path().join("coord-0.log"));
+    wait_ready(port, &[]);
+    let id = submit_text(
+        port,
+        dir.path(),
+        "dag.toml",
+        &DAG.replace("count = 120", "count = 400")
+            .replace("duration_ms = 250", "duration_ms = 150"),
+    );
+    let total = 420;
+    let mut workers = vec![
+        worker(port, 4, "w0-0", dir.path()),
+        worker(port, 4, "w1-0", dir.path()),
+    ];
+    let (mut worker_kills, mut coord_kills) = (0, 0);
+    for round in 1..=6u64 {
+        wait_until(port, &id, Duration::from_secs(60), |v| {
+            finished(v) >= round * total / 8
+        });
+        // kill -9 one worker mid-run and start a fresh process in its place
+        let k = (round % 2) as usize;
+        workers[k].kill9();
+        worker_kills += 1;
+        workers[k] = worker(port, 4, &format!("w{k}-{round}"), dir.path());
+        if round % 3 == 0 {
+            coord.kill9();
+            coord_kills += 1;
+            coord = serve(
+                &db,
+                port,
+                &ttl,
+                &[],
+                &dir.path().join(format!("coord-{round}.log")),
+            );
+            wait_ready(port, &[]);
+        }
+    }
+    let v = wait_done(port, &id);
+    let c = consistency::check(&db, &dir.path().join("artifacts"), &id, &v);
+    assert_eq!(c.jobs, total as i64);
+    no_panic_in(dir.path());
+    println!(
+        "kill -9: {worker_kills} worker kills (each restarted) and {coord_kills} coordinator kills mid-run; {} leases expired; {} jobs succeeded exactly once, {} artifacts verified; lost 0",
+        c.expired,
+        c.by_state.get("succeeded").copied().unwrap_or(0),
+        c.artifacts
+    );
+}
