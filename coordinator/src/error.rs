@@ -17,15 +17,43 @@ pub enum CoordError {
     ShuttingDown,
 }
 
+/// Longest status message sent: the message travels in a header (`grpc-message`), and one that echoes a huge
+/// argument would exceed the peer's header limit and take the whole connection down with it.
+pub const MAX_STATUS_MESSAGE: usize = 1024;
+
+/// `msg`, cut to at most [`MAX_STATUS_MESSAGE`] bytes on a character boundary, saying how long it was.
+pub fn bounded(msg: String) -> String {
+    if msg.len() <= MAX_STATUS_MESSAGE {
+        return msg;
+    }
+    let mut end = MAX_STATUS_MESSAGE - 40;
+    while !msg.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}... ({} bytes in all)", &msg[..end], msg.len())
+}
+
 impl From<CoordError> for tonic::Status {
     fn from(e: CoordError) -> Self {
+        let msg = bounded(e.to_string());
         match &e {
             CoordError::Spec(_) | CoordError::InvalidArgument(_) => {
-                tonic::Status::invalid_argument(e.to_string())
+                tonic::Status::invalid_argument(msg)
             }
-            CoordError::NotFound { .. } => tonic::Status::not_found(e.to_string()),
-            CoordError::Store(_) => tonic::Status::internal(e.to_string()),
-            CoordError::ShuttingDown => tonic::Status::unavailable(e.to_string()),
+            CoordError::NotFound { .. } => tonic::Status::not_found(msg),
+            CoordError::Store(_) => tonic::Status::internal(msg),
+            CoordError::ShuttingDown => tonic::Status::unavailable(msg),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn long_messages_are_cut_on_a_char_boundary() {
+        let m = super::bounded("é".repeat(5000));
+        assert!(m.len() <= super::MAX_STATUS_MESSAGE, "{}", m.len());
+        assert!(m.ends_with("(10000 bytes in all)"));
+        assert_eq!(super::bounded("short".into()), "short");
     }
 }

@@ -34,7 +34,7 @@ pub struct ControlSvc {
 }
 
 fn bad(msg: impl Into<String>) -> Status {
-    Status::invalid_argument(msg.into())
+    Status::invalid_argument(crate::error::bounded(msg.into()))
 }
 
 fn token(t: Option<pb::LeaseToken>) -> Result<(String, u32), Status> {
