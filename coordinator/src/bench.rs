@@ -101,6 +101,7 @@ pub async fn run(a: BenchArgs) -> Result<(), CliError> {
         lease_ttl: Duration::from_secs(30),
         insecure: false,
         metrics_listen: None,
+        tls: None,
     };
     let running = server::start(cfg)
         .await

@@ -55,8 +55,17 @@ impl From<tonic::Status> for CliError {
 }
 
 pub fn connect(url: &str, token: Option<&str>) -> Result<Control, CliError> {
-    let ch =
-        cacti_proto::client::channel(url, token).map_err(|e| CliError::bad_input(e.to_string()))?;
+    connect_tls(url, token, &cacti_proto::client::ClientTls::default())
+}
+
+/// As [`connect`], with TLS settings for an `https://` coordinator.
+pub fn connect_tls(
+    url: &str,
+    token: Option<&str>,
+    tls: &cacti_proto::client::ClientTls,
+) -> Result<Control, CliError> {
+    let ch = cacti_proto::client::channel_tls(url, token, tls)
+        .map_err(|e| CliError::bad_input(e.to_string()))?;
     Ok(ControlServiceClient::new(ch)
         .max_decoding_message_size(cacti_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(cacti_proto::MAX_MESSAGE_BYTES))

@@ -25,6 +25,18 @@ struct Cli {
     /// Log lines as `text` (coloured only on a terminal) or `json` (one object per line).
     #[arg(long, global = true, default_value = "text")]
     log_format: cacti_proto::common::LogFormat,
+    /// CA certificate (PEM) that signed the coordinator's certificate, for an https:// coordinator.
+    #[arg(long, global = true, env = "CACTI_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+    /// This process's certificate (PEM): `serve`'s server identity; a client's identity for mutual TLS.
+    #[arg(long, global = true, env = "CACTI_TLS_CERT")]
+    tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, global = true, env = "CACTI_TLS_KEY")]
+    tls_key: Option<PathBuf>,
+    /// Name to check the coordinator's certificate against (default: the URL's host).
+    #[arg(long, global = true)]
+    tls_domain: Option<String>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -49,6 +61,9 @@ enum Cmd {
         /// Serve Prometheus metrics at http://ADDR/metrics.
         #[arg(long)]
         metrics_listen: Option<String>,
+        /// With --tls-cert/--tls-key: require client certificates signed by this CA (PEM): mutual TLS.
+        #[arg(long)]
+        tls_client_ca: Option<PathBuf>,
     },
     /// Check a campaign file without submitting it.
     Validate { file: PathBuf },
@@ -160,7 +175,13 @@ fn seconds(name: &str, v: f64) -> Result<Duration, CliError> {
 async fn run(cli: Cli) -> Result<(), CliError> {
     let token =
         cacti_proto::common::read_token(cli.token_file.as_deref()).map_err(CliError::bad_input)?;
-    let connect = || cli::connect(&cli.coordinator, token.as_deref());
+    let client_tls = cacti_proto::client::ClientTls {
+        ca: cli.tls_ca.clone(),
+        cert: cli.tls_cert.clone(),
+        key: cli.tls_key.clone(),
+        domain: cli.tls_domain.clone(),
+    };
+    let connect = || cli::connect_tls(&cli.coordinator, token.as_deref(), &client_tls);
     match cli.cmd {
         Cmd::Serve {
             listen,
@@ -169,7 +190,21 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             lease_ttl_s,
             insecure,
             metrics_listen,
+            tls_client_ca,
         } => {
+            let tls = match (&cli.tls_cert, &cli.tls_key) {
+                (Some(cert), Some(key)) => Some(cacti_coordinator::server::ServerTls {
+                    cert: cert.clone(),
+                    key: key.clone(),
+                    client_ca: tls_client_ca,
+                }),
+                (None, None) if tls_client_ca.is_none() => None,
+                _ => {
+                    return Err(CliError::bad_input(
+                        "serve with TLS needs both --tls-cert and --tls-key (and --tls-client-ca only with them)",
+                    ));
+                }
+            };
             let listen = listen
                 .parse()
                 .map_err(|e| CliError::bad_input(format!("--listen `{listen}`: {e}")))?;
@@ -189,6 +224,7 @@ async fn run(cli: Cli) -> Result<(), CliError> {
                 token,
                 lease_ttl: seconds("--lease-ttl-s", lease_ttl_s)?,
                 insecure,
+                tls,
                 metrics_listen: metrics_listen
                     .map(|m| {
                         m.parse().map_err(|e| {

@@ -1078,21 +1078,24 @@ impl Scheduler {
             .map(|((k, st), n)| ((self.kinds[k as usize].clone(), st.to_string()), n))
             .collect();
         jobs.sort();
-        let mut ready: std::collections::BTreeMap<String, u64> = Default::default();
-        let mut running = 0;
-        for c in &self.campaigns {
-            if c.state != CampaignState::Running {
-                continue;
-            }
-            running += 1;
-            for (stage, counts) in c.stages.iter().zip(&c.counts) {
-                *ready.entry(stage.clone()).or_default() +=
-                    counts[crate::job::Bucket::Ready as usize];
+        // a ready job counts once, under the stage its first campaign gives it (campaigns share jobs)
+        let mut ready: std::collections::BTreeMap<&str, u64> = Default::default();
+        for j in &self.jobs {
+            if j.state.bucket() == crate::job::Bucket::Ready
+                && let Some(&(c, stage)) = j.memberships.first()
+                && let Some(name) = self.campaigns[c as usize].stages.get(stage as usize)
+            {
+                *ready.entry(name.as_str()).or_default() += 1;
             }
         }
+        let running = self
+            .campaigns
+            .iter()
+            .filter(|c| c.state == CampaignState::Running)
+            .count() as u64;
         crate::metrics::Snapshot {
             jobs,
-            ready_by_stage: ready.into_iter().collect(),
+            ready_by_stage: ready.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
             workers_alive: self
                 .workers
                 .iter()

@@ -27,6 +27,35 @@ pub struct ServeConfig {
     pub insecure: bool,
     /// Where Prometheus scrapes `/metrics` (plain HTTP); none: no metrics endpoint.
     pub metrics_listen: Option<SocketAddr>,
+    /// Serve gRPC over TLS (and with `client_ca`, require client certificates: mutual TLS).
+    pub tls: Option<ServerTls>,
+}
+
+/// The coordinator's TLS identity (PEM files) and, for mutual TLS, the CA its clients' certificates must chain to.
+#[derive(Debug, Clone)]
+pub struct ServerTls {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    pub client_ca: Option<PathBuf>,
+}
+
+impl ServerTls {
+    fn config(&self) -> Result<tonic::transport::ServerTlsConfig, CoordError> {
+        use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+        cacti_proto::client::install_crypto();
+        let read = |flag: &str, p: &PathBuf| {
+            std::fs::read(p)
+                .map_err(|e| CoordError::InvalidArgument(format!("{flag} {}: {e}", p.display())))
+        };
+        let mut c = ServerTlsConfig::new().identity(Identity::from_pem(
+            read("--tls-cert", &self.cert)?,
+            read("--tls-key", &self.key)?,
+        ));
+        if let Some(ca) = &self.client_ca {
+            c = c.client_ca_root(Certificate::from_pem(read("--tls-client-ca", ca)?));
+        }
+        Ok(c)
+    }
 }
 
 /// Refuses every RPC that does not carry the configured token.
@@ -103,7 +132,8 @@ fn is_loopback(addr: &SocketAddr) -> bool {
 
 /// Opens the database, rebuilds the scheduler from it and starts serving.
 pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
-    if cfg.token.is_none() && !is_loopback(&cfg.listen) && !cfg.insecure {
+    let mutual_tls = cfg.tls.as_ref().is_some_and(|t| t.client_ca.is_some());
+    if cfg.token.is_none() && !mutual_tls && !is_loopback(&cfg.listen) && !cfg.insecure {
         return Err(CoordError::InvalidArgument(format!(
             "refusing to listen on {} without a token: set CACTI_TOKEN or --token-file, or pass --insecure",
             cfg.listen
@@ -189,7 +219,13 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
     let (tx, rx) = oneshot::channel::<()>();
     // TCP_NODELAY on every accepted connection: without it, Nagle and delayed ACKs stall small replies by ~40 ms
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let router = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(t) = &cfg.tls {
+        builder = builder
+            .tls_config(t.config()?)
+            .map_err(|e| CoordError::InvalidArgument(format!("TLS: {e}")))?;
+    }
+    let router = builder
         .tcp_nodelay(true)
         .add_service(InterceptedService::new(worker, auth.clone()))
         .add_service(InterceptedService::new(control, auth.clone()))

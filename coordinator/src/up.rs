@@ -148,6 +148,7 @@ pub async fn up(a: UpArgs) -> Result<(), CliError> {
         lease_ttl: a.lease_ttl,
         insecure: false,
         metrics_listen: None,
+        tls: None,
     };
     let running = server::start(cfg)
         .await

@@ -59,11 +59,88 @@ pub mod client {
 
     impl std::error::Error for BadAddress {}
 
+    /// How a client reaches a coordinator that serves TLS (`https://` URLs): the CA that signed the
+    /// coordinator's certificate, and for mutual TLS this client's own certificate and key (PEM files).
+    #[derive(Debug, Clone, Default)]
+    pub struct ClientTls {
+        pub ca: Option<std::path::PathBuf>,
+        pub cert: Option<std::path::PathBuf>,
+        pub key: Option<std::path::PathBuf>,
+        /// The name to check the server's certificate against (default: the URL's host).
+        pub domain: Option<String>,
+    }
+
+    impl ClientTls {
+        fn is_set(&self) -> bool {
+            self.ca.is_some() || self.cert.is_some() || self.key.is_some() || self.domain.is_some()
+        }
+
+        fn config(&self, url: &str) -> Result<tonic::transport::ClientTlsConfig, BadAddress> {
+            use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+            let read = |flag: &str, p: &std::path::Path| {
+                std::fs::read(p).map_err(|e| BadAddress(format!("{flag} {}: {e}", p.display())))
+            };
+            let Some(ca) = &self.ca else {
+                return Err(BadAddress(format!(
+                    "`{url}` is https: give --tls-ca FILE, the CA certificate (PEM) that signed the coordinator's"
+                )));
+            };
+            let mut c =
+                ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read("--tls-ca", ca)?));
+            match (&self.cert, &self.key) {
+                (Some(cert), Some(key)) => {
+                    c = c.identity(Identity::from_pem(
+                        read("--tls-cert", cert)?,
+                        read("--tls-key", key)?,
+                    ))
+                }
+                (None, None) => {}
+                _ => {
+                    return Err(BadAddress(
+                        "mutual TLS needs both --tls-cert and --tls-key".into(),
+                    ));
+                }
+            }
+            if let Some(d) = &self.domain {
+                c = c.domain_name(d.clone());
+            }
+            Ok(c)
+        }
+    }
+
+    /// Selects rustls's aws-lc-rs provider for the process, once (two providers are linked in, so rustls cannot pick
+    /// one by itself). Both TLS clients and the TLS server call it before building their configuration.
+    pub fn install_crypto() {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            let _ = rustls::crypto::aws_lc_rs::default_provider().install_default();
+        });
+    }
+
     /// A lazily connecting channel; it reconnects by itself after failures.
     pub fn channel(url: &str, token: Option<&str>) -> Result<AuthChannel, BadAddress> {
+        channel_tls(url, token, &ClientTls::default())
+    }
+
+    /// As [`channel`], with TLS settings for `https://` URLs.
+    pub fn channel_tls(
+        url: &str,
+        token: Option<&str>,
+        tls: &ClientTls,
+    ) -> Result<AuthChannel, BadAddress> {
         let bad = |d: String| BadAddress(format!("invalid coordinator address `{url}`: {d}"));
-        let endpoint = Channel::from_shared(url.to_string())
-            .map_err(|e| bad(e.to_string()))?
+        let mut endpoint = Channel::from_shared(url.to_string()).map_err(|e| bad(e.to_string()))?;
+        if url.starts_with("https://") {
+            install_crypto();
+            endpoint = endpoint
+                .tls_config(tls.config(url)?)
+                .map_err(|e| bad(format!("TLS settings: {e}")))?;
+        } else if tls.is_set() {
+            return Err(bad(
+                "TLS options were given but the URL is not https://".into()
+            ));
+        }
+        let endpoint = endpoint
             .connect_timeout(Duration::from_secs(3))
             .tcp_nodelay(true)
             // a silent connection (a partition that drops packets) is noticed within ~10 s and replaced, so calls

@@ -54,6 +54,18 @@ struct RunArgs {
     /// Nice value of job threads (0 to 19), so the worker's own control loop always gets the CPU first.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
     job_nice: i32,
+    /// CA certificate (PEM) that signed the coordinator's certificate, for an https:// coordinator.
+    #[arg(long, env = "CACTI_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+    /// This worker's certificate (PEM), for a coordinator that requires mutual TLS.
+    #[arg(long, env = "CACTI_TLS_CERT")]
+    tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, env = "CACTI_TLS_KEY")]
+    tls_key: Option<PathBuf>,
+    /// Name to check the coordinator's certificate against (default: the URL's host).
+    #[arg(long)]
+    tls_domain: Option<String>,
 }
 
 fn default_slots() -> u32 {
@@ -117,6 +129,12 @@ fn main() -> ExitCode {
         drain_timeout: Duration::from_secs_f64(a.drain_timeout_s),
         lease_wait: Duration::from_secs(5),
         job_nice: a.job_nice,
+        tls: cacti_proto::client::ClientTls {
+            ca: a.tls_ca,
+            cert: a.tls_cert,
+            key: a.tls_key,
+            domain: a.tls_domain,
+        },
     };
     let rt = match tokio::runtime::Runtime::new() {
         Ok(rt) => rt,

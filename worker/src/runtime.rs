@@ -29,6 +29,8 @@ pub struct WorkerConfig {
     pub lease_wait: Duration,
     /// Nice value of job threads (0..=19): the lease loop and heartbeats must never wait behind a job.
     pub job_nice: i32,
+    /// TLS settings for an https:// coordinator.
+    pub tls: cacti_proto::client::ClientTls,
 }
 
 #[derive(Debug, Default, Clone, Copy)]
@@ -216,12 +218,11 @@ pub async fn run(
         }
     }
     let channel =
-        cacti_proto::client::channel(&cfg.coordinator, cfg.token.as_deref()).map_err(|e| {
-            WorkerError::BadAddress {
+        cacti_proto::client::channel_tls(&cfg.coordinator, cfg.token.as_deref(), &cfg.tls)
+            .map_err(|e| WorkerError::BadAddress {
                 url: cfg.coordinator.clone(),
                 detail: e.to_string(),
-            }
-        })?;
+            })?;
     let client = WorkerServiceClient::new(channel)
         .max_decoding_message_size(cacti_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(cacti_proto::MAX_MESSAGE_BYTES);
