@@ -271,7 +271,7 @@ fn a_backup_taken_while_serving_restores_and_the_campaign_carries_on() {
          [[bench.stages]]\nname = \"b\"\ncount = 20\nwork = \"sleep\"\nduration_ms = 50\ndepends_on = [\"a\"]\n",
     );
     let w = worker(port, 2, "w1", dir.path());
-    let before = wait_until(port, &id, Duration::from_secs(30), |v| {
+    wait_until(port, &id, Duration::from_secs(30), |v| {
         v["campaigns"][0]["stages"][0]["succeeded"].as_u64() >= Some(10)
     });
     // the copy is taken while jobs complete
@@ -314,9 +314,9 @@ fn a_backup_taken_while_serving_restores_and_the_campaign_carries_on() {
     );
     wait_ready(port, &[]);
     let v = status_json(port, &id);
+    // (status reads memory, which runs a commit ahead of the file: compare with what had surely been committed)
     assert!(
-        v["campaigns"][0]["stages"][0]["succeeded"].as_u64()
-            >= before["campaigns"][0]["stages"][0]["succeeded"].as_u64(),
+        v["campaigns"][0]["stages"][0]["succeeded"].as_u64() >= Some(10),
         "the copy keeps what had succeeded when it was taken: {v}"
     );
     let _w2 = worker(port, 4, "w2", dir.path());
