@@ -187,6 +187,23 @@ pub async fn run(a: BenchArgs) -> Result<(), CliError> {
     let secs = t.elapsed().as_secs_f64();
     workers.stop().await;
     let noop_rate = a.noop_jobs as f64 / wall_s(&c);
+    // the database's disk cost of the no-op campaign: WAL written per completion, peak WAL, file size per job
+    let wal = running.wal_stats();
+    let db_bytes = std::fs::metadata(tmp.join("bench.db"))
+        .map(|m| m.len())
+        .unwrap_or(0);
+    let (wal_peak_mb, wal_per_completion, db_per_job) = (
+        wal.peak_bytes as f64 / (1 << 20) as f64,
+        wal.bytes_written as f64 / (a.noop_jobs + a.rtt_samples).max(1) as f64,
+        db_bytes as f64 / (a.noop_jobs + a.rtt_samples).max(1) as f64,
+    );
+    println!(
+        "database after {} no-op jobs: WAL peak {wal_peak_mb:.1} MiB ({} truncations), {:.0} WAL bytes written per completion, file {:.1} MiB = {db_per_job:.0} bytes per job",
+        a.noop_jobs + a.rtt_samples,
+        wal.truncations,
+        wal_per_completion,
+        db_bytes as f64 / (1 << 20) as f64
+    );
     println!(
         "no-op jobs: {} durable completions in {:.2}s (first lease to last completion; {:.2}s with worker start-up) = {:.0}/s, {} workers x {} slots",
         a.noop_jobs,
@@ -229,7 +246,7 @@ pub async fn run(a: BenchArgs) -> Result<(), CliError> {
     let stats = running.stop().await;
     println!("writer: {} commits, {} rows", stats.commits, stats.rows);
     println!(
-        "completions_per_s={noop_rate:.0} lease_p50_ms={p50:.3} lease_p99_ms={p99:.3} efficiency_10ms={eff:.4}"
+        "completions_per_s={noop_rate:.0} lease_p50_ms={p50:.3} lease_p99_ms={p99:.3} efficiency_10ms={eff:.4} wal_peak_mb={wal_peak_mb:.1} written_bytes_per_completion={wal_per_completion:.0} db_bytes_per_job={db_per_job:.0}"
     );
     if a.dir.is_none() {
         let _ = std::fs::remove_dir_all(&tmp);

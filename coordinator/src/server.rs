@@ -100,6 +100,7 @@ pub struct Running {
     owner_task: tokio::task::JoinHandle<()>,
     writer_task: tokio::task::JoinHandle<crate::store::WriterStats>,
     checkpointer: tokio::task::JoinHandle<()>,
+    store: Store,
     /// Where `/metrics` is served, when it is.
     pub metrics_addr: Option<SocketAddr>,
     metrics_task: Option<tokio::task::JoinHandle<()>>,
@@ -108,6 +109,11 @@ pub struct Running {
 }
 
 impl Running {
+    /// The WAL's cost so far (frames written, peak size), as the checkpointer saw it.
+    pub fn wal_stats(&self) -> crate::store::WalStats {
+        self.store.wal_stats()
+    }
+
     /// Stops serving, lets the owner flush, and waits for the last commit.
     pub async fn stop(mut self) -> crate::store::WriterStats {
         if let Some(tx) = self.shutdown.take() {
@@ -243,6 +249,7 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
         owner_task,
         writer_task,
         checkpointer,
+        store,
         metrics_addr: metrics_task.as_ref().map(|m| m.0),
         metrics_task: metrics_task.map(|m| m.1),
         _db_lock: db_lock,
