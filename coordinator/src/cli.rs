@@ -125,6 +125,9 @@ async fn pick_campaign(c: &mut Control, id: Option<String>) -> Result<String, Cl
 /// The live dashboard; returns the campaign's final state.
 pub async fn watch(c: &mut Control, id: Option<String>) -> Result<String, CliError> {
     let id = pick_campaign(c, id).await?;
+    if std::io::stderr().is_terminal() && std::io::stdout().is_terminal() {
+        return crate::dash::run_terminal(c, &id, true).await;
+    }
     let mut stream = c
         .watch(pb::WatchRequest {
             campaign_id: id,

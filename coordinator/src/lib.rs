@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod dash;
 pub mod error;
 pub mod grpc;
 pub mod job;
