@@ -235,7 +235,8 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
         .tcp_nodelay(true)
         .add_service(InterceptedService::new(worker, auth.clone()))
         .add_service(InterceptedService::new(control, auth.clone()))
-        .add_service(InterceptedService::new(health, auth.clone()))
+        // health answers without the token: probes (Kubernetes' grpc probe, load balancers) carry no headers
+        .add_service(health)
         .add_service(InterceptedService::new(reflection, auth));
     let server = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
         let _ = rx.await;

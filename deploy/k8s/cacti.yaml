@@ -20,15 +20,17 @@ spec:
     spec:
       containers:
         - name: coordinator
-          image: cacti:latest
-          args: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/cacti.db", "--artifacts", "s3://my-bucket/cacti"]
+          image: cacti-coordinator:latest   # bash deploy/docker/build-images.sh, then push to your registry
+          args: ["serve", "--listen", "0.0.0.0:7070", "--db", "/data/cacti.db", "--artifacts", "s3://my-bucket/cacti",
+                 "--metrics-listen", "0.0.0.0:9464"]
           env:
             - name: CACTI_TOKEN
               valueFrom: { secretKeyRef: { name: cacti-token, key: token } }
-          ports: [{ containerPort: 7070 }]
+          ports: [{ containerPort: 7070, name: grpc }, { containerPort: 9464, name: metrics }]
           volumeMounts: [{ name: data, mountPath: /data }]
           readinessProbe:
-            tcpSocket: { port: 7070 }
+            grpc: { port: 7070 }          # grpc.health.v1, served without the token
+            periodSeconds: 5
   volumeClaimTemplates:
     - metadata: { name: data }
       spec: { accessModes: ["ReadWriteOnce"], resources: { requests: { storage: 20Gi } } }
@@ -45,8 +47,7 @@ spec:
       terminationGracePeriodSeconds: 60   # SIGTERM: the worker stops leasing, finishes or gives back its jobs
       containers:
         - name: worker
-          image: cacti:latest
-          command: ["/usr/local/bin/worker"]
+          image: cacti-worker:latest
           args: ["--coordinator", "http://cacti-coordinator:7070", "--slots", "8", "--drain-timeout-s", "45"]
           env:
             - name: CACTI_TOKEN
