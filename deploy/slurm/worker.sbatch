@@ -9,5 +9,5 @@
 #SBATCH --requeue
 set -euo pipefail
 : "${CACTI_COORDINATOR:?set CACTI_COORDINATOR=http://head:7070}"
-exec worker --coordinator "$CACTI_COORDINATOR" --slots "${SLURM_CPUS_PER_TASK:-16}" \
+exec "${CACTI_WORKER_BIN:-worker}" --coordinator "$CACTI_COORDINATOR" --slots "${SLURM_CPUS_PER_TASK:-16}" \
   --name "slurm-${SLURM_ARRAY_JOB_ID:-0}-${SLURM_ARRAY_TASK_ID:-0}" --cache-dir "${TMPDIR:-/tmp}/cacti-cache" --drain-timeout-s 90
