@@ -105,11 +105,16 @@ pub fn serve(db: &Path, port: u16, extra: &[&str], env: &[(&str, &str)], log: &P
 }
 
 pub fn worker(port: u16, slots: u32, name: &str, dir: &Path) -> Proc {
+    worker_with(port, name, dir, &["--slots", &slots.to_string()])
+}
+
+/// A worker process with extra arguments (`--slots`, `--drain-timeout-s`, ...): cache in `dir/cache-NAME`, log in
+/// `dir/NAME.log`.
+pub fn worker_with(port: u16, name: &str, dir: &Path, args: &[&str]) -> Proc {
     let mut cmd = Command::new(worker_bin());
     cmd.arg("--coordinator")
         .arg(format!("http://127.0.0.1:{port}"))
-        .arg("--slots")
-        .arg(slots.to_string());
+        .args(args);
     cmd.arg("--name")
         .arg(name)
         .arg("--cache-dir")

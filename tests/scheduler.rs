@@ -145,22 +145,19 @@ fn sigterm_drains_a_worker_and_gives_back_its_jobs() {
     wait_ready(port, &[]);
     let out = cli(port, &["submit", spec.to_str().unwrap()], &[]);
     let id = stdout(&out).trim().to_string();
-    let mut cmd = std::process::Command::new(worker_bin());
-    cmd.args([
-        "--coordinator",
-        &format!("http://127.0.0.1:{port}"),
-        "--slots",
-        "2",
-        "--prefetch",
-        "2",
-        "--drain-timeout-s",
-        "0.5",
-    ])
-    .args(["--name", "drainer", "--cache-dir"])
-    .arg(dir.path().join("cache"))
-    .stdout(std::process::Stdio::null())
-    .stderr(std::fs::File::create(dir.path().join("drainer.log")).unwrap());
-    let mut w = Proc::spawn(&mut cmd);
+    let mut w = worker_with(
+        port,
+        "drainer",
+        dir.path(),
+        &[
+            "--slots",
+            "2",
+            "--prefetch",
+            "2",
+            "--drain-timeout-s",
+            "0.5",
+        ],
+    );
     // wait until it holds leases, then SIGTERM it
     wait_until(port, &id, Duration::from_secs(20), |v| {
         v["campaigns"][0]["stages"][0]["leased"].as_u64() == Some(4)
@@ -209,20 +206,12 @@ fn sigterm_while_the_coordinator_is_down_drops_expired_reports_and_exits() {
     let id = stdout(&cli(port, &["submit", spec.to_str().unwrap()], &[]))
         .trim()
         .to_string();
-    let mut cmd = std::process::Command::new(worker_bin());
-    cmd.args([
-        "--coordinator",
-        &format!("http://127.0.0.1:{port}"),
-        "--slots",
-        "2",
-        "--drain-timeout-s",
-        "60",
-    ])
-    .args(["--name", "orphan", "--cache-dir"])
-    .arg(dir.path().join("cache"))
-    .stdout(std::process::Stdio::null())
-    .stderr(std::fs::File::create(dir.path().join("orphan.log")).unwrap());
-    let mut w = Proc::spawn(&mut cmd);
+    let mut w = worker_with(
+        port,
+        "orphan",
+        dir.path(),
+        &["--slots", "2", "--drain-timeout-s", "60"],
+    );
     wait_until(port, &id, Duration::from_secs(20), |v| {
         v["campaigns"][0]["stages"][0]["leased"].as_u64() == Some(2)
     });

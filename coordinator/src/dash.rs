@@ -99,16 +99,6 @@ pub fn draw(f: &mut Frame, v: &View) {
 
 fn header(f: &mut Frame, area: Rect, v: &View) {
     let c = &v.campaign;
-    let start = if c.started_unix_ms > 0 {
-        c.started_unix_ms
-    } else {
-        c.created_unix_ms
-    };
-    let end = if c.finished_unix_ms > 0 {
-        c.finished_unix_ms
-    } else {
-        v.now_ms
-    };
     let total: u64 = c.stages.iter().map(|s| s.total).sum();
     let finished: u64 = c.stages.iter().map(done).sum();
     let state_style = match c.state.as_str() {
@@ -126,7 +116,7 @@ fn header(f: &mut Frame, area: Rect, v: &View) {
         Span::styled(c.state.clone(), state_style),
         Span::raw(format!(
             "  {}  {finished}/{total} jobs  {} jobs/min  {alive} workers",
-            duration(Some(end.saturating_sub(start) as f64 / 1000.0)),
+            duration(Some(crate::render::elapsed_s(c, v.now_ms))),
             v.jobs_per_min
                 .map(|r| format!("{r:.0}"))
                 .unwrap_or_else(|| "—".into()),

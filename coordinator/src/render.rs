@@ -25,7 +25,8 @@ pub fn status_json(cs: &[pb::CampaignStatus]) -> Value {
     json!({ "campaigns": cs.iter().map(campaign_json).collect::<Vec<_>>() })
 }
 
-fn elapsed_s(c: &pb::CampaignStatus, now_ms: u64) -> f64 {
+/// Seconds from a campaign's start (or creation) to its end (or `now_ms`).
+pub fn elapsed_s(c: &pb::CampaignStatus, now_ms: u64) -> f64 {
     let start = if c.started_unix_ms > 0 {
         c.started_unix_ms
     } else {
