@@ -25,6 +25,18 @@ pub struct EvalSection {
     pub pairs_per_job: u32,
     #[serde(default)]
     pub seed: u64,
+    /// Looks on the training layouts: `as_trained` (default: random looks for a policy trained on randomized
+    /// shards, canonical for `augmentation = false`) or `canonical` for every variant (a diagnostic: it separates a
+    /// policy's failure under random looks from its failure in closed loop).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_looks: Option<TrainLooks>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainLooks {
+    AsTrained,
+    Canonical,
 }
 
 fn default_episodes() -> u32 {
@@ -116,7 +128,7 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 e.episodes,
                 cacti_proto::catalog::TRAIN_SEEDS.start,
                 n,
-                v.augmentation,
+                v.augmentation && e.train_looks != Some(TrainLooks::Canonical),
             ),
             (
                 "held_out",
@@ -224,6 +236,30 @@ pairs_per_job = 2
             *k.entry(j.kind.clone()).or_insert(0) += 1;
         }
         (k, plan)
+    }
+
+    #[test]
+    fn canonical_train_looks_turn_off_random_looks_on_training_layouts_only() {
+        let looks = |text: &str| -> Vec<(bool, bool)> {
+            kinds(text)
+                .1
+                .jobs
+                .iter()
+                .filter(|j| j.kind == "eval")
+                .map(|j| {
+                    let p: serde_json::Value = serde_json::from_str(&j.params_json).unwrap();
+                    (p["split"] == "train", p["randomize_visuals"] == true)
+                })
+                .collect()
+        };
+        let default = looks(FULL);
+        assert!(default.iter().any(|&(train, random)| train && random));
+        let canonical = looks(&FULL.replace("[eval]", "[eval]\ntrain_looks = \"canonical\""));
+        assert!(canonical.iter().all(|&(train, random)| !train || !random));
+        assert!(
+            canonical.iter().any(|&(train, random)| !train && random),
+            "held-out stays random"
+        );
     }
 
     #[test]
