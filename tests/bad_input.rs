@@ -1,8 +1,9 @@
 //! Bad input end to end: malformed campaign files exit 2 with file:line:column and the key, and leave the database
 //! unchanged; RPCs without the configured token are refused; `serve` refuses an open address without a token.
 
+mod consistency;
+
 use cacti_e2e::*;
-use sqlx::Row;
 
 const GOOD: &str =
     "[campaign]\nname = \"ok\"\n[[bench.stages]]\nname = \"a\"\ncount = 3\nwork = \"noop\"\n";
@@ -11,32 +12,20 @@ const GOOD: &str =
 const STAGES: &str = "[campaign]\nname = \"s\"\n[collect]\ntasks = [\"knob1_on\"]\ntrain_layouts = 1\nheldout_layouts = 1\n[augment]\nepisodes = 1\nepisodes_per_shard = 1\nresolution = 64\n";
 
 async fn fingerprint(db: &std::path::Path) -> Vec<(String, i64)> {
-    let pool = sqlx::sqlite::SqlitePoolOptions::new()
-        .connect_with(
-            sqlx::sqlite::SqliteConnectOptions::new()
-                .filename(db)
-                .read_only(true),
-        )
-        .await
-        .unwrap();
-    let mut out = Vec::new();
-    for t in [
-        "campaigns",
-        "jobs",
-        "job_state",
-        "campaign_jobs",
-        "deps",
-        "attempts",
-        "events",
-    ] {
-        let n: i64 = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {t}")))
-            .fetch_one(&pool)
-            .await
-            .unwrap()
-            .get(0);
-        out.push((t.to_string(), n));
-    }
-    out
+    let pool = consistency::read_only(db).await;
+    consistency::counts(
+        &pool,
+        &[
+            "campaigns",
+            "jobs",
+            "job_state",
+            "campaign_jobs",
+            "deps",
+            "attempts",
+            "events",
+        ],
+    )
+    .await
 }
 
 #[test]

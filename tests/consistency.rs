@@ -2,9 +2,39 @@
 //! event log, job states agree with the events, every stored artifact's bytes match its hash, and the campaign's
 //! `status --json` agrees with the database.
 
+// each test target that includes this module uses part of it
+#![allow(dead_code)]
+
 use sqlx::Row;
 use std::collections::HashMap;
 use std::path::Path;
+
+/// A read-only connection to a database file, also while a coordinator serves from it.
+pub async fn read_only(db: &Path) -> sqlx::SqlitePool {
+    sqlx::sqlite::SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect_with(
+            sqlx::sqlite::SqliteConnectOptions::new()
+                .filename(db)
+                .read_only(true),
+        )
+        .await
+        .unwrap()
+}
+
+/// Row counts of `tables`, in order.
+pub async fn counts(pool: &sqlx::SqlitePool, tables: &[&str]) -> Vec<(String, i64)> {
+    let mut out = Vec::with_capacity(tables.len());
+    for t in tables {
+        let n: i64 = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {t}")))
+            .fetch_one(pool)
+            .await
+            .unwrap()
+            .get(0);
+        out.push((t.to_string(), n));
+    }
+    out
+}
 
 /// What the database says about one campaign.
 #[derive(Debug, Default)]
@@ -24,14 +54,7 @@ pub fn check(
 ) -> Checked {
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
-        let pool = sqlx::sqlite::SqlitePoolOptions::new()
-            .connect_with(
-                sqlx::sqlite::SqliteConnectOptions::new()
-                    .filename(db)
-                    .read_only(true),
-            )
-            .await
-            .unwrap();
+        let pool = read_only(db).await;
         let mut out = Checked::default();
         out.jobs = sqlx::query("SELECT COUNT(*) FROM campaign_jobs WHERE campaign_id = ?")
             .bind(campaign)

@@ -59,10 +59,7 @@ fn leases_after(db: &std::path::Path, name: &str, since_ms: i64) -> i64 {
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         use sqlx::Row;
-        let pool = sqlx::sqlite::SqlitePoolOptions::new()
-            .connect_with(sqlx::sqlite::SqliteConnectOptions::new().filename(db).read_only(true))
-            .await
-            .unwrap();
+        let pool = consistency::read_only(db).await;
         sqlx::query(
             "SELECT COUNT(*) FROM attempts a JOIN workers w ON w.id = a.worker_id WHERE w.name = ? AND a.leased_ms > ?",
         )

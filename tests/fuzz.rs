@@ -4,6 +4,8 @@
 //! get an answer with a status code (none panics, none wedges the owner task: `Status` answers after each), and a
 //! refused call must leave the database as it was.
 
+mod consistency;
+
 use cacti_e2e::*;
 use cacti_proto::v1 as pb;
 use std::time::Duration;
@@ -85,17 +87,8 @@ fn token(r: &mut Rng, k: &Known) -> Option<pb::LeaseToken> {
 
 /// A state fingerprint of the database: row counts of every table and the job states.
 async fn fingerprint(db: &std::path::Path) -> String {
-    let pool = sqlx::sqlite::SqlitePoolOptions::new()
-        .max_connections(1)
-        .connect_with(
-            sqlx::sqlite::SqliteConnectOptions::new()
-                .filename(db)
-                .read_only(true),
-        )
-        .await
-        .unwrap();
-    let mut out = String::new();
-    for t in [
+    let pool = consistency::read_only(db).await;
+    let tables = [
         "campaigns",
         "jobs",
         "job_state",
@@ -106,11 +99,9 @@ async fn fingerprint(db: &std::path::Path) -> String {
         "artifacts",
         "job_artifacts",
         "metrics",
-    ] {
-        let n: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT COUNT(*) FROM {t}")))
-            .fetch_one(&pool)
-            .await
-            .unwrap();
+    ];
+    let mut out = String::new();
+    for (t, n) in consistency::counts(&pool, &tables).await {
         out += &format!("{t}={n} ");
     }
     let states: Option<String> = sqlx::query_scalar(
