@@ -1,6 +1,7 @@
-//! The checks every fault case ends with, read straight from the database file: no job succeeded twice in the
-//! event log, job states agree with the events, every stored artifact's bytes match its hash, and the campaign's
-//! `status --json` agrees with the database.
+//! The checks every fault case ends with, read straight from the database file: no job succeeded twice in one run
+//! (a job runs again only after a `reproduce` event: its outputs were lost) in the event log, job states agree with
+//! the events, every stored artifact's bytes match its hash, and the campaign's `status --json` agrees with the
+//! database.
 
 // each test target that includes this module uses part of it
 #![allow(dead_code)]
@@ -63,7 +64,9 @@ pub fn check(
             .unwrap()
             .get(0);
         let doubles: i64 = sqlx::query(
-            "SELECT COUNT(*) FROM (SELECT job_id FROM events WHERE kind = 'succeeded' GROUP BY job_id HAVING COUNT(*) > 1)",
+            // a job runs again only when its outputs were lost (a `reproduce` event): one success per run
+            "SELECT COUNT(*) FROM (SELECT job_id FROM events WHERE kind IN ('succeeded', 'reproduce') GROUP BY job_id \
+             HAVING SUM(kind = 'succeeded') > 1 + SUM(kind = 'reproduce'))",
         )
         .fetch_one(&pool)
         .await
@@ -71,7 +74,8 @@ pub fn check(
         .get(0);
         assert_eq!(doubles, 0, "a job succeeded twice");
         let rows = sqlx::query(
-            "SELECT s.state, COUNT(*), SUM((SELECT COUNT(*) FROM events e WHERE e.job_id = s.job_id AND e.kind = 'succeeded')) \
+            "SELECT s.state, COUNT(*), SUM((SELECT COALESCE(SUM(CASE e.kind WHEN 'succeeded' THEN 1 ELSE -1 END), 0) FROM events e \
+             WHERE e.job_id = s.job_id AND e.kind IN ('succeeded', 'reproduce'))) \
              FROM job_state s JOIN campaign_jobs cj ON cj.job_id = s.job_id WHERE cj.campaign_id = ? GROUP BY s.state",
         )
         .bind(campaign)

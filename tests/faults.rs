@@ -270,3 +270,104 @@ fn repeated_kill9_of_workers_and_the_coordinator_loses_nothing() {
         c.artifacts
     );
 }
+
+/// Every object file under a file:// store's `cas/`, oldest first.
+fn objects(artifacts: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for d in std::fs::read_dir(artifacts.join("cas"))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        for f in std::fs::read_dir(d.path()).into_iter().flatten().flatten() {
+            if f.path().is_file() {
+                out.push(f.path());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn event_count(db: &std::path::Path, kind: &str) -> i64 {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        use sqlx::Row;
+        let pool = consistency::read_only(db).await;
+        sqlx::query("SELECT COUNT(*) FROM events WHERE kind = ?")
+            .bind(kind)
+            .fetch_one(&pool)
+            .await
+            .unwrap()
+            .get(0)
+    })
+}
+
+#[test]
+fn a_corrupted_and_a_deleted_artifact_are_detected_and_produced_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let arts = dir.path().join("artifacts");
+    let port = free_port();
+    let _coord = serve(
+        &db,
+        port,
+        &["--lease-ttl-s", "5"],
+        &[],
+        &dir.path().join("coord.log"),
+    );
+    wait_ready(port, &[]);
+    // producers (bench.sleep) and consumers (bench.busy, one input each) run on different workers, so the
+    // consumer's worker has nothing cached and reads every input from the store
+    let spec = "[campaign]\nname = \"lost\"\n[retry]\nmax_attempts = 3\nbackoff_initial_ms = 100\nbackoff_max_ms = 200\n\
+[[bench.stages]]\nname = \"produce\"\ncount = 12\nwork = \"sleep\"\nduration_ms = 50\nartifact_bytes = 4096\n\
+[[bench.stages]]\nname = \"consume\"\ncount = 12\nwork = \"busy\"\nduration_ms = 20\ndepends_on = [\"produce\"]\nartifact_bytes = 64\n";
+    let id = submit_text(port, dir.path(), "lost.toml", spec);
+    let _producer = worker_with(
+        port,
+        "producer",
+        dir.path(),
+        &["--slots", "2", "--kinds", "bench.sleep"],
+    );
+    let v = wait_until(port, &id, Duration::from_secs(60), |v| {
+        v["campaigns"][0]["stages"][0]["succeeded"].as_u64() == Some(12)
+    });
+    assert_eq!(
+        v["campaigns"][0]["stages"][1]["succeeded"].as_u64(),
+        Some(0)
+    );
+    // every object now is a producer's output: corrupt one in place, delete another
+    let objs = objects(&arts);
+    assert_eq!(objs.len(), 12, "{objs:?}");
+    let mut bytes = std::fs::read(&objs[0]).unwrap();
+    bytes[100] ^= 0xff;
+    std::fs::write(&objs[0], &bytes).unwrap();
+    std::fs::remove_file(&objs[1]).unwrap();
+    let _consumer = worker_with(
+        port,
+        "consumer",
+        dir.path(),
+        &["--slots", "2", "--kinds", "bench.busy"],
+    );
+    let v = wait_done(port, &id);
+    let c = consistency::check(&db, &arts, &id, &v);
+    let (lost, reproduced) = (
+        event_count(&db, "inputs_lost"),
+        event_count(&db, "reproduce"),
+    );
+    assert_eq!(
+        lost, 2,
+        "both damaged inputs were detected by their consumers"
+    );
+    assert_eq!(reproduced, 2, "both producers ran again");
+    assert_eq!(event_count(&db, "failed"), 0);
+    assert!(
+        objs[0].is_file() && objs[1].is_file(),
+        "both objects were written again"
+    );
+    no_panic_in(dir.path());
+    println!(
+        "artifact faults: corrupted 1 stored object and deleted 1 between producer and consumer; {lost} consumers failed retryably on the hash check, {reproduced} producers ran again; {} jobs, {} artifacts verified; lost 0",
+        c.jobs, c.artifacts
+    );
+}

@@ -157,7 +157,7 @@ fn every_rpc_answers_hostile_input_with_a_status_and_refusals_change_nothing() {
         let mut codes: std::collections::BTreeMap<String, u32> = Default::default();
         for i in 0..240 {
             let before = fingerprint(&db).await;
-            let rpc = i % 13;
+            let rpc = i % 14;
             let call = async {
                 let res: Result<(), tonic::Status> = match rpc {
                     0 => w
@@ -201,6 +201,14 @@ fn every_rpc_answers_hostile_input_with_a_status_and_refusals_change_nothing() {
                                         step: r.pick(&[i64::MIN, -1, 0, i64::MAX]),
                                         value: f64v(r),
                                     }),
+                                    logs: many(r, |r| {
+                                        let odd = small(r, &k);
+                                        pb::LogLine {
+                                            unix_ms: r.pick(&[0, u64::MAX]),
+                                            level: r.pick(&["warn".to_string(), odd]),
+                                            message: small(r, &k),
+                                        }
+                                    }),
                                 })
                             },
                         })
@@ -220,6 +228,7 @@ fn every_rpc_answers_hostile_input_with_a_status_and_refusals_change_nothing() {
                                 }),
                                 metrics: vec![],
                                 busy_seconds: f64v(r),
+                                logs: vec![],
                             }),
                         })
                         .await
@@ -231,6 +240,8 @@ fn every_rpc_answers_hostile_input_with_a_status_and_refusals_change_nothing() {
                                 token: token(r, &k),
                                 error: small(r, &k),
                                 retryable: r.next() % 2 == 0,
+                                logs: vec![],
+                                lost_inputs: many(r, |r| small(r, &k)),
                             }),
                         })
                         .await
@@ -284,6 +295,14 @@ fn every_rpc_answers_hostile_input_with_a_status_and_refusals_change_nothing() {
                         let id = r.pick(&["".to_string(), "zz".to_string(), "\u{0}".to_string()]);
                         c.retry(pb::RetryRequest { campaign_id: id }).await.map(drop)
                     }
+                    12 => c
+                        .job_logs(pb::JobLogsRequest {
+                            job_id: string(&mut r, &k),
+                            after_seq: r.pick(&[0, u64::MAX]),
+                            limit: u32v(&mut r),
+                        })
+                        .await
+                        .map(drop),
                     _ => match c
                         .watch(pb::WatchRequest {
                             campaign_id: string(&mut r, &k),
@@ -330,7 +349,7 @@ fn every_rpc_answers_hostile_input_with_a_status_and_refusals_change_nothing() {
                     panic!("status failed after rpc {rpc} (iteration {i}): {e}\ncoordinator log:\n{log}")
                 });
         }
-        println!("fuzz: 240 calls over 13 RPCs: {answered} answered, {refused} refused {codes:?}, {timed_out} long-polls cut by the client");
+        println!("fuzz: 240 calls over 14 RPCs: {answered} answered, {refused} refused {codes:?}, {timed_out} long-polls cut by the client");
         assert!(refused > 50, "{codes:?}");
     });
     assert!(

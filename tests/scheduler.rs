@@ -377,3 +377,64 @@ fn the_metrics_endpoint_is_scraped_and_parsed() {
     assert!(body.ends_with("# EOF\n"));
     assert!(http_get(mport, "/other").0.contains("404"));
 }
+
+#[test]
+fn coordinator_logs_prints_a_jobs_progress_and_its_failures() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let port = free_port();
+    let _coord = serve(&db, port, &[], &[], &dir.path().join("coord.log"));
+    wait_ready(port, &[]);
+    // every attempt sleeps (progress "sleeping") and then fails: two attempts, then the job fails for good
+    let id = submit_text(
+        port,
+        dir.path(),
+        "logs.toml",
+        "[campaign]\nname = \"logs\"\n[retry]\nmax_attempts = 2\nbackoff_initial_ms = 100\nbackoff_max_ms = 100\n\
+[[bench.stages]]\nname = \"collect\"\ncount = 1\nwork = \"sleep\"\nduration_ms = 300\nfail_prob = 1.0\n",
+    );
+    let _w = worker(port, 1, "w1", dir.path());
+    wait_until(port, &id, Duration::from_secs(30), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
+    let jobs = cli(port, &["jobs", "--campaign", &id, "--json"], &[]);
+    assert!(jobs.status.success(), "{}", stderr(&jobs));
+    let v: serde_json::Value = serde_json::from_slice(&jobs.stdout).unwrap();
+    let job = v["jobs"][0]["id"].as_str().unwrap().to_string();
+    // a unique prefix names the job too
+    let out = cli(port, &["logs", &job[..8]], &[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    let lines: Vec<&str> = text.lines().collect();
+    for attempt in [1, 2] {
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.contains(&format!("#{attempt} info  sleeping"))),
+            "attempt {attempt}'s progress:\n{text}"
+        );
+        assert!(
+            lines.iter().any(|l| l.contains(&format!("#{attempt} error"))
+                && l.contains("injected failure")),
+            "attempt {attempt}'s error:\n{text}"
+        );
+    }
+    // --follow returns once the job is finished, saying how it ended
+    let out = cli(port, &["logs", &job, "--follow"], &[]);
+    assert!(
+        stdout(&out).trim_end().ends_with("failed)"),
+        "{}",
+        stdout(&out)
+    );
+    // an unknown job is NotFound, a short prefix is refused
+    let out = cli(port, &["logs", "0123456789abcdef"], &[]);
+    assert_eq!(out.status.code(), Some(2), "NotFound is bad input");
+    assert!(
+        stderr(&out).contains("0123456789abcdef"),
+        "{}",
+        stderr(&out)
+    );
+    let out = cli(port, &["logs", "abc"], &[]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("at least 6"), "{}", stderr(&out));
+}

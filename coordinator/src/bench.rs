@@ -3,6 +3,8 @@
 //! - durable completions per second with no-op jobs (first lease to last completion, coordinator clock);
 //! - lease round trip p50/p99 from a client leasing one job at a time (each answer waits for its commit);
 //! - efficiency with 10 ms busy jobs on all cores: jobs x 10 ms / (cores x wall time).
+//!
+//! With `--fleet WORKERSxSLOTS` it runs the fleet simulation instead (see `fleet`).
 
 use crate::cli::{self, CliError};
 use crate::server::{self, ServeConfig};
@@ -35,6 +37,18 @@ pub struct BenchArgs {
     dir: Option<PathBuf>,
     #[arg(long)]
     worker_bin: Option<PathBuf>,
+    /// Simulate a fleet of WORKERSxSLOTS (e.g. 1000x8) against a `coordinator serve` process instead.
+    #[arg(long)]
+    fleet: Option<crate::fleet::FleetShape>,
+    /// With --fleet: no-op jobs in the campaign.
+    #[arg(long, default_value_t = 1_000_000)]
+    jobs: u64,
+    /// With --fleet: how long a simulated worker holds each job before completing it.
+    #[arg(long, default_value_t = 400)]
+    job_ms: u64,
+    /// With --fleet: the simulated workers' heartbeat period.
+    #[arg(long, default_value_t = 5.0)]
+    heartbeat_s: f64,
 }
 
 fn campaign(name: &str, seed: u64, count: u64, work: &str, duration_ms: u64) -> String {
@@ -86,6 +100,30 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 pub async fn run(a: BenchArgs) -> Result<(), CliError> {
+    if let Some(shape) = a.fleet {
+        if a.jobs == 0 || a.jobs > 100_000_000 {
+            return Err(CliError::bad_input("--jobs must be 1..=100000000"));
+        }
+        if !a.heartbeat_s.is_finite() || a.heartbeat_s <= 0.0 || a.heartbeat_s > 600.0 {
+            return Err(CliError::bad_input(
+                "--heartbeat-s must be a number of seconds in (0, 600]",
+            ));
+        }
+        let keep = a.dir.is_some();
+        let dir = tempdir_path(a.dir.clone())?;
+        let r = crate::fleet::run(crate::fleet::FleetArgs {
+            shape,
+            jobs: a.jobs,
+            job_ms: a.job_ms,
+            heartbeat_s: a.heartbeat_s,
+            dir: dir.clone(),
+        })
+        .await;
+        if !keep {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        return r;
+    }
     let bin = worker_binary(a.worker_bin.as_deref())?;
     let tmp = tempdir_path(a.dir.clone())?;
     let cores = std::thread::available_parallelism()

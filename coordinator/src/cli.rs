@@ -1,4 +1,4 @@
-//! The CLI's client commands (submit, status, watch, jobs, workers, cancel, retry) and its exit codes:
+//! The CLI's client commands (submit, status, watch, jobs, logs, workers, cancel, retry) and its exit codes:
 //! 0 done, 1 failure (a failed campaign, an unreachable coordinator), 2 bad input (nothing was written).
 
 use crate::grpc::plan_campaign;
@@ -206,6 +206,51 @@ pub async fn jobs(c: &mut Control, a: JobsArgs) -> Result<(), CliError> {
         print!("{}", render::jobs_table(&r.jobs, r.total));
     }
     Ok(())
+}
+
+/// One printed log line: time (UTC), attempt, level, message.
+pub fn format_log_line(l: &pb::JobLogLine) -> String {
+    let line = l.line.clone().unwrap_or_default();
+    let t = crate::report::table::utc(line.unix_ms);
+    format!("{t} #{} {:<5} {}", l.attempt, line.level, line.message)
+}
+
+/// `coordinator logs JOB [--follow]`: prints the job's log; with `follow`, polls for new lines until the job is
+/// finished and every line of it is printed.
+pub async fn logs(c: &mut Control, job: &str, follow: bool) -> Result<(), CliError> {
+    let mut after = 0u64;
+    let mut job_id = job.to_string();
+    loop {
+        let r = c
+            .job_logs(pb::JobLogsRequest {
+                job_id: job_id.clone(),
+                after_seq: after,
+                limit: 0,
+            })
+            .await?
+            .into_inner();
+        job_id = r.job_id.clone();
+        for l in &r.lines {
+            println!("{}", format_log_line(l));
+            after = after.max(l.seq);
+        }
+        if !r.lines.is_empty() {
+            continue; // there may be more pages
+        }
+        if !follow || r.finished {
+            if r.dropped > 0 {
+                println!(
+                    "({} more lines were dropped: over the per-job bound)",
+                    r.dropped
+                );
+            }
+            if follow {
+                println!("(job {} {})", r.job_id, r.state);
+            }
+            return Ok(());
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+    }
 }
 
 pub async fn workers(c: &mut Control, json: bool) -> Result<(), CliError> {

@@ -1,7 +1,8 @@
 //! The full-screen live dashboard of `coordinator watch` / `coordinator up` on a terminal (ratatui): per stage a
 //! progress bar with counts by state and an ETA from the recent rate, the expert filter's accepted / rejected,
 //! throughput, the worker table, the most recent failures with their error text. Keys: q / Esc quit, Up / Down
-//! select a stage, Tab move between stages and workers, R retry and C cancel the campaign (asked twice). It polls
+//! select, Tab move between stages, workers and failures, L (or Enter) open the log of the selected worker's job or
+//! of the selected failure (L / Esc close it), R retry and C cancel the campaign (asked twice). It polls
 //! the coordinator and keeps drawing while the coordinator is away (it reconnects on the next poll). When the
 //! output is not a terminal, `cli::watch` prints plain periodic lines instead.
 
@@ -20,6 +21,31 @@ pub enum Focus {
     #[default]
     Stages,
     Workers,
+    Failures,
+}
+
+impl Focus {
+    fn next(self) -> Focus {
+        match self {
+            Focus::Stages => Focus::Workers,
+            Focus::Workers => Focus::Failures,
+            Focus::Failures => Focus::Stages,
+        }
+    }
+}
+
+/// Lines of an open job log kept on screen (the newest).
+const LOG_PANE_LINES: usize = 500;
+
+/// The log of one job, open in place of the worker table; `poll` appends the lines that arrived since.
+#[derive(Debug, Clone, Default)]
+pub struct LogPane {
+    pub job_id: String,
+    pub kind: String,
+    pub state: String,
+    pub lines: std::collections::VecDeque<String>,
+    /// The last line's sequence number: the next poll asks for what follows.
+    pub after: u64,
 }
 
 /// Everything one frame shows; `draw` is a pure function of it, so frames are tested on fixed snapshots.
@@ -41,6 +67,29 @@ pub struct View {
     pub selected: usize,
     /// A message at the bottom (a confirmation prompt, the result of a key).
     pub notice: Option<String>,
+    pub log: Option<LogPane>,
+}
+
+impl View {
+    /// The job whose log `L` opens: the selected worker's first job, or the selected failure.
+    fn selected_job(&self) -> Option<&pb::JobInfo> {
+        match self.focus {
+            Focus::Stages => None,
+            Focus::Workers => {
+                let w = self.workers.get(self.selected)?;
+                self.running.get(&w.id)?.first()
+            }
+            Focus::Failures => self.failures.get(self.selected),
+        }
+    }
+
+    fn rows(&self) -> usize {
+        match self.focus {
+            Focus::Stages => self.campaign.stages.len(),
+            Focus::Workers => self.workers.len(),
+            Focus::Failures => self.failures.len(),
+        }
+    }
 }
 
 fn done(s: &pb::StageCounts) -> u64 {
@@ -84,9 +133,15 @@ pub fn draw(f: &mut Frame, v: &View) {
     .areas(f.area());
     header(f, head, v);
     stage_gauges(f, gauges, v);
-    workers(f, mid, v);
+    match &v.log {
+        Some(l) => log_pane(f, mid, l),
+        None => workers(f, mid, v),
+    }
     failures(f, fails, v);
-    let keys = "q quit  ↑/↓ select  Tab stages/workers  R retry  C cancel";
+    let keys = match v.log {
+        Some(_) => "L/Esc close the log  q quit",
+        None => "q quit  ↑/↓ select  Tab stages/workers/failures  L log  R retry  C cancel",
+    };
     let foot_text = match &v.notice {
         Some(n) => format!("{n}   ·   {keys}"),
         None => keys.to_string(),
@@ -227,7 +282,7 @@ fn workers(f: &mut Frame, area: Rect, v: &View) {
             Row::new(vec![
                 Cell::from(w.name.clone()),
                 Cell::from(w.state.clone()),
-                Cell::from(format!("{}/{}", w.leases, w.slots)),
+                Cell::from(slots(w)),
                 Cell::from(jobs),
                 Cell::from(ago(v.now_ms, w.last_seen_unix_ms)),
             ])
@@ -239,7 +294,7 @@ fn workers(f: &mut Frame, area: Rect, v: &View) {
         [
             Constraint::Length(20),
             Constraint::Length(7),
-            Constraint::Length(6),
+            Constraint::Length(9),
             Constraint::Fill(1),
             Constraint::Length(7),
         ],
@@ -249,13 +304,64 @@ fn workers(f: &mut Frame, area: Rect, v: &View) {
     f.render_widget(t, area);
 }
 
+/// Slots busy / total; leases a worker holds beyond its slots (prefetched, waiting to start) are shown apart.
+fn slots(w: &pb::WorkerInfo) -> String {
+    if w.leases > w.slots {
+        format!("{}/{} +{}", w.slots, w.slots, w.leases - w.slots)
+    } else {
+        format!("{}/{}", w.leases, w.slots)
+    }
+}
+
+fn log_pane(f: &mut Frame, area: Rect, l: &LogPane) {
+    let inner = area.height.saturating_sub(2) as usize;
+    let skip = l.lines.len().saturating_sub(inner);
+    let lines: Vec<Line> = if l.lines.is_empty() {
+        vec![Line::styled(
+            "no log lines yet",
+            Style::new().add_modifier(Modifier::DIM),
+        )]
+    } else {
+        l.lines
+            .iter()
+            .skip(skip)
+            .map(|t| {
+                let style = if t.contains(" error ") {
+                    Style::new().fg(Color::Red)
+                } else if t.contains(" warn ") {
+                    Style::new().fg(Color::Yellow)
+                } else {
+                    Style::new()
+                };
+                Line::styled(t.clone(), style)
+            })
+            .collect()
+    };
+    let title = format!(
+        " log of {} {} ({}) ",
+        &l.job_id[..l.job_id.len().min(12)],
+        l.kind,
+        l.state
+    );
+    f.render_widget(
+        Paragraph::new(lines).block(Block::new().borders(Borders::ALL).title(title)),
+        area,
+    );
+}
+
 fn failures(f: &mut Frame, area: Rect, v: &View) {
     let items: Vec<ListItem> = if v.failures.is_empty() {
         vec![ListItem::new("none")]
     } else {
         v.failures
             .iter()
-            .map(|j| {
+            .enumerate()
+            .map(|(i, j)| {
+                let style = if v.focus == Focus::Failures && v.selected == i {
+                    Style::new().add_modifier(Modifier::REVERSED)
+                } else {
+                    Style::new()
+                };
                 ListItem::new(Line::from(vec![
                     Span::styled(
                         format!("{} {} ", &j.id[..j.id.len().min(12)], j.kind),
@@ -263,6 +369,7 @@ fn failures(f: &mut Frame, area: Rect, v: &View) {
                     ),
                     Span::raw(j.error.clone()),
                 ]))
+                .style(style)
             })
             .collect()
     };
@@ -352,14 +459,48 @@ pub async fn poll(c: &mut crate::cli::Control, id: &str, v: &mut View, rates: &m
         fs.truncate(5);
         v.failures = fs;
     }
+    if let Some(l) = &mut v.log {
+        poll_log(c, l).await;
+    }
+}
+
+/// Appends the lines of an open log that arrived since the last poll (a few pages at most per poll).
+async fn poll_log(c: &mut crate::cli::Control, l: &mut LogPane) {
+    for _ in 0..4 {
+        let Ok(r) = c
+            .job_logs(pb::JobLogsRequest {
+                job_id: l.job_id.clone(),
+                after_seq: l.after,
+                limit: LOG_PANE_LINES as u32,
+            })
+            .await
+        else {
+            return;
+        };
+        let r = r.into_inner();
+        l.state = r.state;
+        if r.lines.is_empty() {
+            return;
+        }
+        for line in &r.lines {
+            l.after = l.after.max(line.seq);
+            if l.lines.len() == LOG_PANE_LINES {
+                l.lines.pop_front();
+            }
+            l.lines.push_back(crate::cli::format_log_line(line));
+        }
+    }
 }
 
 /// What a key did.
 enum Key {
     Quit,
+    /// Esc: closes an open log, else quits.
+    Back,
     Up,
     Down,
     Tab,
+    Log,
     Retry,
     Cancel,
 }
@@ -384,11 +525,13 @@ fn key_reader() -> tokio::sync::mpsc::Receiver<Key> {
                 continue;
             }
             let key = match k.code {
-                KeyCode::Char('q') | KeyCode::Esc => Key::Quit,
+                KeyCode::Char('q') => Key::Quit,
+                KeyCode::Esc => Key::Back,
                 KeyCode::Char('c') if k.modifiers.contains(KeyModifiers::CONTROL) => Key::Quit,
                 KeyCode::Up | KeyCode::Char('k') => Key::Up,
                 KeyCode::Down | KeyCode::Char('j') => Key::Down,
                 KeyCode::Tab => Key::Tab,
+                KeyCode::Char('L') | KeyCode::Char('l') | KeyCode::Enter => Key::Log,
                 KeyCode::Char('R') => Key::Retry,
                 KeyCode::Char('C') => Key::Cancel,
                 _ => continue,
@@ -434,21 +577,34 @@ async fn dashboard_loop(
             }
             k = keys.recv() => {
                 let Some(k) = k else { break };
-                let len = match v.focus {
-                    Focus::Stages => v.campaign.stages.len(),
-                    Focus::Workers => v.workers.len(),
-                };
+                let len = v.rows();
                 match k {
-                    Key::Quit => break,
+                    Key::Back | Key::Log if v.log.is_some() => v.log = None,
+                    Key::Quit | Key::Back => break,
                     Key::Up => v.selected = v.selected.saturating_sub(1),
                     Key::Down => v.selected = (v.selected + 1).min(len.saturating_sub(1)),
                     Key::Tab => {
-                        v.focus = match v.focus {
-                            Focus::Stages => Focus::Workers,
-                            Focus::Workers => Focus::Stages,
-                        };
+                        v.focus = v.focus.next();
                         v.selected = 0;
                     }
+                    Key::Log => match v.selected_job() {
+                        Some(j) => {
+                            let mut l = LogPane {
+                                job_id: j.id.clone(),
+                                kind: j.kind.clone(),
+                                state: j.state.clone(),
+                                ..Default::default()
+                            };
+                            poll_log(c, &mut l).await;
+                            v.log = Some(l);
+                            v.notice = None;
+                        }
+                        None => {
+                            v.notice = Some(
+                                "select a worker with a job or a failure (Tab) to open its log".into(),
+                            )
+                        }
+                    },
                     Key::Retry | Key::Cancel => {
                         let ch = if matches!(k, Key::Retry) { 'R' } else { 'C' };
                         if armed != Some(ch) {
@@ -602,6 +758,49 @@ mod tests {
             "{s}"
         );
         assert!(s.contains("120/180"), "{s}");
+    }
+
+    #[test]
+    fn an_open_log_shows_the_newest_lines_in_place_of_the_workers() {
+        let mut v = snapshot();
+        v.focus = Focus::Failures;
+        assert_eq!(
+            v.selected_job().map(|j| j.id.as_str()),
+            Some("f00dfeedbeef0000")
+        );
+        v.log = Some(LogPane {
+            job_id: "f00dfeedbeef0000".into(),
+            kind: "render".into(),
+            state: "failed".into(),
+            lines: (0..40)
+                .map(|i| format!("2026-12-17 10:00:{i:02} #1 info  frame {i}"))
+                .chain([
+                    "2026-12-17 10:01:00 #1 error job failed (fatal): lavapipe: device lost"
+                        .to_string(),
+                ])
+                .collect(),
+            after: 41,
+        });
+        let s = text(&v);
+        assert!(s.contains("log of f00dfeedbeef render (failed)"), "{s}");
+        assert!(
+            s.contains("job failed (fatal): lavapipe: device lost"),
+            "{s}"
+        );
+        assert!(s.contains("frame 39"), "the newest lines: {s}");
+        assert!(!s.contains("frame 0 "), "older lines scroll away: {s}");
+        assert!(
+            !s.contains("node-7"),
+            "the log takes the workers' place: {s}"
+        );
+        assert!(s.contains("L/Esc close the log"), "{s}");
+    }
+
+    #[test]
+    fn prefetched_leases_are_not_counted_as_busy_slots() {
+        let mut v = snapshot();
+        v.workers[0].leases = 4;
+        assert!(text(&v).contains("2/2 +2"), "{}", text(&v));
     }
 
     #[test]

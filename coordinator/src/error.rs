@@ -21,6 +21,18 @@ pub enum CoordError {
 /// argument would exceed the peer's header limit and take the whole connection down with it.
 pub const MAX_STATUS_MESSAGE: usize = 1024;
 
+/// `s` cut to at most `max` bytes, at a character boundary.
+pub fn cut(mut s: String, max: usize) -> String {
+    if s.len() > max {
+        let mut end = max;
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        s.truncate(end);
+    }
+    s
+}
+
 /// `msg`, cut to at most [`MAX_STATUS_MESSAGE`] bytes on a character boundary, saying how long it was.
 pub fn bounded(msg: String) -> String {
     if msg.len() <= MAX_STATUS_MESSAGE {

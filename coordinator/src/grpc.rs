@@ -5,7 +5,7 @@ use crate::error::CoordError;
 use crate::job::Artifact;
 use crate::owner::{Command, Failure, JobFilter, OwnerHandle, RegisterArgs};
 use crate::plan::plan;
-use crate::sched::{CompletionReport, Outcome, Resources};
+use crate::sched::{CompletionReport, LogLine, Outcome, Resources};
 use crate::spec::CampaignSpec;
 use cacti_proto::v1 as pb;
 use std::pin::Pin;
@@ -31,7 +31,12 @@ pub struct WorkerSvc {
 #[derive(Clone)]
 pub struct ControlSvc {
     pub owner: OwnerHandle,
+    /// Read side of the database, for the job logs.
+    pub store: crate::store::Store,
 }
+
+/// Most log lines one `JobLogs` answer carries.
+pub const MAX_LOG_PAGE: u32 = 10_000;
 
 fn bad(msg: impl Into<String>) -> Status {
     Status::invalid_argument(crate::error::bounded(msg.into()))
@@ -83,6 +88,30 @@ fn metrics(ms: Vec<pb::Metric>) -> Result<Vec<(String, i64, f64)>, Status> {
                 )));
             }
             Ok((m.name, m.step, m.value))
+        })
+        .collect()
+}
+
+/// A job's log lines off the wire: a known level, a time, the message cut to the bound (by the scheduler).
+fn log_lines(ls: Vec<pb::LogLine>) -> Result<Vec<LogLine>, Status> {
+    ls.into_iter()
+        .map(|l| {
+            let level = match l.level.as_str() {
+                "error" => "error",
+                "warn" => "warn",
+                "info" => "info",
+                other => {
+                    return Err(bad(format!(
+                        "log line level `{}`: expected error, warn or info",
+                        crate::error::cut(other.to_string(), 32)
+                    )));
+                }
+            };
+            Ok(LogLine {
+                unix_ms: l.unix_ms.min(i64::MAX as u64) as i64,
+                level,
+                message: l.message,
+            })
         })
         .collect()
 }
@@ -203,6 +232,7 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
         let r = req.into_inner();
         let worker = worker_id(&r.worker_id)?;
         let mut progress = Vec::with_capacity(r.progress.len());
+        let mut logs = Vec::new();
         for p in r.progress {
             let (job, attempt) = token(p.token)?;
             let fraction = if p.fraction.is_finite() {
@@ -210,6 +240,9 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
             } else {
                 0.0
             };
+            if !p.logs.is_empty() {
+                logs.push((job.clone(), attempt, log_lines(p.logs)?));
+            }
             progress.push((job, attempt, fraction, metrics(p.metrics)?));
         }
         let (revoked, deadline) = self
@@ -217,6 +250,7 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
             .call(|reply| Command::Heartbeat {
                 worker,
                 progress,
+                logs,
                 reply,
             })
             .await?;
@@ -268,6 +302,7 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
                 } else {
                     0.0
                 },
+                logs: log_lines(c.logs)?,
             });
         }
         let os = self
@@ -293,13 +328,28 @@ impl pb::worker_service_server::WorkerService for WorkerSvc {
         let mut failures = Vec::with_capacity(r.failures.len());
         for f in r.failures {
             let (job_id, attempt) = token(f.token)?;
-            let mut error = f.error;
-            error.truncate(8 * 1024);
+            let error = crate::error::cut(f.error, 8 * 1024);
+            if let Some(bad_sha) = f
+                .lost_inputs
+                .iter()
+                .find(|h| h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()))
+            {
+                return Err(bad(format!(
+                    "lost input `{}` of job {job_id}: sha256 must be 64 hex digits",
+                    crate::error::cut(bad_sha.clone(), 80)
+                )));
+            }
             failures.push(Failure {
                 job_id,
                 attempt,
                 error,
                 retryable: f.retryable,
+                logs: log_lines(f.logs)?,
+                lost_inputs: f
+                    .lost_inputs
+                    .into_iter()
+                    .map(|h| h.to_ascii_lowercase())
+                    .collect(),
             });
         }
         let os = self
@@ -497,5 +547,50 @@ impl pb::control_service_server::ControlService for ControlSvc {
             .call(|reply| Command::Retry { campaign, reply })
             .await?;
         Ok(Response::new(pb::RetryResponse { retried }))
+    }
+
+    async fn job_logs(
+        &self,
+        req: Request<pb::JobLogsRequest>,
+    ) -> Result<Response<pb::JobLogsResponse>, Status> {
+        let r = req.into_inner();
+        if r.job_id.is_empty() || r.job_id.len() > 128 {
+            return Err(bad("job_logs needs a job id (1 to 128 characters)"));
+        }
+        let after = i64::try_from(r.after_seq)
+            .map_err(|_| bad(format!("after_seq {} is out of range", r.after_seq)))?;
+        let limit = match r.limit {
+            0 => 1000,
+            n => n.min(MAX_LOG_PAGE),
+        };
+        let job = r.job_id;
+        // the state first: a follower that sees it final and then no more lines has every line
+        let info = self
+            .owner
+            .call(|reply| Command::JobLog { job, reply })
+            .await?;
+        let lines = self
+            .store
+            .job_logs(&info.job_id, after, limit as i64)
+            .await
+            .map_err(CoordError::from)?;
+        Ok(Response::new(pb::JobLogsResponse {
+            job_id: info.job_id,
+            state: info.state.to_string(),
+            finished: info.finished,
+            dropped: info.dropped,
+            lines: lines
+                .into_iter()
+                .map(|l| pb::JobLogLine {
+                    seq: l.seq as u64,
+                    attempt: l.attempt as u32,
+                    line: Some(pb::LogLine {
+                        unix_ms: l.ts_ms.max(0) as u64,
+                        level: l.level,
+                        message: l.message,
+                    }),
+                })
+                .collect(),
+        }))
     }
 }

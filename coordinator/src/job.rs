@@ -201,4 +201,7 @@ pub struct Job {
     pub result: Option<Arc<str>>,
     pub artifacts: Vec<Artifact>,
     pub busy_s: f64,
+    /// Log lines kept for this job since the coordinator started, and those refused over the bound.
+    pub log_lines: u32,
+    pub log_dropped: u32,
 }

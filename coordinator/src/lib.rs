@@ -5,6 +5,7 @@ pub mod bench;
 pub mod cli;
 pub mod dash;
 pub mod error;
+pub mod fleet;
 pub mod grpc;
 pub mod job;
 pub mod metrics;
@@ -16,6 +17,8 @@ pub mod render;
 pub mod report;
 pub mod restore;
 pub mod sched;
+#[cfg(test)]
+mod sched_recovery_tests;
 #[cfg(test)]
 mod sched_tests;
 pub mod server;

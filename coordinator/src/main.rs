@@ -140,6 +140,14 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// A job's log: its warnings, errors and progress messages, as its workers sent them.
+    Logs {
+        /// Job id or unique id prefix (at least 6 characters).
+        job: String,
+        /// Keep printing new lines until the job is finished.
+        #[arg(long, short = 'f')]
+        follow: bool,
+    },
     /// Cancel every unfinished job of a campaign.
     Cancel { campaign: String },
     /// Run failed, skipped and cancelled jobs of a campaign again.
@@ -338,6 +346,7 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             json,
         } => cacti_coordinator::report::report(&mut connect()?, &campaign, out, json).await,
         Cmd::Experts { campaign, json } => cli::experts(&mut connect()?, &campaign, json).await,
+        Cmd::Logs { job, follow } => cli::logs(&mut connect()?, &job, follow).await,
         Cmd::Cancel { campaign } => {
             let r = connect()?
                 .cancel(cacti_proto::v1::CancelRequest {

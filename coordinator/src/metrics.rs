@@ -38,6 +38,7 @@ pub struct Metrics {
     pub stale_reports: Counter,
     pub artifact_bytes: Counter,
     pub artifacts: Counter,
+    pub disk_full_waits: Counter,
     jobs: Family<Labels, Gauge>,
     queue: Family<Labels, Gauge>,
     workers_alive: Gauge,
@@ -71,6 +72,7 @@ impl Metrics {
             stale_reports: Counter::default(),
             artifact_bytes: Counter::default(),
             artifacts: Counter::default(),
+            disk_full_waits: Counter::default(),
             jobs: Family::default(),
             queue: Family::default(),
             workers_alive: Gauge::default(),
@@ -128,6 +130,11 @@ impl Metrics {
             m.artifact_bytes.clone(),
         );
         r.register("artifacts", "Artifacts recorded", m.artifacts.clone());
+        r.register(
+            "db_disk_full_waits",
+            "Seconds the database writer waited with a commit held because the disk was full",
+            m.disk_full_waits.clone(),
+        );
         r.register(
             "jobs",
             "Jobs by kind and state (a job shared by campaigns counts once)",

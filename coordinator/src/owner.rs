@@ -8,7 +8,7 @@ use crate::plan::Plan;
 use crate::plan::TRAIN_EXPERT;
 use crate::records::{ExpertRow, Write};
 use crate::sched::{
-    CompletionReport, Grant, Outcome, Resources, Scheduler, SubmitResult, WorkerState,
+    CompletionReport, Grant, LogLine, Outcome, Resources, Scheduler, SubmitResult, WorkerState,
 };
 use crate::store::{Commit, Writer};
 use cacti_proto::v1 as pb;
@@ -52,6 +52,17 @@ pub struct Failure {
     pub attempt: u32,
     pub error: String,
     pub retryable: bool,
+    pub logs: Vec<LogLine>,
+    /// Inputs the worker found gone or corrupt in the store (sha256).
+    pub lost_inputs: Vec<String>,
+}
+
+/// What `JobLogs` needs from the owner: the job's full id, its state, whether that is final, lines dropped.
+pub struct JobLogInfo {
+    pub job_id: String,
+    pub state: &'static str,
+    pub finished: bool,
+    pub dropped: u64,
 }
 
 pub struct JobFilter {
@@ -79,6 +90,8 @@ pub enum Command {
     Heartbeat {
         worker: String,
         progress: Vec<ProgressReport>,
+        /// (job, attempt, lines) per lease that sent log lines
+        logs: Vec<(String, u32, Vec<LogLine>)>,
         reply: Reply<(Vec<(String, u32)>, i64)>,
     },
     Complete {
@@ -123,6 +136,11 @@ pub enum Command {
     },
     Metrics {
         reply: Reply<crate::metrics::Snapshot>,
+    },
+    /// Resolves a job id (or unique prefix) for `JobLogs`.
+    JobLog {
+        job: String,
+        reply: Reply<JobLogInfo>,
     },
 }
 
@@ -328,11 +346,15 @@ impl Owner {
             Command::Heartbeat {
                 worker,
                 progress,
+                logs,
                 reply,
             } => {
-                let r = self
-                    .worker(&worker)
-                    .map(|wx| self.sched.heartbeat(wx, &progress, now));
+                let r = self.worker(&worker).map(|wx| {
+                    for (job, attempt, lines) in logs {
+                        self.sched.append_logs(wx, &job, attempt, lines);
+                    }
+                    self.sched.heartbeat(wx, &progress, now)
+                });
                 // heartbeats change nothing that must be durable first: answer without waiting for a commit
                 let _ = reply.send(r.map(|value| Durable {
                     value,
@@ -348,7 +370,9 @@ impl Owner {
                 let r = self.worker(&worker).map(|wx| {
                     reports
                         .into_iter()
-                        .map(|rep| {
+                        .map(|mut rep| {
+                            let lines = std::mem::take(&mut rep.logs);
+                            self.sched.append_logs(wx, &rep.job_id, rep.attempt, lines);
                             let is_expert = expert_kind.is_some()
                                 && self.sched.job_ix(&rep.job_id).is_some_and(|ix| {
                                     Some(self.sched.jobs[ix as usize].kind) == expert_kind
@@ -378,8 +402,20 @@ impl Owner {
                     failures
                         .into_iter()
                         .map(|f| {
-                            self.sched
-                                .fail(wx, &f.job_id, f.attempt, f.error, f.retryable, now)
+                            self.sched.append_logs(wx, &f.job_id, f.attempt, f.logs);
+                            if f.retryable && !f.lost_inputs.is_empty() {
+                                self.sched.fail_lost_inputs(
+                                    wx,
+                                    &f.job_id,
+                                    f.attempt,
+                                    f.error,
+                                    &f.lost_inputs,
+                                    now,
+                                )
+                            } else {
+                                self.sched
+                                    .fail(wx, &f.job_id, f.attempt, f.error, f.retryable, now)
+                            }
                         })
                         .collect::<Vec<_>>()
                 });
@@ -415,6 +451,13 @@ impl Owner {
                 tracing::info!(campaign = %r.campaign_id, created = r.created, jobs = r.jobs_total, new = r.jobs_new, "campaign submitted");
                 self.dirty = true;
                 self.reply(reply, Ok(r));
+            }
+            Command::JobLog { job, reply } => {
+                let r = self.job_log_info(&job);
+                let _ = reply.send(r.map(|value| Durable {
+                    value,
+                    commit: None,
+                }));
             }
             Command::Metrics { reply } => {
                 let value = self.sched.metrics_snapshot();
@@ -457,6 +500,48 @@ impl Owner {
                 self.reply(reply, r);
             }
         }
+    }
+
+    /// Finds a job by id or unique id prefix (at least 6 characters) and says where its log stands.
+    fn job_log_info(&self, job: &str) -> Result<JobLogInfo, CoordError> {
+        let ix = match self.sched.job_ix(job) {
+            Some(ix) => ix,
+            None if job.len() >= 6 => {
+                let mut found = self
+                    .sched
+                    .by_id
+                    .iter()
+                    .filter(|(id, _)| id.starts_with(job))
+                    .map(|(_, &ix)| ix);
+                match (found.next(), found.next()) {
+                    (Some(ix), None) => ix,
+                    (Some(_), Some(_)) => {
+                        return Err(CoordError::InvalidArgument(format!(
+                            "job id prefix `{job}` matches more than one job; give more of it"
+                        )));
+                    }
+                    _ => {
+                        return Err(CoordError::NotFound {
+                            what: "job",
+                            id: job.to_string(),
+                        });
+                    }
+                }
+            }
+            None => {
+                return Err(CoordError::NotFound {
+                    what: "job (a prefix needs at least 6 characters)",
+                    id: job.to_string(),
+                });
+            }
+        };
+        let j = &self.sched.jobs[ix as usize];
+        Ok(JobLogInfo {
+            job_id: j.id.to_string(),
+            state: j.state.name(),
+            finished: j.state.is_terminal(),
+            dropped: j.log_dropped as u64,
+        })
     }
 
     /// Finds a campaign by id, unique id prefix, or unique name.

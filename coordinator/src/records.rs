@@ -23,6 +23,7 @@ pub enum Write {
     Artifact(ArtifactRow),
     Metric(MetricRow),
     Expert(ExpertRow),
+    Log(LogRow),
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -128,6 +129,16 @@ pub struct ArtifactRow {
     pub producer_job: String,
     pub name: String,
     pub created_ms: i64,
+}
+
+/// One line of a job's log (`job_logs`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogRow {
+    pub job_id: String,
+    pub attempt: i64,
+    pub ts_ms: i64,
+    pub level: &'static str,
+    pub message: String,
 }
 
 #[derive(Debug, Clone, PartialEq)]

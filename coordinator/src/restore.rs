@@ -156,6 +156,8 @@ impl Scheduler {
                     })
                     .collect(),
                 busy_s: st.busy_s,
+                log_lines: 0,
+                log_dropped: 0,
             });
             s.by_id.insert(id, ix);
             s.requeue_restored(ix);

@@ -178,6 +178,19 @@ pub struct SubmitResult {
     pub jobs_new: u64,
 }
 
+/// Log lines kept per job (per coordinator run); more are counted as dropped.
+pub const MAX_LOG_LINES: u32 = 2000;
+/// Longer log lines are cut.
+pub const MAX_LOG_LINE_BYTES: usize = 1024;
+
+/// One line of a job's log as a worker reported it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogLine {
+    pub unix_ms: i64,
+    pub level: &'static str,
+    pub message: String,
+}
+
 /// What a worker reports when a job finished.
 #[derive(Debug, Clone)]
 pub struct CompletionReport {
@@ -188,6 +201,7 @@ pub struct CompletionReport {
     pub artifacts: Vec<Artifact>,
     pub metrics: Vec<(String, i64, f64)>,
     pub busy_s: f64,
+    pub logs: Vec<LogLine>,
 }
 
 pub struct Scheduler {
@@ -633,6 +647,8 @@ impl Scheduler {
             result: None,
             artifacts: Vec::new(),
             busy_s: 0.0,
+            log_lines: 0,
+            log_dropped: 0,
         });
         self.by_id.insert(id, ix);
         self.out.push(Write::JobDef(JobDefRow {
@@ -947,6 +963,145 @@ impl Scheduler {
         );
         self.end_attempt_unsuccessfully(ix, error, retryable, now);
         Outcome::Accepted
+    }
+
+    /// Appends log lines a worker sent for a lease it holds (with a heartbeat, completion or failure); lines of a
+    /// lease that is not current are dropped with it. At most [`MAX_LOG_LINES`] lines are kept per job, each cut to
+    /// [`MAX_LOG_LINE_BYTES`]; the rest are counted as dropped.
+    pub fn append_logs(
+        &mut self,
+        wx: WorkerIx,
+        job_id: &str,
+        attempt: u32,
+        lines: Vec<LogLine>,
+    ) -> Outcome {
+        let ix = match self.current_lease(wx, job_id, attempt) {
+            Ok((ix, _)) => ix,
+            Err(o) => return o,
+        };
+        for l in lines {
+            let job = &mut self.jobs[ix as usize];
+            if job.log_lines >= MAX_LOG_LINES {
+                job.log_dropped = job.log_dropped.saturating_add(1);
+                continue;
+            }
+            job.log_lines += 1;
+            self.out.push(Write::Log(LogRow {
+                job_id: job_id.to_string(),
+                attempt: attempt as i64,
+                ts_ms: l.unix_ms,
+                level: l.level,
+                message: crate::error::cut(l.message, MAX_LOG_LINE_BYTES),
+            }));
+        }
+        Outcome::Accepted
+    }
+
+    /// A job could not read some of its inputs: their stored objects are gone, or their bytes no longer match their
+    /// hash. The dependencies that produced them run again (charged as an attempt of theirs, so a store that keeps
+    /// losing an artifact ends in a failure, not a loop) and the job waits for them; its own attempt is not charged.
+    /// Lost hashes that none of its dependencies produced make it an ordinary retryable failure.
+    pub fn fail_lost_inputs(
+        &mut self,
+        wx: WorkerIx,
+        job_id: &str,
+        attempt: u32,
+        error: String,
+        lost: &[String],
+        now: Instant,
+    ) -> Outcome {
+        let ix = match self.current_lease(wx, job_id, attempt) {
+            Ok((ix, _)) => ix,
+            Err(o) => return o,
+        };
+        let deps = self.jobs[ix as usize].deps.clone();
+        let producers: Vec<JobIx> = deps
+            .iter()
+            .copied()
+            .filter(|&d| {
+                self.jobs[d as usize]
+                    .artifacts
+                    .iter()
+                    .any(|a| lost.contains(&a.sha256))
+            })
+            .collect();
+        if producers.is_empty() {
+            return self.fail(wx, job_id, attempt, error, true, now);
+        }
+        self.touch_worker(wx, now);
+        let lease = match &self.jobs[ix as usize].state {
+            JobState::Leased(l) => l.clone(),
+            _ => return Outcome::Stale,
+        };
+        self.attempt_ended(ix, &lease, "inputs_lost", Some(error.clone()), now);
+        self.job_event(ix, now, "inputs_lost", Some(attempt), Some(error));
+        let consumer = self.jobs[ix as usize].id.to_string();
+        for p in producers {
+            self.reproduce(p, &consumer, now);
+        }
+        let job = &mut self.jobs[ix as usize];
+        job.tries = job.tries.saturating_sub(1);
+        match self.resolve(&deps) {
+            JobState::Ready => self.make_ready(ix, now),
+            next @ JobState::Blocked { .. } => {
+                self.set_state(ix, next, now);
+                self.persist_state(ix, now);
+            }
+            next => {
+                self.set_state(ix, next, now);
+                self.persist_state(ix, now);
+                self.on_terminal(ix, now);
+            }
+        }
+        Outcome::Accepted
+    }
+
+    /// Runs a succeeded job again because its outputs were lost; its waiting dependents wait for it once more.
+    fn reproduce(&mut self, p: JobIx, consumer: &str, now: Instant) {
+        let JobState::Succeeded { attempt, .. } = self.jobs[p as usize].state else {
+            return; // already running again (another consumer reported it first) or ended otherwise
+        };
+        let job = &self.jobs[p as usize];
+        if job.tries >= job.max_attempts {
+            let error: Arc<str> = format!(
+                "its output artifacts were lost (reported by job {consumer}) and its {} attempts are used up",
+                job.max_attempts
+            )
+            .into();
+            self.set_state(
+                p,
+                JobState::Failed {
+                    attempt,
+                    error: error.clone(),
+                },
+                now,
+            );
+            self.persist_state(p, now);
+            self.job_event(p, now, "failed", Some(attempt), Some(error.to_string()));
+            self.on_terminal(p, now);
+            return;
+        }
+        self.make_ready(p, now);
+        self.job_event(
+            p,
+            now,
+            "reproduce",
+            Some(attempt),
+            Some(format!("output artifacts lost, reported by job {consumer}")),
+        );
+        for k in self.jobs[p as usize].dependents.clone() {
+            let next = match self.jobs[k as usize].state {
+                JobState::Blocked { waiting } => JobState::Blocked {
+                    waiting: waiting + 1,
+                },
+                JobState::Ready | JobState::Backoff { .. } => {
+                    self.resolve(&self.jobs[k as usize].deps.clone())
+                }
+                _ => continue,
+            };
+            self.set_state(k, next, now);
+            self.persist_state(k, now);
+        }
     }
 
     /// A worker gives a job back unfinished (shutdown): it is ready again at once and the attempt is not charged.

@@ -49,6 +49,7 @@ fn done(job: &str, attempt: u32, result: serde_json::Value) -> CompletionReport 
         artifacts: vec![],
         metrics: vec![],
         busy_s: 0.0,
+        logs: vec![],
     }
 }
 

@@ -208,6 +208,7 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
     .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let control = pb::control_service_server::ControlServiceServer::new(ControlSvc {
         owner: owner.clone(),
+        store: store.clone(),
     })
     .max_decoding_message_size(MAX_MESSAGE_BYTES)
     .max_encoding_message_size(MAX_MESSAGE_BYTES);

@@ -31,6 +31,24 @@ pub enum StoreError {
     Backup { path: String, detail: String },
 }
 
+impl StoreError {
+    /// The disk under the database is full (SQLITE_FULL, or ENOSPC from the file system): a commit can succeed
+    /// once space returns, so the writer waits and tries the same transaction again instead of giving up.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            StoreError::Sql(sqlx::Error::Database(d)) => {
+                // extended result codes keep the primary code in the low byte
+                d.code()
+                    .and_then(|c| c.parse::<i64>().ok())
+                    .is_some_and(|c| c & 0xff == 13)
+                    || d.message().contains("database or disk is full")
+            }
+            StoreError::Sql(sqlx::Error::Io(e)) => e.raw_os_error() == Some(28),
+            _ => false,
+        }
+    }
+}
+
 /// Writes a consistent copy of the database at `db` to `out` (`VACUUM INTO`: one read transaction, so it is safe
 /// while a coordinator serves from `db` and writes go on; the copy is compact and has no WAL). `out` must not exist.
 /// Returns the copy's size in bytes.
@@ -86,6 +104,16 @@ pub struct Store {
     pool: SqlitePool,
     checkpoint_pool: SqlitePool,
     wal: std::sync::Arc<WalCounters>,
+}
+
+/// A log line as read back from `job_logs`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredLogLine {
+    pub seq: i64,
+    pub attempt: i64,
+    pub ts_ms: i64,
+    pub level: String,
+    pub message: String,
 }
 
 /// Past this size the checkpointer truncates the WAL even while the writer is busy.
@@ -267,6 +295,33 @@ impl Store {
         Ok(())
     }
 
+    /// The committed log lines of a job after sequence number `after`, oldest first, at most `limit`.
+    pub async fn job_logs(
+        &self,
+        job_id: &str,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<StoredLogLine>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT seq, attempt, ts_ms, level, message FROM job_logs WHERE job_id = ? AND seq > ? ORDER BY seq LIMIT ?",
+        )
+        .bind(job_id)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .iter()
+            .map(|r| StoredLogLine {
+                seq: r.get(0),
+                attempt: r.get(1),
+                ts_ms: r.get(2),
+                level: r.get(3),
+                message: r.get(4),
+            })
+            .collect())
+    }
+
     /// A fingerprint of every table's content, to prove that refused input changed nothing.
     pub async fn row_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
         let mut out = Vec::new();
@@ -282,6 +337,7 @@ impl Store {
             "artifacts",
             "metrics",
             "events",
+            "job_logs",
         ] {
             let sql = format!("SELECT COUNT(*) FROM {t}");
             let n: i64 = sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -340,6 +396,7 @@ async fn write_all(
         vec![],
     );
     let mut experts = vec![];
+    let mut logs = vec![];
     for w in writes {
         match w {
             Write::Campaign(r) => camps.push(r),
@@ -353,6 +410,7 @@ async fn write_all(
             Write::Artifact(r) => arts.push(r),
             Write::Metric(r) => metrics.push(r),
             Write::Expert(r) => experts.push(r),
+            Write::Log(r) => logs.push(r),
         }
     }
     // order: parents before children, so the database is consistent at every commit
@@ -463,6 +521,21 @@ async fn write_all(
     .await?;
     insert_rows(
         tx,
+        "INSERT INTO job_logs (job_id, attempt, ts_ms, level, message) ",
+        "",
+        5,
+        &logs,
+        |b, r: &LogRow| {
+            b.push_bind(r.job_id.clone())
+                .push_bind(r.attempt)
+                .push_bind(r.ts_ms)
+                .push_bind(r.level)
+                .push_bind(r.message.clone());
+        },
+    )
+    .await?;
+    insert_rows(
+        tx,
         "INSERT INTO events (ts_ms, job_id, campaign_id, kind, attempt, worker_id, detail) ",
         "",
         7,
@@ -536,8 +609,9 @@ pub struct WriterStats {
     pub rows: u64,
 }
 
-/// Starts the one writer task. A failed commit is fatal: the coordinator's memory is then ahead of its
-/// database, so the process exits and a restart rebuilds from what was committed.
+/// Starts the one writer task. A commit that fails because the disk is full is tried again every second until
+/// it succeeds (its acknowledgements wait). Any other failed commit is fatal: the coordinator's memory is then
+/// ahead of its database, so the process exits and a restart rebuilds from what was committed.
 pub fn spawn_writer(
     store: Store,
     metrics: std::sync::Arc<crate::metrics::Metrics>,
@@ -555,11 +629,32 @@ pub fn spawn_writer(
                 writes.append(&mut b.writes);
             }
             let t = std::time::Instant::now();
-            let result = if writes.is_empty() {
+            let mut result = if writes.is_empty() {
                 Ok(())
             } else {
                 store.write(&writes).await
             };
+            // a full disk: nothing of this group is acknowledged yet (the acks wait), so wait for space and commit
+            // the same group again; callers see their calls time out and retry, and nothing acknowledged is lost
+            let mut waited = 0u32;
+            while let Err(e) = &result
+                && e.is_disk_full()
+            {
+                if waited % 30 == 0 {
+                    tracing::error!(error = %e, rows = writes.len(), waiting_s = waited, "database disk is full; holding this commit and its acknowledgements, retrying every second until space returns");
+                }
+                metrics.disk_full_waits.inc();
+                tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                waited += 1;
+                result = store.write(&writes).await;
+                if result.is_ok() {
+                    tracing::info!(
+                        rows = writes.len(),
+                        waited_s = waited,
+                        "database disk has space again; commit done"
+                    );
+                }
+            }
             if result.is_ok() && !writes.is_empty() {
                 metrics.observe_commit(&writes, t.elapsed().as_secs_f64());
             }

@@ -1,6 +1,10 @@
 # The coordinator as a single-replica StatefulSet (SQLite on a persistent volume) and workers as a Deployment.
 # The token lives in a Secret: kubectl create secret generic cacti-token --from-literal=token=$(openssl rand -hex 32)
-# Artifacts: set --artifacts to an s3:// URL (AWS_* variables from a Secret) so workers on any node can read them.
+# Artifacts: set --artifacts to an s3:// URL so workers on any node can read them; the coordinator and workers take
+# the AWS_* variables from the Secret cacti-s3 when there is one (optional: node or pod roles work without it):
+#   kubectl create secret generic cacti-s3 --from-literal=AWS_ACCESS_KEY_ID=... --from-literal=AWS_SECRET_ACCESS_KEY=... \
+#     --from-literal=AWS_REGION=... [--from-literal=AWS_ENDPOINT=https://... for a non-AWS S3 API]
+# Check with: bash deploy/k8s/validate.sh (schemas of Kubernetes 1.30, strict).
 apiVersion: v1
 kind: Service
 metadata: { name: cacti-coordinator }
@@ -26,6 +30,7 @@ spec:
           env:
             - name: CACTI_TOKEN
               valueFrom: { secretKeyRef: { name: cacti-token, key: token } }
+          envFrom: [{ secretRef: { name: cacti-s3, optional: true } }]
           ports: [{ containerPort: 7070, name: grpc }, { containerPort: 9464, name: metrics }]
           volumeMounts: [{ name: data, mountPath: /data }]
           readinessProbe:
@@ -52,4 +57,5 @@ spec:
           env:
             - name: CACTI_TOKEN
               valueFrom: { secretKeyRef: { name: cacti-token, key: token } }
+          envFrom: [{ secretRef: { name: cacti-s3, optional: true } }]
           resources: { requests: { cpu: "8", memory: 8Gi } }

@@ -595,3 +595,45 @@ fn moco_steps_lower_the_loss() {
         "{err}"
     );
 }
+
+/// At the campaign's frame sizes and batch sizes (the embed job's groups of 64, the eval job's one frame per episode
+/// and camera), a frame's embedding does not depend on the frames embedded with it, in any rayon pool size.
+#[test]
+fn embeddings_do_not_depend_on_the_batch_at_campaign_sizes() {
+    for (h, n) in [(64usize, 40usize), (128, 24)] {
+        let enc = Encoder::random(Arch::Small, 7);
+        let f = frames(n, h, h, 9);
+        let fb = h * h * 3;
+        let dim = enc.dim();
+        for threads in [1usize, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut all = vec![0.0; n * dim];
+            pool.install(|| enc.embed(&f, n, h, h, &mut all)).unwrap();
+            for chunk in [1usize, 7, 20] {
+                for start in (0..n).step_by(chunk) {
+                    let m = chunk.min(n - start);
+                    let mut part = vec![0.0; m * dim];
+                    pool.install(|| {
+                        enc.embed(&f[start * fb..(start + m) * fb], m, h, h, &mut part)
+                    })
+                    .unwrap();
+                    for (k, (x, y)) in part
+                        .iter()
+                        .zip(&all[start * dim..(start + m) * dim])
+                        .enumerate()
+                    {
+                        assert!(
+                            (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                            "{h}px, {threads} threads, chunks of {chunk}: frame {} dim {}: {x} vs {y}",
+                            start + k / dim,
+                            k % dim
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

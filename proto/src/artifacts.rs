@@ -29,12 +29,32 @@ pub struct Artifacts {
 pub struct ArtifactError {
     pub what: String,
     pub detail: String,
+    /// The stored object is gone, or its bytes do not hash to its name: only producing it again helps (as opposed
+    /// to a transfer that may work when retried).
+    pub lost: bool,
 }
 
 fn err(what: impl Into<String>, detail: impl ToString) -> ArtifactError {
     ArtifactError {
         what: what.into(),
         detail: detail.to_string(),
+        lost: false,
+    }
+}
+
+impl ArtifactError {
+    /// The store has no room (ENOSPC under a file:// store, a quota or "no space" answer from a remote one):
+    /// retrying the same upload can succeed once space returns.
+    pub fn is_storage_full(&self) -> bool {
+        let d = self.detail.to_ascii_lowercase();
+        d.contains("no space left") || d.contains("os error 28") || d.contains("quotaexceeded")
+    }
+}
+
+fn lost(what: impl Into<String>, detail: impl ToString) -> ArtifactError {
+    ArtifactError {
+        lost: true,
+        ..err(what, detail)
     }
 }
 
@@ -67,21 +87,21 @@ impl Artifacts {
     }
 
     /// Uploads bytes under their hash (a no-op when the object is already there) and returns the reference.
-    pub async fn put(
+    pub async fn put<B: AsRef<[u8]> + Into<PutPayload>>(
         &self,
         store_url: &str,
         name: &str,
-        bytes: Vec<u8>,
+        bytes: B,
     ) -> Result<ArtifactRef, ArtifactError> {
-        let sha = sha256_hex(&bytes);
-        let size = bytes.len() as u64;
+        let sha = sha256_hex(bytes.as_ref());
+        let size = bytes.as_ref().len() as u64;
         let (store, prefix) = self.store(store_url)?;
         let key = StorePath::from(
             format!("{}/cas/{}/{}", prefix.as_ref(), &sha[..2], sha).trim_start_matches('/'),
         );
         if store.head(&key).await.is_err() {
             store
-                .put(&key, PutPayload::from(bytes))
+                .put(&key, bytes.into())
                 .await
                 .map_err(|e| err(format!("upload of {name}"), e))?;
         }
@@ -113,18 +133,31 @@ impl Artifacts {
         let url = url::Url::parse(&a.uri).map_err(|e| err(format!("uri `{}`", a.uri), e))?;
         let (store, key) = object_store::parse_url_opts(&url, std::env::vars())
             .map_err(|e| err(format!("uri `{}`", a.uri), e))?;
-        let bytes = store
-            .get(&key)
-            .await
-            .map_err(|e| err(format!("download of {}", a.uri), e))?
-            .bytes()
-            .await
-            .map_err(|e| err(format!("download of {}", a.uri), e))?;
+        let bytes = match store.get(&key).await {
+            Ok(r) => r
+                .bytes()
+                .await
+                .map_err(|e| err(format!("download of {}", a.uri), e))?,
+            Err(object_store::Error::NotFound { .. }) => {
+                return Err(lost(format!("{} ({})", a.name, a.uri), "not in the store"));
+            }
+            Err(e) => return Err(err(format!("download of {}", a.uri), e)),
+        };
         let got = sha256_hex(&bytes);
         if got != a.sha256 {
-            return Err(err(
+            // content-addressed: an object whose bytes do not hash to its name is garbage; delete it so that the
+            // producer's next upload writes it again instead of finding it there
+            let removed = if key.filename() == Some(got.as_str()) {
+                "the object is intact: the reference is wrong" // its bytes do hash to its name
+            } else {
+                match store.delete(&key).await {
+                    Ok(()) => "removed from the store",
+                    Err(_) => "could not be removed from the store",
+                }
+            };
+            return Err(lost(
                 format!("{} ({})", a.name, a.uri),
-                format!("hash mismatch: expected {}, got {got}", a.sha256),
+                format!("hash mismatch: expected {}, got {got}; {removed}", a.sha256),
             ));
         }
         write_atomically(&path, &bytes)
@@ -154,10 +187,41 @@ mod tests {
         assert_eq!(r.sha256, sha256_hex(b"hello"));
         let f = a.get(&r).await.unwrap();
         assert_eq!(std::fs::read(&f.path).unwrap(), b"hello");
-        // a corrupted object is refused
+        // a reference whose hash does not match the object is refused (and the intact object kept)
         let mut bad = r.clone();
         bad.sha256 = sha256_hex(b"other");
         let e = a.get(&bad).await.unwrap_err();
         assert!(e.to_string().contains("hash mismatch"), "{e}");
+        assert!(e.lost);
+        assert!(a.get(&r).await.is_ok(), "the intact object is still there");
+    }
+
+    /// A corrupted object is refused as lost and removed, so the producer's next upload writes it again; a deleted
+    /// one is lost too.
+    #[tokio::test]
+    async fn corrupted_and_deleted_objects_are_lost_and_can_be_produced_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let store_dir = dir.path().join("store");
+        std::fs::create_dir_all(&store_dir).unwrap();
+        let url = format!("file://{}", store_dir.display());
+        let a = Artifacts::new(dir.path().join("cache-a")).unwrap();
+        let r = a.put(&url, "blob", b"hello".to_vec()).await.unwrap();
+        let object = store_dir.join("cas").join(&r.sha256[..2]).join(&r.sha256);
+        std::fs::write(&object, b"hellO").unwrap();
+        let b = Artifacts::new(dir.path().join("cache-b")).unwrap();
+        let e = b.get(&r).await.unwrap_err();
+        assert!(
+            e.lost && e.to_string().contains("removed from the store"),
+            "{e}"
+        );
+        assert!(!object.exists(), "the corrupt object was removed");
+        let e = b.get(&r).await.unwrap_err();
+        assert!(e.lost && e.to_string().contains("not in the store"), "{e}");
+        // the producer runs again: its upload writes the object, and the reader gets it
+        a.put(&url, "blob", b"hello".to_vec()).await.unwrap();
+        assert_eq!(
+            std::fs::read(b.get(&r).await.unwrap().path).unwrap(),
+            b"hello"
+        );
     }
 }

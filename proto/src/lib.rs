@@ -208,16 +208,32 @@ pub mod common {
     /// Installs the log subscriber (RUST_LOG, default info) writing to stderr. Colour only when stderr is a
     /// terminal, so files and pipes get plain text.
     pub fn init_logging(format: LogFormat) {
+        init_logging_with(format, tracing_subscriber::layer::Identity::new());
+    }
+
+    /// As [`init_logging`], with one more layer that sees every event the filter lets through (the worker's job
+    /// log capture).
+    pub fn init_logging_with<L>(format: LogFormat, extra: L)
+    where
+        L: tracing_subscriber::Layer<tracing_subscriber::Registry> + Send + Sync + 'static,
+    {
         use std::io::IsTerminal;
+        use tracing_subscriber::prelude::*;
         let filter = tracing_subscriber::EnvFilter::try_from_default_env()
             .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-        let b = tracing_subscriber::fmt()
-            .with_env_filter(filter)
+        let fmt = tracing_subscriber::fmt::layer()
             .with_writer(std::io::stderr)
             .with_target(false);
+        let base = tracing_subscriber::registry().with(extra);
         let _ = match format {
-            LogFormat::Text => b.with_ansi(std::io::stderr().is_terminal()).try_init(),
-            LogFormat::Json => b.json().with_current_span(false).try_init(),
+            LogFormat::Text => base
+                .with(fmt.with_ansi(std::io::stderr().is_terminal()))
+                .with(filter)
+                .try_init(),
+            LogFormat::Json => base
+                .with(fmt.json().with_current_span(false))
+                .with(filter)
+                .try_init(),
         };
     }
 

@@ -169,3 +169,47 @@ fn bad_configurations_are_refused() {
         .is_err()
     );
 }
+
+/// A frame does not depend on the other frames of its submission (up to edge rounding): the eval job renders every episode of a pair (each
+/// with its own look and scene) in one batch, the render job one episode at a time, and both must give the same pixels.
+#[test]
+fn a_frame_is_the_same_alone_and_in_a_mixed_batch() {
+    let mut r = renderer();
+    let scenes: Vec<SceneDescription> = (0..3).map(|k| scene(Task::ALL[k * 4])).collect();
+    let looks = [
+        VisualParams::random(5),
+        VisualParams::canonical(),
+        VisualParams::random(9),
+    ];
+    let reqs: Vec<FrameRequest> = (0..3)
+        .flat_map(|k| {
+            let (scene, visual) = (&scenes[k], &looks[k]);
+            (0..2).map(move |camera| FrameRequest {
+                scene,
+                visual,
+                camera,
+            })
+        })
+        .collect();
+    let batch = r.render(&reqs).unwrap();
+    let fb = 96 * 96 * 3;
+    for (i, q) in reqs.iter().enumerate() {
+        let alone = r
+            .render(&[FrameRequest {
+                scene: q.scene,
+                visual: q.visual,
+                camera: q.camera,
+            }])
+            .unwrap();
+        // the frame's tile sits elsewhere in the atlas: rasterization may round a few edge pixels differently
+        let differ = alone
+            .iter()
+            .zip(&batch[i * fb..(i + 1) * fb])
+            .filter(|(a, b)| a.abs_diff(**b) > 8)
+            .count();
+        assert!(
+            differ * 1000 <= fb,
+            "frame {i}: {differ} of {fb} bytes differ from the batched frame"
+        );
+    }
+}

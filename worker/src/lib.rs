@@ -2,12 +2,18 @@
 
 pub mod artifacts;
 pub mod error;
+pub mod joblog;
 pub mod jobs;
 pub mod runtime;
 
 pub use runtime::{Summary, WorkerConfig, run};
 
 pub use cacti_proto::common::{LogFormat, init_logging, read_token, shutdown_signal};
+
+/// The worker's log subscriber: as the coordinator's, plus the capture of job threads' warnings into job logs.
+pub fn init_worker_logging(format: LogFormat) {
+    cacti_proto::common::init_logging_with(format, joblog::JobLogLayer);
+}
 
 pub mod bench;
 

@@ -92,7 +92,7 @@ fn hostname() -> String {
 fn main() -> ExitCode {
     cacti_worker::keep_freed_memory();
     let cli = Cli::parse();
-    cacti_worker::init_logging(cli.log_format);
+    cacti_worker::init_worker_logging(cli.log_format);
     if let Some(Cmd::Bench { what }) = cli.cmd {
         return match cacti_worker::bench::run(what) {
             Ok(()) => ExitCode::SUCCESS,

@@ -531,8 +531,10 @@ async fn execute_loop(
             let fail = |error: String, retryable: bool| {
                 Report::Failed(pb::Failure {
                     token: Some(token.clone()),
+                    logs: vec![failure_line(&error, retryable)],
                     error,
                     retryable,
+                    ..Default::default()
                 })
             };
             let params: serde_json::Value = match serde_json::from_str(&lease.params_json) {
@@ -549,7 +551,16 @@ async fn execute_loop(
             for a in &lease.inputs {
                 match shared.artifacts.get(a).await {
                     Ok(f) => inputs.push(f),
-                    Err(e) => return send_report(&shared, &reports, fail(e.to_string(), true)),
+                    Err(e) => {
+                        let mut r = fail(e.to_string(), true);
+                        if e.lost
+                            && let Report::Failed(f) = &mut r
+                        {
+                            tracing::warn!(job = %token.job_id, artifact = %a.sha256, error = %e, "input artifact lost: its producer must run again");
+                            f.lost_inputs.push(a.sha256.clone());
+                        }
+                        return send_report(&shared, &reports, r);
+                    }
                 }
             }
             if jobs::is_inline(&lease.kind) {
@@ -627,6 +638,7 @@ fn slot_loop(
             inputs: &job.inputs,
             threads: threads_per_slot(shared.cfg.slots),
         };
+        let _log = crate::joblog::enter(ctx.log_handle());
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             jobs::run(&job.lease.kind, &input, &ctx)
         }))
@@ -659,11 +671,16 @@ async fn finish(shared: &Shared, f: Finished) -> Option<Report> {
         .job_us
         .store(avg.max(1), std::sync::atomic::Ordering::Relaxed);
     let token = f.token;
+    let logs = final_logs(shared, &token);
     let fail = |error: String, retryable: bool| {
+        let mut logs = logs.clone();
+        logs.push(failure_line(&error, retryable));
         Report::Failed(pb::Failure {
             token: Some(token.clone()),
             error,
             retryable,
+            logs,
+            lost_inputs: Vec::new(),
         })
     };
     match f.outcome {
@@ -678,12 +695,39 @@ async fn finish(shared: &Shared, f: Finished) -> Option<Report> {
                 f.lease.artifact_store.clone()
             };
             let mut refs = Vec::with_capacity(out.artifacts.len());
+            let mut waits = Vec::new();
             for (name, bytes) in out.artifacts {
-                match shared.artifacts.put(&store, &name, bytes).await {
-                    Ok(r) => refs.push(r),
-                    Err(e) => return Some(fail(e.to_string(), true)),
+                let bytes = bytes::Bytes::from(bytes);
+                let mut waited = Duration::ZERO;
+                loop {
+                    match shared.artifacts.put(&store, &name, bytes.clone()).await {
+                        Ok(r) => {
+                            refs.push(r);
+                            break;
+                        }
+                        // a full store: the outputs wait here (the lease is still heartbeated) until space returns
+                        Err(e)
+                            if e.is_storage_full()
+                                && waited < STORE_FULL_MAX_WAIT
+                                && still_held(shared, &token) =>
+                        {
+                            if waited.is_zero() {
+                                tracing::warn!(job = %token.job_id, artifact = %name, error = %e, "artifact store is full; holding the job's outputs and retrying every 2 s");
+                                waits.push(pb::LogLine {
+                                    level: "warn".into(),
+                                    message: format!("artifact store is full, upload of {name} waiting for space: {e}"),
+                                    ..failure_line("", true)
+                                });
+                            }
+                            tokio::time::sleep(STORE_FULL_RETRY).await;
+                            waited += STORE_FULL_RETRY;
+                        }
+                        Err(e) => return Some(fail(e.to_string(), true)),
+                    }
                 }
             }
+            let mut logs = logs;
+            logs.extend(waits);
             Some(Report::Done(pb::Completion {
                 token: Some(token.clone()),
                 result_json: out.result.to_string(),
@@ -695,12 +739,79 @@ async fn finish(shared: &Shared, f: Finished) -> Option<Report> {
                     .map(|(name, step, value)| pb::Metric { name, step, value })
                     .collect(),
                 busy_seconds: f.busy,
+                logs,
             }))
         }
         Err(JobError::Cancelled) => None,
         Err(JobError::Retryable(e)) => Some(fail(e, true)),
         Err(JobError::Fatal(e)) => Some(fail(e, false)),
     }
+}
+
+/// How often, and how long at most, a finished job's upload is tried again while the artifact store is full.
+const STORE_FULL_RETRY: Duration = Duration::from_secs(2);
+const STORE_FULL_MAX_WAIT: Duration = Duration::from_secs(600);
+
+/// Whether this worker still holds the lease (not revoked, not given back).
+fn still_held(shared: &Shared, token: &pb::LeaseToken) -> bool {
+    shared
+        .lock_held()
+        .get(&token.job_id)
+        .is_some_and(|h| h.attempt == token.attempt)
+}
+
+/// The last line of a failed attempt's log: its error.
+fn failure_line(error: &str, retryable: bool) -> pb::LogLine {
+    let unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0);
+    let how = if retryable {
+        "will be retried"
+    } else {
+        "fatal"
+    };
+    pb::LogLine {
+        unix_ms,
+        level: "error".into(),
+        message: format!("job failed ({how}): {error}"),
+    }
+}
+
+fn wire_lines(lines: Vec<crate::jobs::LogLine>) -> Vec<pb::LogLine> {
+    lines
+        .into_iter()
+        .map(|l| pb::LogLine {
+            unix_ms: l.unix_ms,
+            level: l.level.to_string(),
+            message: l.message,
+        })
+        .collect()
+}
+
+/// The log lines of a finished job not yet sent, for its completion or failure.
+fn final_logs(shared: &Shared, token: &pb::LeaseToken) -> Vec<pb::LogLine> {
+    let held = shared.lock_held();
+    let Some(h) = held
+        .get(&token.job_id)
+        .filter(|h| h.attempt == token.attempt)
+    else {
+        return Vec::new();
+    };
+    let mut log = h.ctx.lock_log();
+    let mut lines = log.take(crate::jobs::MAX_PENDING_LOG_LINES, true);
+    if log.dropped() > 0 {
+        lines.push(crate::jobs::LogLine {
+            unix_ms: lines.last().map(|l| l.unix_ms).unwrap_or(0),
+            level: "warn",
+            message: format!(
+                "{} log lines dropped on the worker (more than {} waiting for a heartbeat)",
+                log.dropped(),
+                crate::jobs::MAX_PENDING_LOG_LINES
+            ),
+        });
+    }
+    wire_lines(lines)
 }
 
 /// Queues a job's report for the coordinator; from here on the job counts as finished, its report pending.
@@ -813,6 +924,37 @@ where
     }
 }
 
+/// Most log lines of one job per heartbeat.
+const HEARTBEAT_LOG_LINES: usize = 200;
+
+/// Lines of a heartbeat that did not arrive go back to their jobs' logs, to be sent with the next one.
+fn give_back_logs(shared: &Shared, progress: Vec<pb::Progress>) {
+    let held = shared.lock_held();
+    for p in progress {
+        if p.logs.is_empty() {
+            continue;
+        }
+        let Some(t) = p.token else { continue };
+        if let Some(h) = held.get(&t.job_id).filter(|h| h.attempt == t.attempt) {
+            let level = |s: &str| match s {
+                "error" => "error",
+                "warn" => "warn",
+                _ => "info",
+            };
+            h.ctx.lock_log().give_back(
+                p.logs
+                    .into_iter()
+                    .map(|l| crate::jobs::LogLine {
+                        unix_ms: l.unix_ms,
+                        level: level(&l.level),
+                        message: l.message,
+                    })
+                    .collect(),
+            );
+        }
+    }
+}
+
 async fn heartbeat_loop(shared: Arc<Shared>) {
     loop {
         let interval = *shared.heartbeat.lock().unwrap_or_else(|e| e.into_inner());
@@ -822,7 +964,9 @@ async fn heartbeat_loop(shared: Arc<Shared>) {
             .iter()
             .map(|(id, h)| {
                 let p = h.ctx.take_progress();
+                let logs = wire_lines(h.ctx.lock_log().take(HEARTBEAT_LOG_LINES, false));
                 pb::Progress {
+                    logs,
                     token: Some(pb::LeaseToken {
                         job_id: id.clone(),
                         attempt: h.attempt,
@@ -838,6 +982,15 @@ async fn heartbeat_loop(shared: Arc<Shared>) {
             })
             .collect();
         let sent: Vec<pb::LeaseToken> = progress.iter().filter_map(|p| p.token.clone()).collect();
+        let sent_logs: Vec<pb::Progress> = progress
+            .iter()
+            .filter(|p| !p.logs.is_empty())
+            .map(|p| pb::Progress {
+                token: p.token.clone(),
+                logs: p.logs.clone(),
+                ..Default::default()
+            })
+            .collect();
         let req = pb::HeartbeatRequest {
             worker_id: shared.id(),
             progress,
@@ -879,7 +1032,10 @@ async fn heartbeat_loop(shared: Arc<Shared>) {
             Err(s) if s.code() == tonic::Code::NotFound => {
                 let _ = shared.register().await;
             }
-            Err(s) => tracing::debug!(code = ?s.code(), "heartbeat failed"),
+            Err(s) => {
+                tracing::debug!(code = ?s.code(), "heartbeat failed");
+                give_back_logs(&shared, sent_logs);
+            }
         }
     }
 }

@@ -41,15 +41,112 @@ pub struct Progress {
     pub metrics: Vec<(String, i64, f64)>,
 }
 
+/// Most log lines a job keeps waiting for the next heartbeat; older ones are dropped (and counted).
+pub const MAX_PENDING_LOG_LINES: usize = 500;
+/// A progress message becomes a log line at most this often (the last one is always kept).
+const PROGRESS_LOG_EVERY: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// One line of a job's log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogLine {
+    pub unix_ms: u64,
+    pub level: &'static str,
+    pub message: String,
+}
+
+/// A job's log lines not yet sent to the coordinator.
+#[derive(Debug, Default)]
+pub struct JobLog {
+    pending: std::collections::VecDeque<LogLine>,
+    dropped: u64,
+    last_progress: Option<(std::time::Instant, String)>,
+    /// A progress message held back by the rate limit, logged when the job ends.
+    held_progress: Option<LogLine>,
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+impl JobLog {
+    pub fn push(&mut self, level: &'static str, message: String) {
+        if self.pending.len() >= MAX_PENDING_LOG_LINES {
+            self.pending.pop_front();
+            self.dropped += 1;
+        }
+        self.pending.push_back(LogLine {
+            unix_ms: unix_ms(),
+            level,
+            message,
+        });
+    }
+
+    /// A progress message: logged when it changed, at most every [`PROGRESS_LOG_EVERY`].
+    fn progress(&mut self, message: &str) {
+        if message.is_empty() {
+            return;
+        }
+        let now = std::time::Instant::now();
+        match &self.last_progress {
+            Some((_, last)) if last == message => return,
+            Some((at, _)) if now.duration_since(*at) < PROGRESS_LOG_EVERY => {
+                self.held_progress = Some(LogLine {
+                    unix_ms: unix_ms(),
+                    level: "info",
+                    message: message.to_string(),
+                });
+                return;
+            }
+            _ => {}
+        }
+        self.held_progress = None;
+        self.last_progress = Some((now, message.to_string()));
+        self.push("info", message.to_string());
+    }
+
+    /// Takes up to `max` pending lines; with `last`, the held-back progress line too.
+    pub fn take(&mut self, max: usize, last: bool) -> Vec<LogLine> {
+        if last && let Some(l) = self.held_progress.take() {
+            if self.pending.len() >= MAX_PENDING_LOG_LINES {
+                self.pending.pop_front();
+                self.dropped += 1;
+            }
+            self.pending.push_back(l);
+        }
+        let n = self.pending.len().min(max);
+        self.pending.drain(..n).collect()
+    }
+
+    /// Puts lines that could not be sent back in front (as many as fit).
+    pub fn give_back(&mut self, lines: Vec<LogLine>) {
+        for l in lines.into_iter().rev() {
+            if self.pending.len() >= MAX_PENDING_LOG_LINES {
+                self.dropped += 1;
+                continue;
+            }
+            self.pending.push_front(l);
+        }
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
 /// Progress reporting and cancellation, shared between a running job and the heartbeat loop.
 #[derive(Clone, Default)]
 pub struct JobCtx {
     progress: Arc<Mutex<Progress>>,
     cancel: Arc<AtomicBool>,
+    log: Arc<Mutex<JobLog>>,
 }
 
 impl JobCtx {
     pub fn report(&self, fraction: f64, message: &str, metrics: &[(&str, i64, f64)]) {
+        self.lock_log().progress(message);
         let mut p = self.progress.lock().unwrap_or_else(|e| e.into_inner());
         p.fraction = fraction.clamp(0.0, 1.0);
         p.message.clear();
@@ -69,6 +166,13 @@ impl JobCtx {
             message: p.message.clone(),
             metrics: std::mem::take(&mut p.metrics),
         }
+    }
+    pub fn lock_log(&self) -> std::sync::MutexGuard<'_, JobLog> {
+        self.log.lock().unwrap_or_else(|e| e.into_inner())
+    }
+    /// The job's log, for the tracing layer that adds the job thread's warnings to it.
+    pub fn log_handle(&self) -> Arc<Mutex<JobLog>> {
+        self.log.clone()
     }
     pub fn cancel(&self) {
         self.cancel.store(true, Ordering::Relaxed);
