@@ -162,6 +162,7 @@ pub async fn start(cfg: ServeConfig) -> Result<Running, CoordError> {
     };
     let (jobs, campaigns) = (loaded.jobs.len(), loaded.campaigns.len());
     let sched = Scheduler::restore(Clock::system(now), sched_cfg, rand::random(), loaded, now)?;
+    crate::store::release_freed_memory();
     tracing::info!(db = %cfg.db.display(), jobs, campaigns, "state rebuilt from the database");
     let checkpointer = store.spawn_checkpointer(Duration::from_millis(500));
     let metrics = Arc::new(crate::metrics::Metrics::new());

@@ -6,6 +6,7 @@
 //! load instead of dying on fsync.
 
 use crate::records::*;
+use futures::TryStreamExt;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
@@ -29,6 +30,16 @@ pub enum StoreError {
     Corrupt { table: &'static str, detail: String },
     #[error("backup to {path}: {detail}")]
     Backup { path: String, detail: String },
+}
+
+/// Hands memory freed after a large operation (a million-job submission's rows, a restore's loaded rows) back to
+/// the system; glibc's allocator keeps it otherwise, and the process's RSS stays at its peak.
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks the allocator's own free lists.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 impl StoreError {
@@ -673,7 +684,12 @@ pub fn spawn_writer(
                     std::process::exit(70);
                 }
             }
+            let large = writes.len() > 100_000;
             writes.clear();
+            if large {
+                writes.shrink_to(4096);
+                release_freed_memory();
+            }
             for ack in batches.drain(..).flat_map(|b| b.acks) {
                 let _ = ack.send(Ok(()));
             }
@@ -723,14 +739,14 @@ impl Store {
         let p = &self.pool;
         let mut jobs = Vec::new();
         let mut index = std::collections::HashMap::new();
-        let rows = sqlx::query(
+        // rows are streamed, not collected: at a million jobs the rows themselves would double the peak memory
+        let mut rows = sqlx::query(
             "SELECT j.id, j.kind, j.params, j.stage_index, j.max_attempts, j.gate_json, j.created_ms, \
              s.state, s.attempt, s.tries, s.worker_id, s.deadline_ms, s.not_before_ms, s.result, s.accepted, s.error, s.busy_s, s.updated_ms \
              FROM jobs j JOIN job_state s ON s.job_id = j.id ORDER BY j.seq",
         )
-        .fetch_all(p)
-        .await?;
-        for r in rows {
+        .fetch(p);
+        while let Some(r) = rows.try_next().await? {
             let id: String = r.get(0);
             index.insert(id.clone(), jobs.len());
             jobs.push(LoadedJob {
@@ -761,21 +777,20 @@ impl Store {
                 artifacts: Vec::new(),
             });
         }
-        for r in sqlx::query("SELECT job_id, dep_id FROM deps")
-            .fetch_all(p)
-            .await?
-        {
+        drop(rows);
+        let mut deps = sqlx::query("SELECT job_id, dep_id FROM deps").fetch(p);
+        while let Some(r) = deps.try_next().await? {
             let job: String = r.get(0);
             if let Some(&i) = index.get(&job) {
                 jobs[i].deps.push(r.get(1));
             }
         }
-        let arts = sqlx::query(
+        drop(deps);
+        let mut arts = sqlx::query(
             "SELECT ja.job_id, ja.name, a.sha256, a.size, a.uri, a.created_ms FROM job_artifacts ja JOIN artifacts a ON a.sha256 = ja.sha256 ORDER BY ja.job_id, ja.name",
         )
-        .fetch_all(p)
-        .await?;
-        for r in arts {
+        .fetch(p);
+        while let Some(r) = arts.try_next().await? {
             let job: String = r.get(0);
             if let Some(&i) = index.get(&job) {
                 jobs[i].artifacts.push(ArtifactRow {
@@ -788,6 +803,8 @@ impl Store {
                 });
             }
         }
+        drop(arts);
+        drop(index);
         let mut campaigns = Vec::new();
         let camp_rows = sqlx::query(
             "SELECT id, name, spec, stages_json, artifact_store, backoff_initial_ms, backoff_max_ms, state, created_ms, started_ms, finished_ms FROM campaigns ORDER BY created_ms, id",
@@ -808,15 +825,16 @@ impl Store {
                 started_ms: r.get(9),
                 finished_ms: r.get(10),
             };
-            let members = sqlx::query(
+            let mut members: Vec<(String, String)> = Vec::new();
+            let mut ms = sqlx::query(
                 "SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq",
             )
             .bind(&row.id)
-            .fetch_all(p)
-            .await?
-            .into_iter()
-            .map(|m| (m.get(0), m.get(1)))
-            .collect();
+            .fetch(p);
+            while let Some(m) = ms.try_next().await? {
+                members.push((m.get(0), m.get(1)));
+            }
+            drop(ms);
             campaigns.push((row, members));
         }
         let workers = sqlx::query(
