@@ -637,3 +637,27 @@ fn embeddings_do_not_depend_on_the_batch_at_campaign_sizes() {
         }
     }
 }
+
+/// Look pairs: with twins the two views of a sample come from an image and its twin; training runs, the twins
+/// change what it learns, and a twin set of the wrong size is refused with a clear error.
+#[test]
+fn moco_trains_on_look_pairs_and_refuses_mismatched_twins() {
+    let mut frames: FrameSet = photo_frames(32, 40, 7).unwrap();
+    let cfg = MocoConfig {
+        queue: 32,
+        batch: 16,
+        epochs: 2,
+        input: 32,
+        shuffle_bn_groups: 2,
+        ..MocoConfig::default()
+    };
+    let plain = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap();
+    // "another look" of each photo crop: its colours inverted
+    frames.twins = frames.images.iter().map(|&x| 255 - x).collect();
+    let paired = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap();
+    assert!(paired.epoch_losses.iter().all(|l| l.is_finite()));
+    assert_ne!(plain.encoder.weights_hash(), paired.encoder.weights_hash());
+    frames.twins.truncate(100);
+    let err = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap_err();
+    assert!(err.to_string().contains("twins"), "{err}");
+}

@@ -320,6 +320,7 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         seed: 1,
         zstd_level: 3,
         expert_view: crate::jobs::render::ExpertView::Nominal,
+        look_pairs: 10, // the campaign default: the render loop measured as campaigns run it
     };
     let mut t_step = 0.0f64;
     let mut actor = |obs: &[f64]| {

@@ -60,6 +60,15 @@ pub struct AugmentSection {
     /// zstd level the shards are compressed with (1..=19; 0 writes plain safetensors).
     #[serde(default = "default_zstd_level")]
     pub zstd_level: i32,
+    /// With visual randomization: steps per episode also rendered under a second random look, as positive pairs
+    /// for the in-domain MoCo encoder (the same scene in two looks), so its features follow the scene rather than
+    /// its colours and textures. 0 (the default) is plain MoCo, as in the paper; the shipped campaigns say 10.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub look_pairs: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 fn default_zstd_level() -> i32 {
@@ -122,6 +131,15 @@ pub(crate) fn validate(a: &AugmentSection, f: &CampaignFile) -> Result<(), (Vec<
     if !(16..=512).contains(&a.resolution) {
         return Err((at("resolution"), "must be between 16 and 512 pixels".into()));
     }
+    if a.look_pairs > a.horizon {
+        return Err((
+            at("look_pairs"),
+            format!(
+                "must be at most `horizon` ({}): steps per episode rendered twice",
+                a.horizon
+            ),
+        ));
+    }
     if a.max_random_joints > 8 {
         return Err((
             at("max_random_joints"),
@@ -181,6 +199,10 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 "action_noise": a.action_noise, "action_mode": action_mode, "seed": p["seed"],
                 "zstd_level": a.zstd_level,
             });
+            if a.visual && a.look_pairs > 0 {
+                // absent means none: the ids of campaigns written before this field stay as they were
+                params["look_pairs"] = json!(a.look_pairs);
+            }
             if a.expert_view != ExpertView::Full {
                 // absent means `full`: the ids of campaigns written before this field stay as they were
                 params["expert_view"] = json!(a.expert_view);
@@ -196,6 +218,9 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             let mut p = ctx.params(r);
             p["visual"] = false.into();
             p["semantic"] = false.into();
+            if let Some(o) = p.as_object_mut() {
+                o.remove("look_pairs");
+            }
             let dep = ctx.jobs[r as usize].deps.clone();
             ctx.add_job(
                 stage,

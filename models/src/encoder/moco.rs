@@ -35,6 +35,10 @@ pub struct FrameSet {
     pub n: usize,
     pub h: usize,
     pub w: usize,
+    /// Empty, or for every image its twin: the same scene under another look. Then the two views of a sample
+    /// (query and key) come one from each (which one is drawn per sample), so the positives differ in colours,
+    /// textures and light as well as by the usual augmentations, and the features learn to ignore the looks.
+    pub twins: Vec<u8>,
 }
 
 /// Reported every few steps.
@@ -232,6 +236,13 @@ fn train(
         )));
     }
     let fb = frames.h * frames.w * 3;
+    if !frames.twins.is_empty() && frames.twins.len() != frames.images.len() {
+        return Err(TrainErr::Model(ModelError::EncoderInput(format!(
+            "frame set twins hold {} bytes for {} of images: one twin per image or none",
+            frames.twins.len(),
+            frames.images.len()
+        ))));
+    }
     if frames.n < 2 || frames.h == 0 || frames.w == 0 || frames.images.len() != frames.n * fb {
         return Err(TrainErr::Model(ModelError::EncoderInput(format!(
             "frame set of {} bytes for n={} h={} w={}: needs n >= 2 and n*h*w*3 bytes",
@@ -323,9 +334,19 @@ fn train(
                 let j = (prng.next_u64() % (i as u64 + 1)) as usize;
                 pos.swap(i, j);
             }
+            // with twins, a coin per sample says which look is the query's (the key gets the other)
+            let swap = |i: usize| mix(&[seed, step as u64, i as u64, 0x7a1]) & 1 == 1;
+            let pick = |i: usize, key: bool| -> &[u8] {
+                let k = idx[i];
+                if frames.twins.is_empty() || key == swap(i) {
+                    &frames.images[k * fb..(k + 1) * fb]
+                } else {
+                    &frames.twins[k * fb..(k + 1) * fb]
+                }
+            };
             xq.par_chunks_mut(view).enumerate().for_each(|(i, out)| {
                 let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 0]));
-                let src = &frames.images[idx[i] * fb..(idx[i] + 1) * fb];
+                let src = pick(i, false);
                 augment(
                     src,
                     frames.h,
@@ -343,7 +364,7 @@ fn train(
             xk.par_chunks_mut(view).enumerate().for_each(|(slot, out)| {
                 let i = inv[slot];
                 let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 1]));
-                let src = &frames.images[idx[i] * fb..(idx[i] + 1) * fb];
+                let src = pick(i, true);
                 augment(
                     src,
                     frames.h,

@@ -173,6 +173,7 @@ pub fn photo_frames(n: usize, res: usize, seed: u64) -> Result<FrameSet, ModelEr
         n,
         h: res,
         w: res,
+        twins: Vec::new(),
     })
 }
 

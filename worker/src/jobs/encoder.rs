@@ -35,7 +35,9 @@ struct Params {
     moco: MocoConfig,
 }
 
-/// A uniform sample of `want` frames over every camera of every shard (reservoir sampling, one pass).
+/// A uniform sample of `want` frames over every camera of every shard (reservoir sampling, one pass). When the
+/// shards carry look pairs (`images_alt`: steps rendered again under a second look), the sample is of pairs: each
+/// frame with its twin, for MoCo positives that differ in looks.
 fn sample_frames(
     files: &[&crate::artifacts::InputFile],
     want: usize,
@@ -44,6 +46,7 @@ fn sample_frames(
 ) -> Result<FrameSet, JobError> {
     let mut rng = cacti_models::rng::Rng::new(seed ^ 0x3f_a5e1);
     let mut set: Option<FrameSet> = None;
+    let mut paired: Option<bool> = None;
     let mut seen = 0usize;
     for (k, file) in files.iter().enumerate() {
         ctx.check()?;
@@ -57,11 +60,17 @@ fn sample_frames(
             )));
         };
         let fb = h * w * 3;
+        let pairs = *paired.get_or_insert(t.has("images_alt"));
         let s = set.get_or_insert_with(|| FrameSet {
             images: Vec::with_capacity(want * fb),
             n: 0,
             h,
             w,
+            twins: if pairs {
+                Vec::with_capacity(want * fb)
+            } else {
+                Vec::new()
+            },
         });
         if (s.h, s.w) != (h, w) {
             return Err(JobError::Fatal(format!(
@@ -69,15 +78,51 @@ fn sample_frames(
                 s.w, s.h
             )));
         }
-        for f in 0..steps * cams {
+        // (frame index in `images`, frame index in `images_alt`) of every candidate
+        let (alt, candidates): (&[u8], Vec<(usize, Option<usize>)>) = if pairs {
+            if !t.has("images_alt") {
+                continue; // a shard rendered without look pairs: nothing to pair
+            }
+            let (ashape, alt) = t.u8("images_alt").map_err(format_err("shard"))?;
+            let (_, alt_steps) = t.u32("alt_steps").map_err(format_err("shard"))?;
+            if ashape.len() != 5 || ashape[0] != alt_steps.len() || ashape[1..] != shape[1..] {
+                return Err(JobError::Fatal(format!(
+                    "shard tensor `images_alt` has shape {ashape:?} for {} alt_steps and images {shape:?}",
+                    alt_steps.len()
+                )));
+            }
+            let mut c = Vec::with_capacity(alt_steps.len() * cams);
+            for (a, &st) in alt_steps.iter().enumerate() {
+                if st as usize >= steps {
+                    return Err(JobError::Fatal(format!(
+                        "shard alt_steps names step {st} of {steps}"
+                    )));
+                }
+                for cam in 0..cams {
+                    c.push((st as usize * cams + cam, Some(a * cams + cam)));
+                }
+            }
+            (alt, c)
+        } else {
+            (&[], (0..steps * cams).map(|f| (f, None)).collect())
+        };
+        for (f, twin) in candidates {
             let frame = &images[f * fb..(f + 1) * fb];
-            if s.n < want {
-                s.images.extend_from_slice(frame);
+            let twin = twin.map(|a| &alt[a * fb..(a + 1) * fb]);
+            let slot = if s.n < want {
                 s.n += 1;
+                s.images.extend_from_slice(frame);
+                if let Some(tw) = twin {
+                    s.twins.extend_from_slice(tw);
+                }
+                None
             } else {
-                let j = rng.below(seen + 1);
-                if j < want {
-                    s.images[j * fb..(j + 1) * fb].copy_from_slice(frame);
+                Some(rng.below(seen + 1)).filter(|&j| j < want)
+            };
+            if let Some(j) = slot {
+                s.images[j * fb..(j + 1) * fb].copy_from_slice(frame);
+                if let Some(tw) = twin {
+                    s.twins[j * fb..(j + 1) * fb].copy_from_slice(tw);
                 }
             }
             seen += 1;
@@ -135,6 +180,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     Ok(JobOutput {
         result: serde_json::json!({
             "name": p.name, "arch": p.arch.name(), "source": source, "frames": frames.n,
+            "look_pairs": !frames.twins.is_empty(),
             "resolution": [frames.h, frames.w], "epochs": r.epoch_losses.len(), "steps": r.steps,
             "first_loss": r.epoch_losses.first(), "final_loss": r.epoch_losses.last(),
             "img_per_s": r.img_per_s, "weights_sha256": r.encoder.weights_hash(),
@@ -143,4 +189,66 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         artifacts: vec![("encoder".into(), r.checkpoint), ("curve".into(), curve)],
         metrics,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::jobs::render::Shard;
+
+    /// A shard of `steps` 2x2 frames from one camera, frame `f` filled with `f`; with `alt`, the listed steps again
+    /// under "another look" (filled with 100 + step).
+    fn shard_file(dir: &std::path::Path, steps: usize, alt: &[u32]) -> crate::artifacts::InputFile {
+        let fb = 2 * 2 * 3;
+        let s = Shard {
+            steps,
+            cameras: 1,
+            width: 2,
+            height: 2,
+            act_dim: 1,
+            images: (0..steps).flat_map(|f| vec![f as u8; fb]).collect(),
+            states: vec![0.0; steps * cacti_sim::OBS_DIM],
+            actions: vec![0.0; steps],
+            executed: vec![0.0; steps],
+            solved: vec![0; steps],
+            episode: vec![0; steps],
+            context: vec![0.0; cacti_sim::CONTEXT_DIM],
+            seeds: vec![1, 2, 3],
+            successes: 0,
+            images_alt: alt.iter().flat_map(|&t| vec![100 + t as u8; fb]).collect(),
+            alt_steps: alt.to_vec(),
+        };
+        let path = dir.join(format!("shard-{}", alt.len()));
+        std::fs::write(&path, s.serialize(Default::default()).unwrap()).unwrap();
+        crate::artifacts::InputFile {
+            name: "shard".into(),
+            sha256: String::new(),
+            path,
+        }
+    }
+
+    #[test]
+    fn look_pairs_are_sampled_with_their_twins_and_plain_shards_without() {
+        let dir = tempfile::tempdir().unwrap();
+        let ctx = JobCtx::default();
+        let paired = shard_file(dir.path(), 6, &[0, 2, 4]);
+        let set = sample_frames(&[&paired], 10, 1, &ctx).unwrap();
+        assert_eq!(set.n, 3, "only the steps rendered twice are sampled");
+        assert_eq!(set.twins.len(), set.images.len());
+        for i in 0..set.n {
+            let (a, b) = (set.images[i * 12], set.twins[i * 12]);
+            assert_eq!(
+                b,
+                100 + a,
+                "frame {i}'s twin is the same step under the other look"
+            );
+        }
+        // a reservoir smaller than the pairs keeps images and twins together
+        let set = sample_frames(&[&paired], 2, 1, &ctx).unwrap();
+        assert_eq!(set.n, 2);
+        assert!((0..2).all(|i| set.twins[i * 12] == 100 + set.images[i * 12]));
+        let plain = shard_file(dir.path(), 6, &[]);
+        let set = sample_frames(&[&plain], 10, 1, &ctx).unwrap();
+        assert_eq!((set.n, set.twins.len()), (6, 0));
+    }
 }

@@ -21,7 +21,9 @@ pub const RENDER: &str = "render";
 /// The shard layout, also written into the file's metadata as `format`.
 pub const SHARD_FORMAT: &str = "cacti-shard-v1: images u8 [steps, cameras, height, width, 3]; states f32 [steps, obs]; \
 actions f32 [steps, act] (expert, clean); executed f32 [steps, act] (with noise); solved u8 [steps]; \
-episode u32 [steps]; context f32 [episodes, 43]; seeds u64 [episodes, 3] (episode, visual, semantic)";
+episode u32 [steps]; context f32 [episodes, 43]; seeds u64 [episodes, 3] (episode, visual, semantic); \
+optional (look pairs): images_alt u8 [pairs, cameras, height, width, 3], the steps alt_steps u32 [pairs] rendered again \
+under a second random look";
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -46,6 +48,9 @@ pub struct RenderParams {
     /// What the expert is shown when semantic randomization moved non-target joints.
     #[serde(default)]
     pub expert_view: ExpertView,
+    /// Steps per episode (evenly spaced) rendered again under a second random look: MoCo's positive pairs.
+    #[serde(default)]
+    pub look_pairs: usize,
 }
 
 /// The observation an expert acts on during replay. Stage-1 experts were trained in the nominal arrangement, where
@@ -146,6 +151,9 @@ pub struct Shard {
     pub context: Vec<f32>,
     pub seeds: Vec<u64>,
     pub successes: usize,
+    /// Frames of the steps `alt_steps` under a second look, [pairs, cameras, h, w, 3].
+    pub images_alt: Vec<u8>,
+    pub alt_steps: Vec<u32>,
 }
 
 impl Shard {
@@ -207,6 +215,34 @@ impl Shard {
                 TensorView::new(Dtype::U64, vec![episodes, 3], &seeds).map_err(e)?,
             ),
         ];
+        let alt_steps: Vec<u8> = self
+            .alt_steps
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let mut views = views;
+        if !self.alt_steps.is_empty() {
+            let pairs = self.alt_steps.len();
+            views.push((
+                "images_alt",
+                TensorView::new(
+                    Dtype::U8,
+                    vec![
+                        pairs,
+                        self.cameras,
+                        self.height as usize,
+                        self.width as usize,
+                        3,
+                    ],
+                    &self.images_alt,
+                )
+                .map_err(e)?,
+            ));
+            views.push((
+                "alt_steps",
+                TensorView::new(Dtype::U32, vec![pairs], &alt_steps).map_err(e)?,
+            ));
+        }
         safetensors::serialize(views, Some(meta)).map_err(e)
     }
 }
@@ -242,6 +278,8 @@ pub fn render_shard(
         context: Vec::new(),
         seeds: Vec::new(),
         successes: 0,
+        images_alt: Vec::new(),
+        alt_steps: Vec::new(),
     };
     let mut scenes = Vec::with_capacity(p.horizon);
     for e in 0..p.episodes {
@@ -313,6 +351,30 @@ pub fn render_shard(
         renderer
             .render_into(&requests, &mut s.images)
             .map_err(|err| JobError::Retryable(err.to_string()))?;
+        let pairs = if p.visual {
+            p.look_pairs.min(scenes.len())
+        } else {
+            0
+        };
+        if pairs > 0 {
+            let second = VisualParams::random(mix(base, 5));
+            let first_step = s.steps - scenes.len();
+            let picked: Vec<usize> = (0..pairs).map(|i| i * scenes.len() / pairs).collect();
+            let requests: Vec<FrameRequest> = picked
+                .iter()
+                .flat_map(|&t| (0..cams).map(move |c| (t, c)))
+                .map(|(t, camera)| FrameRequest {
+                    scene: &scenes[t],
+                    visual: &second,
+                    camera,
+                })
+                .collect();
+            renderer
+                .render_into(&requests, &mut s.images_alt)
+                .map_err(|err| JobError::Retryable(err.to_string()))?;
+            s.alt_steps
+                .extend(picked.iter().map(|&t| (first_step + t) as u32));
+        }
         ctx.report((e + 1) as f64 / p.episodes as f64, "rendering", &[]);
     }
     Ok(s)
