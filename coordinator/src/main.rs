@@ -8,6 +8,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
+// mimalloc: the coordinator allocates from several threads at once (the owner, the writer, SQLite's threads, the
+// gRPC stack); glibc's allocator took a quarter of its CPU under the fleet benchmark
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "coordinator", version, about = "CACTI campaign coordinator")]
 struct Cli {

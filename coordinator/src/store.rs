@@ -33,7 +33,8 @@ pub enum StoreError {
 }
 
 /// Hands memory freed after a large operation (a million-job submission's rows, a restore's loaded rows) back to
-/// the system; glibc's allocator keeps it otherwise, and the process's RSS stays at its peak.
+/// the system where glibc's allocator holds it (the library's users on glibc; the `coordinator` binary runs on
+/// mimalloc, which returns freed segments by itself, and this is then a no-op).
 pub fn release_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: malloc_trim only walks the allocator's own free lists.
