@@ -134,3 +134,17 @@ fn sha256_hex(b: &[u8]) -> String {
     use sha2::Digest;
     hex::encode(sha2::Sha256::digest(b))
 }
+
+/// Events of one kind in the event log.
+pub fn event_count(db: &Path, kind: &str) -> i64 {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let pool = read_only(db).await;
+        sqlx::query("SELECT COUNT(*) FROM events WHERE kind = ?")
+            .bind(kind)
+            .fetch_one(&pool)
+            .await
+            .unwrap()
+            .get(0)
+    })
+}

@@ -67,20 +67,6 @@ fn wait_for_text(path: &Path, needle: &str, timeout: Duration) -> bool {
     false
 }
 
-fn events(db: &Path, kind: &str) -> i64 {
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    rt.block_on(async {
-        use sqlx::Row;
-        let pool = consistency::read_only(db).await;
-        sqlx::query("SELECT COUNT(*) FROM events WHERE kind = ?")
-            .bind(kind)
-            .fetch_one(&pool)
-            .await
-            .unwrap()
-            .get(0)
-    })
-}
-
 const SPEC: &str = "[campaign]\nname = \"full\"\n[retry]\nmax_attempts = 2\nbackoff_initial_ms = 100\nbackoff_max_ms = 200\n\
 [[bench.stages]]\nname = \"collect\"\ncount = 60\nwork = \"sleep\"\nduration_ms = 40\nartifact_bytes = 16384\n\
 [[bench.stages]]\nname = \"train\"\ncount = 6\nwork = \"noop\"\ndepends_on = [\"collect\"]\nartifact_bytes = 1024\n";
@@ -122,7 +108,8 @@ fn a_full_artifact_store_holds_the_outputs_until_space_returns() {
     });
     assert_eq!(v["campaigns"][0]["state"], "succeeded", "{v}");
     let c = consistency::check(&db, &arts, &id, &v);
-    let failed = events(&db, "attempt_failed") + events(&db, "failed");
+    let failed =
+        consistency::event_count(&db, "attempt_failed") + consistency::event_count(&db, "failed");
     assert_eq!(failed, 0, "no attempt is charged for a full store");
     println!(
         "store full: artifact store on a 256 KiB tmpfs filled mid-run; the worker held its outputs (lease kept by heartbeats) and said so; grown to 16 MiB, the campaign finished: {} jobs, {} artifacts verified, 0 attempts failed; lost 0",
@@ -153,19 +140,7 @@ fn a_full_database_disk_holds_commits_and_loses_nothing_when_space_returns() {
     let arts = dir.path().join("artifacts");
     let port = free_port();
     let log = dir.path().join("coord.log");
-    let mut cmd = std::process::Command::new(coordinator_bin());
-    cmd.arg("serve")
-        .arg("--db")
-        .arg(&db)
-        .arg("--listen")
-        .arg(format!("127.0.0.1:{port}"))
-        .arg("--artifacts")
-        .arg(format!("file://{}", arts.display()))
-        .args(["--lease-ttl-s", "5"])
-        .env_remove("CACTI_TOKEN")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap());
-    let mut coord = Proc::spawn(&mut cmd);
+    let mut coord = serve_at(&db, &arts, port, &["--lease-ttl-s", "5"], &[], &log);
     wait_ready(port, &[]);
     let id = submit_text(
         port,
@@ -208,18 +183,7 @@ fn a_full_database_disk_holds_commits_and_loses_nothing_when_space_returns() {
     // everything acknowledged is in the database: the end checks, then a restart from the file agrees
     let c = consistency::check(&db, &arts, &id, &v);
     coord.kill9();
-    let mut cmd2 = std::process::Command::new(coordinator_bin());
-    cmd2.arg("serve")
-        .arg("--db")
-        .arg(&db)
-        .arg("--listen")
-        .arg(format!("127.0.0.1:{port}"))
-        .arg("--artifacts")
-        .arg(format!("file://{}", arts.display()))
-        .env_remove("CACTI_TOKEN")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::fs::File::create(dir.path().join("coord-2.log")).unwrap());
-    let _coord2 = Proc::spawn(&mut cmd2);
+    let _coord2 = serve_at(&db, &arts, port, &[], &[], &dir.path().join("coord-2.log"));
     wait_ready(port, &[]);
     let v2 = status_json(port, &id);
     assert_eq!(v2["campaigns"][0]["state"], "succeeded", "{v2}");

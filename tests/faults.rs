@@ -289,20 +289,6 @@ fn objects(artifacts: &std::path::Path) -> Vec<std::path::PathBuf> {
     out
 }
 
-fn event_count(db: &std::path::Path, kind: &str) -> i64 {
-    let rt = tokio::runtime::Runtime::new().unwrap();
-    rt.block_on(async {
-        use sqlx::Row;
-        let pool = consistency::read_only(db).await;
-        sqlx::query("SELECT COUNT(*) FROM events WHERE kind = ?")
-            .bind(kind)
-            .fetch_one(&pool)
-            .await
-            .unwrap()
-            .get(0)
-    })
-}
-
 #[test]
 fn a_corrupted_and_a_deleted_artifact_are_detected_and_produced_again() {
     let dir = tempfile::tempdir().unwrap();
@@ -352,15 +338,15 @@ fn a_corrupted_and_a_deleted_artifact_are_detected_and_produced_again() {
     let v = wait_done(port, &id);
     let c = consistency::check(&db, &arts, &id, &v);
     let (lost, reproduced) = (
-        event_count(&db, "inputs_lost"),
-        event_count(&db, "reproduce"),
+        consistency::event_count(&db, "inputs_lost"),
+        consistency::event_count(&db, "reproduce"),
     );
     assert_eq!(
         lost, 2,
         "both damaged inputs were detected by their consumers"
     );
     assert_eq!(reproduced, 2, "both producers ran again");
-    assert_eq!(event_count(&db, "failed"), 0);
+    assert_eq!(consistency::event_count(&db, "failed"), 0);
     assert!(
         objs[0].is_file() && objs[1].is_file(),
         "both objects were written again"

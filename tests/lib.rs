@@ -83,18 +83,35 @@ impl Drop for Proc {
     }
 }
 
-/// `coordinator serve` on a database file and port, logging to `log`.
+/// `coordinator serve` on a database file and port, logging to `log`; artifacts beside the database.
 pub fn serve(db: &Path, port: u16, extra: &[&str], env: &[(&str, &str)], log: &Path) -> Proc {
+    serve_at(
+        db,
+        &db.parent().unwrap().join("artifacts"),
+        port,
+        extra,
+        env,
+        log,
+    )
+}
+
+/// As [`serve`], with the artifact store (file://) in `artifacts`.
+pub fn serve_at(
+    db: &Path,
+    artifacts: &Path,
+    port: u16,
+    extra: &[&str],
+    env: &[(&str, &str)],
+    log: &Path,
+) -> Proc {
     let mut cmd = Command::new(coordinator_bin());
     cmd.arg("serve")
         .arg("--db")
         .arg(db)
         .arg("--listen")
         .arg(format!("127.0.0.1:{port}"));
-    cmd.arg("--artifacts").arg(format!(
-        "file://{}",
-        db.parent().unwrap().join("artifacts").display()
-    ));
+    cmd.arg("--artifacts")
+        .arg(format!("file://{}", artifacts.display()));
     cmd.args(extra).env_remove("CACTI_TOKEN");
     for (k, v) in env {
         cmd.env(k, v);

@@ -2,40 +2,16 @@
 //! job log lines (bounded, fenced by the lease). Time is driven by hand.
 
 use crate::job::{Artifact, JobState};
-use crate::plan::plan;
 use crate::sched::*;
-use crate::spec::CampaignSpec;
+use crate::sched_tests::{TWO, sched, state_of, submit, worker};
 use std::sync::Arc;
-use std::time::Duration;
 use tokio::time::Instant;
 
-// a0 -> b0 and a1 -> b1 (one-to-one), two attempts per job
-const TWO: &str = "[campaign]\nname = \"t\"\n[retry]\nmax_attempts = 2\nbackoff_initial_ms = 100\nbackoff_max_ms = 100\n\
-[[bench.stages]]\nname = \"a\"\ncount = 2\nwork = \"noop\"\n[[bench.stages]]\nname = \"b\"\ncount = 2\nwork = \"noop\"\ndepends_on = [\"a\"]\n";
-
+// TWO: a0 -> b0 and a1 -> b1 (one-to-one), two attempts per job
 fn setup(now: Instant) -> (Scheduler, u32) {
-    let mut s = Scheduler::new(
-        Clock::new(now, 1_700_000_000_000),
-        SchedConfig {
-            lease_ttl: Duration::from_secs(10),
-            worker_gone_after: Duration::from_secs(30),
-        },
-        7,
-    );
-    let spec = CampaignSpec::parse("t.toml", TWO).unwrap();
-    s.add_campaign(&plan(&spec, TWO), TWO, now);
-    let id = s.register_worker(
-        "w".into(),
-        Resources {
-            cores: 1,
-            memory_mb: 1,
-            gpus: 0,
-        },
-        1,
-        vec![],
-        now,
-    );
-    let w = s.worker(&id).unwrap();
+    let mut s = sched(now);
+    submit(&mut s, TWO, now);
+    let w = worker(&mut s, now);
     (s, w)
 }
 
@@ -62,10 +38,6 @@ fn done_with_artifact(job: &str, attempt: u32) -> CompletionReport {
         busy_s: 0.0,
         logs: vec![],
     }
-}
-
-fn state_of(s: &Scheduler, id: &str) -> JobState {
-    s.jobs[s.job_ix(id).unwrap() as usize].state.clone()
 }
 
 /// Leases stage a, completes it with one artifact per job, and leases stage b: returns (a ids, b grants).

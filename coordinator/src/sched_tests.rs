@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::time::Instant;
 
-fn sched(now: Instant) -> Scheduler {
+pub(crate) fn sched(now: Instant) -> Scheduler {
     Scheduler::new(
         Clock::new(now, 1_700_000_000_000),
         SchedConfig {
@@ -19,13 +19,13 @@ fn sched(now: Instant) -> Scheduler {
     )
 }
 
-fn submit(s: &mut Scheduler, text: &str, now: Instant) -> SubmitResult {
+pub(crate) fn submit(s: &mut Scheduler, text: &str, now: Instant) -> SubmitResult {
     let spec = CampaignSpec::parse("t.toml", text).unwrap();
     let p = plan(&spec, text);
     s.add_campaign(&p, text, now)
 }
 
-fn worker(s: &mut Scheduler, now: Instant) -> u32 {
+pub(crate) fn worker(s: &mut Scheduler, now: Instant) -> u32 {
     let id = s.register_worker(
         "w".into(),
         Resources {
@@ -53,10 +53,10 @@ fn done(job: &str, attempt: u32, result: serde_json::Value) -> CompletionReport 
     }
 }
 
-const TWO: &str = "[campaign]\nname = \"t\"\n[retry]\nmax_attempts = 2\nbackoff_initial_ms = 100\nbackoff_max_ms = 100\n\
+pub(crate) const TWO: &str = "[campaign]\nname = \"t\"\n[retry]\nmax_attempts = 2\nbackoff_initial_ms = 100\nbackoff_max_ms = 100\n\
 [[bench.stages]]\nname = \"a\"\ncount = 2\nwork = \"noop\"\n[[bench.stages]]\nname = \"b\"\ncount = 2\nwork = \"noop\"\ndepends_on = [\"a\"]\n";
 
-fn state_of(s: &Scheduler, id: &str) -> JobState {
+pub(crate) fn state_of(s: &Scheduler, id: &str) -> JobState {
     s.jobs[s.job_ix(id).unwrap() as usize].state.clone()
 }
 

@@ -33,12 +33,17 @@ pub enum StoreError {
 }
 
 /// Hands memory freed after a large operation (a million-job submission's rows, a restore's loaded rows) back to
-/// the system where glibc's allocator holds it (the library's users on glibc; the `coordinator` binary runs on
-/// mimalloc, which returns freed segments by itself, and this is then a no-op).
+/// the system at once: mimalloc's (the `coordinator` binary's allocator) and glibc's free lists, whichever holds it.
 pub fn release_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only walks the allocator's own free lists.
+    // mimalloc's C library (linked through the `mimalloc` crate) exports this; its -sys crate declares it only
+    // behind a feature
+    unsafe extern "C" {
+        fn mi_collect(force: bool);
+    }
+    // SAFETY: both only walk their allocator's own free lists.
     unsafe {
+        mi_collect(true);
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
         libc::malloc_trim(0);
     }
 }

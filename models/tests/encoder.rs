@@ -661,3 +661,47 @@ fn moco_trains_on_look_pairs_and_refuses_mismatched_twins() {
     let err = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap_err();
     assert!(err.to_string().contains("twins"), "{err}");
 }
+
+/// Supervised mode: with targets the encoder learns to regress them (here each photo's mean red and mean green,
+/// plus a constant that is left out), the loss falls, and targets of the wrong size are refused.
+#[test]
+fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
+    let mut frames: FrameSet = photo_frames(64, 40, 7).unwrap();
+    let fb = 40 * 40 * 3;
+    frames.target_dim = 3;
+    frames.targets = (0..frames.n)
+        .flat_map(|i| {
+            let img = &frames.images[i * fb..(i + 1) * fb];
+            let mean = |c: usize| {
+                img.iter()
+                    .skip(c)
+                    .step_by(3)
+                    .map(|&x| x as f32)
+                    .sum::<f32>()
+                    / 1600.0
+            };
+            [mean(0), mean(1), 7.0]
+        })
+        .collect();
+    let cfg = MocoConfig {
+        batch: 32,
+        epochs: 12,
+        input: 32,
+        lr: 0.05,
+        jitter_p: 0.0,
+        grayscale_p: 0.0,
+        shuffle_bn_groups: 2,
+        ..MocoConfig::default()
+    };
+    let res = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap();
+    let l = &res.epoch_losses;
+    assert!(l.iter().all(|x| x.is_finite()));
+    let (early, late) = ((l[0] + l[1]) / 2.0, (l[10] + l[11]) / 2.0);
+    assert!(
+        late < 0.8 * early,
+        "the regression loss did not fall: {l:?}"
+    );
+    frames.targets.pop();
+    let err = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap_err();
+    assert!(err.to_string().contains("targets"), "{err}");
+}

@@ -54,6 +54,10 @@ pub enum Weights {
     Photos,
     /// A safetensors checkpoint at `pretrained` (torchvision names for resnet18).
     Pretrained,
+    /// Supervised on the campaign's accepted shards: a head regresses the simulator state of each frame's step
+    /// from the encoder's features (in-domain with privileged labels, not in the paper; MoCo's `moco` fields set
+    /// its optimizer and augmentations, without flips).
+    State,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -85,14 +89,17 @@ pub struct EncoderSection {
 
 impl EncoderSection {
     pub fn trained(&self) -> bool {
-        matches!(self.weights, Weights::Moco | Weights::Photos)
+        matches!(
+            self.weights,
+            Weights::Moco | Weights::Photos | Weights::State
+        )
     }
 
     /// The encoder as the workers' jobs name it (`EncoderParams` in the worker).
     pub fn params(&self) -> serde_json::Value {
         let weights = match self.weights {
             Weights::Random => json!({"kind": "random", "seed": self.seed}),
-            Weights::Moco | Weights::Photos => json!({"kind": "trained"}),
+            Weights::Moco | Weights::Photos | Weights::State => json!({"kind": "trained"}),
             Weights::Pretrained => {
                 json!({"kind": "pretrained", "uri": self.pretrained, "sha256": self.pretrained_sha256})
             }
@@ -230,7 +237,8 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
         } else if !e.moco.is_empty() {
             return Err((
                 p("moco"),
-                "is only read by trained encoders (weights = \"moco\" or \"photos\")".into(),
+                "is only read by trained encoders (weights = \"moco\", \"photos\" or \"state\")"
+                    .into(),
             ));
         }
     }
@@ -270,9 +278,14 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
         let encoder_job = if e.trained() {
             let Ok(moco) = moco_config(e) else { continue };
             let (source, deps) = match e.weights {
-                Weights::Moco => {
+                Weights::Moco | Weights::State => {
                     let n = e.layouts.unwrap_or(smallest) as u64;
-                    ("shards", renders(ctx, f, true, n))
+                    let source = if e.weights == Weights::State {
+                        "state"
+                    } else {
+                        "shards"
+                    };
+                    (source, renders(ctx, f, true, n))
                 }
                 _ => ("photos", vec![]),
             };

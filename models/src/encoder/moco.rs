@@ -39,6 +39,65 @@ pub struct FrameSet {
     /// (query and key) come one from each (which one is drawn per sample), so the positives differ in colours,
     /// textures and light as well as by the usual augmentations, and the features learn to ignore the looks.
     pub twins: Vec<u8>,
+    /// Empty, or for every image `target_dim` floats (the simulator's state at that frame): then the encoder is
+    /// trained supervised instead, a head regressing the standardized targets from its features (mean squared
+    /// error, constant dimensions left out), so that features must carry the scene's state whatever its looks.
+    pub targets: Vec<f32>,
+    pub target_dim: usize,
+}
+
+impl FrameSet {
+    pub fn new(images: Vec<u8>, n: usize, h: usize, w: usize) -> FrameSet {
+        FrameSet {
+            images,
+            n,
+            h,
+            w,
+            twins: Vec::new(),
+            targets: Vec::new(),
+            target_dim: 0,
+        }
+    }
+}
+
+/// Per-dimension standardization of a supervised frame set's targets: (standardized targets, weight per
+/// dimension: 1, or 0 where the target is constant over the set).
+fn standardize(t: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (t.len() / dim).max(1) as f64;
+    let mut mean = vec![0f64; dim];
+    for row in t.chunks_exact(dim) {
+        for (m, &x) in mean.iter_mut().zip(row) {
+            *m += x as f64 / n;
+        }
+    }
+    let mut var = vec![0f64; dim];
+    for row in t.chunks_exact(dim) {
+        for ((v, &x), m) in var.iter_mut().zip(row).zip(&mean) {
+            *v += (x as f64 - m).powi(2) / n;
+        }
+    }
+    let sd: Vec<f64> = var.iter().map(|v| v.sqrt()).collect();
+    let weights: Vec<f32> = sd
+        .iter()
+        .map(|&s| if s > 1e-6 { 1.0 } else { 0.0 })
+        .collect();
+    let out = t
+        .chunks_exact(dim)
+        .flat_map(|row| {
+            row.iter()
+                .zip(&mean)
+                .zip(&sd)
+                .map(|((&x, m), s)| {
+                    if *s > 1e-6 {
+                        ((x as f64 - m) / s) as f32
+                    } else {
+                        0.0
+                    }
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    (out, weights)
 }
 
 /// Reported every few steps.
@@ -173,13 +232,31 @@ fn backbone(
 
 /// Head d -> d -> proj_dim (ReLU between), then L2 normalisation.
 fn head(p: &[Tensor], f: &Tensor) -> candle_core::Result<Tensor> {
+    l2norm(&head_raw(p, f)?)
+}
+
+fn head_raw(p: &[Tensor], f: &Tensor) -> candle_core::Result<Tensor> {
     let h = f.matmul(&p[0].t()?)?.broadcast_add(&p[1])?.relu()?;
-    let z = h.matmul(&p[2].t()?)?.broadcast_add(&p[3])?;
-    l2norm(&z)
+    h.matmul(&p[2].t()?)?.broadcast_add(&p[3])
 }
 
 fn l2norm(z: &Tensor) -> candle_core::Result<Tensor> {
     z.broadcast_div(&z.sqr()?.sum_keepdim(1)?.affine(1.0, 1e-12)?.sqrt()?)
+}
+
+/// Folds one step's batch statistics into the running BN statistics.
+fn update_running(running: &mut [Vec<f32>], stats: BnStats) -> candle_core::Result<()> {
+    for (first, mean, var) in stats {
+        let mean = mean.to_vec1::<f32>()?;
+        let var = var.to_vec1::<f32>()?;
+        for (rm, m) in running[first + 3].iter_mut().zip(&mean) {
+            *rm = (1.0 - BN_MOMENTUM) * *rm + BN_MOMENTUM * m;
+        }
+        for (rv, v) in running[first + 4].iter_mut().zip(&var) {
+            *rv = (1.0 - BN_MOMENTUM) * *rv + BN_MOMENTUM * v;
+        }
+    }
+    Ok(())
 }
 
 fn is_running(name: &str) -> bool {
@@ -236,6 +313,17 @@ fn train(
         )));
     }
     let fb = frames.h * frames.w * 3;
+    let supervised = !frames.targets.is_empty();
+    if supervised
+        && (frames.target_dim == 0 || frames.targets.len() != frames.n * frames.target_dim)
+    {
+        return Err(TrainErr::Model(ModelError::EncoderInput(format!(
+            "frame set targets hold {} floats for {} images of {} each",
+            frames.targets.len(),
+            frames.n,
+            frames.target_dim
+        ))));
+    }
     if !frames.twins.is_empty() && frames.twins.len() != frames.images.len() {
         return Err(TrainErr::Model(ModelError::EncoderInput(format!(
             "frame set twins hold {} bytes for {} of images: one twin per image or none",
@@ -256,7 +344,19 @@ fn train(
     let topo = arch.topology();
     let ns = topo.spec.len();
     let d = arch.dim();
-    let pd = cfg.proj_dim;
+    // supervised: the head's output is the target vector
+    let pd = if supervised {
+        frames.target_dim
+    } else {
+        cfg.proj_dim
+    };
+    let (targets, target_w) = if supervised {
+        standardize(&frames.targets, pd)
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let target_w = Tensor::from_slice(&target_w, (1, target_w.len()), &dev)?;
+    let w_sum = target_w.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
     // parameters: backbone (spec order; running statistics kept outside candle), then the head
     let mut init = topo.random_params(mix(&[seed, 0x0a11]));
     let mut hrng = Rng::new(mix(&[seed, 0x4ead]));
@@ -308,7 +408,10 @@ fn train(
         row.iter_mut().for_each(|v| *v /= n);
     }
     let mut qptr = 0usize;
-    let aug = aug_params(cfg);
+    let mut aug = aug_params(cfg);
+    if supervised {
+        aug.flip_p = 0.0; // a mirrored frame shows another state than its target
+    }
     let r = cfg.input;
     let view = 3 * r * r;
     let mut xq = vec![0.0f32; b * view];
@@ -361,20 +464,23 @@ fn train(
             for (i, &p) in pos.iter().enumerate() {
                 inv[p as usize] = i;
             }
-            xk.par_chunks_mut(view).enumerate().for_each(|(slot, out)| {
-                let i = inv[slot];
-                let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 1]));
-                let src = pick(i, true);
-                augment(
-                    src,
-                    frames.h,
-                    frames.w,
-                    &aug,
-                    &mut rng,
-                    out,
-                    &mut Vec::new(),
-                );
-            });
+            xk.par_chunks_mut(view)
+                .enumerate()
+                .filter(|_| !supervised)
+                .for_each(|(slot, out)| {
+                    let i = inv[slot];
+                    let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 1]));
+                    let src = pick(i, true);
+                    augment(
+                        src,
+                        frames.h,
+                        frames.w,
+                        &aug,
+                        &mut rng,
+                        out,
+                        &mut Vec::new(),
+                    );
+                });
             let tq = Tensor::from_slice(&xq, (b, 3, r, r), &dev)?;
             let tk = Tensor::from_slice(&xk, (b, 3, r, r), &dev)?;
             let qp: Vec<Tensor> = qvars
@@ -386,6 +492,58 @@ fn train(
                 .collect();
             let mut stats = Vec::new();
             let fq = backbone(&topo, &qp[..ns], &tq, groups, &mut stats)?;
+            if supervised {
+                let mut tb = Vec::with_capacity(b * pd);
+                for &i in idx {
+                    tb.extend_from_slice(&targets[i * pd..(i + 1) * pd]);
+                }
+                let tt = Tensor::from_slice(&tb, (b, pd), &dev)?;
+                let pred = head_raw(&qp[ns..], &fq)?;
+                let se = (pred - tt)?.sqr()?.broadcast_mul(&target_w)?;
+                let loss = (se.sum_all()? / (b as f64 * w_sum))?;
+                let lv = loss.to_scalar::<f32>()? as f64;
+                if !lv.is_finite() {
+                    return Err(ModelError::NonFinite("supervised encoder loss").into());
+                }
+                let grads = loss.backward()?;
+                let lr = cfg.lr
+                    * 0.5
+                    * (1.0 + (std::f64::consts::PI * step as f64 / total as f64).cos());
+                for (i, v) in qvars.iter().enumerate() {
+                    let Some(v) = v else { continue };
+                    let w = v.as_tensor().detach();
+                    let Some(g) = grads.get(v.as_tensor()) else {
+                        continue;
+                    };
+                    let dlt = (g.detach() + (&w * cfg.weight_decay)?)?;
+                    let buf = match &mom[i] {
+                        Some(m) => ((m * cfg.sgd_momentum)? + dlt)?,
+                        None => dlt,
+                    };
+                    v.set(&(&w - (&buf * lr)?)?)?;
+                    mom[i] = Some(buf);
+                }
+                update_running(&mut running, stats)?;
+                esum += lv;
+                since.0 += lv;
+                since.1 += 1;
+                step += 1;
+                if step % REPORT_EVERY == 0 || step == total || s + 1 == per_epoch {
+                    let p = MocoProgress {
+                        epoch,
+                        epochs: cfg.epochs,
+                        step,
+                        steps: total,
+                        loss: since.0 / since.1 as f64,
+                        img_per_s: (step * b) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+                    };
+                    since = (0.0, 0);
+                    if !progress(&p) {
+                        return Err(ModelError::Cancelled(step).into());
+                    }
+                }
+                continue;
+            }
             let q = head(&qp[ns..], &fq)?;
             let mut kstats = Vec::new();
             let fk = backbone(&topo, &key[..ns], &tk, groups, &mut kstats)?;
@@ -423,16 +581,7 @@ fn train(
                 // key = m key + (1 - m) query
                 key[i] = ((&key[i] * cfg.momentum)? + (&nw * (1.0 - cfg.momentum))?)?;
             }
-            for (first, mean, var) in stats {
-                let mean = mean.to_vec1::<f32>()?;
-                let var = var.to_vec1::<f32>()?;
-                for (rm, m) in running[first + 3].iter_mut().zip(&mean) {
-                    *rm = (1.0 - BN_MOMENTUM) * *rm + BN_MOMENTUM * m;
-                }
-                for (rv, v) in running[first + 4].iter_mut().zip(&var) {
-                    *rv = (1.0 - BN_MOMENTUM) * *rv + BN_MOMENTUM * v;
-                }
-            }
+            update_running(&mut running, stats)?;
             let kv = kz.to_vec2::<f32>()?;
             for row in kv {
                 queue[qptr * pd..(qptr + 1) * pd].copy_from_slice(&row);

@@ -174,6 +174,8 @@ pub fn photo_frames(n: usize, res: usize, seed: u64) -> Result<FrameSet, ModelEr
         h: res,
         w: res,
         twins: Vec::new(),
+        targets: Vec::new(),
+        target_dim: 0,
     })
 }
 

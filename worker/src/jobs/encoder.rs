@@ -19,6 +19,9 @@ enum Source {
     Shards,
     /// The bundled natural photographs.
     Photos,
+    /// The campaign's rendered shards, each frame with the simulator state of its step: a supervised in-domain
+    /// encoder (the head regresses the state) instead of MoCo.
+    State,
 }
 
 #[derive(Debug, Deserialize)]
@@ -42,6 +45,7 @@ fn sample_frames(
     files: &[&crate::artifacts::InputFile],
     want: usize,
     seed: u64,
+    with_states: bool,
     ctx: &JobCtx,
 ) -> Result<FrameSet, JobError> {
     let mut rng = cacti_models::rng::Rng::new(seed ^ 0x3f_a5e1);
@@ -60,18 +64,35 @@ fn sample_frames(
             )));
         };
         let fb = h * w * 3;
-        let pairs = *paired.get_or_insert(t.has("images_alt"));
+        let pairs = *paired.get_or_insert(!with_states && t.has("images_alt"));
+        let states = if with_states {
+            let (sshape, st) = t.f32("states").map_err(format_err("shard"))?;
+            if sshape.len() != 2 || sshape[0] != steps {
+                return Err(JobError::Fatal(format!(
+                    "shard tensor `states` has shape {sshape:?} for {steps} steps"
+                )));
+            }
+            Some((sshape[1], st))
+        } else {
+            None
+        };
         let s = set.get_or_insert_with(|| FrameSet {
-            images: Vec::with_capacity(want * fb),
-            n: 0,
-            h,
-            w,
             twins: if pairs {
                 Vec::with_capacity(want * fb)
             } else {
                 Vec::new()
             },
+            target_dim: states.as_ref().map_or(0, |(d, _)| *d),
+            ..FrameSet::new(Vec::with_capacity(want * fb), 0, h, w)
         });
+        if let Some((d, _)) = &states
+            && *d != s.target_dim
+        {
+            return Err(JobError::Fatal(format!(
+                "shards with states of {} and {d} values cannot train one encoder",
+                s.target_dim
+            )));
+        }
         if (s.h, s.w) != (h, w) {
             return Err(JobError::Fatal(format!(
                 "shards of different resolutions ({}x{} and {h}x{w}) cannot train one encoder",
@@ -109,11 +130,18 @@ fn sample_frames(
         for (f, twin) in candidates {
             let frame = &images[f * fb..(f + 1) * fb];
             let twin = twin.map(|a| &alt[a * fb..(a + 1) * fb]);
+            // the state of the frame's step
+            let target = states
+                .as_ref()
+                .map(|(d, st)| &st[(f / cams) * d..(f / cams + 1) * d]);
             let slot = if s.n < want {
                 s.n += 1;
                 s.images.extend_from_slice(frame);
                 if let Some(tw) = twin {
                     s.twins.extend_from_slice(tw);
+                }
+                if let Some(tg) = target {
+                    s.targets.extend_from_slice(tg);
                 }
                 None
             } else {
@@ -123,6 +151,10 @@ fn sample_frames(
                 s.images[j * fb..(j + 1) * fb].copy_from_slice(frame);
                 if let Some(tw) = twin {
                     s.twins[j * fb..(j + 1) * fb].copy_from_slice(tw);
+                }
+                if let Some(tg) = target {
+                    let d = tg.len();
+                    s.targets[j * d..(j + 1) * d].copy_from_slice(tg);
                 }
             }
             seen += 1;
@@ -145,12 +177,18 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         .map_err(|(f, m)| JobError::Fatal(format!("moco `{f}`: {m}")))?;
     let pool = JobPool::new(input, "moco")?;
     let (frames, source) = match p.source {
-        Source::Shards => {
+        Source::Shards | Source::State => {
             let files = inputs_named(input.inputs, "shard");
             let shards = files.len();
+            let with_states = p.source == Source::State;
+            let what = if with_states {
+                " (frames with their states: supervised)"
+            } else {
+                ""
+            };
             (
-                sample_frames(&files, p.frames, p.seed, ctx)?,
-                format!("{shards} accepted shards"),
+                sample_frames(&files, p.frames, p.seed, with_states, ctx)?,
+                format!("{shards} accepted shards{what}"),
             )
         }
         Source::Photos => (
@@ -232,7 +270,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let ctx = JobCtx::default();
         let paired = shard_file(dir.path(), 6, &[0, 2, 4]);
-        let set = sample_frames(&[&paired], 10, 1, &ctx).unwrap();
+        let set = sample_frames(&[&paired], 10, 1, false, &ctx).unwrap();
         assert_eq!(set.n, 3, "only the steps rendered twice are sampled");
         assert_eq!(set.twins.len(), set.images.len());
         for i in 0..set.n {
@@ -244,11 +282,18 @@ mod tests {
             );
         }
         // a reservoir smaller than the pairs keeps images and twins together
-        let set = sample_frames(&[&paired], 2, 1, &ctx).unwrap();
+        let set = sample_frames(&[&paired], 2, 1, false, &ctx).unwrap();
         assert_eq!(set.n, 2);
         assert!((0..2).all(|i| set.twins[i * 12] == 100 + set.images[i * 12]));
         let plain = shard_file(dir.path(), 6, &[]);
-        let set = sample_frames(&[&plain], 10, 1, &ctx).unwrap();
+        let set = sample_frames(&[&plain], 10, 1, false, &ctx).unwrap();
         assert_eq!((set.n, set.twins.len()), (6, 0));
+        // supervised: every frame with its step's state, and no pairs even where the shard has them
+        let set = sample_frames(&[&paired], 10, 1, true, &ctx).unwrap();
+        assert_eq!(
+            (set.n, set.twins.len(), set.target_dim),
+            (6, 0, cacti_sim::OBS_DIM)
+        );
+        assert_eq!(set.targets.len(), 6 * cacti_sim::OBS_DIM);
     }
 }
