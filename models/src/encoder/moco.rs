@@ -492,7 +492,8 @@ fn train(
                 .collect();
             let mut stats = Vec::new();
             let fq = backbone(&topo, &qp[..ns], &tq, groups, &mut stats)?;
-            if supervised {
+            // the loss: regression on the targets (supervised), or InfoNCE against the key encoder and the queue
+            let (loss, kz) = if supervised {
                 let mut tb = Vec::with_capacity(b * pd);
                 for &i in idx {
                     tb.extend_from_slice(&targets[i * pd..(i + 1) * pd]);
@@ -500,65 +501,29 @@ fn train(
                 let tt = Tensor::from_slice(&tb, (b, pd), &dev)?;
                 let pred = head_raw(&qp[ns..], &fq)?;
                 let se = (pred - tt)?.sqr()?.broadcast_mul(&target_w)?;
-                let loss = (se.sum_all()? / (b as f64 * w_sum))?;
-                let lv = loss.to_scalar::<f32>()? as f64;
-                if !lv.is_finite() {
-                    return Err(ModelError::NonFinite("supervised encoder loss").into());
-                }
-                let grads = loss.backward()?;
-                let lr = cfg.lr
-                    * 0.5
-                    * (1.0 + (std::f64::consts::PI * step as f64 / total as f64).cos());
-                for (i, v) in qvars.iter().enumerate() {
-                    let Some(v) = v else { continue };
-                    let w = v.as_tensor().detach();
-                    let Some(g) = grads.get(v.as_tensor()) else {
-                        continue;
-                    };
-                    let dlt = (g.detach() + (&w * cfg.weight_decay)?)?;
-                    let buf = match &mom[i] {
-                        Some(m) => ((m * cfg.sgd_momentum)? + dlt)?,
-                        None => dlt,
-                    };
-                    v.set(&(&w - (&buf * lr)?)?)?;
-                    mom[i] = Some(buf);
-                }
-                update_running(&mut running, stats)?;
-                esum += lv;
-                since.0 += lv;
-                since.1 += 1;
-                step += 1;
-                if step % REPORT_EVERY == 0 || step == total || s + 1 == per_epoch {
-                    let p = MocoProgress {
-                        epoch,
-                        epochs: cfg.epochs,
-                        step,
-                        steps: total,
-                        loss: since.0 / since.1 as f64,
-                        img_per_s: (step * b) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
-                    };
-                    since = (0.0, 0);
-                    if !progress(&p) {
-                        return Err(ModelError::Cancelled(step).into());
-                    }
-                }
-                continue;
-            }
-            let q = head(&qp[ns..], &fq)?;
-            let mut kstats = Vec::new();
-            let fk = backbone(&topo, &key[..ns], &tk, groups, &mut kstats)?;
-            let kz = head(&key[ns..], &fk)?;
-            let pos_t = Tensor::from_slice(&pos, b, &dev)?;
-            let kz = kz.index_select(&pos_t, 0)?.detach();
-            let queue_t = Tensor::from_slice(&queue, (k, pd), &dev)?;
-            let lpos = (&q * &kz)?.sum_keepdim(1)?;
-            let lneg = q.matmul(&queue_t.t()?)?;
-            let logits = (Tensor::cat(&[lpos, lneg], 1)? * (1.0 / cfg.temperature))?;
-            let ls = candle_nn::ops::log_softmax(&logits, 1)?;
-            let loss = ls.narrow(1, 0, 1)?.mean_all()?.neg()?;
+                ((se.sum_all()? / (b as f64 * w_sum))?, None)
+            } else {
+                let q = head(&qp[ns..], &fq)?;
+                let mut kstats = Vec::new();
+                let fk = backbone(&topo, &key[..ns], &tk, groups, &mut kstats)?;
+                let kz = head(&key[ns..], &fk)?;
+                let pos_t = Tensor::from_slice(&pos, b, &dev)?;
+                let kz = kz.index_select(&pos_t, 0)?.detach();
+                let queue_t = Tensor::from_slice(&queue, (k, pd), &dev)?;
+                let lpos = (&q * &kz)?.sum_keepdim(1)?;
+                let lneg = q.matmul(&queue_t.t()?)?;
+                let logits = (Tensor::cat(&[lpos, lneg], 1)? * (1.0 / cfg.temperature))?;
+                let ls = candle_nn::ops::log_softmax(&logits, 1)?;
+                (ls.narrow(1, 0, 1)?.mean_all()?.neg()?, Some(kz))
+            };
             let lv = loss.to_scalar::<f32>()? as f64;
             if !lv.is_finite() {
-                return Err(ModelError::NonFinite("moco loss").into());
+                let what = if supervised {
+                    "supervised encoder loss"
+                } else {
+                    "moco loss"
+                };
+                return Err(ModelError::NonFinite(what).into());
             }
             let grads = loss.backward()?;
             let lr =
@@ -578,14 +543,17 @@ fn train(
                 let nw = (&w - (&buf * lr)?)?;
                 v.set(&nw)?;
                 mom[i] = Some(buf);
-                // key = m key + (1 - m) query
-                key[i] = ((&key[i] * cfg.momentum)? + (&nw * (1.0 - cfg.momentum))?)?;
+                if !supervised {
+                    // key = m key + (1 - m) query
+                    key[i] = ((&key[i] * cfg.momentum)? + (&nw * (1.0 - cfg.momentum))?)?;
+                }
             }
             update_running(&mut running, stats)?;
-            let kv = kz.to_vec2::<f32>()?;
-            for row in kv {
-                queue[qptr * pd..(qptr + 1) * pd].copy_from_slice(&row);
-                qptr = (qptr + 1) % k;
+            if let Some(kz) = kz {
+                for row in kz.to_vec2::<f32>()? {
+                    queue[qptr * pd..(qptr + 1) * pd].copy_from_slice(&row);
+                    qptr = (qptr + 1) % k;
+                }
             }
             esum += lv;
             since.0 += lv;
