@@ -447,11 +447,11 @@ fn train(
                     &frames.twins[k * fb..(k + 1) * fb]
                 }
             };
-            xq.par_chunks_mut(view).enumerate().for_each(|(i, out)| {
-                let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 0]));
-                let src = pick(i, false);
+            // one augmented view of sample i: the query's (key = false) or the key's, each from its own stream
+            let view_of = |i: usize, key: bool, out: &mut [f32]| {
+                let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, key as u64]));
                 augment(
-                    src,
+                    pick(i, key),
                     frames.h,
                     frames.w,
                     &aug,
@@ -459,28 +459,19 @@ fn train(
                     out,
                     &mut Vec::new(),
                 );
-            });
+            };
+            xq.par_chunks_mut(view)
+                .enumerate()
+                .for_each(|(i, out)| view_of(i, false, out));
             let mut inv = vec![0usize; b];
             for (i, &p) in pos.iter().enumerate() {
                 inv[p as usize] = i;
             }
-            xk.par_chunks_mut(view)
-                .enumerate()
-                .filter(|_| !supervised)
-                .for_each(|(slot, out)| {
-                    let i = inv[slot];
-                    let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, 1]));
-                    let src = pick(i, true);
-                    augment(
-                        src,
-                        frames.h,
-                        frames.w,
-                        &aug,
-                        &mut rng,
-                        out,
-                        &mut Vec::new(),
-                    );
-                });
+            if !supervised {
+                xk.par_chunks_mut(view)
+                    .enumerate()
+                    .for_each(|(slot, out)| view_of(inv[slot], true, out));
+            }
             let tq = Tensor::from_slice(&xq, (b, 3, r, r), &dev)?;
             let tk = Tensor::from_slice(&xk, (b, 3, r, r), &dev)?;
             let qp: Vec<Tensor> = qvars
