@@ -92,18 +92,29 @@ impl JobLog {
         let now = std::time::Instant::now();
         match &self.last_progress {
             Some((_, last)) if last == message => return,
+            // held back: jobs report often, so the held line's buffer is reused rather than allocated per report
             Some((at, _)) if now.duration_since(*at) < PROGRESS_LOG_EVERY => {
-                self.held_progress = Some(LogLine {
-                    unix_ms: unix_ms(),
+                let held = self.held_progress.get_or_insert_with(|| LogLine {
+                    unix_ms: 0,
                     level: "info",
-                    message: message.to_string(),
+                    message: String::new(),
                 });
+                held.unix_ms = unix_ms();
+                held.message.clear();
+                held.message.push_str(message);
                 return;
             }
             _ => {}
         }
         self.held_progress = None;
-        self.last_progress = Some((now, message.to_string()));
+        match &mut self.last_progress {
+            Some((at, last)) => {
+                *at = now;
+                last.clear();
+                last.push_str(message);
+            }
+            None => self.last_progress = Some((now, message.to_string())),
+        }
         self.push("info", message.to_string());
     }
 
