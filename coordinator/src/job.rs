@@ -183,6 +183,9 @@ pub struct Artifact {
 #[derive(Debug, Clone)]
 pub struct Job {
     pub id: Arc<str>,
+    /// Its key in the database (`jobs.seq`, given in creation order): `job_state` and `attempts` are keyed by it,
+    /// so the transitions of jobs created together land on the same pages instead of one random page each.
+    pub row: i64,
     pub kind: KindIx,
     pub params: Arc<str>,
     /// (stage index, creation order): lower runs first.

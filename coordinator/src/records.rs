@@ -24,6 +24,11 @@ pub enum Write {
     Metric(MetricRow),
     Expert(ExpertRow),
     Log(LogRow),
+    /// The first write of a campaign's submission: marks it unfinished until [`Write::SubmitEnd`] is committed,
+    /// so a submission cut by a crash between two of its transactions is rolled back at the next start.
+    SubmitBegin { campaign_id: String, ts_ms: i64 },
+    /// The last write of a campaign's submission.
+    SubmitEnd { campaign_id: String },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -57,6 +62,8 @@ pub struct CampaignRow {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobDefRow {
+    /// `jobs.seq`, the job's row key everywhere else.
+    pub seq: i64,
     pub id: String,
     pub kind: String,
     pub params: String,
@@ -69,6 +76,8 @@ pub struct JobDefRow {
 /// The mutable part of a job, replaced whole on every transition.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StateRow {
+    /// The job's `jobs.seq`.
+    pub row: i64,
     pub job_id: String,
     pub state: &'static str,
     pub attempt: i64,
@@ -85,6 +94,8 @@ pub struct StateRow {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct AttemptRow {
+    /// The job's `jobs.seq`.
+    pub job_row: i64,
     pub job_id: String,
     pub attempt: i64,
     pub worker_id: String,

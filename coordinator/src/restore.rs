@@ -131,8 +131,10 @@ impl Scheduler {
                 s.jobs[d as usize].dependents.push(ix);
             }
             let state_changed = state.name() != st.state;
+            s.next_row = s.next_row.max(lj.def.seq + 1);
             s.jobs.push(Job {
                 id: id.clone(),
+                row: lj.def.seq,
                 kind,
                 params: lj.def.params.as_str().into(),
                 priority: (lj.def.stage_index as u16, ix),

@@ -219,6 +219,8 @@ pub struct Scheduler {
     pub(crate) campaign_ix: HashMap<Arc<str>, u32>,
     pub(crate) workers: Vec<Worker>,
     pub(crate) worker_ix: HashMap<Arc<str>, WorkerIx>,
+    /// The database key (`jobs.seq`) of the next job created.
+    pub(crate) next_row: i64,
     out: Vec<Write>,
 }
 
@@ -239,6 +241,7 @@ impl Scheduler {
             campaign_ix: HashMap::new(),
             workers: Vec::new(),
             worker_ix: HashMap::new(),
+            next_row: 1,
             out: Vec::new(),
         }
     }
@@ -554,6 +557,10 @@ impl Scheduler {
             open: 0,
         });
         self.campaign_ix.insert(id.clone(), c);
+        self.out.push(Write::SubmitBegin {
+            campaign_id: plan.campaign_id.clone(),
+            ts_ms: now_ms,
+        });
         let row = self.campaign_row(c);
         self.out.push(Write::Campaign(row));
         let mut global = Vec::with_capacity(plan.jobs.len());
@@ -606,6 +613,9 @@ impl Scheduler {
         if self.campaigns[c as usize].open == 0 {
             self.finish_campaign(c, now);
         }
+        self.out.push(Write::SubmitEnd {
+            campaign_id: plan.campaign_id.clone(),
+        });
         SubmitResult {
             campaign_id: plan.campaign_id.clone(),
             created: true,
@@ -631,8 +641,11 @@ impl Scheduler {
             });
         }
         let id: Arc<str> = pj.id.as_str().into();
+        let row = self.next_row;
+        self.next_row += 1;
         self.jobs.push(Job {
             id: id.clone(),
+            row,
             kind,
             params: pj.params_json.as_str().into(),
             priority: (pj.stage, ix),
@@ -652,6 +665,7 @@ impl Scheduler {
         });
         self.by_id.insert(id, ix);
         self.out.push(Write::JobDef(JobDefRow {
+            seq: row,
             id: pj.id.clone(),
             kind: pj.kind.clone(),
             params: pj.params_json.clone(),
@@ -792,6 +806,7 @@ impl Scheduler {
             self.persist_state(ix, now);
             let job = &self.jobs[ix as usize];
             self.out.push(Write::Attempt(AttemptRow {
+                job_row: job.row,
                 job_id: job.id.to_string(),
                 attempt: attempt as i64,
                 worker_id: worker_id.clone(),
@@ -926,6 +941,7 @@ impl Scheduler {
         );
         self.persist_state(ix, now);
         self.out.push(Write::Attempt(AttemptRow {
+            job_row: self.jobs[ix as usize].row,
             job_id: report.job_id,
             attempt: lease.attempt as i64,
             worker_id,
@@ -1136,6 +1152,7 @@ impl Scheduler {
     ) {
         let job = &self.jobs[ix as usize];
         self.out.push(Write::Attempt(AttemptRow {
+            job_row: job.row,
             job_id: job.id.to_string(),
             attempt: lease.attempt as i64,
             worker_id: self.workers[lease.worker as usize].id.to_string(),
@@ -1313,6 +1330,7 @@ impl Scheduler {
     pub(crate) fn state_row(&self, ix: JobIx, now_ms: i64) -> StateRow {
         let job = &self.jobs[ix as usize];
         let mut row = StateRow {
+            row: job.row,
             job_id: job.id.to_string(),
             state: job.state.name(),
             attempt: job.attempt as i64,

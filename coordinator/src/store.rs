@@ -312,6 +312,74 @@ impl Store {
         Ok(())
     }
 
+    /// Writes `writes[*done..]`, in transactions of at most `chunk` rows, advancing `done` past each one committed,
+    /// so that a caller that retries after an error (a full disk) goes on from the first uncommitted row. Between
+    /// two transactions the WAL is checkpointed on this connection (the only writer's, so nothing waits for it),
+    /// which keeps it to about one transaction's size whatever the group's: a million-job submission is ~20
+    /// transactions, and [`Write::SubmitBegin`] / [`Write::SubmitEnd`] make it all-or-nothing across them.
+    pub async fn write_chunked(
+        &self,
+        writes: &[Write],
+        chunk: usize,
+        done: &mut usize,
+    ) -> Result<(), StoreError> {
+        let chunk = chunk.max(1);
+        while *done < writes.len() {
+            let end = (*done + chunk).min(writes.len());
+            self.write(&writes[*done..end]).await?;
+            *done = end;
+            if end < writes.len() {
+                checkpoint_once(&self.pool, &self.wal).await?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Removes what an unfinished submission (a row in `pending_submits`) wrote: the campaign, its memberships,
+    /// its events, and the jobs (definitions, states, dependencies) that no other campaign holds. Returns
+    /// `(campaign, jobs removed)` per submission rolled back.
+    pub async fn roll_back_pending_submits(&self) -> Result<Vec<(String, u64)>, StoreError> {
+        let pending: Vec<String> = sqlx::query_scalar("SELECT campaign_id FROM pending_submits")
+            .fetch_all(&self.pool)
+            .await?;
+        let mut out = Vec::new();
+        for id in pending {
+            let mut tx = self.pool.begin().await?;
+            sqlx::query("DROP TABLE IF EXISTS temp.rollback_jobs")
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query(
+                "CREATE TEMP TABLE rollback_jobs AS SELECT c.job_id, j.seq FROM campaign_jobs c JOIN jobs j ON j.id = c.job_id \
+                 WHERE c.campaign_id = ?1 \
+                 AND NOT EXISTS (SELECT 1 FROM campaign_jobs o WHERE o.job_id = c.job_id AND o.campaign_id != ?1)",
+            )
+            .bind(&id)
+            .execute(&mut *tx)
+            .await?;
+            let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM temp.rollback_jobs")
+                .fetch_one(&mut *tx)
+                .await?;
+            for sql in [
+                "DELETE FROM deps WHERE job_id IN (SELECT job_id FROM temp.rollback_jobs)",
+                "DELETE FROM job_state WHERE row IN (SELECT seq FROM temp.rollback_jobs)",
+                "DELETE FROM attempts WHERE job_row IN (SELECT seq FROM temp.rollback_jobs)",
+                "DELETE FROM jobs WHERE id IN (SELECT job_id FROM temp.rollback_jobs)",
+                "DELETE FROM campaign_jobs WHERE campaign_id = ?1",
+                "DELETE FROM events WHERE campaign_id = ?1",
+                "DELETE FROM campaigns WHERE id = ?1",
+                "DELETE FROM pending_submits WHERE campaign_id = ?1",
+                "DROP TABLE temp.rollback_jobs",
+            ] {
+                let q = sqlx::query(sql);
+                let q = if sql.contains("?1") { q.bind(&id) } else { q };
+                q.execute(&mut *tx).await?;
+            }
+            tx.commit().await?;
+            out.push((id, n.max(0) as u64));
+        }
+        Ok(out)
+    }
+
     /// The committed log lines of a job after sequence number `after`, oldest first, at most `limit`.
     pub async fn job_logs(
         &self,
@@ -355,6 +423,7 @@ impl Store {
             "metrics",
             "events",
             "job_logs",
+            "pending_submits",
         ] {
             let sql = format!("SELECT COUNT(*) FROM {t}");
             let n: i64 = sqlx::query(sqlx::AssertSqlSafe(sql))
@@ -414,6 +483,7 @@ async fn write_all(
     );
     let mut experts = vec![];
     let mut logs = vec![];
+    let (mut begun, mut ended) = (vec![], vec![]);
     for w in writes {
         match w {
             Write::Campaign(r) => camps.push(r),
@@ -428,7 +498,16 @@ async fn write_all(
             Write::Metric(r) => metrics.push(r),
             Write::Expert(r) => experts.push(r),
             Write::Log(r) => logs.push(r),
+            Write::SubmitBegin { campaign_id, ts_ms } => begun.push((campaign_id, *ts_ms)),
+            Write::SubmitEnd { campaign_id } => ended.push(campaign_id),
         }
+    }
+    for (id, ts) in begun {
+        sqlx::query("INSERT OR IGNORE INTO pending_submits (campaign_id, started_ms) VALUES (?, ?)")
+            .bind(id)
+            .bind(ts)
+            .execute(&mut **tx)
+            .await?;
     }
     // order: parents before children, so the database is consistent at every commit
     insert_rows(tx, "INSERT OR REPLACE INTO campaigns (id, name, spec, stages_json, artifact_store, backoff_initial_ms, backoff_max_ms, state, created_ms, started_ms, finished_ms) ", "", 11, &camps, |b, r: &CampaignRow| {
@@ -437,8 +516,8 @@ async fn write_all(
             .push_bind(r.state.clone()).push_bind(r.created_ms).push_bind(r.started_ms).push_bind(r.finished_ms);
     })
     .await?;
-    insert_rows(tx, "INSERT OR IGNORE INTO jobs (id, kind, params, stage_index, max_attempts, gate_json, created_ms) ", "", 7, &defs, |b, r: &JobDefRow| {
-        b.push_bind(r.id.clone()).push_bind(r.kind.clone()).push_bind(r.params.clone()).push_bind(r.stage_index)
+    insert_rows(tx, "INSERT OR IGNORE INTO jobs (seq, id, kind, params, stage_index, max_attempts, gate_json, created_ms) ", "", 8, &defs, |b, r: &JobDefRow| {
+        b.push_bind(r.seq).push_bind(r.id.clone()).push_bind(r.kind.clone()).push_bind(r.params.clone()).push_bind(r.stage_index)
             .push_bind(r.max_attempts).push_bind(r.gate_json.clone()).push_bind(r.created_ms);
     })
     .await?;
@@ -511,14 +590,14 @@ async fn write_all(
         },
     )
     .await?;
-    insert_rows(tx, "INSERT OR REPLACE INTO job_state (job_id, state, attempt, tries, worker_id, deadline_ms, not_before_ms, result, accepted, error, busy_s, updated_ms) ", "", 12, &states, |b, r: &StateRow| {
-        b.push_bind(r.job_id.clone()).push_bind(r.state).push_bind(r.attempt).push_bind(r.tries).push_bind(r.worker_id.clone())
+    insert_rows(tx, "INSERT OR REPLACE INTO job_state (row, job_id, state, attempt, tries, worker_id, deadline_ms, not_before_ms, result, accepted, error, busy_s, updated_ms) ", "", 13, &states, |b, r: &StateRow| {
+        b.push_bind(r.row).push_bind(r.job_id.clone()).push_bind(r.state).push_bind(r.attempt).push_bind(r.tries).push_bind(r.worker_id.clone())
             .push_bind(r.deadline_ms).push_bind(r.not_before_ms).push_bind(r.result.clone()).push_bind(r.accepted)
             .push_bind(r.error.clone()).push_bind(r.busy_s).push_bind(r.updated_ms);
     })
     .await?;
-    insert_rows(tx, "INSERT OR REPLACE INTO attempts (job_id, attempt, worker_id, leased_ms, ended_ms, outcome, error, busy_s) ", "", 8, &attempts, |b, r: &AttemptRow| {
-        b.push_bind(r.job_id.clone()).push_bind(r.attempt).push_bind(r.worker_id.clone()).push_bind(r.leased_ms)
+    insert_rows(tx, "INSERT OR REPLACE INTO attempts (job_row, attempt, job_id, worker_id, leased_ms, ended_ms, outcome, error, busy_s) ", "", 9, &attempts, |b, r: &AttemptRow| {
+        b.push_bind(r.job_row).push_bind(r.attempt).push_bind(r.job_id.clone()).push_bind(r.worker_id.clone()).push_bind(r.leased_ms)
             .push_bind(r.ended_ms).push_bind(r.outcome).push_bind(r.error.clone()).push_bind(r.busy_s);
     })
     .await?;
@@ -588,6 +667,13 @@ async fn write_all(
         },
     )
     .await?;
+    // last: a submission is finished once everything before this row is in
+    for id in ended {
+        sqlx::query("DELETE FROM pending_submits WHERE campaign_id = ?")
+            .bind(id)
+            .execute(&mut **tx)
+            .await?;
+    }
     Ok(())
 }
 
@@ -626,6 +712,9 @@ pub struct WriterStats {
     pub rows: u64,
 }
 
+/// Rows per transaction of a large commit group (a big submission): about 90 MiB of WAL at most.
+const CHUNK_ROWS: usize = 200_000;
+
 /// Starts the one writer task. A commit that fails because the disk is full is tried again every second until
 /// it succeeds (its acknowledgements wait). Any other failed commit is fatal: the coordinator's memory is then
 /// ahead of its database, so the process exits and a restart rebuilds from what was committed.
@@ -646,11 +735,8 @@ pub fn spawn_writer(
                 writes.append(&mut b.writes);
             }
             let t = std::time::Instant::now();
-            let mut result = if writes.is_empty() {
-                Ok(())
-            } else {
-                store.write(&writes).await
-            };
+            let mut done = 0usize;
+            let mut result = store.write_chunked(&writes, CHUNK_ROWS, &mut done).await;
             // a full disk: nothing of this group is acknowledged yet (the acks wait), so wait for space and commit
             // the same group again; callers see their calls time out and retry, and nothing acknowledged is lost
             let mut waited = 0u32;
@@ -663,7 +749,7 @@ pub fn spawn_writer(
                 metrics.disk_full_waits.inc();
                 tokio::time::sleep(std::time::Duration::from_secs(1)).await;
                 waited += 1;
-                result = store.write(&writes).await;
+                result = store.write_chunked(&writes, CHUNK_ROWS, &mut done).await;
                 if result.is_ok() {
                     tracing::info!(
                         rows = writes.len(),
@@ -742,14 +828,17 @@ fn state_name(s: &str) -> Result<&'static str, StoreError> {
 impl Store {
     /// Reads everything the scheduler needs to rebuild itself.
     pub async fn load(&self) -> Result<Loaded, StoreError> {
+        for (campaign, jobs) in self.roll_back_pending_submits().await? {
+            tracing::warn!(%campaign, jobs, "rolled back a submission cut short by a stop (its client was never told it succeeded); submit it again");
+        }
         let p = &self.pool;
         let mut jobs = Vec::new();
         let mut index = std::collections::HashMap::new();
         // rows are streamed, not collected: at a million jobs the rows themselves would double the peak memory
         let mut rows = sqlx::query(
             "SELECT j.id, j.kind, j.params, j.stage_index, j.max_attempts, j.gate_json, j.created_ms, \
-             s.state, s.attempt, s.tries, s.worker_id, s.deadline_ms, s.not_before_ms, s.result, s.accepted, s.error, s.busy_s, s.updated_ms \
-             FROM jobs j JOIN job_state s ON s.job_id = j.id ORDER BY j.seq",
+             s.state, s.attempt, s.tries, s.worker_id, s.deadline_ms, s.not_before_ms, s.result, s.accepted, s.error, s.busy_s, s.updated_ms, j.seq \
+             FROM jobs j JOIN job_state s ON s.row = j.seq ORDER BY j.seq",
         )
         .fetch(p);
         while let Some(r) = rows.try_next().await? {
@@ -757,6 +846,7 @@ impl Store {
             index.insert(id.clone(), jobs.len());
             jobs.push(LoadedJob {
                 def: JobDefRow {
+                    seq: r.get(18),
                     id: id.clone(),
                     kind: r.get(1),
                     params: r.get(2),
@@ -766,6 +856,7 @@ impl Store {
                     created_ms: r.get(6),
                 },
                 state: StateRow {
+                    row: r.get(18),
                     job_id: id,
                     state: state_name(r.get::<&str, _>(7))?,
                     attempt: r.get(8),
@@ -934,5 +1025,120 @@ mod tests {
         .unwrap();
         checkpoint_once(&s.checkpoint_pool, &s.wal).await.unwrap();
         assert_eq!(s.wal_stats().truncations, 2);
+    }
+
+    fn submission(campaign: &str, jobs: &[&str], new: &[&str], end: bool) -> Vec<Write> {
+        let mut w = vec![
+            Write::SubmitBegin {
+                campaign_id: campaign.into(),
+                ts_ms: 1,
+            },
+            Write::Campaign(CampaignRow {
+                id: campaign.into(),
+                name: campaign.into(),
+                spec: String::new(),
+                stages_json: "[\"s\"]".into(),
+                artifact_store: None,
+                backoff_initial_ms: 1,
+                backoff_max_ms: 1,
+                state: "running".into(),
+                created_ms: 1,
+                started_ms: None,
+                finished_ms: None,
+            }),
+        ];
+        for j in new {
+            let seq = j[1..].parse().unwrap();
+            w.push(Write::JobDef(JobDefRow {
+                seq,
+                id: j.to_string(),
+                kind: "noop".into(),
+                params: "{}".into(),
+                stage_index: 0,
+                max_attempts: 1,
+                gate_json: None,
+                created_ms: 1,
+            }));
+            w.push(Write::State(StateRow {
+                row: seq,
+                job_id: j.to_string(),
+                state: "ready",
+                attempt: 0,
+                tries: 0,
+                worker_id: None,
+                deadline_ms: None,
+                not_before_ms: None,
+                result: None,
+                accepted: None,
+                error: None,
+                busy_s: 0.0,
+                updated_ms: 1,
+            }));
+        }
+        for (i, j) in jobs.iter().enumerate() {
+            w.push(Write::CampaignJob {
+                campaign_id: campaign.into(),
+                job_id: j.to_string(),
+                stage: "s".into(),
+                seq: i as i64,
+            });
+        }
+        w.push(Write::Event(EventRow {
+            ts_ms: 1,
+            job_id: None,
+            campaign_id: Some(campaign.into()),
+            kind: "campaign_submitted",
+            attempt: None,
+            worker_id: None,
+            detail: None,
+        }));
+        if end {
+            w.push(Write::SubmitEnd {
+                campaign_id: campaign.into(),
+            });
+        }
+        w
+    }
+
+    #[tokio::test]
+    async fn a_large_group_commits_in_chunks_and_a_cut_submission_is_rolled_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = Store::open(&dir.path().join("x.db")).await.unwrap();
+        // campaign a, finished, in transactions of 2 rows: the WAL is checkpointed between them
+        let a = submission("a", &["j1", "j2"], &["j1", "j2"], true);
+        let mut done = 0;
+        s.write_chunked(&a, 2, &mut done).await.unwrap();
+        assert_eq!(done, a.len());
+        assert!(s.wal_stats().truncations >= 3, "{:?}", s.wal_stats());
+        // campaign b shares j2 and adds j3; only its first 7 rows were committed when the coordinator stopped
+        let b = submission("b", &["j2", "j3"], &["j3"], true);
+        let mut done = 0;
+        s.write_chunked(&b[..7], 3, &mut done).await.unwrap();
+        let pending: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM pending_submits")
+            .fetch_one(s.pool())
+            .await
+            .unwrap();
+        assert_eq!(pending, 1);
+        let loaded = s.load().await.unwrap();
+        let camps: Vec<&str> = loaded.campaigns.iter().map(|(c, _)| c.id.as_str()).collect();
+        assert_eq!(camps, ["a"]);
+        let jobs: Vec<&str> = loaded.jobs.iter().map(|j| j.def.id.as_str()).collect();
+        assert_eq!(jobs, ["j1", "j2"], "j3 was b's alone; j2 is a's too");
+        assert_eq!(loaded.campaigns[0].1.len(), 2);
+        for (table, n) in s.row_counts().await.unwrap() {
+            let want = match table.as_str() {
+                "campaigns" => 1,
+                "jobs" | "job_state" | "campaign_jobs" => 2,
+                "events" => 1,
+                _ => 0,
+            };
+            assert_eq!(n, want, "{table}");
+        }
+        // submitted again in full, it is whole
+        let mut done = 0;
+        s.write_chunked(&b, 3, &mut done).await.unwrap();
+        let loaded = s.load().await.unwrap();
+        assert_eq!(loaded.campaigns.len(), 2);
+        assert_eq!(loaded.jobs.len(), 3);
     }
 }

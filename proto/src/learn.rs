@@ -157,6 +157,22 @@ impl Default for MocoConfig {
 }
 
 impl MocoConfig {
+    /// The supervised encoder's defaults (`weights = "state"`): its head regresses the simulator state, so a view
+    /// must show the whole scene where the frame does. Mild crops (80-100% of the area, which keep every object in
+    /// place within a few pixels) instead of MoCo's 20-100%, which cut the target's handle out of most views and
+    /// moved the rest; no flips (a mirrored frame shows another state); colour jitter, grayscale and some blur kept,
+    /// since they are what teaches features to ignore the looks. 30 epochs at lr 0.3 (the split's best schedule).
+    pub fn supervised() -> Self {
+        MocoConfig {
+            epochs: 30,
+            lr: 0.3,
+            crop_scale: [0.8, 1.0],
+            blur_p: 0.2,
+            flip_p: 0.0,
+            ..MocoConfig::default()
+        }
+    }
+
     /// MoCo v2 as published: K 65536, m 0.999, T 0.2, 200 epochs of batch 256 at lr 0.03, 224 px crops.
     pub fn reference() -> Self {
         MocoConfig {

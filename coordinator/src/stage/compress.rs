@@ -108,12 +108,17 @@ impl EncoderSection {
     }
 }
 
-/// MoCo hyperparameters: the defaults (small-data variant) with the section's overrides.
+/// MoCo hyperparameters: the defaults (small-data variant, or the supervised encoder's for `weights = "state"`)
+/// with the section's overrides.
 pub fn moco_config(
     e: &EncoderSection,
 ) -> Result<cacti_proto::learn::MocoConfig, (Option<String>, String)> {
-    let cfg: cacti_proto::learn::MocoConfig =
-        super::with_overrides(&cacti_proto::learn::MocoConfig::default(), &e.moco)?;
+    use cacti_proto::learn::MocoConfig;
+    let base = match e.weights {
+        Weights::State => MocoConfig::supervised(),
+        _ => MocoConfig::default(),
+    };
+    let cfg: MocoConfig = super::with_overrides(&base, &e.moco)?;
     cfg.validate().map_err(|(f, m)| (Some(f), m))?;
     Ok(cfg)
 }
