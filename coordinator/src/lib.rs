@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod owner;
 pub mod plan;
 pub mod preview;
+mod rawsql;
 pub mod records;
 pub mod render;
 pub mod report;

@@ -7,6 +7,7 @@
 
 use crate::records::*;
 use futures::TryStreamExt;
+use crate::rawsql::RawQuery;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
@@ -30,6 +31,8 @@ pub enum StoreError {
     Corrupt { table: &'static str, detail: String },
     #[error("backup to {path}: {detail}")]
     Backup { path: String, detail: String },
+    #[error("database error (sqlite code {code}): {message}")]
+    Raw { code: i32, message: String },
 }
 
 /// Hands memory freed after a large operation (a million-job submission's rows, a restore's loaded rows) back to
@@ -834,47 +837,57 @@ impl Store {
         let p = &self.pool;
         let mut jobs = Vec::new();
         let mut index = std::collections::HashMap::new();
-        // rows are streamed, not collected: at a million jobs the rows themselves would double the peak memory
-        let mut rows = sqlx::query(
-            "SELECT j.id, j.kind, j.params, j.stage_index, j.max_attempts, j.gate_json, j.created_ms, \
-             s.state, s.attempt, s.tries, s.worker_id, s.deadline_ms, s.not_before_ms, s.result, s.accepted, s.error, s.busy_s, s.updated_ms, j.seq \
-             FROM jobs j JOIN job_state s ON s.row = j.seq ORDER BY j.seq",
-        )
-        .fetch(p);
-        while let Some(r) = rows.try_next().await? {
-            let id: String = r.get(0);
-            index.insert(id.clone(), jobs.len());
-            jobs.push(LoadedJob {
-                def: JobDefRow {
-                    seq: r.get(18),
-                    id: id.clone(),
-                    kind: r.get(1),
-                    params: r.get(2),
-                    stage_index: r.get(3),
-                    max_attempts: r.get(4),
-                    gate_json: r.get(5),
-                    created_ms: r.get(6),
-                },
-                state: StateRow {
-                    row: r.get(18),
-                    job_id: id,
-                    state: state_name(r.get::<&str, _>(7))?,
-                    attempt: r.get(8),
-                    tries: r.get(9),
-                    worker_id: r.get(10),
-                    deadline_ms: r.get(11),
-                    not_before_ms: r.get(12),
-                    result: r.get(13),
-                    accepted: r.get(14),
-                    error: r.get(15),
-                    busy_s: r.get(16),
-                    updated_ms: r.get(17),
-                },
-                deps: Vec::new(),
-                artifacts: Vec::new(),
-            });
+        // the two large reads (jobs with their states, campaign memberships) go through SQLite's C API
+        let mut conn = p.acquire().await?;
+        let mut handle = conn.lock_handle().await?;
+        let db = handle.as_raw_handle();
+        {
+            const T: &str = "jobs";
+            // rows are streamed, not collected: at a million jobs the rows themselves would double the peak memory
+            let mut q = RawQuery::prepare(
+                db,
+                "SELECT j.id, j.kind, j.params, j.stage_index, j.max_attempts, j.gate_json, j.created_ms, \
+                 s.state, s.attempt, s.tries, s.worker_id, s.deadline_ms, s.not_before_ms, s.result, s.accepted, s.error, s.busy_s, s.updated_ms, j.seq \
+                 FROM jobs j JOIN job_state s ON s.row = j.seq ORDER BY j.seq",
+            )?;
+            let owned = |v: Option<&str>| v.map(str::to_string);
+            while q.step()? {
+                let id = q.text(0, T)?.to_string();
+                let seq = q.int(18);
+                index.insert(id.clone(), jobs.len());
+                jobs.push(LoadedJob {
+                    def: JobDefRow {
+                        seq,
+                        id: id.clone(),
+                        kind: q.text(1, T)?.to_string(),
+                        params: q.text(2, T)?.to_string(),
+                        stage_index: q.int(3),
+                        max_attempts: q.int(4),
+                        gate_json: owned(q.opt_text(5, T)?),
+                        created_ms: q.int(6),
+                    },
+                    state: StateRow {
+                        row: seq,
+                        job_id: id,
+                        state: state_name(q.text(7, "job_state")?)?,
+                        attempt: q.int(8),
+                        tries: q.int(9),
+                        worker_id: owned(q.opt_text(10, "job_state")?),
+                        deadline_ms: q.opt_int(11),
+                        not_before_ms: q.opt_int(12),
+                        result: owned(q.opt_text(13, "job_state")?),
+                        accepted: q.opt_int(14).map(|v| v != 0),
+                        error: owned(q.opt_text(15, "job_state")?),
+                        busy_s: q.real(16),
+                        updated_ms: q.int(17),
+                    },
+                    deps: Vec::new(),
+                    artifacts: Vec::new(),
+                });
+            }
         }
-        drop(rows);
+        drop(handle);
+        drop(conn);
         let mut deps = sqlx::query("SELECT job_id, dep_id FROM deps").fetch(p);
         while let Some(r) = deps.try_next().await? {
             let job: String = r.get(0);
@@ -923,15 +936,21 @@ impl Store {
                 finished_ms: r.get(10),
             };
             let mut members: Vec<(String, String)> = Vec::new();
-            let mut ms = sqlx::query(
-                "SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq",
-            )
-            .bind(&row.id)
-            .fetch(p);
-            while let Some(m) = ms.try_next().await? {
-                members.push((m.get(0), m.get(1)));
+            {
+                let mut conn = p.acquire().await?;
+                let mut handle = conn.lock_handle().await?;
+                let mut q = RawQuery::prepare(
+                    handle.as_raw_handle(),
+                    "SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq",
+                )?;
+                q.bind_text(1, &row.id)?;
+                while q.step()? {
+                    members.push((
+                        q.text(0, "campaign_jobs")?.to_string(),
+                        q.text(1, "campaign_jobs")?.to_string(),
+                    ));
+                }
             }
-            drop(ms);
             campaigns.push((row, members));
         }
         let workers = sqlx::query(
