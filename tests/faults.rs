@@ -357,3 +357,85 @@ fn a_corrupted_and_a_deleted_artifact_are_detected_and_produced_again() {
         c.jobs, c.artifacts
     );
 }
+
+/// A coordinator killed (SIGKILL) in the middle of writing a large submission (several transactions) rolls it back
+/// at its next start, since its client was never told it succeeded; the same file submitted again is whole.
+#[test]
+fn a_coordinator_killed_mid_submission_rolls_it_back_and_a_resubmission_is_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("cacti.db");
+    let port = free_port();
+    let mut coord = serve(&db, port, &[], &[], &dir.path().join("coord-0.log"));
+    wait_ready(port, &[]);
+    let n = 300_000u64;
+    let spec = dir.path().join("big.toml");
+    std::fs::write(
+        &spec,
+        format!("[campaign]\nname = \"big\"\n[[bench.stages]]\nname = \"a\"\ncount = {n}\nwork = \"noop\"\n"),
+    )
+    .unwrap();
+    let mut submit = Proc::spawn(
+        std::process::Command::new(coordinator_bin())
+            .args(["submit", spec.to_str().unwrap(), "--coordinator"])
+            .arg(format!("http://127.0.0.1:{port}"))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null()),
+    );
+    // wait until the first of its transactions is in (its pending_submits row is visible), then kill -9
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let t = Instant::now();
+    let jobs_at_kill = loop {
+        let (pending, jobs) = rt.block_on(async {
+            let pool = consistency::read_only(&db).await;
+            let c = consistency::counts(&pool, &["pending_submits", "jobs"]).await;
+            pool.close().await;
+            (c[0].1, c[1].1)
+        });
+        if pending == 1 && jobs > 0 {
+            break jobs;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "the submission never showed a first transaction"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    coord.kill9();
+    submit.kill9();
+    assert!(
+        (jobs_at_kill as u64) < n,
+        "killed after the whole submission was in ({jobs_at_kill} jobs): nothing to roll back"
+    );
+    let log = dir.path().join("coord-1.log");
+    let _coord = serve(&db, port, &[], &[], &log);
+    wait_ready(port, &[]);
+    let after = rt.block_on(async {
+        let pool = consistency::read_only(&db).await;
+        consistency::counts(
+            &pool,
+            &["pending_submits", "campaigns", "jobs", "job_state", "campaign_jobs", "events"],
+        )
+        .await
+    });
+    assert!(after.iter().all(|(_, c)| *c == 0), "rolled back: {after:?}");
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(text.contains("rolled back a submission"), "{text}");
+    let id = submit_text(
+        port,
+        dir.path(),
+        "big.toml",
+        &std::fs::read_to_string(&spec).unwrap(),
+    );
+    let v = status_json(port, &id);
+    let total: u64 = v["campaigns"][0]["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["total"].as_u64().unwrap_or(0))
+        .sum();
+    assert_eq!(total, n, "{v}");
+    no_panic_in(dir.path());
+    println!(
+        "cut submission: kill -9 of the coordinator with {jobs_at_kill} of {n} jobs written; rolled back at restart (0 rows left); submitted again: {total} jobs; lost 0"
+    );
+}

@@ -368,6 +368,19 @@ pub async fn run(a: FleetArgs) -> Result<(), CliError> {
         a.jobs
     );
     let t = Instant::now();
+    // the WAL is sampled during the submission too: a large one is the biggest single writer
+    let sampling = Arc::new(AtomicBool::new(true));
+    let sampler = {
+        let (wal, sampling) = (wal.clone(), sampling.clone());
+        tokio::spawn(async move {
+            let mut peak = 0f64;
+            while sampling.load(Ordering::Relaxed) {
+                peak = peak.max(file_mb(&wal));
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            peak.max(file_mb(&wal))
+        })
+    };
     let mut control = cli::connect(&served.url, None)?;
     let id = control
         .submit(pb::SubmitRequest {
@@ -378,9 +391,11 @@ pub async fn run(a: FleetArgs) -> Result<(), CliError> {
         .into_inner()
         .campaign_id;
     let submit_s = t.elapsed().as_secs_f64();
+    sampling.store(false, Ordering::Relaxed);
+    let wal_submit = sampler.await.unwrap_or(0.0);
     let rss_submit = served.status_kb("VmRSS") as f64 / 1024.0;
     println!(
-        "submit: {} jobs in {submit_s:.1} s; coordinator RSS {rss_submit:.0} MiB; database {:.0} MiB + WAL {:.0} MiB",
+        "submit: {} jobs in {submit_s:.1} s; coordinator RSS {rss_submit:.0} MiB; database {:.0} MiB + WAL {:.0} MiB (WAL peak during the submission {wal_submit:.0} MiB, sampled every 100 ms)",
         a.jobs,
         file_mb(&db),
         file_mb(&wal)
@@ -417,7 +432,7 @@ pub async fn run(a: FleetArgs) -> Result<(), CliError> {
         }
     }
     let t = Instant::now();
-    let mut wal_peak = 0f64;
+    let mut wal_peak = wal_submit;
     let mut last = (Instant::now(), 0u64);
     let mut rates = Vec::new();
     let c = loop {
@@ -475,7 +490,7 @@ pub async fn run(a: FleetArgs) -> Result<(), CliError> {
     );
     let db_mb = file_mb(&db);
     println!(
-        "coordinator: peak RSS {rss_peak:.0} MiB since its restart; WAL peak {wal_peak:.0} MiB; database {db_mb:.0} MiB = {:.0} bytes per job; {written:.0} bytes written to storage per completion",
+        "coordinator: peak RSS {rss_peak:.0} MiB since its restart; WAL peak {wal_peak:.0} MiB (submission and run); database {db_mb:.0} MiB = {:.0} bytes per job; {written:.0} bytes written to storage per completion",
         db_mb * (1 << 20) as f64 / a.jobs.max(1) as f64
     );
 

@@ -354,7 +354,7 @@ impl Store {
             sqlx::query(
                 "CREATE TEMP TABLE rollback_jobs AS SELECT c.job_id, j.seq FROM campaign_jobs c JOIN jobs j ON j.id = c.job_id \
                  WHERE c.campaign_id = ?1 \
-                 AND NOT EXISTS (SELECT 1 FROM campaign_jobs o WHERE o.job_id = c.job_id AND o.campaign_id != ?1)",
+                 AND c.job_id NOT IN (SELECT job_id FROM campaign_jobs WHERE campaign_id != ?1)",
             )
             .bind(&id)
             .execute(&mut *tx)
