@@ -7,11 +7,11 @@
 
 use crate::records::*;
 use futures::TryStreamExt;
-use crate::rawsql::RawQuery;
+use crate::rawsql::{self, RawQuery};
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{QueryBuilder, Row, Sqlite, Transaction};
+use sqlx::Row;
 use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
@@ -31,8 +31,12 @@ pub enum StoreError {
     Corrupt { table: &'static str, detail: String },
     #[error("backup to {path}: {detail}")]
     Backup { path: String, detail: String },
-    #[error("database error (sqlite code {code}): {message}")]
-    Raw { code: i32, message: String },
+    #[error("database error (sqlite code {code}, os errno {os_errno}): {message}")]
+    Raw {
+        code: i32,
+        os_errno: i32,
+        message: String,
+    },
 }
 
 /// Hands memory freed after a large operation (a million-job submission's rows, a restore's loaded rows) back to
@@ -64,6 +68,10 @@ impl StoreError {
                     || d.message().contains("database or disk is full")
             }
             StoreError::Sql(sqlx::Error::Io(e)) => e.raw_os_error() == Some(28),
+            // SQLITE_FULL, or SQLITE_IOERR from a write that hit ENOSPC
+            StoreError::Raw { code, os_errno, .. } => {
+                code & 0xff == 13 || (code & 0xff == 10 && *os_errno == 28)
+            }
             _ => false,
         }
     }
@@ -115,9 +123,6 @@ pub async fn backup(db: &Path, out: &Path) -> Result<u64, StoreError> {
 }
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
-
-/// SQLite allows 32766 bound variables per statement; stay well below.
-const MAX_VARS: usize = 30_000;
 
 #[derive(Clone)]
 pub struct Store {
@@ -307,12 +312,22 @@ impl Store {
         &self.pool
     }
 
-    /// Writes a group of batches in one transaction.
+    /// Writes a group of batches in one transaction. The commit runs on this thread (SQLite's C API, fsync
+    /// included); on a multi-threaded runtime the thread's other tasks move elsewhere meanwhile.
     pub async fn write(&self, writes: &[Write]) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin().await?;
-        write_all(&mut tx, writes).await?;
-        tx.commit().await?;
-        Ok(())
+        if writes.is_empty() {
+            return Ok(());
+        }
+        let mut conn = self.pool.acquire().await?;
+        let mut handle = conn.lock_handle().await?;
+        let db = handle.as_raw_handle();
+        let multi = tokio::runtime::Handle::try_current()
+            .is_ok_and(|h| h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread);
+        if multi {
+            tokio::task::block_in_place(|| write_group(db, writes))
+        } else {
+            write_group(db, writes)
+        }
     }
 
     /// Writes `writes[*done..]`, in transactions of at most `chunk` rows, advancing `done` past each one committed,
@@ -439,243 +454,199 @@ impl Store {
     }
 }
 
-/// Pushes rows of one table as multi-row INSERTs, chunked under SQLite's variable limit.
-async fn insert_rows<'a, T: 'a>(
-    tx: &mut Transaction<'static, Sqlite>,
-    head: &str,
-    tail: &str,
-    columns: usize,
-    rows: &[&'a T],
-    mut bind: impl FnMut(&mut sqlx::query_builder::Separated<'_, Sqlite, &'static str>, &'a T),
-) -> Result<(), StoreError> {
-    for chunk in rows.chunks((MAX_VARS / columns).max(1)) {
-        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(head);
-        qb.push_values(chunk.iter(), |mut b, row| bind(&mut b, row));
-        qb.push(tail);
-        qb.build().execute(&mut **tx).await?;
+/// Writes one group in one transaction through SQLite's C API on `db` (held locked by the caller): one single-row
+/// statement per table, prepared once per commit, parents before children so the database is consistent at every
+/// commit. A failure rolls the transaction back, so a retry (a full disk) writes the whole group again.
+fn write_group(db: std::ptr::NonNull<libsqlite3_sys::sqlite3>, writes: &[Write]) -> Result<(), StoreError> {
+    rawsql::exec(db, "BEGIN IMMEDIATE")?;
+    let r = write_rows(db, writes).and_then(|()| rawsql::exec(db, "COMMIT"));
+    if r.is_err() && rawsql::in_transaction(db) {
+        let _ = rawsql::exec(db, "ROLLBACK");
     }
-    Ok(())
+    r
 }
 
-async fn write_all(
-    tx: &mut Transaction<'static, Sqlite>,
-    writes: &[Write],
-) -> Result<(), StoreError> {
-    let (
-        mut camps,
-        mut defs,
-        mut cjobs,
-        mut deps,
-        mut states,
-        mut attempts,
-        mut events,
-        mut workers,
-        mut arts,
-        mut metrics,
-    ) = (
-        vec![],
-        vec![],
-        vec![],
-        vec![],
-        vec![],
-        vec![],
-        vec![],
-        vec![],
-        vec![],
-        vec![],
-    );
-    let mut experts = vec![];
-    let mut logs = vec![];
-    let (mut begun, mut ended) = (vec![], vec![]);
+/// The statements of [`write_group`], in the order they run; each is prepared only if its table has rows.
+const SQL_PENDING_BEGIN: &str =
+    "INSERT OR IGNORE INTO pending_submits (campaign_id, started_ms) VALUES (?, ?)";
+const SQL_CAMPAIGN: &str = "INSERT OR REPLACE INTO campaigns (id, name, spec, stages_json, artifact_store, backoff_initial_ms, backoff_max_ms, state, created_ms, started_ms, finished_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)";
+const SQL_JOB: &str = "INSERT OR IGNORE INTO jobs (seq, id, kind, params, stage_index, max_attempts, gate_json, created_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?)";
+const SQL_CAMPAIGN_JOB: &str =
+    "INSERT OR IGNORE INTO campaign_jobs (campaign_id, job_id, stage, seq) VALUES (?, ?, ?, ?)";
+const SQL_DEP: &str = "INSERT OR IGNORE INTO deps (job_id, dep_id) VALUES (?, ?)";
+const SQL_WORKER: &str = "INSERT OR REPLACE INTO workers (id, name, cores, memory_mb, gpus, slots, kinds_json, registered_ms, last_seen_ms, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)";
+const SQL_ARTIFACT: &str = "INSERT OR IGNORE INTO artifacts (sha256, size, uri, producer_job, name, created_ms) VALUES (?, ?, ?, ?, ?, ?)";
+const SQL_JOB_ARTIFACT: &str =
+    "INSERT OR REPLACE INTO job_artifacts (job_id, name, sha256) VALUES (?, ?, ?)";
+const SQL_STATE: &str = "INSERT OR REPLACE INTO job_state (row, job_id, state, attempt, tries, worker_id, deadline_ms, not_before_ms, result, accepted, error, busy_s, updated_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)";
+const SQL_ATTEMPT: &str = "INSERT OR REPLACE INTO attempts (job_row, attempt, job_id, worker_id, leased_ms, ended_ms, outcome, error, busy_s) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)";
+const SQL_METRIC: &str =
+    "INSERT OR REPLACE INTO metrics (job_id, name, step, value) VALUES (?, ?, ?, ?)";
+const SQL_LOG: &str =
+    "INSERT INTO job_logs (job_id, attempt, ts_ms, level, message) VALUES (?, ?, ?, ?, ?)";
+const SQL_EVENT: &str = "INSERT INTO events (ts_ms, job_id, campaign_id, kind, attempt, worker_id, detail) VALUES (?, ?, ?, ?, ?, ?, ?)";
+const SQL_EXPERT: &str = "INSERT OR REPLACE INTO experts (job_id, task, layout_seed, seed, success, accepted, iterations, core_seconds, policy_sha256, recorded_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)";
+const SQL_PENDING_END: &str = "DELETE FROM pending_submits WHERE campaign_id = ?";
+
+/// Which statement a write goes through: its index in [`write_rows`]'s order.
+fn slot(w: &Write) -> usize {
+    match w {
+        Write::SubmitBegin { .. } => 0,
+        Write::Campaign(_) => 1,
+        Write::JobDef(_) => 2,
+        Write::CampaignJob { .. } => 3,
+        Write::Dep { .. } => 4,
+        Write::Worker(_) => 5,
+        Write::Artifact(_) => 6, // and 7: its job_artifacts row
+        Write::State(_) => 8,
+        Write::Attempt(_) => 9,
+        Write::Metric(_) => 10,
+        Write::Log(_) => 11,
+        Write::Event(_) => 12,
+        Write::Expert(_) => 13,
+        // last: a submission is finished once everything before this row is in
+        Write::SubmitEnd { .. } => 14,
+    }
+}
+
+fn write_rows(db: std::ptr::NonNull<libsqlite3_sys::sqlite3>, writes: &[Write]) -> Result<(), StoreError> {
+    const SQL: [&str; 15] = [
+        SQL_PENDING_BEGIN,
+        SQL_CAMPAIGN,
+        SQL_JOB,
+        SQL_CAMPAIGN_JOB,
+        SQL_DEP,
+        SQL_WORKER,
+        SQL_ARTIFACT,
+        SQL_JOB_ARTIFACT,
+        SQL_STATE,
+        SQL_ATTEMPT,
+        SQL_METRIC,
+        SQL_LOG,
+        SQL_EVENT,
+        SQL_EXPERT,
+        SQL_PENDING_END,
+    ];
+    let mut present = [false; 15];
     for w in writes {
-        match w {
-            Write::Campaign(r) => camps.push(r),
-            Write::JobDef(r) => defs.push(r),
-            Write::CampaignJob { .. } => cjobs.push(w),
-            Write::Dep { .. } => deps.push(w),
-            Write::State(r) => states.push(r),
-            Write::Attempt(r) => attempts.push(r),
-            Write::Event(r) => events.push(r),
-            Write::Worker(r) => workers.push(r),
-            Write::Artifact(r) => arts.push(r),
-            Write::Metric(r) => metrics.push(r),
-            Write::Expert(r) => experts.push(r),
-            Write::Log(r) => logs.push(r),
-            Write::SubmitBegin { campaign_id, ts_ms } => begun.push((campaign_id, *ts_ms)),
-            Write::SubmitEnd { campaign_id } => ended.push(campaign_id),
+        present[slot(w)] = true;
+    }
+    present[7] = present[6];
+    for (k, sql) in SQL.iter().enumerate() {
+        if !present[k] {
+            continue;
         }
-    }
-    for (id, ts) in begun {
-        sqlx::query("INSERT OR IGNORE INTO pending_submits (campaign_id, started_ms) VALUES (?, ?)")
-            .bind(id)
-            .bind(ts)
-            .execute(&mut **tx)
-            .await?;
-    }
-    // order: parents before children, so the database is consistent at every commit
-    insert_rows(tx, "INSERT OR REPLACE INTO campaigns (id, name, spec, stages_json, artifact_store, backoff_initial_ms, backoff_max_ms, state, created_ms, started_ms, finished_ms) ", "", 11, &camps, |b, r: &CampaignRow| {
-        b.push_bind(r.id.clone()).push_bind(r.name.clone()).push_bind(r.spec.clone()).push_bind(r.stages_json.clone())
-            .push_bind(r.artifact_store.clone()).push_bind(r.backoff_initial_ms).push_bind(r.backoff_max_ms)
-            .push_bind(r.state.clone()).push_bind(r.created_ms).push_bind(r.started_ms).push_bind(r.finished_ms);
-    })
-    .await?;
-    insert_rows(tx, "INSERT OR IGNORE INTO jobs (seq, id, kind, params, stage_index, max_attempts, gate_json, created_ms) ", "", 8, &defs, |b, r: &JobDefRow| {
-        b.push_bind(r.seq).push_bind(r.id.clone()).push_bind(r.kind.clone()).push_bind(r.params.clone()).push_bind(r.stage_index)
-            .push_bind(r.max_attempts).push_bind(r.gate_json.clone()).push_bind(r.created_ms);
-    })
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT OR IGNORE INTO campaign_jobs (campaign_id, job_id, stage, seq) ",
-        "",
-        4,
-        &cjobs,
-        |b, w: &Write| {
-            if let Write::CampaignJob {
-                campaign_id,
-                job_id,
-                stage,
-                seq,
-            } = w
-            {
-                b.push_bind(campaign_id.clone())
-                    .push_bind(job_id.clone())
-                    .push_bind(stage.clone())
-                    .push_bind(*seq);
+        let mut q = RawQuery::prepare(db, sql)?;
+        for w in writes {
+            let s = slot(w);
+            if s != k && !(k == 7 && s == 6) {
+                continue;
             }
-        },
-    )
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT OR IGNORE INTO deps (job_id, dep_id) ",
-        "",
-        2,
-        &deps,
-        |b, w: &Write| {
-            if let Write::Dep { job_id, dep_id } = w {
-                b.push_bind(job_id.clone()).push_bind(dep_id.clone());
+            match w {
+                Write::SubmitBegin { campaign_id, ts_ms } => q.insert(&[campaign_id, ts_ms])?,
+                Write::Campaign(r) => q.insert(&[
+                    &r.id,
+                    &r.name,
+                    &r.spec,
+                    &r.stages_json,
+                    &r.artifact_store,
+                    &r.backoff_initial_ms,
+                    &r.backoff_max_ms,
+                    &r.state,
+                    &r.created_ms,
+                    &r.started_ms,
+                    &r.finished_ms,
+                ])?,
+                Write::JobDef(r) => q.insert(&[
+                    &r.seq,
+                    &r.id,
+                    &r.kind,
+                    &r.params,
+                    &r.stage_index,
+                    &r.max_attempts,
+                    &r.gate_json,
+                    &r.created_ms,
+                ])?,
+                Write::CampaignJob {
+                    campaign_id,
+                    job_id,
+                    stage,
+                    seq,
+                } => q.insert(&[campaign_id, job_id, stage, seq])?,
+                Write::Dep { job_id, dep_id } => q.insert(&[job_id, dep_id])?,
+                Write::Worker(r) => q.insert(&[
+                    &r.id,
+                    &r.name,
+                    &r.cores,
+                    &r.memory_mb,
+                    &r.gpus,
+                    &r.slots,
+                    &r.kinds_json,
+                    &r.registered_ms,
+                    &r.last_seen_ms,
+                    &r.state,
+                ])?,
+                Write::Artifact(r) if k == 6 => q.insert(&[
+                    &r.sha256,
+                    &r.size,
+                    &r.uri,
+                    &r.producer_job,
+                    &r.name,
+                    &r.created_ms,
+                ])?,
+                Write::Artifact(r) => q.insert(&[&r.producer_job, &r.name, &r.sha256])?,
+                Write::State(r) => q.insert(&[
+                    &r.row,
+                    &r.job_id,
+                    &r.state,
+                    &r.attempt,
+                    &r.tries,
+                    &r.worker_id,
+                    &r.deadline_ms,
+                    &r.not_before_ms,
+                    &r.result,
+                    &r.accepted,
+                    &r.error,
+                    &r.busy_s,
+                    &r.updated_ms,
+                ])?,
+                Write::Attempt(r) => q.insert(&[
+                    &r.job_row,
+                    &r.attempt,
+                    &r.job_id,
+                    &r.worker_id,
+                    &r.leased_ms,
+                    &r.ended_ms,
+                    &r.outcome,
+                    &r.error,
+                    &r.busy_s,
+                ])?,
+                Write::Metric(r) => q.insert(&[&r.job_id, &r.name, &r.step, &r.value])?,
+                Write::Log(r) => q.insert(&[&r.job_id, &r.attempt, &r.ts_ms, &r.level, &r.message])?,
+                Write::Event(r) => q.insert(&[
+                    &r.ts_ms,
+                    &r.job_id,
+                    &r.campaign_id,
+                    &r.kind,
+                    &r.attempt,
+                    &r.worker_id,
+                    &r.detail,
+                ])?,
+                Write::Expert(r) => q.insert(&[
+                    &r.job_id,
+                    &r.task,
+                    &r.layout_seed,
+                    &r.seed,
+                    &r.success,
+                    &r.accepted,
+                    &r.iterations,
+                    &r.core_seconds,
+                    &r.policy_sha256,
+                    &r.recorded_ms,
+                ])?,
+                Write::SubmitEnd { campaign_id } => q.insert(&[campaign_id])?,
             }
-        },
-    )
-    .await?;
-    insert_rows(tx, "INSERT OR REPLACE INTO workers (id, name, cores, memory_mb, gpus, slots, kinds_json, registered_ms, last_seen_ms, state) ", "", 10, &workers, |b, r: &WorkerRow| {
-        b.push_bind(r.id.clone()).push_bind(r.name.clone()).push_bind(r.cores).push_bind(r.memory_mb).push_bind(r.gpus)
-            .push_bind(r.slots).push_bind(r.kinds_json.clone()).push_bind(r.registered_ms).push_bind(r.last_seen_ms).push_bind(r.state);
-    })
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT OR IGNORE INTO artifacts (sha256, size, uri, producer_job, name, created_ms) ",
-        "",
-        6,
-        &arts,
-        |b, r: &ArtifactRow| {
-            b.push_bind(r.sha256.clone())
-                .push_bind(r.size)
-                .push_bind(r.uri.clone())
-                .push_bind(r.producer_job.clone())
-                .push_bind(r.name.clone())
-                .push_bind(r.created_ms);
-        },
-    )
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT OR REPLACE INTO job_artifacts (job_id, name, sha256) ",
-        "",
-        3,
-        &arts,
-        |b, r: &ArtifactRow| {
-            b.push_bind(r.producer_job.clone())
-                .push_bind(r.name.clone())
-                .push_bind(r.sha256.clone());
-        },
-    )
-    .await?;
-    insert_rows(tx, "INSERT OR REPLACE INTO job_state (row, job_id, state, attempt, tries, worker_id, deadline_ms, not_before_ms, result, accepted, error, busy_s, updated_ms) ", "", 13, &states, |b, r: &StateRow| {
-        b.push_bind(r.row).push_bind(r.job_id.clone()).push_bind(r.state).push_bind(r.attempt).push_bind(r.tries).push_bind(r.worker_id.clone())
-            .push_bind(r.deadline_ms).push_bind(r.not_before_ms).push_bind(r.result.clone()).push_bind(r.accepted)
-            .push_bind(r.error.clone()).push_bind(r.busy_s).push_bind(r.updated_ms);
-    })
-    .await?;
-    insert_rows(tx, "INSERT OR REPLACE INTO attempts (job_row, attempt, job_id, worker_id, leased_ms, ended_ms, outcome, error, busy_s) ", "", 9, &attempts, |b, r: &AttemptRow| {
-        b.push_bind(r.job_row).push_bind(r.attempt).push_bind(r.job_id.clone()).push_bind(r.worker_id.clone()).push_bind(r.leased_ms)
-            .push_bind(r.ended_ms).push_bind(r.outcome).push_bind(r.error.clone()).push_bind(r.busy_s);
-    })
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT OR REPLACE INTO metrics (job_id, name, step, value) ",
-        "",
-        4,
-        &metrics,
-        |b, r: &MetricRow| {
-            b.push_bind(r.job_id.clone())
-                .push_bind(r.name.clone())
-                .push_bind(r.step)
-                .push_bind(r.value);
-        },
-    )
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT INTO job_logs (job_id, attempt, ts_ms, level, message) ",
-        "",
-        5,
-        &logs,
-        |b, r: &LogRow| {
-            b.push_bind(r.job_id.clone())
-                .push_bind(r.attempt)
-                .push_bind(r.ts_ms)
-                .push_bind(r.level)
-                .push_bind(r.message.clone());
-        },
-    )
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT INTO events (ts_ms, job_id, campaign_id, kind, attempt, worker_id, detail) ",
-        "",
-        7,
-        &events,
-        |b, r: &EventRow| {
-            b.push_bind(r.ts_ms)
-                .push_bind(r.job_id.clone())
-                .push_bind(r.campaign_id.clone())
-                .push_bind(r.kind)
-                .push_bind(r.attempt)
-                .push_bind(r.worker_id.clone())
-                .push_bind(r.detail.clone());
-        },
-    )
-    .await?;
-    insert_rows(
-        tx,
-        "INSERT OR REPLACE INTO experts (job_id, task, layout_seed, seed, success, accepted, iterations, core_seconds, policy_sha256, recorded_ms) ",
-        "",
-        10,
-        &experts,
-        |b, r: &ExpertRow| {
-            b.push_bind(r.job_id.clone())
-                .push_bind(r.task.clone())
-                .push_bind(r.layout_seed)
-                .push_bind(r.seed)
-                .push_bind(r.success)
-                .push_bind(r.accepted)
-                .push_bind(r.iterations)
-                .push_bind(r.core_seconds)
-                .push_bind(r.policy_sha256.clone())
-                .push_bind(r.recorded_ms);
-        },
-    )
-    .await?;
-    // last: a submission is finished once everything before this row is in
-    for id in ended {
-        sqlx::query("DELETE FROM pending_submits WHERE campaign_id = ?")
-            .bind(id)
-            .execute(&mut **tx)
-            .await?;
+        }
     }
     Ok(())
 }
