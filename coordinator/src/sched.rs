@@ -204,6 +204,9 @@ pub struct CompletionReport {
     pub logs: Vec<LogLine>,
 }
 
+/// How often `tick` looks for workers silent past `worker_gone_after`.
+const GONE_CHECK_EVERY: std::time::Duration = std::time::Duration::from_secs(1);
+
 pub struct Scheduler {
     pub(crate) clock: Clock,
     pub(crate) cfg: SchedConfig,
@@ -221,6 +224,9 @@ pub struct Scheduler {
     pub(crate) worker_ix: HashMap<Arc<str>, WorkerIx>,
     /// The database key (`jobs.seq`) of the next job created.
     pub(crate) next_row: i64,
+    /// When `tick` next looks for silent workers (a pass over every worker; at most once a second, not on every
+    /// turn of the owner's loop, which a 1,000-worker fleet turns thousands of times a second).
+    gone_check_at: Option<Instant>,
     out: Vec<Write>,
 }
 
@@ -242,6 +248,7 @@ impl Scheduler {
             workers: Vec::new(),
             worker_ix: HashMap::new(),
             next_row: 1,
+            gone_check_at: None,
             out: Vec::new(),
         }
     }
@@ -1192,14 +1199,17 @@ impl Scheduler {
                 self.make_ready(ix, now);
             }
         }
-        for wx in 0..self.workers.len() {
-            let w = &mut self.workers[wx];
-            if w.state == WorkerState::Active
-                && now.duration_since(w.last_seen) > self.cfg.worker_gone_after
-            {
-                w.state = WorkerState::Gone;
-                self.out
-                    .push(Write::Worker(self.worker_row(wx as WorkerIx)));
+        if self.gone_check_at.is_none_or(|t| now >= t) {
+            self.gone_check_at = Some(now + GONE_CHECK_EVERY);
+            for wx in 0..self.workers.len() {
+                let w = &mut self.workers[wx];
+                if w.state == WorkerState::Active
+                    && now.duration_since(w.last_seen) > self.cfg.worker_gone_after
+                {
+                    w.state = WorkerState::Gone;
+                    self.out
+                        .push(Write::Worker(self.worker_row(wx as WorkerIx)));
+                }
             }
         }
         let d = self.deadlines.peek().map(|r| r.0.0);
