@@ -167,6 +167,10 @@ struct WalCounters {
     current_frames: std::sync::atomic::AtomicU64,
     peak_frames: std::sync::atomic::AtomicU64,
     truncations: std::sync::atomic::AtomicU64,
+    /// One checkpoint at a time in this process: SQLite answers a checkpoint started while another runs with
+    /// SQLITE_BUSY at once (no busy handler), so the writer's checkpoints between the transactions of a large
+    /// group did nothing while the periodic one ran, and a million-job submission's WAL reached 1 GiB.
+    running: tokio::sync::Mutex<()>,
 }
 
 impl WalCounters {
@@ -188,6 +192,7 @@ impl WalCounters {
 /// One round of the checkpointer: a passive copy, then a truncation when caught up or over the soft limit.
 async fn checkpoint_once(pool: &SqlitePool, stats: &WalCounters) -> Result<(), sqlx::Error> {
     use std::sync::atomic::Ordering::Relaxed;
+    let _one = stats.running.lock().await;
     if stats.page_size.load(Relaxed) == 0 {
         let ps: i64 = sqlx::query_scalar("PRAGMA page_size")
             .fetch_one(pool)

@@ -705,3 +705,78 @@ fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
     let err = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap_err();
     assert!(err.to_string().contains("targets"), "{err}");
 }
+
+#[test]
+fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_checkpoint_keeps_the_head() {
+    let mut frames: FrameSet = photo_frames(64, 40, 7).unwrap();
+    let fb = 40 * 40 * 3;
+    frames.target_dim = 3;
+    // two targets the frames show (mean red and green) and one constant
+    frames.targets = (0..frames.n)
+        .flat_map(|i| {
+            let img = &frames.images[i * fb..(i + 1) * fb];
+            let mean = |c: usize| {
+                img.iter().skip(c).step_by(3).map(|&x| x as f32).sum::<f32>() / 1600.0
+            };
+            [mean(0), mean(1), 7.0]
+        })
+        .collect();
+    let cfg = MocoConfig {
+        batch: 32,
+        epochs: 12,
+        input: 40,
+        lr: 0.05,
+        jitter_p: 0.0,
+        grayscale_p: 0.0,
+        blur_p: 0.0,
+        crop_scale: [1.0, 1.0],
+        shuffle_bn_groups: 2,
+        head_output: true,
+        ..MocoConfig::default()
+    };
+    let res = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap();
+    let enc = &res.encoder;
+    assert!(enc.has_head());
+    assert_eq!(enc.dim(), 3, "the head's outputs, not the 256 pooled features");
+    let mut out = vec![0.0f32; frames.n * 3];
+    enc.embed(&frames.images, frames.n, 40, 40, &mut out).unwrap();
+    // the estimate follows the standardized target: correlation of output 0 with the mean red over the frames
+    let (x, y): (Vec<f64>, Vec<f64>) = (0..frames.n)
+        .map(|i| (out[i * 3] as f64, frames.targets[i * 3] as f64))
+        .unzip();
+    let corr = {
+        let n = x.len() as f64;
+        let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+        let cov: f64 = x.iter().zip(&y).map(|(a, b)| (a - mx) * (b - my)).sum();
+        let vx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
+        let vy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
+        cov / (vx * vy).sqrt()
+    };
+    assert!(corr > 0.5, "the head's estimate does not follow its target: r = {corr:.3}");
+    assert!(
+        (0..frames.n).all(|i| out[i * 3 + 2] == 0.0),
+        "a constant target's output is 0"
+    );
+    // saved and loaded, the head comes back and the embeddings are the same
+    let loaded = Encoder::from_safetensors(Arch::Small, &res.checkpoint).unwrap();
+    assert!(loaded.has_head());
+    assert_eq!(loaded.weights_hash(), enc.weights_hash());
+    let mut again = vec![0.0f32; frames.n * 3];
+    loaded.embed(&frames.images, frames.n, 40, 40, &mut again).unwrap();
+    assert_eq!(again, out);
+    // a checkpoint with part of a head is refused, naming the missing tensor
+    let st = safetensors::SafeTensors::deserialize(&res.checkpoint).unwrap();
+    let kept: Vec<(String, safetensors::tensor::TensorView)> = st
+        .tensors()
+        .into_iter()
+        .filter(|(n, _)| n != "head.2.bias")
+        .collect();
+    let partial = safetensors::serialize(kept, None).unwrap();
+    let err = Encoder::from_safetensors(Arch::Small, &partial).unwrap_err();
+    assert!(err.to_string().contains("head.2.bias"), "{err}");
+    // MoCo has no meaningful head to output
+    frames.targets.clear();
+    frames.target_dim = 0;
+    let err = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap_err();
+    assert!(err.to_string().contains("head_output"), "{err}");
+}

@@ -130,6 +130,10 @@ pub struct MocoConfig {
     /// Batch norm statistics per group of this many parts of the batch; the key encoder sees the batch
     /// shuffled across groups (MoCo's shuffle BN, one group per GPU there).
     pub shuffle_bn_groups: usize,
+    /// Supervised encoder only: the frozen encoder outputs its head's state estimate (the standardized simulator
+    /// state it learned to regress, dimensions that were constant over its frames set to 0) instead of the
+    /// pooled features, so a policy on it reads the state the frames show and nothing of their looks.
+    pub head_output: bool,
 }
 
 impl Default for MocoConfig {
@@ -152,6 +156,7 @@ impl Default for MocoConfig {
             flip_p: 0.5,
             input: 64,
             shuffle_bn_groups: 4,
+            head_output: false,
         }
     }
 }

@@ -119,6 +119,12 @@ pub fn moco_config(
         _ => MocoConfig::default(),
     };
     let cfg: MocoConfig = super::with_overrides(&base, &e.moco)?;
+    if cfg.head_output && e.weights != Weights::State {
+        return Err((
+            Some("head_output".into()),
+            "only the supervised encoder (weights = \"state\") has a head whose output is meaningful".into(),
+        ));
+    }
     cfg.validate().map_err(|(f, m)| (Some(f), m))?;
     Ok(cfg)
 }

@@ -314,6 +314,13 @@ fn train(
     }
     let fb = frames.h * frames.w * 3;
     let supervised = !frames.targets.is_empty();
+    if cfg.head_output && !supervised {
+        return Err(TrainErr::Model(ModelError::MocoConfig(
+            "head_output".into(),
+            "only the supervised encoder (frames with state targets) has a head whose output means something"
+                .into(),
+        )));
+    }
     if supervised
         && (frames.target_dim == 0 || frames.targets.len() != frames.n * frames.target_dim)
     {
@@ -577,7 +584,29 @@ fn train(
         }
     }
     let img_per_s = (step * b) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-    let encoder = Encoder::from_params(arch, topo, params);
+    let mut encoder = Encoder::from_params(arch, topo, params);
+    if cfg.head_output {
+        let t = |i: usize| -> candle_core::Result<Vec<f32>> {
+            let v = qvars[ns + i].as_ref().expect("head tensor has a var");
+            v.as_tensor().flatten_all()?.to_vec1::<f32>()
+        };
+        let (w1, b1, mut w2, mut b2) = (t(0)?, t(1)?, t(2)?, t(3)?);
+        // dimensions constant over the frames were never trained: output 0 there, not noise
+        let weights = target_w.flatten_all()?.to_vec1::<f32>()?;
+        for (j, &wt) in weights.iter().enumerate() {
+            if wt == 0.0 {
+                w2[j * d..(j + 1) * d].fill(0.0);
+                b2[j] = 0.0;
+            }
+        }
+        encoder = encoder.with_head(super::Head {
+            w1,
+            b1,
+            w2,
+            b2,
+            k: pd,
+        })?;
+    }
     let checkpoint = encoder.to_safetensors()?;
     Ok(MocoResult {
         encoder,

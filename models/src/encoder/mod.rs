@@ -36,6 +36,9 @@ pub const CHECKPOINT_META_KEY: &str = "cacti_encoder";
 #[derive(Clone)]
 pub struct Encoder {
     arch: Arch,
+    /// The supervised encoder's head (`d -> d -> k`, ReLU between) applied after pooling: then the encoder
+    /// outputs its state estimate (k dims) instead of the pooled features.
+    head: Option<Arc<Head>>,
     topo: Arc<Topology>,
     /// unfolded parameters and running statistics, in the topology's spec order
     params: Arc<Vec<Vec<f32>>>,
@@ -57,11 +60,20 @@ impl Encoder {
         let net = FNet::build(&topo, &params, arch.dim());
         Encoder {
             arch,
+            head: None,
             topo: Arc::new(topo),
             params: Arc::new(params),
             net: Arc::new(net),
             hash: Arc::new(OnceLock::new()),
         }
+    }
+
+    /// The same encoder with `head` applied after pooling (its output becomes the head's).
+    pub(crate) fn with_head(mut self, head: Head) -> Result<Encoder, ModelError> {
+        head.check(self.arch.dim())?;
+        self.head = Some(Arc::new(head));
+        self.hash = Arc::new(OnceLock::new());
+        Ok(self)
     }
 
     /// Frozen seeded random weights (Kaiming-normal convs, identity batch norm); deterministic per seed.
@@ -87,11 +99,21 @@ impl Encoder {
         let mut found: Vec<Option<Vec<f32>>> = vec![None; topo.spec.len()];
         let mut names: Vec<String> = st.names().into_iter().map(str::to_string).collect();
         names.sort();
+        let mut head: [Option<(Vec<usize>, Vec<f32>)>; 4] = Default::default();
         for name in &names {
             let bad = |problem: String| ModelError::CheckpointTensor {
                 tensor: name.clone(),
                 problem,
             };
+            if let Some(k) = HEAD_NAMES.iter().position(|h| h == name) {
+                let view = st.tensor(name).map_err(|e| bad(e.to_string()))?;
+                let data = to_f32(view.dtype(), view.data()).map_err(bad)?;
+                if let Some(j) = data.iter().position(|v| !v.is_finite()) {
+                    return Err(bad(format!("non-finite value at flat index {j}")));
+                }
+                head[k] = Some((view.shape().to_vec(), data));
+                continue;
+            }
             let Some(&i) = index.get(name.as_str()) else {
                 if allowed_extra(arch, name, &index) {
                     continue;
@@ -130,7 +152,45 @@ impl Encoder {
                 }
             }
         }
-        Ok(Encoder::from_params(arch, topo, params))
+        let enc = Encoder::from_params(arch, topo, params);
+        match head {
+            [None, None, None, None] => Ok(enc),
+            [Some(w1), Some(b1), Some(w2), Some(b2)] => {
+                let k = w2.0.first().copied().unwrap_or(0);
+                let h = Head {
+                    w1: w1.1,
+                    b1: b1.1,
+                    w2: w2.1,
+                    b2: b2.1,
+                    k,
+                };
+                let d = arch.dim();
+                for (i, (shape, want)) in [
+                    (&w1.0, vec![d, d]),
+                    (&b1.0, vec![d]),
+                    (&w2.0, vec![k, d]),
+                    (&b2.0, vec![k]),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    if *shape != want {
+                        return Err(ModelError::CheckpointTensor {
+                            tensor: HEAD_NAMES[i].into(),
+                            problem: format!("shape {shape:?}, expected {want:?}"),
+                        });
+                    }
+                }
+                enc.with_head(h)
+            }
+            partial => {
+                let i = partial.iter().position(Option::is_none).unwrap_or(0);
+                Err(ModelError::CheckpointTensor {
+                    tensor: HEAD_NAMES[i].into(),
+                    problem: "missing (a head needs all four of its tensors)".into(),
+                })
+            }
+        }
     }
 
     /// The checkpoint: every conv weight and batch-norm tensor (unfolded, with running statistics) as f32,
@@ -141,11 +201,32 @@ impl Encoder {
             .iter()
             .map(|p| p.iter().flat_map(|v| v.to_le_bytes()).collect())
             .collect();
-        let mut views = Vec::with_capacity(bytes.len());
+        let head_bytes: Vec<(usize, Vec<usize>, Vec<u8>)> = match &self.head {
+            None => Vec::new(),
+            Some(h) => {
+                let d = self.arch.dim();
+                [
+                    (vec![d, d], &h.w1),
+                    (vec![d], &h.b1),
+                    (vec![h.k, d], &h.w2),
+                    (vec![h.k], &h.b2),
+                ]
+                .into_iter()
+                .enumerate()
+                .map(|(i, (s, v))| (i, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+                .collect()
+            }
+        };
+        let mut views = Vec::with_capacity(bytes.len() + 4);
         for ((name, shape), b) in self.topo.spec.iter().zip(&bytes) {
             let v = TensorView::new(Dtype::F32, shape.clone(), b)
                 .map_err(|e| ModelError::Checkpoint(e.to_string()))?;
             views.push((name.clone(), v));
+        }
+        for (i, shape, b) in &head_bytes {
+            let v = TensorView::new(Dtype::F32, shape.clone(), b)
+                .map_err(|e| ModelError::Checkpoint(e.to_string()))?;
+            views.push((HEAD_NAMES[*i].to_string(), v));
         }
         let meta = std::collections::HashMap::from([(
             CHECKPOINT_META_KEY.to_string(),
@@ -158,8 +239,14 @@ impl Encoder {
         self.arch
     }
 
+    /// Output size: the architecture's, or the head's where the encoder has one.
     pub fn dim(&self) -> usize {
-        self.arch.dim()
+        self.head.as_ref().map_or(self.arch.dim(), |h| h.k)
+    }
+
+    /// Whether the encoder outputs its head's state estimate (a supervised encoder trained with `head_output`).
+    pub fn has_head(&self) -> bool {
+        self.head.is_some()
     }
 
     /// sha256 hex of the canonical checkpoint bytes ([`Encoder::to_safetensors`]).
@@ -218,10 +305,28 @@ impl Encoder {
                 n * dim
             )));
         }
+        if let Some(head) = &self.head {
+            // the pooled features first, then the head, frame by frame
+            let d = self.arch.dim();
+            let mut feats = vec![0.0f32; n * d];
+            self.embed_features(frames, n, h, w, &mut feats);
+            out.par_chunks_mut(head.k)
+                .zip(feats.par_chunks(d))
+                .for_each(|(o, f)| head.apply(f, o));
+            return Ok(());
+        }
+        self.embed_features(frames, n, h, w, out);
+        Ok(())
+    }
+
+    /// The backbone's pooled features of checked input into `out` (`[n, arch.dim()]`).
+    fn embed_features(&self, frames: &[u8], n: usize, h: usize, w: usize, out: &mut [f32]) {
+        let fb = h * w * 3;
+        let dim = self.arch.dim();
         let threads = rayon::current_num_threads();
         let net = &*self.net;
         if n == 0 {
-            return Ok(());
+            return;
         }
         if n >= threads && threads > 1 {
             // groups of consecutive frames, one rayon task each, single-threaded inside: large enough that the
@@ -252,7 +357,50 @@ impl Encoder {
             };
             SCRATCH.with(|s| net.run_group(frames, n, h, w, out, par, &mut s.borrow_mut()));
         }
-        Ok(())
+    }
+}
+
+/// Checkpoint names of the head's tensors (torch's `nn.Sequential(Linear, ReLU, Linear)` layout).
+const HEAD_NAMES: [&str; 4] = ["head.0.weight", "head.0.bias", "head.2.weight", "head.2.bias"];
+
+/// A two-layer head on the pooled features: `w2 relu(w1 f + b1) + b2`, `k` outputs.
+#[derive(Clone, Debug)]
+pub(crate) struct Head {
+    pub w1: Vec<f32>,
+    pub b1: Vec<f32>,
+    pub w2: Vec<f32>,
+    pub b2: Vec<f32>,
+    pub k: usize,
+}
+
+impl Head {
+    fn check(&self, d: usize) -> Result<(), ModelError> {
+        let ok = self.k > 0
+            && self.w1.len() == d * d
+            && self.b1.len() == d
+            && self.w2.len() == self.k * d
+            && self.b2.len() == self.k;
+        if ok {
+            Ok(())
+        } else {
+            Err(ModelError::Checkpoint(format!(
+                "head of {} outputs does not fit {d} features",
+                self.k
+            )))
+        }
+    }
+
+    fn apply(&self, f: &[f32], out: &mut [f32]) {
+        let d = f.len();
+        let hidden: Vec<f32> = self
+            .w1
+            .chunks_exact(d)
+            .zip(&self.b1)
+            .map(|(row, b)| (row.iter().zip(f).map(|(a, x)| a * x).sum::<f32>() + b).max(0.0))
+            .collect();
+        for ((o, row), b) in out.iter_mut().zip(self.w2.chunks_exact(d)).zip(&self.b2) {
+            *o = row.iter().zip(&hidden).map(|(a, x)| a * x).sum::<f32>() + b;
+        }
     }
 }
 
