@@ -662,10 +662,9 @@ fn moco_trains_on_look_pairs_and_refuses_mismatched_twins() {
     assert!(err.to_string().contains("twins"), "{err}");
 }
 
-/// Supervised mode: with targets the encoder learns to regress them (here each photo's mean red and mean green,
-/// plus a constant that is left out), the loss falls, and targets of the wrong size are refused.
-#[test]
-fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
+/// 64 photo crops of 40 x 40, each with three targets: two the frame shows (its mean red and mean green) and a
+/// constant.
+fn colour_target_frames() -> FrameSet {
     let mut frames: FrameSet = photo_frames(64, 40, 7).unwrap();
     let fb = 40 * 40 * 3;
     frames.target_dim = 3;
@@ -673,16 +672,19 @@ fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
         .flat_map(|i| {
             let img = &frames.images[i * fb..(i + 1) * fb];
             let mean = |c: usize| {
-                img.iter()
-                    .skip(c)
-                    .step_by(3)
-                    .map(|&x| x as f32)
-                    .sum::<f32>()
-                    / 1600.0
+                img.iter().skip(c).step_by(3).map(|&x| x as f32).sum::<f32>() / 1600.0
             };
             [mean(0), mean(1), 7.0]
         })
         .collect();
+    frames
+}
+
+/// Supervised mode: with targets the encoder learns to regress them (here each photo's mean red and mean green,
+/// plus a constant that is left out), the loss falls, and targets of the wrong size are refused.
+#[test]
+fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
+    let mut frames = colour_target_frames();
     let cfg = MocoConfig {
         batch: 32,
         epochs: 12,
@@ -708,19 +710,7 @@ fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
 
 #[test]
 fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_checkpoint_keeps_the_head() {
-    let mut frames: FrameSet = photo_frames(64, 40, 7).unwrap();
-    let fb = 40 * 40 * 3;
-    frames.target_dim = 3;
-    // two targets the frames show (mean red and green) and one constant
-    frames.targets = (0..frames.n)
-        .flat_map(|i| {
-            let img = &frames.images[i * fb..(i + 1) * fb];
-            let mean = |c: usize| {
-                img.iter().skip(c).step_by(3).map(|&x| x as f32).sum::<f32>() / 1600.0
-            };
-            [mean(0), mean(1), 7.0]
-        })
-        .collect();
+    let mut frames = colour_target_frames();
     let cfg = MocoConfig {
         batch: 32,
         epochs: 12,
