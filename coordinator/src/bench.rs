@@ -46,6 +46,10 @@ pub struct BenchArgs {
     /// With --fleet: how long a simulated worker holds each job before completing it.
     #[arg(long, default_value_t = 400)]
     job_ms: u64,
+    /// With --fleet: each job's hold drawn uniformly from job_ms +- this (0: every job holds exactly job_ms, which
+    /// keeps the fleet in near lockstep).
+    #[arg(long, default_value_t = 0)]
+    job_jitter_ms: u64,
     /// With --fleet: the simulated workers' heartbeat period.
     #[arg(long, default_value_t = 5.0)]
     heartbeat_s: f64,
@@ -109,12 +113,18 @@ pub async fn run(a: BenchArgs) -> Result<(), CliError> {
                 "--heartbeat-s must be a number of seconds in (0, 600]",
             ));
         }
+        if a.job_jitter_ms > a.job_ms {
+            return Err(CliError::bad_input(
+                "--job-jitter-ms must not exceed --job-ms (a hold cannot be negative)",
+            ));
+        }
         let keep = a.dir.is_some();
         let dir = tempdir_path(a.dir.clone())?;
         let r = crate::fleet::run(crate::fleet::FleetArgs {
             shape,
             jobs: a.jobs,
             job_ms: a.job_ms,
+            job_jitter_ms: a.job_jitter_ms,
             heartbeat_s: a.heartbeat_s,
             dir: dir.clone(),
         })

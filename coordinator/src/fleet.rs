@@ -42,6 +42,8 @@ pub struct FleetArgs {
     pub shape: FleetShape,
     pub jobs: u64,
     pub job_ms: u64,
+    /// Each hold is drawn uniformly from `job_ms +- job_jitter_ms`.
+    pub job_jitter_ms: u64,
     pub heartbeat_s: f64,
     pub dir: PathBuf,
 }
@@ -180,9 +182,14 @@ async fn sim_worker(
     name: String,
     slots: u32,
     job_ms: u64,
+    jitter_ms: u64,
     heartbeat: Duration,
     shared: Arc<Shared>,
 ) -> Result<Vec<f64>, CliError> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(
+        name.bytes().fold(0xcac7u64, |h, b| h.wrapping_mul(31).wrapping_add(b as u64)),
+    );
     let ch =
         cacti_proto::client::channel(&url, None).map_err(|e| CliError::failed(e.to_string()))?;
     let mut w = WorkerServiceClient::new(ch);
@@ -234,7 +241,6 @@ async fn sim_worker(
         })
     };
     let mut lat = Vec::new();
-    let hold = Duration::from_millis(job_ms);
     let mut idle = 0u32;
     while !shared.stop.load(Ordering::Relaxed) {
         let free =
@@ -258,9 +264,14 @@ async fn sim_worker(
                     } else {
                         idle += 1;
                     }
-                    let due = Instant::now() + hold;
+                    let now = Instant::now();
+                    let mut hold = || {
+                        let j = jitter_ms as i64;
+                        let ms = job_ms as i64 + if j > 0 { rng.random_range(-j..=j) } else { 0 };
+                        now + Duration::from_millis(ms.max(0) as u64)
+                    };
                     let mut h = held.lock().unwrap_or_else(|e| e.into_inner());
-                    h.extend(leases.into_iter().filter_map(|l| Some((due, l.token?))));
+                    h.extend(leases.into_iter().filter_map(|l| Some((hold(), l.token?))));
                 }
                 Err(_) => {
                     shared.errors.fetch_add(1, Ordering::Relaxed);
@@ -352,8 +363,9 @@ pub async fn run(a: FleetArgs) -> Result<(), CliError> {
     let db = a.dir.join("fleet.db");
     let wal = a.dir.join("fleet.db-wal");
     println!(
-        "fleet bench: {workers} simulated workers x {slots} slots (one connection each), jobs held {} ms, heartbeats every {} s; {} no-op jobs; coordinator: a `serve` process on {}",
+        "fleet bench: {workers} simulated workers x {slots} slots (one connection each), jobs held {} +- {} ms, heartbeats every {} s; {} no-op jobs; coordinator: a `serve` process on {}",
         a.job_ms,
+        a.job_jitter_ms,
         a.heartbeat_s,
         a.jobs,
         db.display()
@@ -424,6 +436,7 @@ pub async fn run(a: FleetArgs) -> Result<(), CliError> {
             format!("sim-{i:05}"),
             slots,
             a.job_ms,
+            a.job_jitter_ms,
             hb,
             shared,
         )));

@@ -166,10 +166,19 @@ impl Artifacts {
     }
 }
 
+/// Writes through a temporary file of this call's own, then renames it into place: two jobs of one worker that
+/// download the same artifact at once (two embed jobs reading one encoder) each write their own file, and the
+/// second rename replaces a complete copy with a complete copy. (A temporary name per process only let the two
+/// writes interleave in one file, and a truncated encoder checkpoint stayed in the cache.)
 fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("tmp{}-{n}", std::process::id()));
+    let r = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path));
+    if r.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    r
 }
 
 #[cfg(test)]
@@ -194,6 +203,46 @@ mod tests {
         assert!(e.to_string().contains("hash mismatch"), "{e}");
         assert!(e.lost);
         assert!(a.get(&r).await.is_ok(), "the intact object is still there");
+    }
+
+    /// Many jobs of one worker fetching the same artifact at once all get a complete, verified copy.
+    #[test]
+    fn concurrent_downloads_of_one_artifact_leave_a_complete_copy() {
+        let dir = tempfile::tempdir().unwrap();
+        let store_dir = dir.path().join("store");
+        std::fs::create_dir_all(&store_dir).unwrap();
+        let url = format!("file://{}", store_dir.display());
+        let bytes: Vec<u8> = (0..4_000_000u32).map(|i| (i * 7 % 251) as u8).collect();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(4)
+            .enable_all()
+            .build()
+            .unwrap();
+        let a = std::sync::Arc::new(Artifacts::new(dir.path().join("cache")).unwrap());
+        let r = rt.block_on(a.put(&url, "encoder", bytes.clone())).unwrap();
+        // a fresh cache, so that every fetch below misses and downloads
+        let a = std::sync::Arc::new(Artifacts::new(dir.path().join("cache2")).unwrap());
+        let paths = rt.block_on(async {
+            let tasks: Vec<_> = (0..8)
+                .map(|_| {
+                    let (a, r) = (a.clone(), r.clone());
+                    tokio::spawn(async move { a.get(&r).await.unwrap().path })
+                })
+                .collect();
+            let mut out = Vec::new();
+            for t in tasks {
+                out.push(t.await.unwrap());
+            }
+            out
+        });
+        for p in paths {
+            assert_eq!(std::fs::read(&p).unwrap(), bytes, "{}", p.display());
+        }
+        let left: Vec<_> = std::fs::read_dir(dir.path().join("cache2"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left.len(), 1, "no temporary files left: {left:?}");
     }
 
     /// A corrupted object is refused as lost and removed, so the producer's next upload writes it again; a deleted
