@@ -413,7 +413,14 @@ fn a_coordinator_killed_mid_submission_rolls_it_back_and_a_resubmission_is_whole
         let pool = consistency::read_only(&db).await;
         consistency::counts(
             &pool,
-            &["pending_submits", "campaigns", "jobs", "job_state", "campaign_jobs", "events"],
+            &[
+                "pending_submits",
+                "campaigns",
+                "jobs",
+                "job_state",
+                "campaign_jobs",
+                "events",
+            ],
         )
         .await
     });

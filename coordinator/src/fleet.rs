@@ -188,7 +188,8 @@ async fn sim_worker(
 ) -> Result<Vec<f64>, CliError> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand::rngs::SmallRng::seed_from_u64(
-        name.bytes().fold(0xcac7u64, |h, b| h.wrapping_mul(31).wrapping_add(b as u64)),
+        name.bytes()
+            .fold(0xcac7u64, |h, b| h.wrapping_mul(31).wrapping_add(b as u64)),
     );
     let ch =
         cacti_proto::client::channel(&url, None).map_err(|e| CliError::failed(e.to_string()))?;

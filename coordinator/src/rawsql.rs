@@ -225,10 +225,11 @@ impl<'c> RawQuery<'c> {
 
     /// A text column that must not be NULL.
     pub fn text(&self, col: i32, table: &'static str) -> Result<&str, StoreError> {
-        self.opt_text(col, table)?.ok_or_else(|| StoreError::Corrupt {
-            table,
-            detail: format!("column {col} is NULL"),
-        })
+        self.opt_text(col, table)?
+            .ok_or_else(|| StoreError::Corrupt {
+                table,
+                detail: format!("column {col} is NULL"),
+            })
     }
 
     pub fn opt_int(&self, col: i32) -> Option<i64> {

@@ -26,9 +26,14 @@ pub enum Write {
     Log(LogRow),
     /// The first write of a campaign's submission: marks it unfinished until [`Write::SubmitEnd`] is committed,
     /// so a submission cut by a crash between two of its transactions is rolled back at the next start.
-    SubmitBegin { campaign_id: String, ts_ms: i64 },
+    SubmitBegin {
+        campaign_id: String,
+        ts_ms: i64,
+    },
     /// The last write of a campaign's submission.
-    SubmitEnd { campaign_id: String },
+    SubmitEnd {
+        campaign_id: String,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq)]

@@ -5,13 +5,13 @@
 //! multi-row statements, commits once (one fsync), then acknowledges each batch. Throughput therefore grows with
 //! load instead of dying on fsync.
 
+use crate::rawsql::{self, RawQuery};
 use crate::records::*;
 use futures::TryStreamExt;
-use crate::rawsql::{self, RawQuery};
+use sqlx::Row;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::Row;
 use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
@@ -462,7 +462,10 @@ impl Store {
 /// Writes one group in one transaction through SQLite's C API on `db` (held locked by the caller): one single-row
 /// statement per table, prepared once per commit, parents before children so the database is consistent at every
 /// commit. A failure rolls the transaction back, so a retry (a full disk) writes the whole group again.
-fn write_group(db: std::ptr::NonNull<libsqlite3_sys::sqlite3>, writes: &[Write]) -> Result<(), StoreError> {
+fn write_group(
+    db: std::ptr::NonNull<libsqlite3_sys::sqlite3>,
+    writes: &[Write],
+) -> Result<(), StoreError> {
     rawsql::exec(db, "BEGIN IMMEDIATE")?;
     let r = write_rows(db, writes).and_then(|()| rawsql::exec(db, "COMMIT"));
     if r.is_err() && rawsql::in_transaction(db) {
@@ -514,7 +517,10 @@ fn slot(w: &Write) -> usize {
     }
 }
 
-fn write_rows(db: std::ptr::NonNull<libsqlite3_sys::sqlite3>, writes: &[Write]) -> Result<(), StoreError> {
+fn write_rows(
+    db: std::ptr::NonNull<libsqlite3_sys::sqlite3>,
+    writes: &[Write],
+) -> Result<(), StoreError> {
     const SQL: [&str; 15] = [
         SQL_PENDING_BEGIN,
         SQL_CAMPAIGN,
@@ -627,7 +633,9 @@ fn write_rows(db: std::ptr::NonNull<libsqlite3_sys::sqlite3>, writes: &[Write]) 
                     &r.busy_s,
                 ])?,
                 Write::Metric(r) => q.insert(&[&r.job_id, &r.name, &r.step, &r.value])?,
-                Write::Log(r) => q.insert(&[&r.job_id, &r.attempt, &r.ts_ms, &r.level, &r.message])?,
+                Write::Log(r) => {
+                    q.insert(&[&r.job_id, &r.attempt, &r.ts_ms, &r.level, &r.message])?
+                }
                 Write::Event(r) => q.insert(&[
                     &r.ts_ms,
                     &r.job_id,
@@ -1115,7 +1123,11 @@ mod tests {
             .unwrap();
         assert_eq!(pending, 1);
         let loaded = s.load().await.unwrap();
-        let camps: Vec<&str> = loaded.campaigns.iter().map(|(c, _)| c.id.as_str()).collect();
+        let camps: Vec<&str> = loaded
+            .campaigns
+            .iter()
+            .map(|(c, _)| c.id.as_str())
+            .collect();
         assert_eq!(camps, ["a"]);
         let jobs: Vec<&str> = loaded.jobs.iter().map(|j| j.def.id.as_str()).collect();
         assert_eq!(jobs, ["j1", "j2"], "j3 was b's alone; j2 is a's too");

@@ -672,7 +672,12 @@ fn colour_target_frames() -> FrameSet {
         .flat_map(|i| {
             let img = &frames.images[i * fb..(i + 1) * fb];
             let mean = |c: usize| {
-                img.iter().skip(c).step_by(3).map(|&x| x as f32).sum::<f32>() / 1600.0
+                img.iter()
+                    .skip(c)
+                    .step_by(3)
+                    .map(|&x| x as f32)
+                    .sum::<f32>()
+                    / 1600.0
             };
             [mean(0), mean(1), 7.0]
         })
@@ -709,7 +714,8 @@ fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
 }
 
 #[test]
-fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_checkpoint_keeps_the_head() {
+fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_checkpoint_keeps_the_head()
+ {
     let mut frames = colour_target_frames();
     let cfg = MocoConfig {
         batch: 32,
@@ -727,9 +733,14 @@ fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_check
     let res = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap();
     let enc = &res.encoder;
     assert!(enc.has_head());
-    assert_eq!(enc.dim(), 3, "the head's outputs, not the 256 pooled features");
+    assert_eq!(
+        enc.dim(),
+        3,
+        "the head's outputs, not the 256 pooled features"
+    );
     let mut out = vec![0.0f32; frames.n * 3];
-    enc.embed(&frames.images, frames.n, 40, 40, &mut out).unwrap();
+    enc.embed(&frames.images, frames.n, 40, 40, &mut out)
+        .unwrap();
     // the estimate follows the standardized target: correlation of output 0 with the mean red over the frames
     let (x, y): (Vec<f64>, Vec<f64>) = (0..frames.n)
         .map(|i| (out[i * 3] as f64, frames.targets[i * 3] as f64))
@@ -742,7 +753,10 @@ fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_check
         let vy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
         cov / (vx * vy).sqrt()
     };
-    assert!(corr > 0.5, "the head's estimate does not follow its target: r = {corr:.3}");
+    assert!(
+        corr > 0.5,
+        "the head's estimate does not follow its target: r = {corr:.3}"
+    );
     assert!(
         (0..frames.n).all(|i| out[i * 3 + 2] == 0.0),
         "a constant target's output is 0"
@@ -752,7 +766,9 @@ fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_check
     assert!(loaded.has_head());
     assert_eq!(loaded.weights_hash(), enc.weights_hash());
     let mut again = vec![0.0f32; frames.n * 3];
-    loaded.embed(&frames.images, frames.n, 40, 40, &mut again).unwrap();
+    loaded
+        .embed(&frames.images, frames.n, 40, 40, &mut again)
+        .unwrap();
     assert_eq!(again, out);
     // a checkpoint with part of a head is refused, naming the missing tensor
     let st = safetensors::SafeTensors::deserialize(&res.checkpoint).unwrap();

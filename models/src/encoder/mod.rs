@@ -361,7 +361,12 @@ impl Encoder {
 }
 
 /// Checkpoint names of the head's tensors (torch's `nn.Sequential(Linear, ReLU, Linear)` layout).
-const HEAD_NAMES: [&str; 4] = ["head.0.weight", "head.0.bias", "head.2.weight", "head.2.bias"];
+const HEAD_NAMES: [&str; 4] = [
+    "head.0.weight",
+    "head.0.bias",
+    "head.2.weight",
+    "head.2.bias",
+];
 
 /// A two-layer head on the pooled features: `w2 relu(w1 f + b1) + b2`, `k` outputs.
 #[derive(Clone, Debug)]
