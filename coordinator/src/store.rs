@@ -1,9 +1,10 @@
 //! The SQLite store (sqlx, WAL): schema migrations, the single writer task with group commit, and loading
 //! everything back on start so the scheduler can rebuild its queues.
 //!
-//! Group commit: the writer takes every batch waiting in its queue, writes them in one transaction with
-//! multi-row statements, commits once (one fsync), then acknowledges each batch. Throughput therefore grows with
-//! load instead of dying on fsync.
+//! Group commit: the writer takes every batch waiting in its queue, writes them in one transaction (through
+//! SQLite's C API, `rawsql`: one prepared statement per table), commits once (one fsync), then acknowledges each
+//! batch. Throughput therefore grows with load instead of dying on fsync. A group larger than [`CHUNK_ROWS`] (a big
+//! submission) is several transactions with a checkpoint between them.
 
 use crate::rawsql::{self, RawQuery};
 use crate::records::*;
@@ -317,28 +318,37 @@ impl Store {
         &self.pool
     }
 
-    /// Writes a group of batches in one transaction. The commit runs on this thread (SQLite's C API, fsync
-    /// included); on a multi-threaded runtime the thread's other tasks move elsewhere meanwhile.
-    pub async fn write(&self, writes: &[Write]) -> Result<(), StoreError> {
-        if writes.is_empty() {
-            return Ok(());
-        }
+    /// Runs `f` on the pool's connection through SQLite's C API, with the connection locked for it. `f` runs on
+    /// this thread (blocking: SQLite's work, fsync included); on a multi-threaded runtime the thread's other tasks
+    /// move elsewhere meanwhile.
+    async fn with_raw<T>(
+        &self,
+        f: impl FnOnce(std::ptr::NonNull<libsqlite3_sys::sqlite3>) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
         let mut conn = self.pool.acquire().await?;
         let mut handle = conn.lock_handle().await?;
         let db = handle.as_raw_handle();
         let multi = tokio::runtime::Handle::try_current()
             .is_ok_and(|h| h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread);
         if multi {
-            tokio::task::block_in_place(|| write_group(db, writes))
+            tokio::task::block_in_place(|| f(db))
         } else {
-            write_group(db, writes)
+            f(db)
         }
+    }
+
+    /// Writes a group of batches in one transaction.
+    pub async fn write(&self, writes: &[Write]) -> Result<(), StoreError> {
+        if writes.is_empty() {
+            return Ok(());
+        }
+        self.with_raw(|db| write_group(db, writes)).await
     }
 
     /// Writes `writes[*done..]`, in transactions of at most `chunk` rows, advancing `done` past each one committed,
     /// so that a caller that retries after an error (a full disk) goes on from the first uncommitted row. Between
-    /// two transactions the WAL is checkpointed on this connection (the only writer's, so nothing waits for it),
-    /// which keeps it to about one transaction's size whatever the group's: a million-job submission is ~20
+    /// two transactions the WAL is checkpointed on this connection (after the periodic checkpointer's round, if one
+    /// is running), which keeps it to about one transaction's size whatever the group's: a million-job submission is ~20
     /// transactions, and [`Write::SubmitBegin`] / [`Write::SubmitEnd`] make it all-or-nothing across them.
     pub async fn write_chunked(
         &self,
@@ -496,16 +506,16 @@ const SQL_EVENT: &str = "INSERT INTO events (ts_ms, job_id, campaign_id, kind, a
 const SQL_EXPERT: &str = "INSERT OR REPLACE INTO experts (job_id, task, layout_seed, seed, success, accepted, iterations, core_seconds, policy_sha256, recorded_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)";
 const SQL_PENDING_END: &str = "DELETE FROM pending_submits WHERE campaign_id = ?";
 
-/// Which statement a write goes through: its index in [`write_rows`]'s order.
-fn slot(w: &Write) -> usize {
-    match w {
+/// Which statements a write goes through: their indices in [`write_rows`]'s order.
+fn stmts(w: &Write) -> std::ops::RangeInclusive<usize> {
+    let k = match w {
         Write::SubmitBegin { .. } => 0,
         Write::Campaign(_) => 1,
         Write::JobDef(_) => 2,
         Write::CampaignJob { .. } => 3,
         Write::Dep { .. } => 4,
         Write::Worker(_) => 5,
-        Write::Artifact(_) => 6, // and 7: its job_artifacts row
+        Write::Artifact(_) => return 6..=7, // the artifact's row, then its job_artifacts row
         Write::State(_) => 8,
         Write::Attempt(_) => 9,
         Write::Metric(_) => 10,
@@ -514,7 +524,8 @@ fn slot(w: &Write) -> usize {
         Write::Expert(_) => 13,
         // last: a submission is finished once everything before this row is in
         Write::SubmitEnd { .. } => 14,
-    }
+    };
+    k..=k
 }
 
 fn write_rows(
@@ -540,17 +551,15 @@ fn write_rows(
     ];
     let mut present = [false; 15];
     for w in writes {
-        present[slot(w)] = true;
+        stmts(w).for_each(|k| present[k] = true);
     }
-    present[7] = present[6];
     for (k, sql) in SQL.iter().enumerate() {
         if !present[k] {
             continue;
         }
         let mut q = RawQuery::prepare(db, sql)?;
         for w in writes {
-            let s = slot(w);
-            if s != k && !(k == 7 && s == 6) {
+            if !stmts(w).contains(&k) {
                 continue;
             }
             match w {
@@ -822,10 +831,7 @@ impl Store {
         let mut jobs = Vec::new();
         let mut index = std::collections::HashMap::new();
         // the two large reads (jobs with their states, campaign memberships) go through SQLite's C API
-        let mut conn = p.acquire().await?;
-        let mut handle = conn.lock_handle().await?;
-        let db = handle.as_raw_handle();
-        {
+        self.with_raw(|db| {
             const T: &str = "jobs";
             // rows are streamed, not collected: at a million jobs the rows themselves would double the peak memory
             let mut q = RawQuery::prepare(
@@ -869,9 +875,9 @@ impl Store {
                     artifacts: Vec::new(),
                 });
             }
-        }
-        drop(handle);
-        drop(conn);
+            Ok(())
+        })
+        .await?;
         let mut deps = sqlx::query("SELECT job_id, dep_id FROM deps").fetch(p);
         while let Some(r) = deps.try_next().await? {
             let job: String = r.get(0);
@@ -919,22 +925,23 @@ impl Store {
                 started_ms: r.get(9),
                 finished_ms: r.get(10),
             };
-            let mut members: Vec<(String, String)> = Vec::new();
-            {
-                let mut conn = p.acquire().await?;
-                let mut handle = conn.lock_handle().await?;
-                let mut q = RawQuery::prepare(
-                    handle.as_raw_handle(),
-                    "SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq",
-                )?;
-                q.bind_text(1, &row.id)?;
-                while q.step()? {
-                    members.push((
-                        q.text(0, "campaign_jobs")?.to_string(),
-                        q.text(1, "campaign_jobs")?.to_string(),
-                    ));
-                }
-            }
+            let members = self
+                .with_raw(|db| {
+                    let mut q = RawQuery::prepare(
+                        db,
+                        "SELECT job_id, stage FROM campaign_jobs WHERE campaign_id = ? ORDER BY seq",
+                    )?;
+                    q.bind_text(1, &row.id)?;
+                    let mut members = Vec::new();
+                    while q.step()? {
+                        members.push((
+                            q.text(0, "campaign_jobs")?.to_string(),
+                            q.text(1, "campaign_jobs")?.to_string(),
+                        ));
+                    }
+                    Ok(members)
+                })
+                .await?;
             campaigns.push((row, members));
         }
         let workers = sqlx::query(

@@ -164,16 +164,9 @@ impl Encoder {
                     b2: b2.1,
                     k,
                 };
-                let d = arch.dim();
-                for (i, (shape, want)) in [
-                    (&w1.0, vec![d, d]),
-                    (&b1.0, vec![d]),
-                    (&w2.0, vec![k, d]),
-                    (&b2.0, vec![k]),
-                ]
-                .into_iter()
-                .enumerate()
-                {
+                let got = [&w1.0, &b1.0, &w2.0, &b2.0];
+                for (i, want) in Head::shapes(arch.dim(), k).into_iter().enumerate() {
+                    let shape = got[i];
                     if *shape != want {
                         return Err(ModelError::CheckpointTensor {
                             tensor: HEAD_NAMES[i].into(),
@@ -203,19 +196,12 @@ impl Encoder {
             .collect();
         let head_bytes: Vec<(usize, Vec<usize>, Vec<u8>)> = match &self.head {
             None => Vec::new(),
-            Some(h) => {
-                let d = self.arch.dim();
-                [
-                    (vec![d, d], &h.w1),
-                    (vec![d], &h.b1),
-                    (vec![h.k, d], &h.w2),
-                    (vec![h.k], &h.b2),
-                ]
+            Some(h) => Head::shapes(self.arch.dim(), h.k)
                 .into_iter()
+                .zip([&h.w1, &h.b1, &h.w2, &h.b2])
                 .enumerate()
                 .map(|(i, (s, v))| (i, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
-                .collect()
-            }
+                .collect(),
         };
         let mut views = Vec::with_capacity(bytes.len() + 4);
         for ((name, shape), b) in self.topo.spec.iter().zip(&bytes) {
@@ -312,7 +298,10 @@ impl Encoder {
             self.embed_features(frames, n, h, w, &mut feats);
             out.par_chunks_mut(head.k)
                 .zip(feats.par_chunks(d))
-                .for_each(|(o, f)| head.apply(f, o));
+                .for_each_init(
+                    || vec![0.0f32; d],
+                    |hidden, (o, f)| head.apply(f, o, hidden),
+                );
             return Ok(());
         }
         self.embed_features(frames, n, h, w, out);
@@ -379,6 +368,11 @@ pub(crate) struct Head {
 }
 
 impl Head {
+    /// Shapes of its tensors, in [`HEAD_NAMES`] order, for `d` features and `k` outputs.
+    fn shapes(d: usize, k: usize) -> [Vec<usize>; 4] {
+        [vec![d, d], vec![d], vec![k, d], vec![k]]
+    }
+
     fn check(&self, d: usize) -> Result<(), ModelError> {
         let ok = self.k > 0
             && self.w1.len() == d * d
@@ -395,16 +389,19 @@ impl Head {
         }
     }
 
-    fn apply(&self, f: &[f32], out: &mut [f32]) {
+    /// One frame's features `f` (d) -> `out` (k); `hidden` (d) is scratch, reused across frames.
+    fn apply(&self, f: &[f32], out: &mut [f32], hidden: &mut [f32]) {
         let d = f.len();
-        let hidden: Vec<f32> = self
-            .w1
-            .chunks_exact(d)
-            .zip(&self.b1)
-            .map(|(row, b)| (row.iter().zip(f).map(|(a, x)| a * x).sum::<f32>() + b).max(0.0))
-            .collect();
+        for ((h, row), b) in hidden.iter_mut().zip(self.w1.chunks_exact(d)).zip(&self.b1) {
+            *h = (row.iter().zip(f).map(|(a, x)| a * x).sum::<f32>() + b).max(0.0);
+        }
         for ((o, row), b) in out.iter_mut().zip(self.w2.chunks_exact(d)).zip(&self.b2) {
-            *o = row.iter().zip(&hidden).map(|(a, x)| a * x).sum::<f32>() + b;
+            *o = row
+                .iter()
+                .zip(hidden.iter())
+                .map(|(a, x)| a * x)
+                .sum::<f32>()
+                + b;
         }
     }
 }
