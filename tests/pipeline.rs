@@ -246,3 +246,17 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             .any(|e| e.path().extension().is_some_and(|x| x == "png"))
     );
 }
+
+/// A worker started without `XDG_RUNTIME_DIR` (as systemd, Slurm and containers start it) renders without the
+/// Vulkan loader's Wayland probe printing an error per renderer on its stderr.
+#[test]
+fn a_worker_without_a_runtime_dir_renders_without_window_system_errors() {
+    let out = std::process::Command::new(worker_bin())
+        .args(["bench", "render", "--resolution", "32", "--seconds", "0.2"])
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "worker bench render: {err}");
+    assert!(!err.contains("XDG_RUNTIME_DIR"), "stderr: {err}");
+}

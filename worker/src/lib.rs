@@ -29,3 +29,37 @@ pub fn keep_freed_memory() {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
     }
 }
+
+/// Gives the Vulkan loader's window-system probe a private runtime directory when the environment has none (a
+/// worker started by systemd, Slurm or a container usually has no `XDG_RUNTIME_DIR`). Without it, every renderer
+/// the worker creates makes Mesa's Wayland probe print `error: XDG_RUNTIME_DIR is invalid or not set` on stderr:
+/// hundreds of lines per Sim-10 campaign that read like failures. The directory is empty, so the probe finds no
+/// display and rendering stays headless. Must be called first thing in main, before other threads exist.
+pub fn quiet_window_system_probe() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
+        return;
+    }
+    let uid = {
+        #[cfg(unix)]
+        // SAFETY: getuid has no preconditions and cannot fail.
+        unsafe {
+            libc::getuid()
+        }
+        #[cfg(not(unix))]
+        0
+    };
+    let dir = std::env::temp_dir().join(format!("cacti-runtime-{uid}"));
+    let made = {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::DirBuilderExt;
+            std::fs::DirBuilder::new().mode(0o700).create(&dir)
+        }
+        #[cfg(not(unix))]
+        std::fs::create_dir(&dir)
+    };
+    if made.is_ok() || dir.is_dir() {
+        // SAFETY: called before any other thread exists (see above), so nothing reads the environment concurrently.
+        unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+    }
+}

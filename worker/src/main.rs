@@ -91,6 +91,7 @@ fn hostname() -> String {
 
 fn main() -> ExitCode {
     cacti_worker::keep_freed_memory();
+    cacti_worker::quiet_window_system_probe();
     let cli = Cli::parse();
     cacti_worker::init_worker_logging(cli.log_format);
     if let Some(Cmd::Bench { what }) = cli.cmd {
