@@ -466,19 +466,15 @@ impl Owner {
                     commit: None,
                 }));
             }
+            // a state read is answered once what it reports is committed: the owner applies a transition before
+            // its group commit, and a client that saw `succeeded` must find it after a crash
             Command::Status { campaign, reply } => {
                 let r = self.status(&campaign);
-                let _ = reply.send(r.map(|value| Durable {
-                    value,
-                    commit: None,
-                }));
+                self.reply(reply, r);
             }
             Command::ListJobs { filter, reply } => {
                 let r = self.list_jobs(&filter);
-                let _ = reply.send(r.map(|value| Durable {
-                    value,
-                    commit: None,
-                }));
+                self.reply(reply, r);
             }
             Command::ListWorkers { reply } => {
                 let _ = reply.send(Ok(Durable {
