@@ -722,3 +722,75 @@ impl Owner {
             .collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sched_tests::{TWO, sched};
+    use crate::store::Batch;
+
+    /// Acknowledges every batch the writer receives.
+    fn ack_all(rx: &mut mpsc::UnboundedReceiver<Batch>) -> usize {
+        let mut n = 0;
+        while let Ok(b) = rx.try_recv() {
+            for a in b.acks {
+                let _ = a.send(Ok(()));
+            }
+            n += 1;
+        }
+        n
+    }
+
+    /// Lets the owner task (on this single-threaded test runtime) handle everything sent so far.
+    async fn settle() {
+        for _ in 0..100 {
+            tokio::task::yield_now().await;
+        }
+    }
+
+    #[tokio::test]
+    async fn a_status_is_answered_only_once_the_state_it_reports_is_committed() {
+        let (writer, mut rx) = Writer::by_hand();
+        let (h, _task) = spawn_owner(sched(Instant::now()), writer);
+        let spec = crate::spec::CampaignSpec::parse("t.toml", TWO).unwrap();
+        let plan = Box::new(crate::plan::plan(&spec, TWO));
+        let submit = {
+            let h = h.clone();
+            tokio::spawn(async move {
+                h.call(|reply| Command::Submit {
+                    plan,
+                    spec_text: TWO.into(),
+                    reply,
+                })
+                .await
+            })
+        };
+        settle().await;
+        assert!(
+            !submit.is_finished(),
+            "a submission answered before its commit"
+        );
+        assert!(ack_all(&mut rx) > 0);
+        let id = submit.await.unwrap().unwrap().campaign_id;
+        // the campaign is in memory and its rows committed; a status read behind a group the writer still holds
+        // waits for it
+        let status = {
+            let h = h.clone();
+            tokio::spawn(async move {
+                h.call(|reply| Command::Status {
+                    campaign: id,
+                    reply,
+                })
+                .await
+            })
+        };
+        settle().await;
+        assert!(
+            !status.is_finished(),
+            "a status answered before what it reports was committed"
+        );
+        assert!(ack_all(&mut rx) > 0);
+        let s = status.await.unwrap().unwrap();
+        assert_eq!(s.len(), 1);
+    }
+}

@@ -688,6 +688,13 @@ pub struct Writer {
 }
 
 impl Writer {
+    /// A writer whose batches a test receives and acknowledges by hand.
+    #[cfg(test)]
+    pub(crate) fn by_hand() -> (Writer, mpsc::UnboundedReceiver<Batch>) {
+        let (tx, rx) = mpsc::unbounded_channel();
+        (Writer { tx }, rx)
+    }
+
     /// Queues writes; every ack fires once they (and everything queued before) are committed.
     pub fn submit(&self, writes: Vec<Write>, acks: Vec<oneshot::Sender<Result<(), String>>>) {
         if writes.is_empty() && acks.is_empty() {
