@@ -748,23 +748,26 @@ mod tests {
         }
     }
 
+    /// Sends a command to the owner from a task of its own, so the test can watch whether it has been answered.
+    fn spawn_call<T: Send + 'static>(
+        h: &OwnerHandle,
+        make: impl FnOnce(Reply<T>) -> Command + Send + 'static,
+    ) -> tokio::task::JoinHandle<Result<T, CoordError>> {
+        let h = h.clone();
+        tokio::spawn(async move { h.call(make).await })
+    }
+
     #[tokio::test]
     async fn a_status_is_answered_only_once_the_state_it_reports_is_committed() {
         let (writer, mut rx) = Writer::by_hand();
         let (h, _task) = spawn_owner(sched(Instant::now()), writer);
         let spec = crate::spec::CampaignSpec::parse("t.toml", TWO).unwrap();
         let plan = Box::new(crate::plan::plan(&spec, TWO));
-        let submit = {
-            let h = h.clone();
-            tokio::spawn(async move {
-                h.call(|reply| Command::Submit {
-                    plan,
-                    spec_text: TWO.into(),
-                    reply,
-                })
-                .await
-            })
-        };
+        let submit = spawn_call(&h, |reply| Command::Submit {
+            plan,
+            spec_text: TWO.into(),
+            reply,
+        });
         settle().await;
         assert!(
             !submit.is_finished(),
@@ -774,16 +777,10 @@ mod tests {
         let id = submit.await.unwrap().unwrap().campaign_id;
         // the campaign is in memory and its rows committed; a status read behind a group the writer still holds
         // waits for it
-        let status = {
-            let h = h.clone();
-            tokio::spawn(async move {
-                h.call(|reply| Command::Status {
-                    campaign: id,
-                    reply,
-                })
-                .await
-            })
-        };
+        let status = spawn_call(&h, |reply| Command::Status {
+            campaign: id,
+            reply,
+        });
         settle().await;
         assert!(
             !status.is_finished(),

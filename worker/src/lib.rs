@@ -36,30 +36,19 @@ pub fn keep_freed_memory() {
 /// hundreds of lines per Sim-10 campaign that read like failures. The directory is empty, so the probe finds no
 /// display and rendering stays headless. Must be called first thing in main, before other threads exist.
 pub fn quiet_window_system_probe() {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
-        return;
-    }
-    let uid = {
-        #[cfg(unix)]
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::DirBuilderExt;
+        if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
+            return;
+        }
         // SAFETY: getuid has no preconditions and cannot fail.
-        unsafe {
-            libc::getuid()
+        let uid = unsafe { libc::getuid() };
+        let dir = std::env::temp_dir().join(format!("cacti-runtime-{uid}"));
+        if std::fs::DirBuilder::new().mode(0o700).create(&dir).is_ok() || dir.is_dir() {
+            // SAFETY: called before any other thread exists (see above), so nothing reads the environment
+            // concurrently.
+            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
         }
-        #[cfg(not(unix))]
-        0
-    };
-    let dir = std::env::temp_dir().join(format!("cacti-runtime-{uid}"));
-    let made = {
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::DirBuilderExt;
-            std::fs::DirBuilder::new().mode(0o700).create(&dir)
-        }
-        #[cfg(not(unix))]
-        std::fs::create_dir(&dir)
-    };
-    if made.is_ok() || dir.is_dir() {
-        // SAFETY: called before any other thread exists (see above), so nothing reads the environment concurrently.
-        unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
     }
 }
