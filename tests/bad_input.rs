@@ -97,6 +97,20 @@ fn malformed_campaigns_exit_2_and_change_nothing() {
             "compress.encoders[0].moco.momentum",
         ),
         (
+            "compress-state-targets",
+            format!(
+                "{STAGES}[[compress.encoders]]\nname = \"e\"\narch = \"small\"\nweights = \"moco\"\n[compress.encoders.moco]\nstate_targets = \"visible\"\n"
+            ),
+            "compress.encoders[0].moco.state_targets",
+        ),
+        (
+            "train-proprio-encoder",
+            format!(
+                "{STAGES}[[compress.encoders]]\nname = \"e\"\narch = \"small\"\nweights = \"random\"\n[train]\n[[train.variants]]\nname = \"b\"\ninput = \"proprio\"\nencoder = \"e\"\n"
+            ),
+            "train.variants[0].encoder",
+        ),
+        (
             "train-encoder",
             format!(
                 "{STAGES}[[compress.encoders]]\nname = \"e\"\narch = \"small\"\nweights = \"random\"\n[train]\n[[train.variants]]\nname = \"v\"\nencoder = \"nope\"\n"

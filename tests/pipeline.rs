@@ -75,6 +75,9 @@ encoder = "random"
 name = "no-augmentation"
 encoder = "in-domain"
 augmentation = false
+[[train.variants]]
+name = "blind"
+input = "proprio"
 
 [eval]
 episodes = 2
@@ -82,12 +85,13 @@ held_out_episodes = 2
 pairs_per_job = 1
 "#;
 
-const VARIANTS: [&str; 5] = [
+const VARIANTS: [&str; 6] = [
     "state",
     "in-domain",
     "out-of-domain",
     "random",
     "no-augmentation",
+    "blind",
 ];
 
 #[test]
@@ -129,9 +133,9 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         Some(2 + 8 * accepted),
         "{v}"
     );
-    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 5, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 6, "{v}");
     // every variant on 2 training pairs and 2 held-out pairs, one pair per job
-    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 20, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 24, "{v}");
     let sheet = dir.path().join("sheet.png");
     let out = cli(
         port,
@@ -219,7 +223,7 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             }
         }
         let bc_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'bc_train_loss'").fetch_one(&pool).await.unwrap().get(0);
-        assert_eq!(bc_points, 5 * 2, "BC loss curves in the metrics table");
+        assert_eq!(bc_points, 6 * 2, "BC loss curves in the metrics table");
     });
 
     let out_dir = dir.path().join("report");

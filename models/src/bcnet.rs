@@ -32,8 +32,9 @@ pub use cacti_proto::learn::BcConfig;
 /// Robot proprioception at the head of the simulator's observation: joint positions and velocities (9 + 9).
 pub const PROPRIO_DIM: usize = 18;
 
-/// What a policy reads: the simulator state (the state-based reference) or every camera's embedding.
-/// Both add the 43-dim context; the visual rows add the robot's proprioception.
+/// What a policy reads: the simulator state (the state-based reference), every camera's embedding, or nothing
+/// of the scene at all (the blind ablation: how far the context and proprioception alone go). All add the 43-dim
+/// context; the visual and blind rows add the robot's proprioception.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum Features {
@@ -44,6 +45,9 @@ pub enum Features {
     Visual {
         cameras: usize,
         dim: usize,
+        context_dim: usize,
+    },
+    Proprio {
         context_dim: usize,
     },
 }
@@ -60,6 +64,7 @@ impl Features {
                 dim,
                 context_dim,
             } => cameras * dim + context_dim + PROPRIO_DIM,
+            Features::Proprio { context_dim } => context_dim + PROPRIO_DIM,
         }
     }
 
@@ -106,6 +111,18 @@ impl Features {
                     )));
                 }
                 out.extend_from_slice(e);
+                out.extend_from_slice(context);
+                out.extend_from_slice(&obs[..PROPRIO_DIM]);
+            }
+            Features::Proprio { context_dim } => {
+                if context.len() != context_dim || obs.len() < PROPRIO_DIM {
+                    return Err(ModelError::Train(format!(
+                        "proprioception row: context {} (expected {context_dim}), obs {} (expected at least \
+                         {PROPRIO_DIM})",
+                        context.len(),
+                        obs.len()
+                    )));
+                }
                 out.extend_from_slice(context);
                 out.extend_from_slice(&obs[..PROPRIO_DIM]);
             }
@@ -667,6 +684,23 @@ fn validation_loss(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_blind_row_is_the_context_then_the_proprioception_and_round_trips_its_metadata() {
+        let f = Features::Proprio { context_dim: 4 };
+        assert_eq!(f.in_dim(), 4 + PROPRIO_DIM);
+        let obs: Vec<f32> = (0..54).map(|i| i as f32).collect();
+        let mut out = Vec::new();
+        f.push_row(None, &obs, &[9.0, 8.0, 7.0, 6.0], &mut out)
+            .unwrap();
+        assert_eq!(&out[..4], &[9.0, 8.0, 7.0, 6.0]);
+        assert_eq!(&out[4..], &obs[..PROPRIO_DIM]);
+        assert_eq!(Features::from_meta(&f.to_meta()).unwrap(), f);
+        let err = f
+            .push_row(None, &obs[..10], &[0.0; 4], &mut out)
+            .unwrap_err();
+        assert!(err.to_string().contains("proprioception row"), "{err}");
+    }
 
     /// A synthetic mapping y = tanh(A x) split over shards of whole episodes.
     struct Synthetic {

@@ -134,6 +134,28 @@ pub struct MocoConfig {
     /// state it learned to regress, dimensions that were constant over its frames set to 0) instead of the
     /// pooled features, so a policy on it reads the state the frames show and nothing of their looks.
     pub head_output: bool,
+    /// Supervised encoder only: which parts of the simulator state the head regresses.
+    #[serde(skip_serializing_if = "StateTargets::is_all")]
+    pub state_targets: StateTargets,
+}
+
+/// What a supervised encoder's head learns to read from a frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StateTargets {
+    /// The whole observation (54 values), velocities and the task's goal errors included, which no still frame
+    /// shows (the encoders of the 2026-12-17/18 runs).
+    #[default]
+    All,
+    /// What a frame shows whatever the task: robot q, the 15 object DoFs, the TCP position (27 values; the sim's
+    /// `VISIBLE_STATE`).
+    Visible,
+}
+
+impl StateTargets {
+    pub fn is_all(&self) -> bool {
+        *self == StateTargets::All
+    }
 }
 
 impl Default for MocoConfig {
@@ -157,6 +179,7 @@ impl Default for MocoConfig {
             input: 64,
             shuffle_bn_groups: 4,
             head_output: false,
+            state_targets: StateTargets::All,
         }
     }
 }
@@ -167,8 +190,10 @@ impl MocoConfig {
     /// place within a few pixels) instead of MoCo's 20-100%, which cut the target's handle out of most views and
     /// moved the rest; no flips (a mirrored frame shows another state); colour jitter, grayscale and some blur kept,
     /// since they are what teaches features to ignore the looks. 30 epochs at lr 0.3 (the split's best schedule).
+    /// The head regresses only the state a frame shows ([`StateTargets::Visible`]).
     pub fn supervised() -> Self {
         MocoConfig {
+            state_targets: StateTargets::Visible,
             epochs: 30,
             lr: 0.3,
             crop_scale: [0.8, 1.0],

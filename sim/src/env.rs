@@ -28,6 +28,13 @@ pub const VELOCITY_SCALE: [f64; ROBOT_DOF] = [2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0,
 /// Observation length: robot q (9), robot qd (9), object DoFs (15), goal - DoFs (15),
 /// TCP position (3), target handle - TCP (3).
 pub const OBS_DIM: usize = 54;
+/// The parts of the observation one camera frame shows, whatever the task: robot q (9), the 15 object DoFs and the
+/// TCP position (3), 27 values. The rest is not in a still frame: joint velocities need motion, and the goal errors
+/// and the target handle's offset depend on which task the episode is (with semantic randomization a half-open door
+/// may be the target or a disturbed distractor).
+pub const VISIBLE_STATE: [std::ops::Range<usize>; 3] = [0..9, 18..33, 48..51];
+/// Values in [`VISIBLE_STATE`].
+pub const VISIBLE_STATE_DIM: usize = 27;
 /// Largest lead of a joint target over the measured joint (rad or m): limits wind-up when blocked.
 const MAX_TARGET_LEAD: f64 = 0.3;
 
@@ -434,6 +441,24 @@ impl Env {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_visible_state_is_q_the_object_dofs_and_the_tcp() {
+        let n: usize = VISIBLE_STATE.iter().map(|r| r.len()).sum();
+        assert_eq!(n, VISIBLE_STATE_DIM);
+        let mut env = Env::new(Task::SlideOpen, 11, 5, EnvConfig::default());
+        let o = env.reset(3);
+        let v: Vec<f64> = VISIBLE_STATE
+            .iter()
+            .flat_map(|r| o[r.clone()].to_vec())
+            .collect();
+        assert_eq!(&v[..9], &env.kitchen.robot_q()[..]);
+        assert_eq!(&v[9..24], &env.object_dofs()[..]);
+        let tcp = robot::forward(&env.kitchen.robot_q())
+            .tcp
+            .transform_point3(DVec3::ZERO);
+        assert_eq!(&v[24..], &tcp.to_array()[..]);
+    }
 
     #[test]
     fn non_finite_and_wrong_size_actions_are_refused() {

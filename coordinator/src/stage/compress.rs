@@ -125,6 +125,13 @@ pub fn moco_config(
             "only the supervised encoder (weights = \"state\") has a head whose output is meaningful".into(),
         ));
     }
+    if e.moco.contains_key("state_targets") && e.weights != Weights::State {
+        return Err((
+            Some("state_targets".into()),
+            "only the supervised encoder (weights = \"state\") regresses the simulator state"
+                .into(),
+        ));
+    }
     cfg.validate().map_err(|(f, m)| (Some(f), m))?;
     Ok(cfg)
 }

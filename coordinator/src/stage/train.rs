@@ -18,6 +18,9 @@ pub enum Input {
     Embeddings,
     /// The simulator state (the paper's state-based upper reference).
     State,
+    /// Nothing of the scene: the 43-dim context and the robot's proprioception alone (the blind ablation, the floor
+    /// a visual policy must beat).
+    Proprio,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
@@ -171,6 +174,12 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                     "a state-based variant reads no encoder".into(),
                 ));
             }
+            (Input::Proprio, Some(_)) => {
+                return Err((
+                    p("encoder"),
+                    "a proprioception-only variant reads no encoder".into(),
+                ));
+            }
             (Input::Embeddings, None) => {
                 return Err((
                     p("encoder"),
@@ -224,8 +233,12 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
         for v in &t.variants {
             let Ok(bc) = bc_config(t, v) else { continue };
             let (input, encoder, deps) = match (v.input, &v.encoder) {
-                (Input::State, _) => (
-                    "state",
+                (Input::State | Input::Proprio, _) => (
+                    if v.input == Input::State {
+                        "state"
+                    } else {
+                        "proprio"
+                    },
                     serde_json::Value::Null,
                     super::compress::renders(ctx, f, v.augmentation, n as u64),
                 ),

@@ -8,6 +8,7 @@ use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
 use cacti_models::encoder::{Arch, FrameSet, MocoConfig, MocoProgress, photo_frames, train_moco};
 use cacti_proto::formats::{self, Tensors};
+use cacti_proto::learn::StateTargets;
 use serde::Deserialize;
 
 pub const TRAIN_ENCODER: &str = "train_encoder";
@@ -40,14 +41,17 @@ struct Params {
 
 /// A uniform sample of `want` frames over every camera of every shard (reservoir sampling, one pass). When the
 /// shards carry look pairs (`images_alt`: steps rendered again under a second look), the sample is of pairs: each
-/// frame with its twin, for MoCo positives that differ in looks.
+/// frame with its twin, for MoCo positives that differ in looks. With `targets`, each frame carries that part of
+/// its step's simulator state (the supervised encoder's regression targets).
 fn sample_frames(
     files: &[&crate::artifacts::InputFile],
     want: usize,
     seed: u64,
-    with_states: bool,
+    targets: Option<StateTargets>,
     ctx: &JobCtx,
 ) -> Result<FrameSet, JobError> {
+    let with_states = targets.is_some();
+    let mut target = Vec::new();
     let mut rng = cacti_models::rng::Rng::new(seed ^ 0x3f_a5e1);
     let mut set: Option<FrameSet> = None;
     let mut paired: Option<bool> = None;
@@ -72,7 +76,21 @@ fn sample_frames(
                     "shard tensor `states` has shape {sshape:?} for {steps} steps"
                 )));
             }
-            Some((sshape[1], st))
+            let d = match targets {
+                Some(StateTargets::Visible) => {
+                    if sshape[1] != cacti_sim::OBS_DIM {
+                        return Err(JobError::Fatal(format!(
+                            "shard tensor `states` has {} values a step; the visible state is read from the \
+                             simulator's {}",
+                            sshape[1],
+                            cacti_sim::OBS_DIM
+                        )));
+                    }
+                    cacti_sim::VISIBLE_STATE_DIM
+                }
+                _ => sshape[1],
+            };
+            Some((d, sshape[1], st))
         } else {
             None
         };
@@ -82,10 +100,10 @@ fn sample_frames(
             } else {
                 Vec::new()
             },
-            target_dim: states.as_ref().map_or(0, |(d, _)| *d),
+            target_dim: states.as_ref().map_or(0, |(d, _, _)| *d),
             ..FrameSet::new(Vec::with_capacity(want * fb), 0, h, w)
         });
-        if let Some((d, _)) = &states
+        if let Some((d, _, _)) = &states
             && *d != s.target_dim
         {
             return Err(JobError::Fatal(format!(
@@ -130,10 +148,22 @@ fn sample_frames(
         for (f, twin) in candidates {
             let frame = &images[f * fb..(f + 1) * fb];
             let twin = twin.map(|a| &alt[a * fb..(a + 1) * fb]);
-            // the state of the frame's step
-            let target = states
-                .as_ref()
-                .map(|(d, st)| &st[(f / cams) * d..(f / cams + 1) * d]);
+            // the state of the frame's step (its visible part, or all of it)
+            let target: Option<&[f32]> = match &states {
+                Some((_, sd, st)) => {
+                    let full = &st[(f / cams) * sd..(f / cams + 1) * sd];
+                    if targets == Some(StateTargets::Visible) {
+                        target.clear();
+                        for r in cacti_sim::VISIBLE_STATE {
+                            target.extend_from_slice(&full[r]);
+                        }
+                        Some(&target[..])
+                    } else {
+                        Some(full)
+                    }
+                }
+                None => None,
+            };
             let slot = if s.n < want {
                 s.n += 1;
                 s.images.extend_from_slice(frame);
@@ -180,14 +210,14 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         Source::Shards | Source::State => {
             let files = inputs_named(input.inputs, "shard");
             let shards = files.len();
-            let with_states = p.source == Source::State;
-            let what = if with_states {
-                " (frames with their states: supervised)"
-            } else {
-                ""
+            let targets = (p.source == Source::State).then_some(p.moco.state_targets);
+            let what = match targets {
+                Some(StateTargets::Visible) => " (frames with their visible states: supervised)",
+                Some(StateTargets::All) => " (frames with their states: supervised)",
+                None => "",
             };
             (
-                sample_frames(&files, p.frames, p.seed, with_states, ctx)?,
+                sample_frames(&files, p.frames, p.seed, targets, ctx)?,
                 format!("{shards} accepted shards{what}"),
             )
         }
@@ -270,7 +300,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let ctx = JobCtx::default();
         let paired = shard_file(dir.path(), 6, &[0, 2, 4]);
-        let set = sample_frames(&[&paired], 10, 1, false, &ctx).unwrap();
+        let set = sample_frames(&[&paired], 10, 1, None, &ctx).unwrap();
         assert_eq!(set.n, 3, "only the steps rendered twice are sampled");
         assert_eq!(set.twins.len(), set.images.len());
         for i in 0..set.n {
@@ -282,18 +312,56 @@ mod tests {
             );
         }
         // a reservoir smaller than the pairs keeps images and twins together
-        let set = sample_frames(&[&paired], 2, 1, false, &ctx).unwrap();
+        let set = sample_frames(&[&paired], 2, 1, None, &ctx).unwrap();
         assert_eq!(set.n, 2);
         assert!((0..2).all(|i| set.twins[i * 12] == 100 + set.images[i * 12]));
         let plain = shard_file(dir.path(), 6, &[]);
-        let set = sample_frames(&[&plain], 10, 1, false, &ctx).unwrap();
+        let set = sample_frames(&[&plain], 10, 1, None, &ctx).unwrap();
         assert_eq!((set.n, set.twins.len()), (6, 0));
         // supervised: every frame with its step's state, and no pairs even where the shard has them
-        let set = sample_frames(&[&paired], 10, 1, true, &ctx).unwrap();
+        let set = sample_frames(&[&paired], 10, 1, Some(StateTargets::All), &ctx).unwrap();
         assert_eq!(
             (set.n, set.twins.len(), set.target_dim),
             (6, 0, cacti_sim::OBS_DIM)
         );
         assert_eq!(set.targets.len(), 6 * cacti_sim::OBS_DIM);
+    }
+
+    #[test]
+    fn a_supervised_sample_with_visible_targets_keeps_q_the_object_dofs_and_the_tcp_of_each_frames_step()
+     {
+        let dir = tempfile::tempdir().unwrap();
+        let ctx = JobCtx::default();
+        let file = shard_file(dir.path(), 4, &[]);
+        // rewrite the shard with states that name their step and index: state[t][i] = 100 t + i
+        let d = cacti_sim::OBS_DIM;
+        let s = Shard {
+            steps: 4,
+            cameras: 1,
+            width: 2,
+            height: 2,
+            act_dim: 1,
+            images: (0..4u8).flat_map(|f| vec![f; 12]).collect(),
+            states: (0..4 * d).map(|k| (100 * (k / d) + k % d) as f32).collect(),
+            actions: vec![0.0; 4],
+            executed: vec![0.0; 4],
+            solved: vec![0; 4],
+            episode: vec![0; 4],
+            context: vec![0.0; cacti_sim::CONTEXT_DIM],
+            seeds: vec![1, 2, 3],
+            successes: 0,
+            images_alt: vec![],
+            alt_steps: vec![],
+        };
+        std::fs::write(&file.path, s.serialize(Default::default()).unwrap()).unwrap();
+        let set = sample_frames(&[&file], 10, 1, Some(StateTargets::Visible), &ctx).unwrap();
+        assert_eq!((set.n, set.target_dim), (4, cacti_sim::VISIBLE_STATE_DIM));
+        let want: Vec<usize> = cacti_sim::VISIBLE_STATE.into_iter().flatten().collect();
+        for i in 0..set.n {
+            let step = set.images[i * 12] as usize; // frame f is filled with f (one camera: f = step)
+            let row = &set.targets[i * set.target_dim..(i + 1) * set.target_dim];
+            let expect: Vec<f32> = want.iter().map(|&k| (100 * step + k) as f32).collect();
+            assert_eq!(row, &expect[..], "frame {i} (step {step})");
+        }
     }
 }

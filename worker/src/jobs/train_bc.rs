@@ -21,6 +21,8 @@ pub const TRAIN_BC: &str = "train_bc";
 enum Input {
     State,
     Embeddings,
+    /// Context and proprioception only (the blind ablation); reads the episode shards.
+    Proprio,
 }
 
 /// Which recorded episodes become training rows.
@@ -80,6 +82,7 @@ fn probe(f: &InputFile, input: Input) -> Result<(Features, usize, Option<String>
             obs_dim,
             context_dim,
         },
+        Input::Proprio => Features::Proprio { context_dim },
         Input::Embeddings => {
             let e = t
                 .shape("embeddings")
@@ -128,13 +131,13 @@ impl RowSource for ShardRows<'_> {
         let obs_dim = states.len() / steps.max(1);
         let act_dim = actions.len() / steps.max(1);
         let ctx_dim = match self.features {
-            Features::State { context_dim, .. } | Features::Visual { context_dim, .. } => {
-                context_dim
-            }
+            Features::State { context_dim, .. }
+            | Features::Visual { context_dim, .. }
+            | Features::Proprio { context_dim } => context_dim,
         };
         let emb = match self.input {
             Input::Embeddings => Some(t.f32("embeddings").map_err(train_err)?.1),
-            Input::State => None,
+            Input::State | Input::Proprio => None,
         };
         let per_step = emb.as_ref().map(|e| e.len() / steps.max(1)).unwrap_or(0);
         // solved steps per episode: more than SUCCESS_MIN_SOLVED_STEPS is a success
@@ -178,7 +181,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     p.bc.validate()
         .map_err(|(f, m)| JobError::Fatal(format!("bc `{f}`: {m}")))?;
     let name = match p.input {
-        Input::State => "shard",
+        Input::State | Input::Proprio => "shard",
         Input::Embeddings => "embeddings",
     };
     let files = inputs_named(input.inputs, name);
