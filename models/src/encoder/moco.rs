@@ -60,8 +60,14 @@ impl FrameSet {
     }
 }
 
+/// A target dimension whose standard deviation over the frames is below this (in the simulator's units: a
+/// millimetre, a milliradian) counts as constant: it is physics jitter that no frame shows (a kettle settling by
+/// 0.1 mm), and standardized to unit variance it would be pure noise in the loss, with spikes of hundreds where
+/// the robot bumps the object once.
+pub const CONSTANT_BELOW: f64 = 1e-3;
+
 /// Per-dimension standardization of a supervised frame set's targets: (standardized targets, weight per
-/// dimension: 1, or 0 where the target is constant over the set).
+/// dimension: 1, or 0 where the target is constant over the set, [`CONSTANT_BELOW`]).
 fn standardize(t: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
     let n = (t.len() / dim).max(1) as f64;
     let mut mean = vec![0f64; dim];
@@ -79,7 +85,7 @@ fn standardize(t: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
     let sd: Vec<f64> = var.iter().map(|v| v.sqrt()).collect();
     let weights: Vec<f32> = sd
         .iter()
-        .map(|&s| if s > 1e-6 { 1.0 } else { 0.0 })
+        .map(|&s| if s > CONSTANT_BELOW { 1.0 } else { 0.0 })
         .collect();
     let out = t
         .chunks_exact(dim)
@@ -88,7 +94,7 @@ fn standardize(t: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
                 .zip(&mean)
                 .zip(&sd)
                 .map(|((&x, m), s)| {
-                    if *s > 1e-6 {
+                    if *s > CONSTANT_BELOW {
                         ((x as f64 - m) / s) as f32
                     } else {
                         0.0
@@ -615,4 +621,29 @@ fn train(
         img_per_s,
         steps: step,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jitter_below_a_millimetre_counts_as_constant_and_the_rest_is_standardized() {
+        // three dimensions: a joint moving by radians, a finger by centimetres, a kettle settling by 0.1 mm
+        let rows = [
+            [0.0f32, 0.00, 0.5],
+            [1.0, 0.02, 0.5001],
+            [2.0, 0.04, 0.4999],
+        ];
+        let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+        let (z, w) = standardize(&flat, 3);
+        assert_eq!(w, [1.0, 1.0, 0.0]);
+        assert!((0..3).all(|i| z[i * 3 + 2] == 0.0));
+        let sd = (2.0f32 / 3.0).sqrt();
+        assert!(
+            (z[0] + 1.0 / sd).abs() < 1e-5
+                && (z[3 + 1]).abs() < 1e-5
+                && (z[6 + 1] - 1.0 / sd).abs() < 1e-4
+        );
+    }
 }
