@@ -50,6 +50,13 @@ pub enum Features {
     Proprio {
         context_dim: usize,
     },
+    /// The part of the simulator state a frame shows (the sim's `VISIBLE_STATE`: robot q, the object DoFs, the
+    /// TCP) plus the joint velocities: what a policy on a perfect visible-state encoder would read, the ceiling
+    /// of that encoder's visual policy.
+    #[serde(rename = "visible-state")]
+    VisibleState {
+        context_dim: usize,
+    },
 }
 
 impl Features {
@@ -65,6 +72,9 @@ impl Features {
                 context_dim,
             } => cameras * dim + context_dim + PROPRIO_DIM,
             Features::Proprio { context_dim } => context_dim + PROPRIO_DIM,
+            Features::VisibleState { context_dim } => {
+                cacti_sim::VISIBLE_STATE_DIM + (PROPRIO_DIM - 9) + context_dim
+            }
         }
     }
 
@@ -125,6 +135,21 @@ impl Features {
                 }
                 out.extend_from_slice(context);
                 out.extend_from_slice(&obs[..PROPRIO_DIM]);
+            }
+            Features::VisibleState { context_dim } => {
+                if context.len() != context_dim || obs.len() < cacti_sim::OBS_DIM {
+                    return Err(ModelError::Train(format!(
+                        "visible-state row: context {} (expected {context_dim}), obs {} (expected {})",
+                        context.len(),
+                        obs.len(),
+                        cacti_sim::OBS_DIM
+                    )));
+                }
+                for r in cacti_sim::VISIBLE_STATE {
+                    out.extend_from_slice(&obs[r]);
+                }
+                out.extend_from_slice(&obs[9..PROPRIO_DIM]);
+                out.extend_from_slice(context);
             }
         }
         Ok(())
@@ -700,6 +725,24 @@ mod tests {
             .push_row(None, &obs[..10], &[0.0; 4], &mut out)
             .unwrap_err();
         assert!(err.to_string().contains("proprioception row"), "{err}");
+    }
+
+    #[test]
+    fn a_visible_state_row_is_q_the_object_dofs_the_tcp_the_velocities_then_the_context() {
+        let f = Features::VisibleState { context_dim: 2 };
+        let obs: Vec<f32> = (0..54).map(|i| i as f32).collect();
+        let mut out = Vec::new();
+        f.push_row(None, &obs, &[-1.0, -2.0], &mut out).unwrap();
+        let want: Vec<f32> = (0..9)
+            .chain(18..33)
+            .chain(48..51)
+            .chain(9..18)
+            .map(|i| i as f32)
+            .chain([-1.0, -2.0])
+            .collect();
+        assert_eq!(out, want);
+        assert_eq!(f.in_dim(), want.len());
+        assert_eq!(Features::from_meta(&f.to_meta()).unwrap(), f);
     }
 
     /// A synthetic mapping y = tanh(A x) split over shards of whole episodes.

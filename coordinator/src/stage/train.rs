@@ -21,6 +21,10 @@ pub enum Input {
     /// Nothing of the scene: the 43-dim context and the robot's proprioception alone (the blind ablation, the floor
     /// a visual policy must beat).
     Proprio,
+    /// The part of the simulator state a frame shows (robot q, object DoFs, TCP), the joint velocities and the
+    /// context: the ceiling of a policy on a perfect visible-state encoder (`state_targets = "visible"`).
+    #[serde(rename = "visible-state")]
+    VisibleState,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
@@ -69,6 +73,18 @@ pub struct VariantSection {
 
 fn yes() -> bool {
     true
+}
+
+impl Input {
+    /// The name a `train_bc` job's parameters give it (as in the campaign file).
+    pub fn name(self) -> &'static str {
+        match self {
+            Input::Embeddings => "embeddings",
+            Input::State => "state",
+            Input::Proprio => "proprio",
+            Input::VisibleState => "visible-state",
+        }
+    }
 }
 
 impl TrainSection {
@@ -174,10 +190,13 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                     "a state-based variant reads no encoder".into(),
                 ));
             }
-            (Input::Proprio, Some(_)) => {
+            (Input::Proprio | Input::VisibleState, Some(_)) => {
                 return Err((
                     p("encoder"),
-                    "a proprioception-only variant reads no encoder".into(),
+                    format!(
+                        "a variant with input = \"{}\" reads no encoder",
+                        v.input.name()
+                    ),
                 ));
             }
             (Input::Embeddings, None) => {
@@ -233,12 +252,8 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
         for v in &t.variants {
             let Ok(bc) = bc_config(t, v) else { continue };
             let (input, encoder, deps) = match (v.input, &v.encoder) {
-                (Input::State | Input::Proprio, _) => (
-                    if v.input == Input::State {
-                        "state"
-                    } else {
-                        "proprio"
-                    },
+                (Input::State | Input::Proprio | Input::VisibleState, _) => (
+                    v.input.name(),
                     serde_json::Value::Null,
                     super::compress::renders(ctx, f, v.augmentation, n as u64),
                 ),
