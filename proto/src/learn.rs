@@ -150,6 +150,10 @@ pub enum StateTargets {
     /// What a frame shows whatever the task: robot q, the 15 object DoFs, the TCP position (27 values; the sim's
     /// `VISIBLE_STATE`).
     Visible,
+    /// `visible` and where every object joint's handle is from the TCP (9 x 3 more, 54 values; the sim's
+    /// `Env::handle_offsets`): the geometry the state policy reads for its target (the handle's offset), for every
+    /// handle, since a frame does not say which one is the task's.
+    Handles,
 }
 
 impl StateTargets {

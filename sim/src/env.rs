@@ -35,6 +35,8 @@ pub const OBS_DIM: usize = 54;
 pub const VISIBLE_STATE: [std::ops::Range<usize>; 3] = [0..9, 18..33, 48..51];
 /// Values in [`VISIBLE_STATE`].
 pub const VISIBLE_STATE_DIM: usize = 27;
+/// Values of [`Env::handle_offsets`]: every object joint's handle minus the TCP (x, y, z each).
+pub const HANDLE_OFFSETS_DIM: usize = 3 * JOINT_OBJECTS;
 /// Largest lead of a joint target over the measured joint (rad or m): limits wind-up when blocked.
 const MAX_TARGET_LEAD: f64 = 0.3;
 
@@ -88,6 +90,8 @@ pub enum SimError {
     Diverged,
     #[error("batch of {got} doesn't match {expected} environments")]
     BatchSize { expected: usize, got: usize },
+    #[error("observation has {got} numbers, the observation space has {expected}")]
+    ObservationDim { expected: usize, got: usize },
 }
 
 /// Per-step extra information.
@@ -408,6 +412,25 @@ impl Env {
         self.kitchen.object_dofs()
     }
 
+    /// Where every object joint's handle is from the TCP in an observation of this environment's layout: the
+    /// handle of joint j at the observation's DoF j minus the observation's TCP, joint by joint. A frame shows
+    /// all of them whatever the task; the target's is the observation's last three values.
+    pub fn handle_offsets(&self, obs: &[f64]) -> Result<[f64; HANDLE_OFFSETS_DIM], SimError> {
+        if obs.len() != OBS_DIM {
+            return Err(SimError::ObservationDim {
+                expected: OBS_DIM,
+                got: obs.len(),
+            });
+        }
+        let tcp = DVec3::new(obs[48], obs[49], obs[50]);
+        let mut out = [0.0; HANDLE_OFFSETS_DIM];
+        for j in 0..JOINT_OBJECTS {
+            let h = self.kitchen.handle_position_at(j, obs[18 + j]) - tcp;
+            out[3 * j..3 * j + 3].copy_from_slice(&h.to_array());
+        }
+        Ok(out)
+    }
+
     /// The scene for a renderer, at the current state.
     pub fn scene(&self) -> SceneDescription {
         let mut s = SceneDescription::default();
@@ -441,6 +464,38 @@ impl Env {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_handle_offsets_hold_the_targets_offset_and_follow_each_joint() {
+        let mut env = Env::new(Task::SlideOpen, 11, 5, EnvConfig::default());
+        let mut o = env.reset(3);
+        for _ in 0..10 {
+            o = env.step(&[0.3; 9]).unwrap().observation;
+        }
+        let h = env.handle_offsets(&o).unwrap();
+        let j = Task::SlideOpen.joint();
+        for k in 0..3 {
+            assert!(
+                (h[3 * j + k] - o[51 + k]).abs() < 1e-6,
+                "{:?} vs {:?}",
+                &h[3 * j..3 * j + 3],
+                &o[51..54]
+            );
+        }
+        // another DoF moves its handle and no other
+        let mut moved = o;
+        moved[18] += 0.5;
+        let h2 = env.handle_offsets(&moved).unwrap();
+        assert!((0..3).any(|k| (h2[k] - h[k]).abs() > 1e-3));
+        assert_eq!(&h2[3..], &h[3..]);
+        assert!(matches!(
+            env.handle_offsets(&o[..10]),
+            Err(SimError::ObservationDim {
+                expected: 54,
+                got: 10
+            })
+        ));
+    }
 
     #[test]
     fn the_visible_state_is_q_the_object_dofs_and_the_tcp() {

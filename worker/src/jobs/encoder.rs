@@ -39,6 +39,26 @@ struct Params {
     moco: MocoConfig,
 }
 
+/// An environment of a shard's layout (its metadata's `task` and `layout_seed`), for the layout's geometry.
+fn layout_env(t: &Tensors) -> Result<cacti_sim::Env, JobError> {
+    let meta = t.metadata();
+    let task: cacti_sim::Task = meta
+        .get("task")
+        .ok_or_else(|| JobError::Fatal("shard metadata has no `task`".into()))?
+        .parse()
+        .map_err(|e| JobError::Fatal(format!("shard metadata `task`: {e}")))?;
+    let seed: u64 = meta
+        .get("layout_seed")
+        .and_then(|s| s.parse().ok())
+        .ok_or_else(|| JobError::Fatal("shard metadata has no numeric `layout_seed`".into()))?;
+    Ok(cacti_sim::Env::new(
+        task,
+        seed,
+        0,
+        cacti_sim::EnvConfig::default(),
+    ))
+}
+
 /// A uniform sample of `want` frames over every camera of every shard (reservoir sampling, one pass). When the
 /// shards carry look pairs (`images_alt`: steps rendered again under a second look), the sample is of pairs: each
 /// frame with its twin, for MoCo positives that differ in looks. With `targets`, each frame carries that part of
@@ -77,7 +97,7 @@ fn sample_frames(
                 )));
             }
             let d = match targets {
-                Some(StateTargets::Visible) => {
+                Some(StateTargets::Visible | StateTargets::Handles) => {
                     if sshape[1] != cacti_sim::OBS_DIM {
                         return Err(JobError::Fatal(format!(
                             "shard tensor `states` has {} values a step; the visible state is read from the \
@@ -87,10 +107,21 @@ fn sample_frames(
                         )));
                     }
                     cacti_sim::VISIBLE_STATE_DIM
+                        + if targets == Some(StateTargets::Handles) {
+                            cacti_sim::HANDLE_OFFSETS_DIM
+                        } else {
+                            0
+                        }
                 }
                 _ => sshape[1],
             };
             Some((d, sshape[1], st))
+        } else {
+            None
+        };
+        // the shard's kitchen, for where its handles are (`handles` targets)
+        let kitchen = if targets == Some(StateTargets::Handles) {
+            Some(layout_env(&t)?)
         } else {
             None
         };
@@ -152,10 +183,17 @@ fn sample_frames(
             let target: Option<&[f32]> = match &states {
                 Some((_, sd, st)) => {
                     let full = &st[(f / cams) * sd..(f / cams + 1) * sd];
-                    if targets == Some(StateTargets::Visible) {
+                    if let Some(StateTargets::Visible | StateTargets::Handles) = targets {
                         target.clear();
                         for r in cacti_sim::VISIBLE_STATE {
                             target.extend_from_slice(&full[r]);
+                        }
+                        if let Some(env) = &kitchen {
+                            let obs: Vec<f64> = full.iter().map(|&v| v as f64).collect();
+                            let h = env
+                                .handle_offsets(&obs)
+                                .map_err(|e| JobError::Fatal(format!("shard states: {e}")))?;
+                            target.extend(h.iter().map(|&v| v as f32));
                         }
                         Some(&target[..])
                     } else {
@@ -213,6 +251,9 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             let targets = (p.source == Source::State).then_some(p.moco.state_targets);
             let what = match targets {
                 Some(StateTargets::Visible) => " (frames with their visible states: supervised)",
+                Some(StateTargets::Handles) => {
+                    " (frames with their visible states and handle offsets: supervised)"
+                }
                 Some(StateTargets::All) => " (frames with their states: supervised)",
                 None => "",
             };
@@ -263,6 +304,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
 mod tests {
     use super::*;
     use crate::jobs::render::Shard;
+    use std::collections::HashMap;
 
     /// A shard of `steps` 2x2 frames from one camera, frame `f` filled with `f`; with `alt`, the listed steps again
     /// under "another look" (filled with 100 + step).
@@ -363,5 +405,73 @@ mod tests {
             let expect: Vec<f32> = want.iter().map(|&k| (100 * step + k) as f32).collect();
             assert_eq!(row, &expect[..], "frame {i} (step {step})");
         }
+    }
+
+    #[test]
+    fn handle_targets_add_every_handles_offset_from_the_tcp_in_the_shards_own_layout() {
+        let dir = tempfile::tempdir().unwrap();
+        let ctx = JobCtx::default();
+        let mut env = cacti_sim::Env::new(
+            cacti_sim::Task::SlideOpen,
+            7,
+            0,
+            cacti_sim::EnvConfig::default(),
+        );
+        let mut obs = vec![env.reset(1).to_vec()];
+        for _ in 0..2 {
+            obs.push(env.step(&[0.4; 9]).unwrap().observation.to_vec());
+        }
+        let s = Shard {
+            steps: 3,
+            cameras: 1,
+            width: 2,
+            height: 2,
+            act_dim: 1,
+            images: (0..3u8).flat_map(|f| vec![f; 12]).collect(),
+            states: obs.iter().flatten().map(|&v| v as f32).collect(),
+            actions: vec![0.0; 3],
+            executed: vec![0.0; 3],
+            solved: vec![0; 3],
+            episode: vec![0; 3],
+            context: vec![0.0; cacti_sim::CONTEXT_DIM],
+            seeds: vec![1, 2, 3],
+            successes: 0,
+            images_alt: vec![],
+            alt_steps: vec![],
+        };
+        let meta = |layout: &str| {
+            [("task", "sdoor_open"), ("layout_seed", layout)]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect()
+        };
+        let path = dir.path().join("shard");
+        std::fs::write(&path, s.serialize(meta("7")).unwrap()).unwrap();
+        let file = crate::artifacts::InputFile {
+            name: "shard".into(),
+            sha256: String::new(),
+            path: path.clone(),
+        };
+        let set = sample_frames(&[&file], 10, 1, Some(StateTargets::Handles), &ctx).unwrap();
+        let d = cacti_sim::VISIBLE_STATE_DIM + cacti_sim::HANDLE_OFFSETS_DIM;
+        assert_eq!((set.n, set.target_dim), (3, d));
+        for i in 0..3 {
+            let step = set.images[i * 12] as usize;
+            let o32: Vec<f64> = obs[step].iter().map(|&v| v as f32 as f64).collect();
+            let h = env.handle_offsets(&o32).unwrap();
+            let row = &set.targets[i * d + cacti_sim::VISIBLE_STATE_DIM..(i + 1) * d];
+            for (a, b) in row.iter().zip(h) {
+                assert!(
+                    (*a as f64 - b).abs() < 1e-5,
+                    "step {step}: {row:?} vs {h:?}"
+                );
+            }
+        }
+        // a shard that does not say its layout is refused, naming what is missing
+        let mut m: HashMap<String, String> = meta("7");
+        m.remove("layout_seed");
+        std::fs::write(&path, s.serialize(m).unwrap()).unwrap();
+        let err = sample_frames(&[&file], 10, 1, Some(StateTargets::Handles), &ctx).unwrap_err();
+        assert!(err.to_string().contains("layout_seed"), "{err}");
     }
 }
