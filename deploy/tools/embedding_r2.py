@@ -1,0 +1,57 @@
+#!/usr/bin/env python3
+"""How well a supervised visible-state encoder reads the state (README, "Where it breaks").
+
+Reads the embedding shards of a `state_targets = "visible"` encoder with `head_output = true` (embeddings of 27
+values per camera) straight from a file artifact store's content-addressed directory, and prints, per visible
+state dimension, the true standard deviation and the correlation r (and r^2) of the cameras' mean estimate with the
+true value. Pure Python (no numpy), reads safetensors by hand; plain (zstd_level = 0) shards only.
+
+usage: embedding_r2.py ARTIFACTS_DIR/cas [SHARDS]   (default 40 shards, sampled with a fixed seed)
+"""
+import os, json, struct, sys, random, math
+root=sys.argv[1]
+files=[]
+for d in os.listdir(root):
+    for f in os.listdir(os.path.join(root,d)):
+        files.append(os.path.join(root,d,f))
+random.seed(1); random.shuffle(files)
+VIS=list(range(0,9))+list(range(18,33))+list(range(48,51))
+names=[f"q{i}" for i in range(9)]+["knob1","knob2","knob3","knob4","light","slide_door","left_door","right_door","microwave_door","kettle_x","kettle_y","kettle_z","kettle_rx","kettle_ry","kettle_rz"]+["tcp_x","tcp_y","tcp_z"]
+K=len(VIS)
+# accumulators per dim: n, sx, sy, sxx, syy, sxy (x = estimate cam0 avg cam1, y = true)
+acc=[[0.0]*6 for _ in range(K)]
+used=0
+want=int(sys.argv[2]) if len(sys.argv)>2 else 40
+for p in files:
+    with open(p,'rb') as fh:
+        head=fh.read(8)
+        if len(head)<8: continue
+        n=struct.unpack('<Q',head)[0]
+        if n>10_000_000: continue
+        try: h=json.loads(fh.read(n))
+        except Exception: continue
+        meta=h.get('__metadata__',{})
+        if not meta.get('format','').startswith('cacti-embed'): continue
+        if 'embeddings' not in h or h['embeddings']['shape'][2]!=K: continue
+        base=8+n
+        def read(name):
+            t=h[name]; a,b=t['data_offsets']; fh.seek(base+a); raw=fh.read(b-a)
+            if t['dtype']=='F16': return struct.unpack(f'<{len(raw)//2}e',raw), t['shape']
+            if t['dtype']=='F32': return struct.unpack(f'<{len(raw)//4}f',raw), t['shape']
+            raise Exception(t['dtype'])
+        e,es=read('embeddings'); s,ss=read('states')
+    steps,cams,dim=es; sd=ss[1]
+    for t in range(steps):
+        st=s[t*sd:(t+1)*sd]
+        for j in range(K):
+            x=sum(e[(t*cams+c)*dim+j] for c in range(cams))/cams
+            y=st[VIS[j]]
+            a=acc[j]; a[0]+=1;a[1]+=x;a[2]+=y;a[3]+=x*x;a[4]+=y*y;a[5]+=x*y
+    used+=1
+    if used>=want: break
+print("shards",used)
+for j in range(K):
+    n,sx,sy,sxx,syy,sxy=acc[j]
+    vx=sxx/n-(sx/n)**2; vy=syy/n-(sy/n)**2; c=sxy/n-sx*sy/n/n
+    r=c/math.sqrt(vx*vy) if vx>1e-12 and vy>1e-12 else float('nan')
+    print(f"{names[j]:15s} sd_true={math.sqrt(max(vy,0)):.4f} r={r:.3f} r2={r*r:.3f}")
