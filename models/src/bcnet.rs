@@ -187,6 +187,10 @@ impl Rows {
 pub trait RowSource {
     fn shards(&self) -> usize;
     fn load(&self, shard: usize) -> Result<Rows, ModelError>;
+    /// The feature columns that are embeddings (`BcConfig::embedding_noise` perturbs these); none by default.
+    fn embedding_columns(&self) -> std::ops::Range<usize> {
+        0..0
+    }
 }
 
 /// Whether an episode of a shard belongs to the validation split (a hash of both, so whole episodes move).
@@ -491,6 +495,9 @@ pub fn train_bc(
 
     // the network, initialised as torch's Linear (uniform +-1/sqrt(fan_in)), from the seed
     let mut rng = Rng::new(mix(&[seed, 0xbc]));
+    let mut noise_rng = Rng::new(mix(&[seed, 0x0015e]));
+    let noisy = src.embedding_columns();
+    let noisy = noisy.start.min(in_dim)..noisy.end.min(in_dim);
     let mut sizes = vec![in_dim];
     sizes.extend(&cfg.hidden);
     sizes.push(act_dim);
@@ -582,6 +589,12 @@ pub fn train_bc(
                             .map(|((v, m), s)| (v - m) / s),
                     );
                     by.extend_from_slice(&r.y[i * act_dim..(i + 1) * act_dim]);
+                    if cfg.embedding_noise > 0.0 {
+                        let row = bx.len() - in_dim;
+                        for v in &mut bx[row + noisy.start..row + noisy.end] {
+                            *v += (cfg.embedding_noise * noise_rng.normal()) as f32;
+                        }
+                    }
                 }
                 let n = chunk.len();
                 opt.set_learning_rate(cfg.lr_at(step, total_steps));
@@ -817,6 +830,62 @@ mod tests {
         let b = p.act(&rows.x[..n * IN], n).unwrap();
         assert_eq!(a, b, "a reloaded policy acts identically");
         assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
+    }
+
+    /// The synthetic source with its first columns marked as embeddings.
+    struct Embedded(Synthetic, usize);
+    impl RowSource for Embedded {
+        fn shards(&self) -> usize {
+            self.0.shards()
+        }
+        fn load(&self, s: usize) -> Result<Rows, ModelError> {
+            self.0.load(s)
+        }
+        fn embedding_columns(&self) -> std::ops::Range<usize> {
+            0..self.1
+        }
+    }
+
+    #[test]
+    fn embedding_noise_perturbs_only_the_embedding_columns() {
+        let quick = BcConfig { epochs: 8, ..cfg() };
+        let noisy = BcConfig {
+            embedding_noise: 2.0,
+            ..quick.clone()
+        };
+        let plain = train_bc(
+            &quick,
+            IN,
+            ACT,
+            &synthetic(),
+            1,
+            BTreeMap::new(),
+            &mut |_| true,
+        )
+        .unwrap();
+        // with no column marked, the noise changes nothing
+        let unmarked = Embedded(synthetic(), 0);
+        let same = train_bc(&noisy, IN, ACT, &unmarked, 1, BTreeMap::new(), &mut |_| {
+            true
+        })
+        .unwrap();
+        assert_eq!(same.val_curve, plain.val_curve);
+        // every input marked and drowned: the fit is much worse than without noise
+        let all = Embedded(synthetic(), IN);
+        let drowned = train_bc(&noisy, IN, ACT, &all, 1, BTreeMap::new(), &mut |_| true).unwrap();
+        let (p, d) = (
+            *plain.val_curve.last().unwrap(),
+            *drowned.val_curve.last().unwrap(),
+        );
+        assert!(
+            d > 3.0 * p,
+            "validation MSE {d} with noise against {p} without"
+        );
+        let bad = BcConfig {
+            embedding_noise: -1.0,
+            ..quick
+        };
+        assert!(bad.validate().unwrap_err().0 == "embedding_noise");
     }
 
     #[test]

@@ -24,6 +24,15 @@ pub struct BcConfig {
     /// Memory for rows kept at once; beyond it shards are streamed in windows.
     pub buffer_mb: usize,
     pub log_sigma_init: f64,
+    /// Standard deviation of Gaussian noise added to the (standardized) embedding inputs of every training
+    /// minibatch, visual variants only: the policy then leans on an embedding only as far as it stands out of that
+    /// noise. 0 (the default) adds none.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub embedding_noise: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Default for BcConfig {
@@ -39,6 +48,7 @@ impl Default for BcConfig {
             val_fraction: 0.05,
             buffer_mb: 2048,
             log_sigma_init: -1.0,
+            embedding_noise: 0.0,
         }
     }
 }
@@ -79,6 +89,9 @@ impl BcConfig {
         }
         if !(-10.0..=2.0).contains(&self.log_sigma_init) {
             return bad("log_sigma_init", "must be in [-10, 2]");
+        }
+        if !(0.0..=10.0).contains(&self.embedding_noise) {
+            return bad("embedding_noise", "must be in [0, 10]");
         }
         Ok(())
     }

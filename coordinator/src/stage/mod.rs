@@ -169,7 +169,15 @@ pub fn with_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(
         _ => return Err((None, "recipe is not a table".into())),
     };
     for (key, value) in table {
-        if !obj.contains_key(key) {
+        // a field the base leaves out of its serialization (at its default) is known if the type takes it
+        let takes = || {
+            let mut one = obj.clone();
+            serde_json::to_value(value).ok().is_some_and(|v| {
+                one.insert(key.clone(), v);
+                serde_json::from_value::<T>(serde_json::Value::Object(one)).is_ok()
+            })
+        };
+        if !obj.contains_key(key) && !takes() {
             let mut known: Vec<&str> = obj.keys().map(String::as_str).collect();
             known.sort_unstable();
             return Err((
@@ -186,4 +194,24 @@ pub fn with_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(
         obj.insert(key.clone(), v);
     }
     serde_json::from_value(serde_json::Value::Object(obj)).map_err(|e| (None, e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::with_overrides;
+    use cacti_proto::learn::BcConfig;
+
+    #[test]
+    fn an_override_may_name_a_field_the_defaults_leave_out_and_an_unknown_one_is_refused() {
+        // `embedding_noise` is not serialized at its default (0), so job keys stay as they were without it
+        let base = BcConfig::default();
+        assert!(!serde_json::to_string(&base).unwrap().contains("embedding_noise"));
+        let t: toml::Table = toml::from_str("embedding_noise = 0.5\nepochs = 3").unwrap();
+        let c = with_overrides(&base, &t).unwrap();
+        assert_eq!((c.embedding_noise, c.epochs), (0.5, 3));
+        let t: toml::Table = toml::from_str("embedding_nois = 0.5").unwrap();
+        let (field, msg) = with_overrides(&base, &t).unwrap_err();
+        assert_eq!(field.as_deref(), Some("embedding_nois"));
+        assert!(msg.contains("unknown field") && msg.contains("epochs"), "{msg}");
+    }
 }

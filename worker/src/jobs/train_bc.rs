@@ -114,6 +114,12 @@ impl RowSource for ShardRows<'_> {
     fn shards(&self) -> usize {
         self.files.len()
     }
+    fn embedding_columns(&self) -> std::ops::Range<usize> {
+        match self.features {
+            Features::Visual { cameras, dim, .. } => 0..cameras * dim,
+            _ => 0..0,
+        }
+    }
     fn load(&self, s: usize) -> Result<Rows, ModelError> {
         let f = self.files[s];
         let bytes =
