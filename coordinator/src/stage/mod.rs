@@ -205,13 +205,20 @@ mod tests {
     fn an_override_may_name_a_field_the_defaults_leave_out_and_an_unknown_one_is_refused() {
         // `embedding_noise` is not serialized at its default (0), so job keys stay as they were without it
         let base = BcConfig::default();
-        assert!(!serde_json::to_string(&base).unwrap().contains("embedding_noise"));
+        assert!(
+            !serde_json::to_string(&base)
+                .unwrap()
+                .contains("embedding_noise")
+        );
         let t: toml::Table = toml::from_str("embedding_noise = 0.5\nepochs = 3").unwrap();
         let c = with_overrides(&base, &t).unwrap();
         assert_eq!((c.embedding_noise, c.epochs), (0.5, 3));
         let t: toml::Table = toml::from_str("embedding_nois = 0.5").unwrap();
         let (field, msg) = with_overrides(&base, &t).unwrap_err();
         assert_eq!(field.as_deref(), Some("embedding_nois"));
-        assert!(msg.contains("unknown field") && msg.contains("epochs"), "{msg}");
+        assert!(
+            msg.contains("unknown field") && msg.contains("epochs"),
+            "{msg}"
+        );
     }
 }

@@ -311,22 +311,9 @@ mod tests {
     fn shard_file(dir: &std::path::Path, steps: usize, alt: &[u32]) -> crate::artifacts::InputFile {
         let fb = 2 * 2 * 3;
         let s = Shard {
-            steps,
-            cameras: 1,
-            width: 2,
-            height: 2,
-            act_dim: 1,
-            images: (0..steps).flat_map(|f| vec![f as u8; fb]).collect(),
-            states: vec![0.0; steps * cacti_sim::OBS_DIM],
-            actions: vec![0.0; steps],
-            executed: vec![0.0; steps],
-            solved: vec![0; steps],
-            episode: vec![0; steps],
-            context: vec![0.0; cacti_sim::CONTEXT_DIM],
-            seeds: vec![1, 2, 3],
-            successes: 0,
             images_alt: alt.iter().flat_map(|&t| vec![100 + t as u8; fb]).collect(),
             alt_steps: alt.to_vec(),
+            ..one_camera_shard(vec![0.0; steps * cacti_sim::OBS_DIM])
         };
         let path = dir.join(format!("shard-{}", alt.len()));
         std::fs::write(&path, s.serialize(Default::default()).unwrap()).unwrap();
@@ -334,6 +321,29 @@ mod tests {
             name: "shard".into(),
             sha256: String::new(),
             path,
+        }
+    }
+
+    /// A shard of one camera whose step t's 2x2 frame is filled with t, with the given states (54 a step).
+    fn one_camera_shard(states: Vec<f32>) -> Shard {
+        let steps = states.len() / cacti_sim::OBS_DIM;
+        Shard {
+            steps,
+            cameras: 1,
+            width: 2,
+            height: 2,
+            act_dim: 1,
+            images: (0..steps as u8).flat_map(|f| vec![f; 12]).collect(),
+            states,
+            actions: vec![0.0; steps],
+            executed: vec![0.0; steps],
+            solved: vec![0; steps],
+            episode: vec![0; steps],
+            context: vec![0.0; cacti_sim::CONTEXT_DIM],
+            seeds: vec![1, 2, 3],
+            successes: 0,
+            images_alt: vec![],
+            alt_steps: vec![],
         }
     }
 
@@ -377,24 +387,7 @@ mod tests {
         let file = shard_file(dir.path(), 4, &[]);
         // rewrite the shard with states that name their step and index: state[t][i] = 100 t + i
         let d = cacti_sim::OBS_DIM;
-        let s = Shard {
-            steps: 4,
-            cameras: 1,
-            width: 2,
-            height: 2,
-            act_dim: 1,
-            images: (0..4u8).flat_map(|f| vec![f; 12]).collect(),
-            states: (0..4 * d).map(|k| (100 * (k / d) + k % d) as f32).collect(),
-            actions: vec![0.0; 4],
-            executed: vec![0.0; 4],
-            solved: vec![0; 4],
-            episode: vec![0; 4],
-            context: vec![0.0; cacti_sim::CONTEXT_DIM],
-            seeds: vec![1, 2, 3],
-            successes: 0,
-            images_alt: vec![],
-            alt_steps: vec![],
-        };
+        let s = one_camera_shard((0..4 * d).map(|k| (100 * (k / d) + k % d) as f32).collect());
         std::fs::write(&file.path, s.serialize(Default::default()).unwrap()).unwrap();
         let set = sample_frames(&[&file], 10, 1, Some(StateTargets::Visible), &ctx).unwrap();
         assert_eq!((set.n, set.target_dim), (4, cacti_sim::VISIBLE_STATE_DIM));
@@ -421,24 +414,7 @@ mod tests {
         for _ in 0..2 {
             obs.push(env.step(&[0.4; 9]).unwrap().observation.to_vec());
         }
-        let s = Shard {
-            steps: 3,
-            cameras: 1,
-            width: 2,
-            height: 2,
-            act_dim: 1,
-            images: (0..3u8).flat_map(|f| vec![f; 12]).collect(),
-            states: obs.iter().flatten().map(|&v| v as f32).collect(),
-            actions: vec![0.0; 3],
-            executed: vec![0.0; 3],
-            solved: vec![0; 3],
-            episode: vec![0; 3],
-            context: vec![0.0; cacti_sim::CONTEXT_DIM],
-            seeds: vec![1, 2, 3],
-            successes: 0,
-            images_alt: vec![],
-            alt_steps: vec![],
-        };
+        let s = one_camera_shard(obs.iter().flatten().map(|&v| v as f32).collect());
         let meta = |layout: &str| {
             [("task", "sdoor_open"), ("layout_seed", layout)]
                 .into_iter()
