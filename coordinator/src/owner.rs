@@ -757,6 +757,19 @@ mod tests {
         tokio::spawn(async move { h.call(make).await })
     }
 
+    /// The answer of a call that must wait for the writer: unanswered while the group is held, answered once
+    /// the writer acknowledges it.
+    async fn after_commit<T>(
+        call: tokio::task::JoinHandle<Result<T, CoordError>>,
+        rx: &mut mpsc::UnboundedReceiver<Batch>,
+        what: &str,
+    ) -> T {
+        settle().await;
+        assert!(!call.is_finished(), "{what} answered before its commit");
+        assert!(ack_all(rx) > 0);
+        call.await.unwrap().unwrap()
+    }
+
     #[tokio::test]
     async fn a_status_is_answered_only_once_the_state_it_reports_is_committed() {
         let (writer, mut rx) = Writer::by_hand();
@@ -768,26 +781,16 @@ mod tests {
             spec_text: TWO.into(),
             reply,
         });
-        settle().await;
-        assert!(
-            !submit.is_finished(),
-            "a submission answered before its commit"
-        );
-        assert!(ack_all(&mut rx) > 0);
-        let id = submit.await.unwrap().unwrap().campaign_id;
+        let id = after_commit(submit, &mut rx, "a submission")
+            .await
+            .campaign_id;
         // the campaign is in memory and its rows committed; a status read behind a group the writer still holds
         // waits for it
         let status = spawn_call(&h, |reply| Command::Status {
             campaign: id,
             reply,
         });
-        settle().await;
-        assert!(
-            !status.is_finished(),
-            "a status answered before what it reports was committed"
-        );
-        assert!(ack_all(&mut rx) > 0);
-        let s = status.await.unwrap().unwrap();
+        let s = after_commit(status, &mut rx, "a status").await;
         assert_eq!(s.len(), 1);
     }
 }

@@ -59,6 +59,35 @@ fn layout_env(t: &Tensors) -> Result<cacti_sim::Env, JobError> {
     ))
 }
 
+/// Writes into `out` the regression targets of one step whose observation is `full`: all of it, its visible part,
+/// or that and every handle's offset from the TCP in `kitchen`'s layout (`obs` is scratch).
+fn step_targets(
+    targets: Option<StateTargets>,
+    full: &[f32],
+    kitchen: Option<&cacti_sim::Env>,
+    obs: &mut Vec<f64>,
+    out: &mut Vec<f32>,
+) -> Result<(), JobError> {
+    out.clear();
+    match targets {
+        Some(StateTargets::Visible | StateTargets::Handles) => {
+            for r in cacti_sim::VISIBLE_STATE {
+                out.extend_from_slice(&full[r]);
+            }
+        }
+        _ => out.extend_from_slice(full),
+    }
+    if let Some(env) = kitchen {
+        obs.clear();
+        obs.extend(full.iter().map(|&v| v as f64));
+        let h = env
+            .handle_offsets(obs)
+            .map_err(|e| JobError::Fatal(format!("shard states: {e}")))?;
+        out.extend(h.iter().map(|&v| v as f32));
+    }
+    Ok(())
+}
+
 /// A uniform sample of `want` frames over every camera of every shard (reservoir sampling, one pass). When the
 /// shards carry look pairs (`images_alt`: steps rendered again under a second look), the sample is of pairs: each
 /// frame with its twin, for MoCo positives that differ in looks. With `targets`, each frame carries that part of
@@ -71,7 +100,8 @@ fn sample_frames(
     ctx: &JobCtx,
 ) -> Result<FrameSet, JobError> {
     let with_states = targets.is_some();
-    let mut target = Vec::new();
+    // one frame's targets, and its state as f64 for the sim (reused)
+    let (mut target, mut obs) = (Vec::new(), Vec::new());
     let mut rng = cacti_models::rng::Rng::new(seed ^ 0x3f_a5e1);
     let mut set: Option<FrameSet> = None;
     let mut paired: Option<bool> = None;
@@ -177,55 +207,40 @@ fn sample_frames(
             (&[], (0..steps * cams).map(|f| (f, None)).collect())
         };
         for (f, twin) in candidates {
+            // appended while the sample is not full, then replacing a uniform pick (reservoir sampling)
+            let slot = if s.n < want {
+                Some((s.n, true))
+            } else {
+                Some(rng.below(seen + 1))
+                    .filter(|&j| j < want)
+                    .map(|j| (j, false))
+            };
+            seen += 1;
+            let Some((j, append)) = slot else { continue };
             let frame = &images[f * fb..(f + 1) * fb];
             let twin = twin.map(|a| &alt[a * fb..(a + 1) * fb]);
-            // the state of the frame's step (its visible part, or all of it)
-            let target: Option<&[f32]> = match &states {
-                Some((_, sd, st)) => {
-                    let full = &st[(f / cams) * sd..(f / cams + 1) * sd];
-                    if let Some(StateTargets::Visible | StateTargets::Handles) = targets {
-                        target.clear();
-                        for r in cacti_sim::VISIBLE_STATE {
-                            target.extend_from_slice(&full[r]);
-                        }
-                        if let Some(env) = &kitchen {
-                            let obs: Vec<f64> = full.iter().map(|&v| v as f64).collect();
-                            let h = env
-                                .handle_offsets(&obs)
-                                .map_err(|e| JobError::Fatal(format!("shard states: {e}")))?;
-                            target.extend(h.iter().map(|&v| v as f32));
-                        }
-                        Some(&target[..])
-                    } else {
-                        Some(full)
-                    }
-                }
-                None => None,
-            };
-            let slot = if s.n < want {
+            if append {
                 s.n += 1;
                 s.images.extend_from_slice(frame);
                 if let Some(tw) = twin {
                     s.twins.extend_from_slice(tw);
                 }
-                if let Some(tg) = target {
-                    s.targets.extend_from_slice(tg);
-                }
-                None
             } else {
-                Some(rng.below(seen + 1)).filter(|&j| j < want)
-            };
-            if let Some(j) = slot {
                 s.images[j * fb..(j + 1) * fb].copy_from_slice(frame);
                 if let Some(tw) = twin {
                     s.twins[j * fb..(j + 1) * fb].copy_from_slice(tw);
                 }
-                if let Some(tg) = target {
-                    let d = tg.len();
-                    s.targets[j * d..(j + 1) * d].copy_from_slice(tg);
+            }
+            // the targets of a kept frame: its step's state (its visible part, or all of it)
+            if let Some((d, sd, st)) = &states {
+                let full = &st[(f / cams) * sd..(f / cams + 1) * sd];
+                step_targets(targets, full, kitchen.as_ref(), &mut obs, &mut target)?;
+                if append {
+                    s.targets.extend_from_slice(&target);
+                } else {
+                    s.targets[j * d..(j + 1) * d].copy_from_slice(&target);
                 }
             }
-            seen += 1;
         }
         ctx.report(
             0.05 * (k + 1) as f64 / files.len() as f64,
