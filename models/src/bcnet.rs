@@ -191,6 +191,10 @@ pub trait RowSource {
     fn embedding_columns(&self) -> std::ops::Range<usize> {
         0..0
     }
+    /// The feature columns that are simulator state (`BcConfig::state_noise` perturbs these); none by default.
+    fn state_columns(&self) -> std::ops::Range<usize> {
+        0..0
+    }
 }
 
 /// Whether an episode of a shard belongs to the validation split (a hash of both, so whole episodes move).
@@ -496,8 +500,15 @@ pub fn train_bc(
     // the network, initialised as torch's Linear (uniform +-1/sqrt(fan_in)), from the seed
     let mut rng = Rng::new(mix(&[seed, 0xbc]));
     let mut noise_rng = Rng::new(mix(&[seed, 0x0015e]));
-    let noisy = src.embedding_columns();
-    let noisy = noisy.start.min(in_dim)..noisy.end.min(in_dim);
+    let clip = |r: std::ops::Range<usize>| r.start.min(in_dim)..r.end.min(in_dim);
+    // (columns, standard deviation) of the noise each training minibatch gets
+    let noise: Vec<(std::ops::Range<usize>, f64)> = [
+        (clip(src.embedding_columns()), cfg.embedding_noise),
+        (clip(src.state_columns()), cfg.state_noise),
+    ]
+    .into_iter()
+    .filter(|(r, sd)| *sd > 0.0 && !r.is_empty())
+    .collect();
     let mut sizes = vec![in_dim];
     sizes.extend(&cfg.hidden);
     sizes.push(act_dim);
@@ -589,10 +600,10 @@ pub fn train_bc(
                             .map(|((v, m), s)| (v - m) / s),
                     );
                     by.extend_from_slice(&r.y[i * act_dim..(i + 1) * act_dim]);
-                    if cfg.embedding_noise > 0.0 {
-                        let row = bx.len() - in_dim;
-                        for v in &mut bx[row + noisy.start..row + noisy.end] {
-                            *v += (cfg.embedding_noise * noise_rng.normal()) as f32;
+                    let row = bx.len() - in_dim;
+                    for (cols, sd) in &noise {
+                        for v in &mut bx[row + cols.start..row + cols.end] {
+                            *v += (sd * noise_rng.normal()) as f32;
                         }
                     }
                 }
@@ -832,8 +843,8 @@ mod tests {
         assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
     }
 
-    /// The synthetic source with its first columns marked as embeddings.
-    struct Embedded(Synthetic, usize);
+    /// The synthetic source with its first `.1` columns marked as embeddings and its first `.2` as state.
+    struct Embedded(Synthetic, usize, usize);
     impl RowSource for Embedded {
         fn shards(&self) -> usize {
             self.0.shards()
@@ -844,48 +855,53 @@ mod tests {
         fn embedding_columns(&self) -> std::ops::Range<usize> {
             0..self.1
         }
+        fn state_columns(&self) -> std::ops::Range<usize> {
+            0..self.2
+        }
     }
 
     #[test]
-    fn embedding_noise_perturbs_only_the_embedding_columns() {
+    fn input_noise_perturbs_only_its_own_columns() {
         let quick = BcConfig { epochs: 8, ..cfg() };
         let noisy = BcConfig {
             embedding_noise: 2.0,
             ..quick.clone()
         };
-        let plain = train_bc(
-            &quick,
-            IN,
-            ACT,
-            &synthetic(),
-            1,
-            BTreeMap::new(),
-            &mut |_| true,
-        )
-        .unwrap();
-        // with no column marked, the noise changes nothing
-        let unmarked = Embedded(synthetic(), 0);
-        let same = train_bc(&noisy, IN, ACT, &unmarked, 1, BTreeMap::new(), &mut |_| {
-            true
-        })
-        .unwrap();
+        let state_noisy = BcConfig {
+            state_noise: 2.0,
+            ..quick.clone()
+        };
+        let fit = |c: &BcConfig, src: &Embedded| {
+            train_bc(c, IN, ACT, src, 1, BTreeMap::new(), &mut |_| true).unwrap()
+        };
+        let plain = fit(&quick, &Embedded(synthetic(), 0, 0));
+        // with no column of its kind marked, the noise changes nothing
+        let same = fit(&noisy, &Embedded(synthetic(), 0, IN));
+        assert_eq!(same.val_curve, plain.val_curve);
+        let same = fit(&state_noisy, &Embedded(synthetic(), IN, 0));
         assert_eq!(same.val_curve, plain.val_curve);
         // every input marked and drowned: the fit is much worse than without noise
-        let all = Embedded(synthetic(), IN);
-        let drowned = train_bc(&noisy, IN, ACT, &all, 1, BTreeMap::new(), &mut |_| true).unwrap();
-        let (p, d) = (
-            *plain.val_curve.last().unwrap(),
-            *drowned.val_curve.last().unwrap(),
-        );
-        assert!(
-            d > 3.0 * p,
-            "validation MSE {d} with noise against {p} without"
-        );
+        let p = *plain.val_curve.last().unwrap();
+        for (c, src) in [
+            (&noisy, Embedded(synthetic(), IN, 0)),
+            (&state_noisy, Embedded(synthetic(), 0, IN)),
+        ] {
+            let d = *fit(c, &src).val_curve.last().unwrap();
+            assert!(
+                d > 3.0 * p,
+                "validation MSE {d} with noise against {p} without"
+            );
+        }
         let bad = BcConfig {
             embedding_noise: -1.0,
-            ..quick
+            ..quick.clone()
         };
         assert!(bad.validate().unwrap_err().0 == "embedding_noise");
+        let bad = BcConfig {
+            state_noise: 11.0,
+            ..quick
+        };
+        assert!(bad.validate().unwrap_err().0 == "state_noise");
     }
 
     #[test]

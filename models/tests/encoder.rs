@@ -309,6 +309,41 @@ fn small_ref(r: &Ref, img: &[u8], h: usize, w: usize) -> Vec<f64> {
     gap(&x, c, h * w)
 }
 
+/// The keypoint encoder: its convs, then per channel the softmax over positions and the expected pixel centre
+/// (all x, then all y, in [-1, 1]).
+fn keypoints_ref(r: &Ref, img: &[u8], h: usize, w: usize) -> Vec<f64> {
+    let x = normalise(img, h, w);
+    let (mut x, mut c, mut h, mut w) =
+        r.conv_bn(&x, 3, h, w, "stem.conv.weight", "stem.bn", 4, 0, true);
+    for (i, s) in [(1, 1), (2, 2), (3, 1)] {
+        let (conv, bn) = (format!("stage{i}.conv.weight"), format!("stage{i}.bn"));
+        (x, c, h, w) = r.conv_bn(&x, c, h, w, &conv, &bn, s, 1, true);
+    }
+    (x, c, h, w) = r.conv_bn(
+        &x,
+        c,
+        h,
+        w,
+        "keypoints.conv.weight",
+        "keypoints.bn",
+        1,
+        1,
+        false,
+    );
+    let hw = h * w;
+    let centre = |i: usize, n: usize| (2 * i + 1) as f64 / n as f64 - 1.0;
+    let (mut ex, mut ey) = (Vec::new(), Vec::new());
+    for m in x.chunks_exact(hw).take(c) {
+        let top = m.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let e: Vec<f64> = m.iter().map(|v| (v - top).exp()).collect();
+        let sum: f64 = e.iter().sum();
+        ex.push((0..hw).map(|p| e[p] * centre(p % w, w)).sum::<f64>() / sum);
+        ey.push((0..hw).map(|p| e[p] * centre(p / w, h)).sum::<f64>() / sum);
+    }
+    ex.extend(ey);
+    ex
+}
+
 fn max_rel_err(ours: &[f32], reference: &[f64]) -> f64 {
     let scale = reference.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     assert!(scale > 0.0);
@@ -402,6 +437,31 @@ fn resnet18_matches_naive_reference_convolution() {
             err <= TOL,
             "frame {i}: max error {err:e} x max|ref| > {TOL:e}"
         );
+    }
+}
+
+#[test]
+fn keypoints_match_naive_reference_convolution_and_spatial_softmax() {
+    let enc = Encoder::random(Arch::Keypoints, 5);
+    assert_eq!(enc.dim(), 128);
+    let t: Tensors = enc
+        .tensors()
+        .map(|(n, s, d)| (n.to_string(), s.to_vec(), d.to_vec()))
+        .collect();
+    let r = Ref {
+        t: t.iter()
+            .map(|(n, s, d)| (n.as_str(), (s.as_slice(), d.as_slice())))
+            .collect(),
+    };
+    for (h, w) in [(64, 64), (45, 37)] {
+        let f = frames(3, h, w, 4);
+        let mut out = vec![0.0; 3 * enc.dim()];
+        enc.embed(&f, 3, h, w, &mut out).unwrap();
+        for i in 0..3 {
+            let reference = keypoints_ref(&r, &f[i * h * w * 3..(i + 1) * h * w * 3], h, w);
+            let err = max_rel_err(&out[i * enc.dim()..(i + 1) * enc.dim()], &reference);
+            assert!(err <= TOL, "{h}x{w} frame {i}: max error {err:e}");
+        }
     }
 }
 
@@ -683,6 +743,81 @@ fn colour_target_frames() -> FrameSet {
         })
         .collect();
     frames
+}
+
+/// Frames of a bright square on a noisy dark ground, each with the square's centre (x, y in pixels) and a constant
+/// as its targets.
+fn square_target_frames(n: usize, side: usize) -> FrameSet {
+    let mut r = Rng(11);
+    let fb = side * side * 3;
+    let mut frames = FrameSet::new(vec![0; n * fb], n, side, side);
+    frames.target_dim = 3;
+    for i in 0..n {
+        let img = &mut frames.images[i * fb..(i + 1) * fb];
+        img.iter_mut().for_each(|p| *p = (r.next() * 60.0) as u8);
+        let (sq, x0, y0) = (
+            6,
+            (r.next() * (side - 6) as f64) as usize,
+            (r.next() * (side - 6) as f64) as usize,
+        );
+        for y in y0..y0 + sq {
+            for x in x0..x0 + sq {
+                img[(y * side + x) * 3..(y * side + x) * 3 + 3].copy_from_slice(&[250, 240, 90]);
+            }
+        }
+        let half = sq as f32 / 2.0;
+        frames
+            .targets
+            .extend([x0 as f32 + half, y0 as f32 + half, 3.0]);
+    }
+    frames
+}
+
+fn correlation(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len() as f64;
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let cov: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let vx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
+    let vy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
+    cov / (vx * vy).sqrt()
+}
+
+/// The keypoint encoder, supervised on where a square is, reads it back from frames it embeds (the trainer's
+/// spatial softmax and the inference engine's agree), and its checkpoint loads as a keypoint encoder.
+#[test]
+fn a_supervised_keypoint_encoder_reads_where_a_square_is() {
+    let frames = square_target_frames(256, 40);
+    let cfg = MocoConfig {
+        batch: 32,
+        epochs: 20,
+        input: 40,
+        lr: 0.05,
+        jitter_p: 0.0,
+        grayscale_p: 0.0,
+        blur_p: 0.0,
+        crop_scale: [1.0, 1.0],
+        shuffle_bn_groups: 2,
+        head_output: true,
+        ..MocoConfig::default()
+    };
+    let res = train_moco(Arch::Keypoints, &cfg, &frames, 3, &mut |_| true).unwrap();
+    let enc = Encoder::from_safetensors(Arch::Keypoints, &res.checkpoint).unwrap();
+    assert_eq!(enc.dim(), 3);
+    let mut out = vec![0.0f32; frames.n * 3];
+    enc.embed(&frames.images, frames.n, 40, 40, &mut out)
+        .unwrap();
+    for k in 0..2 {
+        let (est, truth): (Vec<f64>, Vec<f64>) = (0..frames.n)
+            .map(|i| (out[i * 3 + k] as f64, frames.targets[i * 3 + k] as f64))
+            .unzip();
+        let r = correlation(&est, &truth);
+        assert!(
+            r > 0.9,
+            "coordinate {k}: r = {r:.3} (losses {:?})",
+            res.epoch_losses
+        );
+    }
+    assert!(Encoder::from_safetensors(Arch::Small, &res.checkpoint).is_err());
 }
 
 /// Supervised mode: with targets the encoder learns to regress them (here each photo's mean red and mean green,

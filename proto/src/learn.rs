@@ -29,6 +29,11 @@ pub struct BcConfig {
     /// noise. 0 (the default) adds none.
     #[serde(skip_serializing_if = "is_zero")]
     pub embedding_noise: f64,
+    /// The same for the simulator-state inputs of the state-based variant (its 54 state values, not the
+    /// context): a policy that must act well from a slightly wrong state strays less in closed loop. 0 (the
+    /// default) adds none.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub state_noise: f64,
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -49,6 +54,7 @@ impl Default for BcConfig {
             buffer_mb: 2048,
             log_sigma_init: -1.0,
             embedding_noise: 0.0,
+            state_noise: 0.0,
         }
     }
 }
@@ -92,6 +98,9 @@ impl BcConfig {
         }
         if !(0.0..=10.0).contains(&self.embedding_noise) {
             return bad("embedding_noise", "must be in [0, 10]");
+        }
+        if !(0.0..=10.0).contains(&self.state_noise) {
+            return bad("state_noise", "must be in [0, 10]");
         }
         Ok(())
     }

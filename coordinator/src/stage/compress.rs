@@ -11,7 +11,12 @@ use serde_json::json;
 pub const TRAIN_ENCODER: &str = "train_encoder";
 pub const EMBED: &str = "embed";
 /// Encoder architectures the workers know (`cacti_models::encoder::Arch`).
-pub const ARCHS: [&str; 2] = ["small", "resnet18"];
+pub const ARCHS: [&str; 3] = ["small", "resnet18", "keypoints"];
+
+/// Smallest frame side each of [`ARCHS`] takes (`Arch::min_input`).
+fn min_resolution(arch: &str) -> u32 {
+    if arch == "resnet18" { 64 } else { 32 }
+}
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "lowercase")]
@@ -190,18 +195,14 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
                 ),
             ));
         }
-        if e.arch == "resnet18" && res < 64 {
+        let min = min_resolution(&e.arch);
+        if res < min {
             return Err((
                 p("arch"),
                 format!(
-                    "resnet18 needs frames of at least 64 pixels; [augment] resolution is {res}"
+                    "{} needs frames of at least {min} pixels; [augment] resolution is {res}",
+                    e.arch
                 ),
-            ));
-        }
-        if e.arch == "small" && res < 32 {
-            return Err((
-                p("arch"),
-                format!("small needs frames of at least 32 pixels; [augment] resolution is {res}"),
             ));
         }
         match (e.weights, &e.pretrained) {

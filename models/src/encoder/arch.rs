@@ -14,19 +14,40 @@ pub enum Arch {
     Small,
     /// torchvision's ResNet-18 without its final layer: 512 dims.
     Resnet18,
+    /// Ours, for reading where things are (the supervised encoder of the scene's state): the small encoder's
+    /// stride-4 4x4 stem (3 -> 32), a 3x3 stage (32 -> 48), a stride-2 3x3 stage (48 -> 64), a 3x3 stage
+    /// (64 -> 64), each conv + batch norm + ReLU, then 64 keypoint maps (3x3 conv + batch norm, no ReLU) and a
+    /// spatial softmax: each map's expected (x, y) in [-1, 1] (the keypoints of Levine et al. 2016 and
+    /// robomimic's visual policies) instead of an average that forgets where a feature was: 128 dims, about
+    /// 9 M multiply-adds a frame at 64 x 64.
+    Keypoints,
 }
 
 /// Channels of the small encoder: stem, then each stride-2 stage.
 pub const SMALL_CHANNELS: [usize; 4] = [32, 48, 96, 256];
 
+/// The keypoint encoder's stem, its three stages and its keypoint maps: (output channels, stride).
+pub const KEYPOINT_LAYERS: [(usize, usize); 5] = [(32, 4), (48, 1), (64, 2), (64, 1), (64, 1)];
+
+/// How the last feature map becomes the output vector.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Pool {
+    /// the mean over positions, per channel
+    Average,
+    /// per channel, the softmax over positions and under it the expected x then y (pixel centres in [-1, 1]):
+    /// all x first, then all y (2 x channels)
+    SpatialSoftmax,
+}
+
 impl Arch {
-    pub const ALL: [Arch; 2] = [Arch::Small, Arch::Resnet18];
+    pub const ALL: [Arch; 3] = [Arch::Small, Arch::Resnet18, Arch::Keypoints];
 
     /// Output size.
     pub fn dim(self) -> usize {
         match self {
             Arch::Small => SMALL_CHANNELS[3],
             Arch::Resnet18 => 512,
+            Arch::Keypoints => 2 * KEYPOINT_LAYERS[4].0,
         }
     }
 
@@ -34,6 +55,7 @@ impl Arch {
         match self {
             Arch::Small => "small",
             Arch::Resnet18 => "resnet18",
+            Arch::Keypoints => "keypoints",
         }
     }
 
@@ -44,7 +66,7 @@ impl Arch {
     /// Smallest input height and width.
     pub fn min_input(self) -> usize {
         match self {
-            Arch::Small => 32,
+            Arch::Small | Arch::Keypoints => 32,
             Arch::Resnet18 => 64,
         }
     }
@@ -53,6 +75,7 @@ impl Arch {
         match self {
             Arch::Small => small_topology(),
             Arch::Resnet18 => resnet18_topology(),
+            Arch::Keypoints => keypoint_topology(),
         }
     }
 }
@@ -87,6 +110,8 @@ pub(crate) enum Unit {
         c2: ConvDesc,
         down: Option<ConvDesc>,
     },
+    /// conv + bn without ReLU: the keypoint maps a spatial softmax reads
+    Linear(ConvDesc),
 }
 
 #[derive(Clone, Debug)]
@@ -96,6 +121,7 @@ pub(crate) struct Topology {
     /// a 3x3 stride-2 max pool (padding 1) after the stem
     pub maxpool: bool,
     pub units: Vec<Unit>,
+    pub pool: Pool,
     /// names and shapes of every tensor, in checkpoint order
     pub spec: Vec<(String, Vec<usize>)>,
 }
@@ -157,6 +183,38 @@ fn small_topology() -> Topology {
         stem,
         maxpool: false,
         units,
+        pool: Pool::Average,
+        spec: b.spec,
+    }
+}
+
+fn keypoint_topology() -> Topology {
+    let mut b = Builder { spec: Vec::new() };
+    let l = KEYPOINT_LAYERS;
+    let stem = b.conv("stem.conv.weight", "stem.bn", 3, l[0].0, l[0].1, l[0].1, 0);
+    let mut units = Vec::new();
+    for i in 1..l.len() {
+        let last = i == l.len() - 1;
+        let (conv, bn) = if last {
+            (
+                "keypoints.conv.weight".to_string(),
+                "keypoints.bn".to_string(),
+            )
+        } else {
+            (format!("stage{i}.conv.weight"), format!("stage{i}.bn"))
+        };
+        let c = b.conv(&conv, &bn, l[i - 1].0, l[i].0, 3, l[i].1, 1);
+        units.push(if last {
+            Unit::Linear(c)
+        } else {
+            Unit::Plain(c)
+        });
+    }
+    Topology {
+        stem,
+        maxpool: false,
+        units,
+        pool: Pool::SpatialSoftmax,
         spec: b.spec,
     }
 }
@@ -211,6 +269,7 @@ fn resnet18_topology() -> Topology {
         stem,
         maxpool: true,
         units,
+        pool: Pool::Average,
         spec: b.spec,
     }
 }
@@ -221,7 +280,7 @@ impl Topology {
         let mut v = vec![&self.stem];
         for u in &self.units {
             match u {
-                Unit::Plain(c) => v.push(c),
+                Unit::Plain(c) | Unit::Linear(c) => v.push(c),
                 Unit::Residual { c1, c2, down } => {
                     v.push(c1);
                     v.push(c2);

@@ -2,7 +2,7 @@
 //! stride-1 convs by Winograd (F(4x4, 3x3) where a group has enough tiles, else F(2x2, 3x3)), the others by chunked im2col + `gemm`, bias, residual and ReLU fused
 //! around the products; one group per rayon task with per-thread scratch buffers that only grow.
 
-use super::arch::{BN_EPS, ConvDesc, Topology, Unit};
+use super::arch::{BN_EPS, ConvDesc, Pool, Topology, Unit};
 use std::cell::RefCell;
 
 /// ImageNet normalisation of 0-1 RGB.
@@ -29,6 +29,8 @@ pub(crate) struct FConv {
 #[derive(Clone, Debug)]
 pub(crate) enum FUnit {
     Plain(FConv),
+    /// no ReLU after it
+    Linear(FConv),
     Residual {
         c1: FConv,
         c2: FConv,
@@ -44,6 +46,7 @@ pub(crate) struct FNet {
     pub patch_stem: Option<FConv>,
     pub maxpool: bool,
     pub units: Vec<FUnit>,
+    pub pool: Pool,
     pub dim: usize,
 }
 
@@ -117,6 +120,7 @@ impl FNet {
             .iter()
             .map(|u| match u {
                 Unit::Plain(c) => FUnit::Plain(fold(c, params)),
+                Unit::Linear(c) => FUnit::Linear(fold(c, params)),
                 Unit::Residual { c1, c2, down } => FUnit::Residual {
                     c1: fold(c1, params),
                     c2: fold(c2, params),
@@ -132,6 +136,7 @@ impl FNet {
                 .then(|| fold_normalisation(fold(&topo.stem, params))),
             maxpool: topo.maxpool,
             units,
+            pool: topo.pool,
             dim,
         }
     }
@@ -173,8 +178,9 @@ impl FNet {
         let mut c = self.stem.cout;
         for unit in &self.units {
             match unit {
-                FUnit::Plain(cv) => {
-                    sh = conv(cv, &x, sh, &mut y, None, true, s, par);
+                FUnit::Plain(cv) | FUnit::Linear(cv) => {
+                    let relu = matches!(unit, FUnit::Plain(_));
+                    sh = conv(cv, &x, sh, &mut y, None, relu, s, par);
                     std::mem::swap(&mut x, &mut y);
                     c = cv.cout;
                 }
@@ -194,21 +200,62 @@ impl FNet {
                 }
             }
         }
-        debug_assert_eq!(c, self.dim);
         let hw = sh.h * sh.w;
-        let inv = 1.0 / hw as f32;
-        for (i, o) in out.chunks_exact_mut(c).enumerate().take(g) {
-            o.fill(0.0);
-            for px in x[i * hw * c..(i + 1) * hw * c].chunks_exact(c) {
-                for (ov, v) in o.iter_mut().zip(px) {
-                    *ov += v;
+        match self.pool {
+            Pool::Average => {
+                debug_assert_eq!(c, self.dim);
+                let inv = 1.0 / hw as f32;
+                for (i, o) in out.chunks_exact_mut(c).enumerate().take(g) {
+                    o.fill(0.0);
+                    for px in x[i * hw * c..(i + 1) * hw * c].chunks_exact(c) {
+                        for (ov, v) in o.iter_mut().zip(px) {
+                            *ov += v;
+                        }
+                    }
+                    for ov in o.iter_mut() {
+                        *ov *= inv;
+                    }
                 }
             }
-            for ov in o.iter_mut() {
-                *ov *= inv;
+            Pool::SpatialSoftmax => {
+                debug_assert_eq!(2 * c, self.dim);
+                resize(&mut t, 2 * c);
+                for (i, o) in out.chunks_exact_mut(2 * c).enumerate().take(g) {
+                    spatial_softmax(&x[i * hw * c..(i + 1) * hw * c], sh.h, sh.w, c, o, &mut t);
+                }
             }
         }
         s.bufs = [x, y, t, u];
+    }
+}
+
+/// One image's NHWC map `[h, w, c]` -> per channel the expected pixel centre under the softmax over positions,
+/// x in `out[..c]` and y in `out[c..]`, both in [-1, 1]; `acc` (2c floats) holds each channel's max, then its sum.
+fn spatial_softmax(x: &[f32], h: usize, w: usize, c: usize, out: &mut [f32], acc: &mut [f32]) {
+    let (max, sum) = acc.split_at_mut(c);
+    max.fill(f32::NEG_INFINITY);
+    for px in x.chunks_exact(c) {
+        for (m, &v) in max.iter_mut().zip(px) {
+            *m = m.max(v);
+        }
+    }
+    sum.fill(0.0);
+    out.fill(0.0);
+    let (ox, oy) = out.split_at_mut(c);
+    for (p, px) in x.chunks_exact(c).enumerate() {
+        let (py, pxx) = (p / w, p % w);
+        let cx = (2 * pxx + 1) as f32 / w as f32 - 1.0;
+        let cy = (2 * py + 1) as f32 / h as f32 - 1.0;
+        for ch in 0..c {
+            let e = (px[ch] - max[ch]).exp();
+            sum[ch] += e;
+            ox[ch] += e * cx;
+            oy[ch] += e * cy;
+        }
+    }
+    for ch in 0..c {
+        ox[ch] /= sum[ch];
+        oy[ch] /= sum[ch];
     }
 }
 

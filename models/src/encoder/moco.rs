@@ -4,7 +4,7 @@
 //! of negatives, InfoNCE with temperature, an MLP head d -> d -> proj_dim, the MoCo v2 augmentations and SGD
 //! with momentum, weight decay and a cosine schedule.
 
-use super::arch::{ConvDesc, Topology, Unit};
+use super::arch::{ConvDesc, Pool, Topology, Unit};
 use super::augment::{AugParams, augment};
 use super::{Arch, Encoder};
 use crate::error::ModelError;
@@ -222,6 +222,7 @@ fn backbone(
     for u in &topo.units {
         x = match u {
             Unit::Plain(c) => conv_bn(&x, c, p, groups, true, stats)?,
+            Unit::Linear(c) => conv_bn(&x, c, p, groups, false, stats)?,
             Unit::Residual { c1, c2, down } => {
                 let y = conv_bn(&x, c1, p, groups, true, stats)?;
                 let y = conv_bn(&y, c2, p, groups, false, stats)?;
@@ -233,7 +234,30 @@ fn backbone(
             }
         };
     }
-    x.mean((2, 3))
+    match topo.pool {
+        Pool::Average => x.mean((2, 3)),
+        Pool::SpatialSoftmax => spatial_softmax(&x),
+    }
+}
+
+/// `[b, c, h, w]` -> `[b, 2c]`: per channel the expected pixel centre (x, then y, in [-1, 1]) under the softmax
+/// over positions, all x first (as the inference engine's).
+fn spatial_softmax(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let sm = candle_nn::ops::softmax(&x.reshape((b, c, h * w))?, 2)?;
+    let grid = |n: usize, along_x: bool| -> Vec<f32> {
+        (0..h * w)
+            .map(|p| {
+                let i = if along_x { p % w } else { p / w };
+                (2 * i + 1) as f32 / n as f32 - 1.0
+            })
+            .collect()
+    };
+    let gx = Tensor::from_vec(grid(w, true), (1, 1, h * w), x.device())?;
+    let gy = Tensor::from_vec(grid(h, false), (1, 1, h * w), x.device())?;
+    let ex = sm.broadcast_mul(&gx)?.sum(2)?;
+    let ey = sm.broadcast_mul(&gy)?.sum(2)?;
+    Tensor::cat(&[ex, ey], 1)
 }
 
 /// Head d -> d -> proj_dim (ReLU between), then L2 normalisation.

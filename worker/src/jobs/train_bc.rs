@@ -120,6 +120,12 @@ impl RowSource for ShardRows<'_> {
             _ => 0..0,
         }
     }
+    fn state_columns(&self) -> std::ops::Range<usize> {
+        match self.features {
+            Features::State { obs_dim, .. } => 0..obs_dim,
+            _ => 0..0,
+        }
+    }
     fn load(&self, s: usize) -> Result<Rows, ModelError> {
         let f = self.files[s];
         let bytes =
