@@ -6,7 +6,10 @@ values per camera) straight from a file artifact store's content-addressed direc
 state dimension, the true standard deviation and the correlation r (and r^2) of the cameras' mean estimate with the
 true value. Pure Python (no numpy), reads safetensors by hand; plain (zstd_level = 0) shards only.
 
-usage: embedding_r2.py ARTIFACTS_DIR/cas [SHARDS]   (default 40 shards, sampled with a fixed seed)
+usage: embedding_r2.py ARTIFACTS_DIR/cas [SHARDS] [DIM]   (default 40 shards, sampled with a fixed seed)
+
+DIM is the embedding size per camera of the encoder to read: 27 (`state_targets = "visible"`, the default) or 54
+(`"handles"`: the visible state first, then the handles' offsets, which are not scored here).
 """
 import os, json, struct, sys, random, math
 root=sys.argv[1]
@@ -22,6 +25,7 @@ K=len(VIS)
 acc=[[0.0]*6 for _ in range(K)]
 used=0
 want=int(sys.argv[2]) if len(sys.argv)>2 else 40
+DIM=int(sys.argv[3]) if len(sys.argv)>3 else K
 for p in files:
     with open(p,'rb') as fh:
         head=fh.read(8)
@@ -32,7 +36,7 @@ for p in files:
         except Exception: continue
         meta=h.get('__metadata__',{})
         if not meta.get('format','').startswith('cacti-embed'): continue
-        if 'embeddings' not in h or h['embeddings']['shape'][2]!=K: continue
+        if 'embeddings' not in h or h['embeddings']['shape'][2]!=DIM: continue
         base=8+n
         def read(name):
             t=h[name]; a,b=t['data_offsets']; fh.seek(base+a); raw=fh.read(b-a)

@@ -440,10 +440,14 @@ fn resnet18_matches_naive_reference_convolution() {
     }
 }
 
-#[test]
-fn keypoints_match_naive_reference_convolution_and_spatial_softmax() {
-    let enc = Encoder::random(Arch::Keypoints, 5);
-    assert_eq!(enc.dim(), 128);
+/// A seeded random encoder agrees with its naive reference on frames of each size.
+fn matches_reference(
+    arch: Arch,
+    seed: u64,
+    sizes: [(usize, usize); 2],
+    reference: fn(&Ref, &[u8], usize, usize) -> Vec<f64>,
+) {
+    let enc = Encoder::random(arch, seed);
     let t: Tensors = enc
         .tensors()
         .map(|(n, s, d)| (n.to_string(), s.to_vec(), d.to_vec()))
@@ -453,40 +457,27 @@ fn keypoints_match_naive_reference_convolution_and_spatial_softmax() {
             .map(|(n, s, d)| (n.as_str(), (s.as_slice(), d.as_slice())))
             .collect(),
     };
-    for (h, w) in [(64, 64), (45, 37)] {
-        let f = frames(3, h, w, 4);
+    for (h, w) in sizes {
+        let f = frames(3, h, w, seed - 1);
         let mut out = vec![0.0; 3 * enc.dim()];
         enc.embed(&f, 3, h, w, &mut out).unwrap();
         for i in 0..3 {
-            let reference = keypoints_ref(&r, &f[i * h * w * 3..(i + 1) * h * w * 3], h, w);
-            let err = max_rel_err(&out[i * enc.dim()..(i + 1) * enc.dim()], &reference);
-            assert!(err <= TOL, "{h}x{w} frame {i}: max error {err:e}");
+            let want = reference(&r, &f[i * h * w * 3..(i + 1) * h * w * 3], h, w);
+            let err = max_rel_err(&out[i * enc.dim()..(i + 1) * enc.dim()], &want);
+            assert!(err <= TOL, "{arch} {h}x{w} frame {i}: max error {err:e}");
         }
     }
 }
 
 #[test]
+fn keypoints_match_naive_reference_convolution_and_spatial_softmax() {
+    assert_eq!(Encoder::random(Arch::Keypoints, 5).dim(), 128);
+    matches_reference(Arch::Keypoints, 5, [(64, 64), (45, 37)], keypoints_ref);
+}
+
+#[test]
 fn small_matches_naive_reference_convolution() {
-    let enc = Encoder::random(Arch::Small, 9);
-    let t: Tensors = enc
-        .tensors()
-        .map(|(n, s, d)| (n.to_string(), s.to_vec(), d.to_vec()))
-        .collect();
-    let r = Ref {
-        t: t.iter()
-            .map(|(n, s, d)| (n.as_str(), (s.as_slice(), d.as_slice())))
-            .collect(),
-    };
-    for (h, w) in [(128, 128), (45, 37)] {
-        let f = frames(3, h, w, 8);
-        let mut out = vec![0.0; 3 * enc.dim()];
-        enc.embed(&f, 3, h, w, &mut out).unwrap();
-        for i in 0..3 {
-            let reference = small_ref(&r, &f[i * h * w * 3..(i + 1) * h * w * 3], h, w);
-            let err = max_rel_err(&out[i * enc.dim()..(i + 1) * enc.dim()], &reference);
-            assert!(err <= TOL, "{h}x{w} frame {i}: max error {err:e}");
-        }
-    }
+    matches_reference(Arch::Small, 9, [(128, 128), (45, 37)], small_ref);
 }
 
 #[test]
@@ -782,14 +773,11 @@ fn correlation(x: &[f64], y: &[f64]) -> f64 {
     cov / (vx * vy).sqrt()
 }
 
-/// The keypoint encoder, supervised on where a square is, reads it back from frames it embeds (the trainer's
-/// spatial softmax and the inference engine's agree), and its checkpoint loads as a keypoint encoder.
-#[test]
-fn a_supervised_keypoint_encoder_reads_where_a_square_is() {
-    let frames = square_target_frames(256, 40);
-    let cfg = MocoConfig {
+/// A quick supervised recipe on 40 x 40 frames, without augmentations, whose encoder outputs its head's estimate.
+fn head_output_cfg(epochs: usize) -> MocoConfig {
+    MocoConfig {
         batch: 32,
-        epochs: 20,
+        epochs,
         input: 40,
         lr: 0.05,
         jitter_p: 0.0,
@@ -799,7 +787,15 @@ fn a_supervised_keypoint_encoder_reads_where_a_square_is() {
         shuffle_bn_groups: 2,
         head_output: true,
         ..MocoConfig::default()
-    };
+    }
+}
+
+/// The keypoint encoder, supervised on where a square is, reads it back from frames it embeds (the trainer's
+/// spatial softmax and the inference engine's agree), and its checkpoint loads as a keypoint encoder.
+#[test]
+fn a_supervised_keypoint_encoder_reads_where_a_square_is() {
+    let frames = square_target_frames(256, 40);
+    let cfg = head_output_cfg(20);
     let res = train_moco(Arch::Keypoints, &cfg, &frames, 3, &mut |_| true).unwrap();
     let enc = Encoder::from_safetensors(Arch::Keypoints, &res.checkpoint).unwrap();
     assert_eq!(enc.dim(), 3);
@@ -852,19 +848,7 @@ fn a_supervised_encoder_learns_its_targets_and_refuses_mismatched_ones() {
 fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_checkpoint_keeps_the_head()
  {
     let mut frames = colour_target_frames();
-    let cfg = MocoConfig {
-        batch: 32,
-        epochs: 12,
-        input: 40,
-        lr: 0.05,
-        jitter_p: 0.0,
-        grayscale_p: 0.0,
-        blur_p: 0.0,
-        crop_scale: [1.0, 1.0],
-        shuffle_bn_groups: 2,
-        head_output: true,
-        ..MocoConfig::default()
-    };
+    let cfg = head_output_cfg(12);
     let res = train_moco(Arch::Small, &cfg, &frames, 3, &mut |_| true).unwrap();
     let enc = &res.encoder;
     assert!(enc.has_head());
@@ -880,14 +864,7 @@ fn a_supervised_encoder_with_head_output_embeds_its_state_estimate_and_its_check
     let (x, y): (Vec<f64>, Vec<f64>) = (0..frames.n)
         .map(|i| (out[i * 3] as f64, frames.targets[i * 3] as f64))
         .unzip();
-    let corr = {
-        let n = x.len() as f64;
-        let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
-        let cov: f64 = x.iter().zip(&y).map(|(a, b)| (a - mx) * (b - my)).sum();
-        let vx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
-        let vy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
-        cov / (vx * vy).sqrt()
-    };
+    let corr = correlation(&x, &y);
     assert!(
         corr > 0.5,
         "the head's estimate does not follow its target: r = {corr:.3}"

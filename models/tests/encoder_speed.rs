@@ -50,3 +50,44 @@ fn embed_throughput() {
         }
     }
 }
+
+/// Supervised training throughput (the `weights = "state"` encoder) of each architecture at 64 x 64: images per
+/// CPU-second, robust on a busy machine. `ARCH` picks one.
+#[test]
+#[ignore]
+fn supervised_training_throughput() {
+    use cacti_models::encoder::{FrameSet, MocoConfig, train_moco};
+    let only = std::env::var("ARCH").ok();
+    let (n, res, k) = (512usize, 64usize, 54usize);
+    let mut frames = FrameSet::new(
+        (0..n * res * res * 3)
+            .map(|i| (i * 7 % 251) as u8)
+            .collect(),
+        n,
+        res,
+        res,
+    );
+    frames.target_dim = k;
+    frames.targets = (0..n * k).map(|i| (i % 13) as f32).collect();
+    let cfg = MocoConfig {
+        epochs: 1,
+        input: res,
+        head_output: true,
+        ..MocoConfig::supervised()
+    };
+    for arch in [Arch::Small, Arch::Keypoints] {
+        if only.as_deref().is_some_and(|a| a != arch.name()) {
+            continue;
+        }
+        let (t, c) = (Instant::now(), cpu_seconds());
+        train_moco(arch, &cfg, &frames, 1, &mut |_| true).unwrap();
+        let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+        println!(
+            "{:>9} supervised {res}x{res}, batch {}: {:7.1} images/s wall, {:7.1} per CPU-second",
+            arch.name(),
+            cfg.batch,
+            n as f64 / wall,
+            n as f64 / cpu
+        );
+    }
+}

@@ -48,7 +48,7 @@ pub struct TrainSection {
     #[serde(default)]
     pub episodes: Episodes,
     /// Overrides of the BC fields (hidden, epochs, batch, lr, weight_decay, warmup, final_lr_frac, val_fraction,
-    /// buffer_mb, log_sigma_init).
+    /// buffer_mb, log_sigma_init, embedding_noise, state_noise).
     #[serde(default)]
     pub bc: toml::Table,
     pub variants: Vec<VariantSection>,
