@@ -10,13 +10,9 @@ use serde_json::json;
 
 pub const TRAIN_ENCODER: &str = "train_encoder";
 pub const EMBED: &str = "embed";
-/// Encoder architectures the workers know (`cacti_models::encoder::Arch`).
-pub const ARCHS: [&str; 3] = ["small", "resnet18", "keypoints"];
-
-/// Smallest frame side each of [`ARCHS`] takes (`Arch::min_input`).
-fn min_resolution(arch: &str) -> u32 {
-    if arch == "resnet18" { 64 } else { 32 }
-}
+/// Encoder architectures the workers know (`cacti_models::encoder::Arch`), each with the smallest frame side it
+/// takes (`Arch::min_input`).
+pub const ARCHS: [(&str, u32); 3] = [("small", 32), ("resnet18", 64), ("keypoints", 32)];
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "lowercase")]
@@ -185,17 +181,17 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
         if c.encoders[..i].iter().any(|o| o.name == e.name) {
             return Err((p("name"), format!("`{}` names two encoders", e.name)));
         }
-        if !ARCHS.contains(&e.arch.as_str()) {
+        let Some(&(_, min)) = ARCHS.iter().find(|(a, _)| *a == e.arch) else {
+            let known: Vec<&str> = ARCHS.iter().map(|(a, _)| *a).collect();
             return Err((
                 p("arch"),
                 format!(
                     "unknown architecture `{}` (known: {})",
                     e.arch,
-                    ARCHS.join(", ")
+                    known.join(", ")
                 ),
             ));
-        }
-        let min = min_resolution(&e.arch);
+        };
         if res < min {
             return Err((
                 p("arch"),
