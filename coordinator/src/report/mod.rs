@@ -386,12 +386,17 @@ pub fn median_curve(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64)> {
 }
 
 fn missing_stages(c: &pb::CampaignStatus, jobs: &[JobRecord]) -> Vec<String> {
+    let present = |name: &str| {
+        c.stages.iter().any(|s| s.name == name) || jobs.iter().any(|j| j.stage == name)
+    };
     let mut out = Vec::new();
-    for name in STAGES {
+    for (i, name) in STAGES.into_iter().enumerate() {
         let st = c.stages.iter().find(|s| s.name == name);
-        let from_jobs = jobs.iter().filter(|j| j.stage == name).count() as u64;
         match st {
-            None if from_jobs == 0 => {
+            // a stage left out while a later one runs was left out by design (a state-only campaign has no
+            // `compress`): nothing is missing
+            None if !present(name) && STAGES[i + 1..].iter().any(|later| present(later)) => {}
+            None if !present(name) => {
                 out.push(format!("stage `{name}` is not in this campaign"));
             }
             None => {}

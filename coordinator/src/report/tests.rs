@@ -380,6 +380,17 @@ fn without_eval_the_report_says_what_is_missing() {
             .any(|p| p.starts_with("success_") || p == "episodes.png")
     );
 
+    // a stage left out while later ones run (a state-only campaign without `compress`) is not reported missing
+    let mut input = synthetic(true);
+    input.jobs.retain(|j| j.stage != "compress");
+    input.campaign.stages.retain(|s| s.name != "compress");
+    let r = build_report(input);
+    assert!(
+        !r.missing.iter().any(|m| m.contains("`compress`")),
+        "{:?}",
+        r.missing
+    );
+
     // an empty campaign (only experts being planned) still writes
     let mut input = synthetic(false);
     input.jobs.retain(|j| j.kind == "train_expert");
