@@ -386,20 +386,18 @@ pub fn median_curve(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64)> {
 }
 
 fn missing_stages(c: &pb::CampaignStatus, jobs: &[JobRecord]) -> Vec<String> {
-    let present = |name: &str| {
+    let present = STAGES.map(|name| {
         c.stages.iter().any(|s| s.name == name) || jobs.iter().any(|j| j.stage == name)
-    };
+    });
     let mut out = Vec::new();
     for (i, name) in STAGES.into_iter().enumerate() {
         let st = c.stages.iter().find(|s| s.name == name);
         match st {
+            None if present[i] => {}
             // a stage left out while a later one runs was left out by design (a state-only campaign has no
             // `compress`): nothing is missing
-            None if !present(name) && STAGES[i + 1..].iter().any(|later| present(later)) => {}
-            None if !present(name) => {
-                out.push(format!("stage `{name}` is not in this campaign"));
-            }
-            None => {}
+            None if present[i + 1..].contains(&true) => {}
+            None => out.push(format!("stage `{name}` is not in this campaign")),
             Some(s) => {
                 let unfinished = s.blocked + s.ready + s.leased;
                 if s.succeeded == 0 {
