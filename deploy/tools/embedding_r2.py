@@ -6,10 +6,12 @@ values per camera) straight from a file artifact store's content-addressed direc
 state dimension, the true standard deviation and the correlation r (and r^2) of the cameras' mean estimate with the
 true value. Pure Python (no numpy), reads safetensors by hand; plain (zstd_level = 0) shards only.
 
-usage: embedding_r2.py ARTIFACTS_DIR/cas [SHARDS] [DIM]   (default 40 shards, sampled with a fixed seed)
+usage: embedding_r2.py ARTIFACTS_DIR/cas [SHARDS] [DIM] [ENCODER]   (default 40 shards, sampled with a fixed seed)
 
-DIM is the embedding size per camera of the encoder to read: 27 (`state_targets = "visible"`, the default) or 54
-(`"handles"`: the visible state first, then the handles' offsets, which are not scored here).
+DIM is the embedding size per camera of the encoder to read: 27 (`state_targets = "visible"`, the default), 15
+(`"objects"`: the object DoFs alone) or 54 (`"handles"`: the visible state first, then the handles' offsets, which are not scored here). ENCODER keeps only
+the shards of the encoder of that name (several encoders of one size can share an artifact store). The last lines
+are the mean r^2 over the robot's joints, over the object joints that move (sd above 1e-3) and over the TCP.
 """
 import os, json, struct, sys, random, math
 root=sys.argv[1]
@@ -20,12 +22,17 @@ for d in os.listdir(root):
 random.seed(1); random.shuffle(files)
 VIS=list(range(0,9))+list(range(18,33))+list(range(48,51))
 names=[f"q{i}" for i in range(9)]+["knob1","knob2","knob3","knob4","light","slide_door","left_door","right_door","microwave_door","kettle_x","kettle_y","kettle_z","kettle_rx","kettle_ry","kettle_rz"]+["tcp_x","tcp_y","tcp_z"]
-K=len(VIS)
 # accumulators per dim: n, sx, sy, sxx, syy, sxy (x = estimate cam0 avg cam1, y = true)
 acc=[[0.0]*6 for _ in range(K)]
 used=0
 want=int(sys.argv[2]) if len(sys.argv)>2 else 40
 DIM=int(sys.argv[3]) if len(sys.argv)>3 else K
+ENC=sys.argv[4] if len(sys.argv)>4 else None
+if DIM==15:  # `state_targets = "objects"`: the 15 object DoFs alone
+    VIS=VIS[9:24]; names=names[9:24]; OFF=9
+else:
+    OFF=0
+K=len(VIS)
 for p in files:
     with open(p,'rb') as fh:
         head=fh.read(8)
@@ -36,6 +43,7 @@ for p in files:
         except Exception: continue
         meta=h.get('__metadata__',{})
         if not meta.get('format','').startswith('cacti-embed'): continue
+        if ENC is not None and meta.get('encoder')!=ENC: continue
         if 'embeddings' not in h or h['embeddings']['shape'][2]!=DIM: continue
         base=8+n
         def read(name):
@@ -54,8 +62,19 @@ for p in files:
     used+=1
     if used>=want: break
 print("shards",used)
+if used==0: sys.exit("no embedding shards of that size" + (f" from encoder {ENC}" if ENC else ""))
+groups={"robot q":[],"object joints (moving)":[],"tcp":[]}
 for j in range(K):
     n,sx,sy,sxx,syy,sxy=acc[j]
     vx=sxx/n-(sx/n)**2; vy=syy/n-(sy/n)**2; c=sxy/n-sx*sy/n/n
     r=c/math.sqrt(vx*vy) if vx>1e-12 and vy>1e-12 else float('nan')
-    print(f"{names[j]:15s} sd_true={math.sqrt(max(vy,0)):.4f} r={r:.3f} r2={r*r:.3f}")
+    sd=math.sqrt(max(vy,0))
+    print(f"{names[j]:15s} sd_true={sd:.4f} r={r:.3f} r2={r*r:.3f}")
+    if r==r:
+        jj=j+OFF
+        if jj<9: groups["robot q"].append(r*r)
+        elif jj<24:
+            if sd>1e-3: groups["object joints (moving)"].append(r*r)
+        else: groups["tcp"].append(r*r)
+for g,v in groups.items():
+    if v: print(f"mean r2 {g}: {sum(v)/len(v):.3f} over {len(v)}")

@@ -176,6 +176,9 @@ pub enum StateTargets {
     /// `Env::handle_offsets`): the geometry the state policy reads for its target (the handle's offset), for every
     /// handle, since a frame does not say which one is the task's.
     Handles,
+    /// Only the 15 object DoFs (the sim's `OBJECT_STATE`): what a frame shows that the policy's proprioception (the
+    /// robot's q, hence its TCP) and context do not, so the head spends nothing on the robot.
+    Objects,
 }
 
 impl StateTargets {

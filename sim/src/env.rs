@@ -35,6 +35,9 @@ pub const OBS_DIM: usize = 54;
 pub const VISIBLE_STATE: [std::ops::Range<usize>; 3] = [0..9, 18..33, 48..51];
 /// Values in [`VISIBLE_STATE`].
 pub const VISIBLE_STATE_DIM: usize = 27;
+/// Where the 15 object DoFs are in the observation: the part of a frame that neither the robot's proprioception
+/// nor the task's context (which carries every object's goal, hence every non-target joint's start) gives a policy.
+pub const OBJECT_STATE: std::ops::Range<usize> = 18..33;
 /// Values of [`Env::handle_offsets`]: every object joint's handle minus the TCP (x, y, z each).
 pub const HANDLE_OFFSETS_DIM: usize = 3 * JOINT_OBJECTS;
 /// Largest lead of a joint target over the measured joint (rad or m): limits wind-up when blocked.

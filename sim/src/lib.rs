@@ -55,8 +55,8 @@ pub mod task;
 pub mod vec_env;
 
 pub use env::{
-    ActionMode, Env, EnvConfig, HANDLE_OFFSETS_DIM, OBS_DIM, ResetOptions, SimError, Snapshot,
-    Step, StepInfo, VISIBLE_STATE, VISIBLE_STATE_DIM,
+    ActionMode, Env, EnvConfig, HANDLE_OFFSETS_DIM, OBJECT_STATE, OBS_DIM, ResetOptions, SimError,
+    Snapshot, Step, StepInfo, VISIBLE_STATE, VISIBLE_STATE_DIM,
 };
 pub use layout::{HELD_OUT_SEEDS, Layout, TRAIN_SEEDS};
 pub use task::{CONTEXT_DIM, HORIZON, Task};

@@ -75,6 +75,7 @@ fn step_targets(
                 out.extend_from_slice(&full[r]);
             }
         }
+        Some(StateTargets::Objects) => out.extend_from_slice(&full[cacti_sim::OBJECT_STATE]),
         _ => out.extend_from_slice(full),
     }
     if let Some(env) = kitchen {
@@ -127,7 +128,7 @@ fn sample_frames(
                 )));
             }
             let d = match targets {
-                Some(StateTargets::Visible | StateTargets::Handles) => {
+                Some(StateTargets::Visible | StateTargets::Handles | StateTargets::Objects) => {
                     if sshape[1] != cacti_sim::OBS_DIM {
                         return Err(JobError::Fatal(format!(
                             "shard tensor `states` has {} values a step; the visible state is read from the \
@@ -136,12 +137,13 @@ fn sample_frames(
                             cacti_sim::OBS_DIM
                         )));
                     }
-                    cacti_sim::VISIBLE_STATE_DIM
-                        + if targets == Some(StateTargets::Handles) {
-                            cacti_sim::HANDLE_OFFSETS_DIM
-                        } else {
-                            0
+                    match targets {
+                        Some(StateTargets::Handles) => {
+                            cacti_sim::VISIBLE_STATE_DIM + cacti_sim::HANDLE_OFFSETS_DIM
                         }
+                        Some(StateTargets::Objects) => cacti_sim::OBJECT_STATE.len(),
+                        _ => cacti_sim::VISIBLE_STATE_DIM,
+                    }
                 }
                 _ => sshape[1],
             };
@@ -269,6 +271,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                 Some(StateTargets::Handles) => {
                     " (frames with their visible states and handle offsets: supervised)"
                 }
+                Some(StateTargets::Objects) => " (frames with their object DoFs: supervised)",
                 Some(StateTargets::All) => " (frames with their states: supervised)",
                 None => "",
             };
@@ -411,6 +414,24 @@ mod tests {
             let step = set.images[i * 12] as usize; // frame f is filled with f (one camera: f = step)
             let row = &set.targets[i * set.target_dim..(i + 1) * set.target_dim];
             let expect: Vec<f32> = want.iter().map(|&k| (100 * step + k) as f32).collect();
+            assert_eq!(row, &expect[..], "frame {i} (step {step})");
+        }
+    }
+
+    #[test]
+    fn object_targets_keep_only_the_object_dofs_of_each_frames_step() {
+        let dir = tempfile::tempdir().unwrap();
+        let ctx = JobCtx::default();
+        let file = shard_file(dir.path(), 4, &[]);
+        let d = cacti_sim::OBS_DIM;
+        let s = one_camera_shard((0..4 * d).map(|k| (100 * (k / d) + k % d) as f32).collect());
+        std::fs::write(&file.path, s.serialize(Default::default()).unwrap()).unwrap();
+        let set = sample_frames(&[&file], 10, 1, Some(StateTargets::Objects), &ctx).unwrap();
+        assert_eq!((set.n, set.target_dim), (4, 15));
+        for i in 0..set.n {
+            let step = set.images[i * 12] as usize;
+            let row = &set.targets[i * 15..(i + 1) * 15];
+            let expect: Vec<f32> = (18..33).map(|k| (100 * step + k) as f32).collect();
             assert_eq!(row, &expect[..], "frame {i} (step {step})");
         }
     }
