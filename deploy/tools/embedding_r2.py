@@ -23,7 +23,6 @@ random.seed(1); random.shuffle(files)
 VIS=list(range(0,9))+list(range(18,33))+list(range(48,51))
 names=[f"q{i}" for i in range(9)]+["knob1","knob2","knob3","knob4","light","slide_door","left_door","right_door","microwave_door","kettle_x","kettle_y","kettle_z","kettle_rx","kettle_ry","kettle_rz"]+["tcp_x","tcp_y","tcp_z"]
 # accumulators per dim: n, sx, sy, sxx, syy, sxy (x = estimate cam0 avg cam1, y = true)
-acc=[[0.0]*6 for _ in range(K)]
 used=0
 want=int(sys.argv[2]) if len(sys.argv)>2 else 40
 DIM=int(sys.argv[3]) if len(sys.argv)>3 else K
@@ -33,6 +32,7 @@ if DIM==15:  # `state_targets = "objects"`: the 15 object DoFs alone
 else:
     OFF=0
 K=len(VIS)
+acc=[[0.0]*6 for _ in range(K)]
 for p in files:
     with open(p,'rb') as fh:
         head=fh.read(8)

@@ -57,7 +57,17 @@ pub enum Features {
     VisibleState {
         context_dim: usize,
     },
+    /// `VisibleState` and each object's goal error (the observation's goal - DoF block): what a policy would read
+    /// from a perfect visible-state encoder if it were handed the subtraction of its estimate from the context's
+    /// goals; the state input without the target handle's offset from the TCP.
+    #[serde(rename = "visible-goals")]
+    VisibleGoals {
+        context_dim: usize,
+    },
 }
+
+/// Where the objects' goal errors (goal - DoF, 15 values) are in the simulator's observation.
+const GOAL_ERRORS: std::ops::Range<usize> = 33..48;
 
 impl Features {
     pub fn in_dim(&self) -> usize {
@@ -74,6 +84,9 @@ impl Features {
             Features::Proprio { context_dim } => context_dim + PROPRIO_DIM,
             Features::VisibleState { context_dim } => {
                 cacti_sim::VISIBLE_STATE_DIM + (PROPRIO_DIM - 9) + context_dim
+            }
+            Features::VisibleGoals { context_dim } => {
+                cacti_sim::VISIBLE_STATE_DIM + (PROPRIO_DIM - 9) + GOAL_ERRORS.len() + context_dim
             }
         }
     }
@@ -136,7 +149,7 @@ impl Features {
                 out.extend_from_slice(context);
                 out.extend_from_slice(&obs[..PROPRIO_DIM]);
             }
-            Features::VisibleState { context_dim } => {
+            Features::VisibleState { context_dim } | Features::VisibleGoals { context_dim } => {
                 if context.len() != context_dim || obs.len() < cacti_sim::OBS_DIM {
                     return Err(ModelError::Train(format!(
                         "visible-state row: context {} (expected {context_dim}), obs {} (expected {})",
@@ -149,6 +162,9 @@ impl Features {
                     out.extend_from_slice(&obs[r]);
                 }
                 out.extend_from_slice(&obs[9..PROPRIO_DIM]);
+                if matches!(self, Features::VisibleGoals { .. }) {
+                    out.extend_from_slice(&obs[GOAL_ERRORS]);
+                }
                 out.extend_from_slice(context);
             }
         }
@@ -761,6 +777,25 @@ mod tests {
             .chain(18..33)
             .chain(48..51)
             .chain(9..18)
+            .map(|i| i as f32)
+            .chain([-1.0, -2.0])
+            .collect();
+        assert_eq!(out, want);
+        assert_eq!(f.in_dim(), want.len());
+        assert_eq!(Features::from_meta(&f.to_meta()).unwrap(), f);
+    }
+
+    #[test]
+    fn a_visible_goals_row_adds_the_goal_errors_before_the_context() {
+        let f = Features::VisibleGoals { context_dim: 2 };
+        let obs: Vec<f32> = (0..54).map(|i| i as f32).collect();
+        let mut out = Vec::new();
+        f.push_row(None, &obs, &[-1.0, -2.0], &mut out).unwrap();
+        let want: Vec<f32> = (0..9)
+            .chain(18..33)
+            .chain(48..51)
+            .chain(9..18)
+            .chain(33..48)
             .map(|i| i as f32)
             .chain([-1.0, -2.0])
             .collect();

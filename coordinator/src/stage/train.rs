@@ -25,6 +25,11 @@ pub enum Input {
     /// context: the ceiling of a policy on a perfect visible-state encoder (`state_targets = "visible"`).
     #[serde(rename = "visible-state")]
     VisibleState,
+    /// `visible-state` and each object's goal error (its goal, in the context, minus its DoF): the ceiling of a
+    /// visible-state encoder's policy that is handed that subtraction; the state input without the target
+    /// handle's offset from the TCP.
+    #[serde(rename = "visible-goals")]
+    VisibleGoals,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
@@ -83,6 +88,7 @@ impl Input {
             Input::State => "state",
             Input::Proprio => "proprio",
             Input::VisibleState => "visible-state",
+            Input::VisibleGoals => "visible-goals",
         }
     }
 }
@@ -190,7 +196,7 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                     "a state-based variant reads no encoder".into(),
                 ));
             }
-            (Input::Proprio | Input::VisibleState, Some(_)) => {
+            (Input::Proprio | Input::VisibleState | Input::VisibleGoals, Some(_)) => {
                 return Err((
                     p("encoder"),
                     format!(
@@ -252,7 +258,7 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
         for v in &t.variants {
             let Ok(bc) = bc_config(t, v) else { continue };
             let (input, encoder, deps) = match (v.input, &v.encoder) {
-                (Input::State | Input::Proprio | Input::VisibleState, _) => (
+                (Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals, _) => (
                     v.input.name(),
                     serde_json::Value::Null,
                     super::compress::renders(ctx, f, v.augmentation, n as u64),

@@ -85,9 +85,13 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     .map_err(model_err("policy"))?;
     let pool = JobPool::new(input_, "eval")?;
     let mut eyes = match (&features, &p.encoder) {
-        (Features::State { .. } | Features::Proprio { .. } | Features::VisibleState { .. }, _) => {
-            None
-        }
+        (
+            Features::State { .. }
+            | Features::Proprio { .. }
+            | Features::VisibleState { .. }
+            | Features::VisibleGoals { .. },
+            _,
+        ) => None,
         (Features::Visual { cameras, dim, .. }, Some(enc)) => {
             let encoder = enc.load(input_.inputs)?;
             if encoder.dim() != *dim || *cameras != p.cameras {

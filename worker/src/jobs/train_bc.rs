@@ -26,6 +26,9 @@ enum Input {
     /// The visible part of the simulator state, the velocities and the context; reads the episode shards.
     #[serde(rename = "visible-state")]
     VisibleState,
+    /// `visible-state` and the objects' goal errors; reads the episode shards.
+    #[serde(rename = "visible-goals")]
+    VisibleGoals,
 }
 
 /// Which recorded episodes become training rows.
@@ -87,6 +90,7 @@ fn probe(f: &InputFile, input: Input) -> Result<(Features, usize, Option<String>
         },
         Input::Proprio => Features::Proprio { context_dim },
         Input::VisibleState => Features::VisibleState { context_dim },
+        Input::VisibleGoals => Features::VisibleGoals { context_dim },
         Input::Embeddings => {
             let e = t
                 .shape("embeddings")
@@ -150,11 +154,12 @@ impl RowSource for ShardRows<'_> {
             Features::State { context_dim, .. }
             | Features::Visual { context_dim, .. }
             | Features::Proprio { context_dim }
-            | Features::VisibleState { context_dim } => context_dim,
+            | Features::VisibleState { context_dim }
+            | Features::VisibleGoals { context_dim } => context_dim,
         };
         let emb = match self.input {
             Input::Embeddings => Some(t.f32("embeddings").map_err(train_err)?.1),
-            Input::State | Input::Proprio | Input::VisibleState => None,
+            Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => None,
         };
         let per_step = emb.as_ref().map(|e| e.len() / steps.max(1)).unwrap_or(0);
         // solved steps per episode: more than SUCCESS_MIN_SOLVED_STEPS is a success
@@ -198,7 +203,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     p.bc.validate()
         .map_err(|(f, m)| JobError::Fatal(format!("bc `{f}`: {m}")))?;
     let name = match p.input {
-        Input::State | Input::Proprio | Input::VisibleState => "shard",
+        Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => "shard",
         Input::Embeddings => "embeddings",
     };
     let files = inputs_named(input.inputs, name);
