@@ -6,11 +6,14 @@ values per camera) straight from a file artifact store's content-addressed direc
 state dimension, the true standard deviation and the correlation r (and r^2) of the cameras' mean estimate with the
 true value. Pure Python (no numpy), reads safetensors by hand; plain (zstd_level = 0) shards only.
 
-usage: embedding_r2.py ARTIFACTS_DIR/cas [SHARDS] [DIM] [ENCODER]   (default 40 shards, sampled with a fixed seed)
+usage: embedding_r2.py ARTIFACTS_DIR/cas [SHARDS] [DIM] [ENCODER|-] [KEY=VALUE]   (default 40 shards, sampled with a
+fixed seed)
 
 DIM is the embedding size per camera of the encoder to read: 27 (`state_targets = "visible"`, the default), 15
 (`"objects"`: the object DoFs alone) or 54 (`"handles"`: the visible state first, then the handles' offsets, which are not scored here). ENCODER keeps only
-the shards of the encoder of that name (several encoders of one size can share an artifact store). The last lines
+the shards of the encoder of that name (several encoders of one size can share an artifact store; `-`: any); KEY=VALUE only the shards whose metadata
+says so: `layout_seed=1` (an encoder trained on some layouts, `[[compress.encoders]] layouts`, read on another),
+`shard=0` (an encoder with `own_shards = 1` read on its own shards, against `shard=1`...). The last lines
 are the mean r^2 over the robot's joints, over the object joints that move (sd above 1e-3) and over the TCP.
 """
 import os, json, struct, sys, random, math
@@ -25,8 +28,9 @@ names=[f"q{i}" for i in range(9)]+["knob1","knob2","knob3","knob4","light","slid
 # accumulators per dim: n, sx, sy, sxx, syy, sxy (x = estimate cam0 avg cam1, y = true)
 used=0
 want=int(sys.argv[2]) if len(sys.argv)>2 else 40
-DIM=int(sys.argv[3]) if len(sys.argv)>3 else K
-ENC=sys.argv[4] if len(sys.argv)>4 else None
+DIM=int(sys.argv[3]) if len(sys.argv)>3 else 27
+ENC=sys.argv[4] if len(sys.argv)>4 and sys.argv[4]!='-' else None
+FILTER=sys.argv[5].split('=',1) if len(sys.argv)>5 else None
 if DIM==15:  # `state_targets = "objects"`: the 15 object DoFs alone
     VIS=VIS[9:24]; names=names[9:24]; OFF=9
 else:
@@ -44,6 +48,7 @@ for p in files:
         meta=h.get('__metadata__',{})
         if not meta.get('format','').startswith('cacti-embed'): continue
         if ENC is not None and meta.get('encoder')!=ENC: continue
+        if FILTER is not None and meta.get(FILTER[0])!=FILTER[1]: continue
         if 'embeddings' not in h or h['embeddings']['shape'][2]!=DIM: continue
         base=8+n
         def read(name):

@@ -86,6 +86,12 @@ pub struct EncoderSection {
     /// Overrides of MoCo fields (queue, momentum, temperature, epochs, batch, lr, ...).
     #[serde(default)]
     pub moco: toml::Table,
+    /// Cross-fitting (encoders trained on the shards, `weights = "moco"` or `"state"`): the encoder trains on the
+    /// first N shards of every (task, layout) only, and every policy on it trains on the other shards, so the
+    /// policy learns from the encoder's readings of episodes and looks it never saw, as at evaluation. Default:
+    /// both use every shard.
+    #[serde(default)]
+    pub own_shards: Option<u32>,
 }
 
 impl EncoderSection {
@@ -242,6 +248,30 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
                     ));
                 }
             }
+            if let Some(n) = e.own_shards {
+                let per_pair = f
+                    .augment
+                    .as_ref()
+                    .map_or(0, |a| a.episodes.div_ceil(a.episodes_per_shard.max(1)));
+                if !matches!(e.weights, Weights::Moco | Weights::State) {
+                    return Err((
+                        p("own_shards"),
+                        "only an encoder trained on the shards (weights = \"moco\" or \"state\") has shards \
+                         of its own"
+                            .into(),
+                    ));
+                }
+                if n == 0 || n >= per_pair {
+                    return Err((
+                        p("own_shards"),
+                        format!(
+                            "must be between 1 and {} ([augment] gives {per_pair} shards per (task, layout): \
+                             episodes / episodes_per_shard, and the policies need at least one)",
+                            per_pair.saturating_sub(1)
+                        ),
+                    ));
+                }
+            }
             if let Err((field, m)) = moco_config(e) {
                 let mut path = p("moco");
                 if let Some(fl) = field.filter(|fl| e.moco.contains_key(fl)) {
@@ -300,7 +330,11 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                     } else {
                         "shards"
                     };
-                    (source, renders(ctx, f, true, n))
+                    let mut deps = renders(ctx, f, true, n);
+                    if let Some(own) = e.own_shards {
+                        deps.retain(|&r| shard_index(&ctx.params(r)) < own as u64);
+                    }
+                    (source, deps)
                 }
                 _ => ("photos", vec![]),
             };
@@ -339,6 +373,11 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
 }
 
 /// Training layout index of a planned job's `layout_seed`.
+/// A render or embed job's shard within its (task, layout).
+pub fn shard_index(p: &serde_json::Value) -> u64 {
+    p["shard"].as_u64().unwrap_or(u64::MAX)
+}
+
 pub fn layout_index(p: &serde_json::Value) -> u64 {
     p["layout_seed"]
         .as_u64()

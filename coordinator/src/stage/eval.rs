@@ -329,6 +329,63 @@ pairs_per_job = 2
     }
 
     #[test]
+    fn an_encoder_with_own_shards_trains_on_them_and_its_policies_on_the_others() {
+        let text = FULL.replace("frames = 100\n", "frames = 100\nown_shards = 1\n");
+        let (_, plan) = kinds(&text);
+        let params = |i: u32| -> serde_json::Value {
+            serde_json::from_str(&plan.jobs[i as usize].params_json).unwrap()
+        };
+        let enc = plan
+            .jobs
+            .iter()
+            .find(|j| j.kind == "train_encoder" && j.params_json.contains("shards"))
+            .unwrap();
+        // the first layout's randomized shards, shard 0 of each of its 2 pairs
+        assert_eq!(enc.deps.len(), 2);
+        assert!(enc.deps.iter().all(|&d| params(d)["shard"] == 0));
+        for j in plan
+            .jobs
+            .iter()
+            .filter(|j| j.kind == "train_bc" && j.params_json.contains("\"name\":\"in-domain\""))
+        {
+            assert!(!j.deps.is_empty());
+            assert!(
+                j.deps.iter().all(|&d| params(d)["shard"] == 1),
+                "a policy on the encoder reads none of its shards: {}",
+                j.params_json
+            );
+        }
+        // a policy on another encoder still reads every shard
+        let random = plan
+            .jobs
+            .iter()
+            .find(|j| j.kind == "train_bc" && j.params_json.contains("\"name\":\"random\""))
+            .unwrap();
+        assert!(random.deps.iter().any(|&d| params(d)["shard"] == 0));
+        // and as many shards as pairs give leaves the policies none, which is refused
+        for bad in ["own_shards = 2", "own_shards = 0"] {
+            let text = FULL.replace("frames = 100\n", &format!("frames = 100\n{bad}\n"));
+            let e = CampaignSpec::parse("full.toml", &text).unwrap_err();
+            assert_eq!(
+                e.key.as_deref(),
+                Some("compress.encoders[0].own_shards"),
+                "{e}"
+            );
+            assert!(e.to_string().contains("2 shards per (task, layout)"), "{e}");
+        }
+        let text = FULL.replace(
+            "weights = \"photos\"",
+            "weights = \"photos\"\nown_shards = 1",
+        );
+        let e = CampaignSpec::parse("full.toml", &text).unwrap_err();
+        assert_eq!(
+            e.key.as_deref(),
+            Some("compress.encoders[1].own_shards"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn malformed_sections_name_the_key() {
         let cases = [
             (

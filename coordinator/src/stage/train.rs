@@ -267,7 +267,13 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                     let Some(e) = encoders.iter().find(|e| &e.name == name) else {
                         continue;
                     };
-                    let deps = super::compress::embeds(ctx, name, v.augmentation, n as u64);
+                    let mut deps = super::compress::embeds(ctx, name, v.augmentation, n as u64);
+                    // cross-fitting: not the episodes the encoder trained on
+                    if let Some(own) = e.own_shards {
+                        deps.retain(|&j| {
+                            super::compress::shard_index(&ctx.params(j)) >= own as u64
+                        });
+                    }
                     ("embeddings", e.params(), deps)
                 }
                 (Input::Embeddings, None) => continue,
