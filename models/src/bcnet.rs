@@ -768,40 +768,28 @@ mod tests {
     }
 
     #[test]
-    fn a_visible_state_row_is_q_the_object_dofs_the_tcp_the_velocities_then_the_context() {
-        let f = Features::VisibleState { context_dim: 2 };
+    fn visible_rows_are_q_the_object_dofs_the_tcp_the_velocities_then_the_goal_errors_if_asked_then_the_context()
+     {
         let obs: Vec<f32> = (0..54).map(|i| i as f32).collect();
-        let mut out = Vec::new();
-        f.push_row(None, &obs, &[-1.0, -2.0], &mut out).unwrap();
-        let want: Vec<f32> = (0..9)
-            .chain(18..33)
-            .chain(48..51)
-            .chain(9..18)
-            .map(|i| i as f32)
-            .chain([-1.0, -2.0])
-            .collect();
-        assert_eq!(out, want);
-        assert_eq!(f.in_dim(), want.len());
-        assert_eq!(Features::from_meta(&f.to_meta()).unwrap(), f);
-    }
-
-    #[test]
-    fn a_visible_goals_row_adds_the_goal_errors_before_the_context() {
-        let f = Features::VisibleGoals { context_dim: 2 };
-        let obs: Vec<f32> = (0..54).map(|i| i as f32).collect();
-        let mut out = Vec::new();
-        f.push_row(None, &obs, &[-1.0, -2.0], &mut out).unwrap();
-        let want: Vec<f32> = (0..9)
-            .chain(18..33)
-            .chain(48..51)
-            .chain(9..18)
-            .chain(33..48)
-            .map(|i| i as f32)
-            .chain([-1.0, -2.0])
-            .collect();
-        assert_eq!(out, want);
-        assert_eq!(f.in_dim(), want.len());
-        assert_eq!(Features::from_meta(&f.to_meta()).unwrap(), f);
+        let visible = || (0..9).chain(18..33).chain(48..51).chain(9..18);
+        let cases: [(Features, Vec<usize>); 2] = [
+            (
+                Features::VisibleState { context_dim: 2 },
+                visible().collect(),
+            ),
+            (
+                Features::VisibleGoals { context_dim: 2 },
+                visible().chain(33..48).collect(),
+            ),
+        ];
+        for (f, cols) in cases {
+            let mut out = Vec::new();
+            f.push_row(None, &obs, &[-1.0, -2.0], &mut out).unwrap();
+            let want: Vec<f32> = cols.iter().map(|&i| i as f32).chain([-1.0, -2.0]).collect();
+            assert_eq!(out, want, "{f:?}");
+            assert_eq!(f.in_dim(), want.len(), "{f:?}");
+            assert_eq!(Features::from_meta(&f.to_meta()).unwrap(), f);
+        }
     }
 
     /// A synthetic mapping y = tanh(A x) split over shards of whole episodes.

@@ -372,12 +372,12 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     }
 }
 
-/// Training layout index of a planned job's `layout_seed`.
 /// A render or embed job's shard within its (task, layout).
 pub fn shard_index(p: &serde_json::Value) -> u64 {
     p["shard"].as_u64().unwrap_or(u64::MAX)
 }
 
+/// Training layout index of a planned job's `layout_seed`.
 pub fn layout_index(p: &serde_json::Value) -> u64 {
     p["layout_seed"]
         .as_u64()

@@ -398,8 +398,7 @@ mod tests {
     }
 
     #[test]
-    fn a_supervised_sample_with_visible_targets_keeps_q_the_object_dofs_and_the_tcp_of_each_frames_step()
-     {
+    fn visible_and_object_targets_keep_their_part_of_each_frames_step() {
         let dir = tempfile::tempdir().unwrap();
         let ctx = JobCtx::default();
         let file = shard_file(dir.path(), 4, &[]);
@@ -407,32 +406,27 @@ mod tests {
         let d = cacti_sim::OBS_DIM;
         let s = one_camera_shard((0..4 * d).map(|k| (100 * (k / d) + k % d) as f32).collect());
         std::fs::write(&file.path, s.serialize(Default::default()).unwrap()).unwrap();
-        let set = sample_frames(&[&file], 10, 1, Some(StateTargets::Visible), &ctx).unwrap();
-        assert_eq!((set.n, set.target_dim), (4, cacti_sim::VISIBLE_STATE_DIM));
-        let want: Vec<usize> = cacti_sim::VISIBLE_STATE.into_iter().flatten().collect();
-        for i in 0..set.n {
-            let step = set.images[i * 12] as usize; // frame f is filled with f (one camera: f = step)
-            let row = &set.targets[i * set.target_dim..(i + 1) * set.target_dim];
-            let expect: Vec<f32> = want.iter().map(|&k| (100 * step + k) as f32).collect();
-            assert_eq!(row, &expect[..], "frame {i} (step {step})");
-        }
-    }
-
-    #[test]
-    fn object_targets_keep_only_the_object_dofs_of_each_frames_step() {
-        let dir = tempfile::tempdir().unwrap();
-        let ctx = JobCtx::default();
-        let file = shard_file(dir.path(), 4, &[]);
-        let d = cacti_sim::OBS_DIM;
-        let s = one_camera_shard((0..4 * d).map(|k| (100 * (k / d) + k % d) as f32).collect());
-        std::fs::write(&file.path, s.serialize(Default::default()).unwrap()).unwrap();
-        let set = sample_frames(&[&file], 10, 1, Some(StateTargets::Objects), &ctx).unwrap();
-        assert_eq!((set.n, set.target_dim), (4, 15));
-        for i in 0..set.n {
-            let step = set.images[i * 12] as usize;
-            let row = &set.targets[i * 15..(i + 1) * 15];
-            let expect: Vec<f32> = (18..33).map(|k| (100 * step + k) as f32).collect();
-            assert_eq!(row, &expect[..], "frame {i} (step {step})");
+        let cases: [(StateTargets, Vec<usize>); 2] = [
+            // robot q, the object DoFs and the TCP
+            (
+                StateTargets::Visible,
+                cacti_sim::VISIBLE_STATE.into_iter().flatten().collect(),
+            ),
+            // the object DoFs alone
+            (StateTargets::Objects, cacti_sim::OBJECT_STATE.collect()),
+        ];
+        for (targets, want) in cases {
+            let set = sample_frames(&[&file], 10, 1, Some(targets), &ctx).unwrap();
+            assert_eq!((set.n, set.target_dim), (4, want.len()), "{targets:?}");
+            if targets == StateTargets::Visible {
+                assert_eq!(set.target_dim, cacti_sim::VISIBLE_STATE_DIM);
+            }
+            for i in 0..set.n {
+                let step = set.images[i * 12] as usize; // frame f is filled with f (one camera: f = step)
+                let row = &set.targets[i * set.target_dim..(i + 1) * set.target_dim];
+                let expect: Vec<f32> = want.iter().map(|&k| (100 * step + k) as f32).collect();
+                assert_eq!(row, &expect[..], "{targets:?}: frame {i} (step {step})");
+            }
         }
     }
 
