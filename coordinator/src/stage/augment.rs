@@ -24,6 +24,23 @@ impl ExpertView {
     }
 }
 
+/// How often visual randomization draws a new look: `episode` (one per episode, as the paper replays its
+/// experts) or `step` (a fresh look every step, both cameras sharing it: as many looks as frames, so an encoder
+/// trained on the shards cannot key its readings on an episode's colours).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum LookChange {
+    #[default]
+    Episode,
+    Step,
+}
+
+impl LookChange {
+    fn is_episode(&self) -> bool {
+        *self == LookChange::Episode
+    }
+}
+
 /// Stage 2: every accepted expert replayed in randomized scenes and rendered, in shards of episodes.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -65,6 +82,9 @@ pub struct AugmentSection {
     /// its colours and textures. 0 (the default) is plain MoCo, as in the paper; the shipped campaigns say 10.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub look_pairs: u32,
+    /// With visual randomization: a new look per `episode` (the default, the paper) or per `step`.
+    #[serde(default, skip_serializing_if = "LookChange::is_episode")]
+    pub look_change: LookChange,
 }
 
 fn is_zero(n: &u32) -> bool {
@@ -140,6 +160,12 @@ pub(crate) fn validate(a: &AugmentSection, f: &CampaignFile) -> Result<(), (Vec<
             ),
         ));
     }
+    if a.look_change == LookChange::Step && !a.visual {
+        return Err((
+            at("look_change"),
+            "\"step\" re-draws the visual randomization's look every step: it needs `visual = true`".into(),
+        ));
+    }
     if a.max_random_joints > 8 {
         return Err((
             at("max_random_joints"),
@@ -203,6 +229,10 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 // absent means none: the ids of campaigns written before this field stay as they were
                 params["look_pairs"] = json!(a.look_pairs);
             }
+            if a.visual && a.look_change != LookChange::Episode {
+                // absent means `episode`: the ids of campaigns written before this field stay as they were
+                params["look_change"] = json!(a.look_change);
+            }
             if a.expert_view != ExpertView::Full {
                 // absent means `full`: the ids of campaigns written before this field stay as they were
                 params["expert_view"] = json!(a.expert_view);
@@ -220,6 +250,7 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             p["semantic"] = false.into();
             if let Some(o) = p.as_object_mut() {
                 o.remove("look_pairs");
+                o.remove("look_change");
             }
             let dep = ctx.jobs[r as usize].deps.clone();
             ctx.add_job(
@@ -245,5 +276,34 @@ mod tests {
         assert_eq!(s.file.augment.as_ref().unwrap().zstd_level, 3);
         let e = CampaignSpec::parse("c.toml", &format!("{base}zstd_level = 25\n")).unwrap_err();
         assert_eq!(e.key.as_deref(), Some("augment.zstd_level"), "{e}");
+    }
+
+    #[test]
+    fn look_change_reaches_the_render_jobs_and_needs_visual_randomization() {
+        let base = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\"]\ntrain_layouts = 1\n[augment]\n";
+        let renders = |text: &str| -> Vec<serde_json::Value> {
+            let s = CampaignSpec::parse("c.toml", text).unwrap();
+            let p = crate::plan::plan(&s, text);
+            p.jobs
+                .iter()
+                .filter(|j| j.kind == super::RENDER)
+                .map(|j| serde_json::from_str(&j.params_json).unwrap())
+                .collect()
+        };
+        // absent by default: the ids of earlier campaigns stay as they were
+        let plain = renders(base);
+        assert!(!plain.is_empty());
+        assert!(plain.iter().all(|p| p.get("look_change").is_none()));
+        let step = renders(&format!("{base}look_change = \"step\"\n"));
+        assert!(step.iter().all(|p| p["look_change"] == "step"), "{step:?}");
+        let e = CampaignSpec::parse(
+            "c.toml",
+            &format!("{base}look_change = \"step\"\nvisual = false\n"),
+        )
+        .unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("augment.look_change"), "{e}");
+        let e =
+            CampaignSpec::parse("c.toml", &format!("{base}look_change = \"frame\"\n")).unwrap_err();
+        assert!(e.to_string().contains("look_change"), "{e}");
     }
 }

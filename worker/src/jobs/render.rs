@@ -23,7 +23,8 @@ pub const SHARD_FORMAT: &str = "cacti-shard-v1: images u8 [steps, cameras, heigh
 actions f32 [steps, act] (expert, clean); executed f32 [steps, act] (with noise); solved u8 [steps]; \
 episode u32 [steps]; context f32 [episodes, 43]; seeds u64 [episodes, 3] (episode, visual, semantic); \
 optional (look pairs): images_alt u8 [pairs, cameras, height, width, 3], the steps alt_steps u32 [pairs] rendered again \
-under a second random look";
+under a second random look. With look_change = step, step t of an episode is seen under VisualParams::random(mix(visual_seed, t)) \
+instead of the episode's one look VisualParams::random(visual_seed)";
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -51,6 +52,20 @@ pub struct RenderParams {
     /// Steps per episode (evenly spaced) rendered again under a second random look: MoCo's positive pairs.
     #[serde(default)]
     pub look_pairs: usize,
+    /// How often visual randomization draws a new look: once per episode (the paper), or every step.
+    #[serde(default)]
+    pub look_change: LookChange,
+}
+
+/// When a shard's episodes change looks. `Episode`: one look per episode, as the paper replays its experts.
+/// `Step`: a fresh look every step (both cameras share it), so an encoder trained on the shard sees as many
+/// looks as frames and cannot tell an episode by its colours; the physics and records are the same.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LookChange {
+    #[default]
+    Episode,
+    Step,
 }
 
 /// The observation an expert acts on during replay. Stage-1 experts were trained in the nominal arrangement, where
@@ -282,6 +297,7 @@ pub fn render_shard(
         alt_steps: Vec::new(),
     };
     let mut scenes = Vec::with_capacity(p.horizon);
+    let mut step_looks: Vec<VisualParams> = Vec::new();
     for e in 0..p.episodes {
         ctx.check()?;
         let base = mix(p.seed, mix(p.shard, e as u64));
@@ -339,12 +355,20 @@ pub fn render_shard(
         if env.success() {
             s.successes += 1;
         }
+        step_looks.clear();
+        if p.visual && p.look_change == LookChange::Step {
+            step_looks.extend(
+                (0..scenes.len()).map(|t| VisualParams::random(mix(visual_seed, t as u64))),
+            );
+        }
+        let look_at = |t: usize| step_looks.get(t).unwrap_or(&visual);
         let requests: Vec<FrameRequest> = scenes
             .iter()
-            .flat_map(|sc| (0..cams).map(move |c| (sc, c)))
-            .map(|(scene, camera)| FrameRequest {
+            .enumerate()
+            .flat_map(|(t, sc)| (0..cams).map(move |c| (t, sc, c)))
+            .map(|(t, scene, camera)| FrameRequest {
                 scene,
-                visual: &visual,
+                visual: look_at(t),
                 camera,
             })
             .collect();
@@ -378,4 +402,75 @@ pub fn render_shard(
         ctx.report((e + 1) as f64 / p.episodes as f64, "rendering", &[]);
     }
     Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shard(look_change: LookChange) -> Shard {
+        let p = RenderParams {
+            task: "knob1_on".into(),
+            layout_seed: 3,
+            shard: 0,
+            episodes: 1,
+            horizon: 4,
+            width: 32,
+            height: 32,
+            cameras: 1,
+            visual: true,
+            semantic: false,
+            max_random_joints: 0,
+            action_noise: 0.0,
+            action_mode: ActionMode::JointVelocity,
+            seed: 7,
+            zstd_level: 0,
+            expert_view: ExpertView::Full,
+            look_pairs: 0,
+            look_change,
+        };
+        let mut renderer = Renderer::new(RenderConfig {
+            width: 32,
+            height: 32,
+            cameras: default_cameras().into_iter().take(1).collect(),
+            batch: 4,
+        })
+        .unwrap();
+        let task = crate::jobs::expert::parse_task(&p.task).unwrap();
+        let mut still = |_: &[f64]| vec![0.0; p.action_mode.dim()];
+        render_shard(task, &p, &mut still, &mut renderer, &JobCtx::default()).unwrap()
+    }
+
+    /// Mean absolute difference of the pixels of each step against the next one.
+    fn step_changes(s: &Shard) -> Vec<f64> {
+        let f = (s.width * s.height * 3) as usize * s.cameras;
+        s.images
+            .chunks_exact(f)
+            .collect::<Vec<_>>()
+            .windows(2)
+            .map(|w| {
+                let d: u64 = w[0]
+                    .iter()
+                    .zip(w[1])
+                    .map(|(a, b)| a.abs_diff(*b) as u64)
+                    .sum();
+                d as f64 / f as f64
+            })
+            .collect()
+    }
+
+    #[test]
+    fn step_looks_change_every_frame_and_keep_the_physics() {
+        let episode = shard(LookChange::Episode);
+        let step = shard(LookChange::Step);
+        // the robot holds still (after the first step's settling): under one look consecutive frames barely
+        // differ, under a look per step they do
+        let (calm, busy) = (step_changes(&episode), step_changes(&step));
+        assert!(calm[1..].iter().all(|&d| d < 1.0), "{calm:?}");
+        assert!(busy.iter().all(|&d| d > 8.0), "{busy:?} against {calm:?}");
+        // the looks are all the render changes: the same states, actions and seeds, and it is reproducible
+        assert_eq!(episode.states, step.states);
+        assert_eq!(episode.seeds, step.seeds);
+        assert_eq!(step.images, shard(LookChange::Step).images);
+    }
 }
