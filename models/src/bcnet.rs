@@ -64,6 +64,17 @@ pub enum Features {
     VisibleGoals {
         context_dim: usize,
     },
+    /// The state input rebuilt from the cameras: a supervised encoder's estimate of the object DoFs (its
+    /// embeddings, `cameras x dim`), calibrated ([`crate::estimate::DofCalibration`], in the policy's metadata)
+    /// and turned into the simulator's observation with the proprioception and the context. Rows take the
+    /// rebuilt observation as `obs`, as [`Features::State`] takes the true one.
+    #[serde(rename = "estimated-state")]
+    EstimatedState {
+        obs_dim: usize,
+        context_dim: usize,
+        cameras: usize,
+        dim: usize,
+    },
 }
 
 /// Where the objects' goal errors (goal - DoF, 15 values) are in the simulator's observation.
@@ -75,6 +86,11 @@ impl Features {
             Features::State {
                 obs_dim,
                 context_dim,
+            }
+            | Features::EstimatedState {
+                obs_dim,
+                context_dim,
+                ..
             } => obs_dim + context_dim,
             Features::Visual {
                 cameras,
@@ -104,6 +120,11 @@ impl Features {
             Features::State {
                 obs_dim,
                 context_dim,
+            }
+            | Features::EstimatedState {
+                obs_dim,
+                context_dim,
+                ..
             } => {
                 if obs.len() < obs_dim || context.len() != context_dim {
                     return Err(ModelError::Train(format!(
@@ -772,7 +793,7 @@ mod tests {
      {
         let obs: Vec<f32> = (0..54).map(|i| i as f32).collect();
         let visible = || (0..9).chain(18..33).chain(48..51).chain(9..18);
-        let cases: [(Features, Vec<usize>); 2] = [
+        let cases: [(Features, Vec<usize>); 3] = [
             (
                 Features::VisibleState { context_dim: 2 },
                 visible().collect(),
@@ -780,6 +801,16 @@ mod tests {
             (
                 Features::VisibleGoals { context_dim: 2 },
                 visible().chain(33..48).collect(),
+            ),
+            // the rebuilt observation, as the state input reads the true one
+            (
+                Features::EstimatedState {
+                    obs_dim: 54,
+                    context_dim: 2,
+                    cameras: 2,
+                    dim: 27,
+                },
+                (0..54).collect(),
             ),
         ];
         for (f, cols) in cases {

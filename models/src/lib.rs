@@ -34,6 +34,7 @@ pub mod cg;
 pub mod config;
 pub mod encoder;
 pub mod error;
+pub mod estimate;
 pub mod expert;
 pub mod mlp;
 pub mod npg;

@@ -185,6 +185,15 @@ impl StateTargets {
     pub fn is_all(&self) -> bool {
         *self == StateTargets::All
     }
+
+    /// Where the 15 object DoFs sit in the targets (and so in a `head_output` encoder's estimate per camera).
+    pub fn object_dofs_at(&self) -> usize {
+        match self {
+            StateTargets::All => 18,
+            StateTargets::Visible | StateTargets::Handles => 9,
+            StateTargets::Objects => 0,
+        }
+    }
 }
 
 impl Default for MocoConfig {

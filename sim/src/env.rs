@@ -410,6 +410,33 @@ impl Env {
         o
     }
 
+    /// The observation this environment's layout and task would give for robot joints `q`, their velocities `qd`
+    /// and object DoFs `dofs`, with the objects' goals `goal` (the context's first 15 values): goal errors from
+    /// them, the TCP by forward kinematics, the target handle from the layout's geometry at its DoF. It reads no
+    /// simulator state, so a policy that estimates the DoFs from its cameras can rebuild the state input from
+    /// its estimate, its proprioception and its context; at the true values it is [`Env::observation`].
+    pub fn observation_from(
+        &self,
+        q: &[f64; ROBOT_DOF],
+        qd: &[f64; ROBOT_DOF],
+        dofs: &[f64; OBJECT_DOF],
+        goal: &[f64; OBJECT_DOF],
+    ) -> [f64; OBS_DIM] {
+        let mut o = [0.0; OBS_DIM];
+        o[..9].copy_from_slice(q);
+        o[9..18].copy_from_slice(qd);
+        o[18..33].copy_from_slice(dofs);
+        for i in 0..OBJECT_DOF {
+            o[33 + i] = goal[i] - dofs[i];
+        }
+        let tcp = robot::forward(q).tcp.transform_point3(DVec3::ZERO);
+        o[48..51].copy_from_slice(&tcp.to_array());
+        let j = self.task.joint();
+        let h = self.kitchen.handle_position_at(j, dofs[j]) - tcp;
+        o[51..54].copy_from_slice(&h.to_array());
+        o
+    }
+
     /// The 15 object DoFs now.
     pub fn object_dofs(&self) -> [f64; OBJECT_DOF] {
         self.kitchen.object_dofs()
@@ -498,6 +525,34 @@ mod tests {
                 got: 10
             })
         ));
+    }
+
+    #[test]
+    fn an_observation_rebuilt_from_true_values_is_the_observation() {
+        // semantic randomization moves non-target joints and their goals: the rebuild reads the goals it is given
+        let mut env = Env::new(Task::MicrowaveOpen, 4, 5, EnvConfig::default());
+        let opts = ResetOptions::semantic_random(Task::MicrowaveOpen, 9, 8);
+        let mut o = env.reset_with(3, &opts);
+        for t in 0..30 {
+            let a: Vec<f64> = (0..9)
+                .map(|i| ((t * 9 + i) as f64 * 0.7).sin() * 0.6)
+                .collect();
+            o = env.step(&a).unwrap().observation;
+        }
+        let part = |r: std::ops::Range<usize>| -> [f64; 9] { o[r].try_into().unwrap() };
+        let dofs: [f64; OBJECT_DOF] = o[18..33].try_into().unwrap();
+        let goal: [f64; OBJECT_DOF] = env.context()[..OBJECT_DOF].try_into().unwrap();
+        let r = env.observation_from(&part(0..9), &part(9..18), &dofs, &goal);
+        for (i, (a, b)) in r.iter().zip(o.iter()).enumerate() {
+            assert!((a - b).abs() < 1e-6, "value {i}: rebuilt {a}, observed {b}");
+        }
+        // the target's DoF moves the handle's offset and the goal error; the robot's part stays
+        let mut moved = dofs;
+        moved[Task::MicrowaveOpen.joint()] += 0.3;
+        let r2 = env.observation_from(&part(0..9), &part(9..18), &moved, &goal);
+        assert!((r2[51..54].iter().zip(&r[51..54])).any(|(a, b)| (a - b).abs() > 1e-2));
+        assert_eq!(r2[..18], r[..18]);
+        assert!((r2[33 + 8] - (r[33 + 8] - 0.3)).abs() < 1e-12);
     }
 
     #[test]

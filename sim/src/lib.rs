@@ -58,6 +58,7 @@ pub use env::{
     ActionMode, Env, EnvConfig, HANDLE_OFFSETS_DIM, OBJECT_STATE, OBS_DIM, ResetOptions, SimError,
     Snapshot, Step, StepInfo, VISIBLE_STATE, VISIBLE_STATE_DIM,
 };
+pub use kitchen::OBJECT_DOF;
 pub use layout::{HELD_OUT_SEEDS, Layout, TRAIN_SEEDS};
 pub use task::{CONTEXT_DIM, HORIZON, Task};
 pub use vec_env::{EnvSpec, VecEnv};

@@ -386,6 +386,50 @@ pairs_per_job = 2
     }
 
     #[test]
+    fn an_estimated_state_policy_reads_a_supervised_estimate_and_learns_where_its_dofs_are() {
+        let supervised = FULL
+            .replace(
+                "weights = \"moco\"\nframes = 100\nlayouts = 1\n[compress.encoders.moco]\nepochs = 1",
+                "weights = \"state\"\nframes = 100\nlayouts = 1\n[compress.encoders.moco]\nepochs = 1\nstate_targets = \"objects\"\nhead_output = true",
+            )
+            .replace(
+                "name = \"no-augmentation\"\nencoder = \"in-domain\"",
+                "name = \"estimated\"\ninput = \"estimated-state\"\nencoder = \"in-domain\"",
+            );
+        let (_, plan) = kinds(&supervised);
+        let bc: Vec<serde_json::Value> = plan
+            .jobs
+            .iter()
+            .filter(|j| j.kind == "train_bc")
+            .map(|j| serde_json::from_str(&j.params_json).unwrap())
+            .filter(|p: &serde_json::Value| p["variant"] == "estimated")
+            .collect();
+        assert_eq!(bc.len(), 2, "one per size of the sweep");
+        assert!(
+            bc.iter()
+                .all(|p| p["input"] == "estimated-state" && p["dofs_at"] == 0),
+            "{bc:?}"
+        );
+        let evals = plan
+            .jobs
+            .iter()
+            .filter(|j| j.kind == "eval" && j.params_json.contains("\"variant\":\"estimated\""))
+            .count();
+        assert!(evals > 0);
+        // an encoder whose embedding is not a state estimate is refused, naming the variant's input
+        let no_head = supervised.replace("head_output = true", "head_output = false");
+        let photos = supervised.replace(
+            "input = \"estimated-state\"\nencoder = \"in-domain\"",
+            "input = \"estimated-state\"\nencoder = \"out-of-domain\"",
+        );
+        for text in [no_head, photos] {
+            let e = CampaignSpec::parse("full.toml", &text).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some("train.variants[4].input"), "{e}");
+            assert!(e.to_string().contains("head_output = true"), "{e}");
+        }
+    }
+
+    #[test]
     fn malformed_sections_name_the_key() {
         let cases = [
             (

@@ -30,6 +30,12 @@ pub enum Input {
     /// handle's offset from the TCP.
     #[serde(rename = "visible-goals")]
     VisibleGoals,
+    /// The state input rebuilt from the cameras: a supervised encoder's estimate of the object DoFs (`weights =
+    /// "state"`, `head_output = true`), calibrated on the policy's training rows, with the proprioception and
+    /// the context through the kitchen's geometry (goal errors, the TCP, the target handle's offset): the state
+    /// policy's input, where only the DoFs come from the frames.
+    #[serde(rename = "estimated-state")]
+    EstimatedState,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
@@ -89,6 +95,7 @@ impl Input {
             Input::Proprio => "proprio",
             Input::VisibleState => "visible-state",
             Input::VisibleGoals => "visible-goals",
+            Input::EstimatedState => "estimated-state",
         }
     }
 }
@@ -166,11 +173,12 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
             "lists no variant: add a [[train.variants]] table".into(),
         ));
     }
-    let encoders: Vec<&str> = f
+    let sections = f
         .compress
         .as_ref()
-        .map(|c| c.encoders.iter().map(|e| e.name.as_str()).collect())
+        .map(|c| c.encoders.as_slice())
         .unwrap_or_default();
+    let encoders: Vec<&str> = sections.iter().map(|e| e.name.as_str()).collect();
     for (i, v) in t.variants.iter().enumerate() {
         let p = |key: &str| {
             vec![
@@ -205,13 +213,15 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                     ),
                 ));
             }
-            (Input::Embeddings, None) => {
+            (Input::Embeddings | Input::EstimatedState, None) => {
                 return Err((
                     p("encoder"),
                     "names no encoder: one of [[compress.encoders]] (or input = \"state\")".into(),
                 ));
             }
-            (Input::Embeddings, Some(e)) if !encoders.contains(&e.as_str()) => {
+            (Input::Embeddings | Input::EstimatedState, Some(e))
+                if !encoders.contains(&e.as_str()) =>
+            {
                 let known = if encoders.is_empty() {
                     "none: add a [compress] section".to_string()
                 } else {
@@ -221,6 +231,22 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                     p("encoder"),
                     format!("unknown encoder `{e}` (known: {known})"),
                 ));
+            }
+            (Input::EstimatedState, Some(e)) => {
+                let estimates = sections
+                    .iter()
+                    .find(|s| &s.name == e)
+                    .and_then(estimated_dofs_at)
+                    .is_some();
+                if !estimates {
+                    return Err((
+                        p("input"),
+                        format!(
+                            "\"estimated-state\" rebuilds the state from an encoder's estimate of the object DoFs: \
+                             encoder `{e}` must be supervised (weights = \"state\") with head_output = true"
+                        ),
+                    ));
+                }
             }
             _ => {}
         }
@@ -263,7 +289,7 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                     serde_json::Value::Null,
                     super::compress::renders(ctx, f, v.augmentation, n as u64),
                 ),
-                (Input::Embeddings, Some(name)) => {
+                (Input::Embeddings | Input::EstimatedState, Some(name)) => {
                     let Some(e) = encoders.iter().find(|e| &e.name == name) else {
                         continue;
                     };
@@ -274,15 +300,31 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                             super::compress::shard_index(&ctx.params(j)) >= own as u64
                         });
                     }
-                    ("embeddings", e.params(), deps)
+                    (v.input.name(), e.params(), deps)
                 }
-                (Input::Embeddings, None) => continue,
+                (Input::Embeddings | Input::EstimatedState, None) => continue,
             };
-            let params = json!({
+            let mut params = json!({
                 "variant": v.name, "train_layouts": n, "input": input, "encoder": encoder,
                 "augmentation": v.augmentation, "episodes": t.episodes, "seed": t.seed, "bc": bc,
             });
+            if v.input == Input::EstimatedState {
+                let at = v
+                    .encoder
+                    .as_ref()
+                    .and_then(|name| encoders.iter().find(|e| &e.name == name))
+                    .and_then(estimated_dofs_at);
+                params["dofs_at"] = json!(at);
+            }
             ctx.add_job(stage, TRAIN_BC, params.to_string(), deps, attempts, None);
         }
     }
+}
+
+/// Where a supervised encoder's state estimate holds the object DoFs, per camera; None for an encoder whose
+/// embedding is no state estimate (not `weights = "state"` with `head_output = true`).
+fn estimated_dofs_at(e: &super::compress::EncoderSection) -> Option<usize> {
+    let cfg = super::compress::moco_config(e).ok()?;
+    (e.weights == super::compress::Weights::State && cfg.head_output)
+        .then(|| cfg.state_targets.object_dofs_at())
 }

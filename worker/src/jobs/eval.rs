@@ -10,6 +10,7 @@ use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
 use cacti_models::bcnet::{BcPolicy, Features};
 use cacti_models::encoder::Encoder;
+use cacti_models::estimate::DofCalibration;
 use cacti_models::rng::mix;
 use cacti_proto::formats;
 use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
@@ -92,7 +93,10 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             | Features::VisibleGoals { .. },
             _,
         ) => None,
-        (Features::Visual { cameras, dim, .. }, Some(enc)) => {
+        (
+            Features::Visual { cameras, dim, .. } | Features::EstimatedState { cameras, dim, .. },
+            Some(enc),
+        ) => {
             let encoder = enc.load(input_.inputs)?;
             if encoder.dim() != *dim || *cameras != p.cameras {
                 return Err(JobError::Fatal(format!(
@@ -118,12 +122,26 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                 emb: Vec::new(),
             })
         }
-        (Features::Visual { .. }, None) => {
+        (Features::Visual { .. } | Features::EstimatedState { .. }, None) => {
             return Err(JobError::Fatal(format!(
                 "policy `{}` is visual but the eval names no encoder",
                 p.variant
             )));
         }
+    };
+    // estimated-state: the calibration of the encoder's DoF estimate the policy was trained with
+    let calibration = match features {
+        Features::EstimatedState { .. } => Some(
+            DofCalibration::from_meta(
+                policy
+                    .meta()
+                    .get("dof_calibration")
+                    .map(String::as_str)
+                    .unwrap_or(""),
+            )
+            .map_err(model_err("policy"))?,
+        ),
+        _ => None,
     };
     let mut per_pair = Vec::with_capacity(p.pairs.len());
     let mut recorded: Option<(Vec<u8>, usize, bool)> = None;
@@ -148,6 +166,7 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                 &mut act,
                 &features,
                 eyes.as_mut(),
+                calibration.as_ref(),
                 record,
                 ctx,
             )
@@ -214,6 +233,7 @@ fn rollouts(
     act: &mut Act,
     features: &Features,
     mut eyes: Option<&mut Eyes>,
+    calibration: Option<&DofCalibration>,
     mut record: Option<&mut Option<(Vec<u8>, usize, bool)>>,
     ctx: &JobCtx,
 ) -> Result<PairOutcome, JobError> {
@@ -294,6 +314,16 @@ fn rollouts(
                 let o: Vec<f32> = obs[e].iter().map(|&v| v as f32).collect();
                 let c: Vec<f32> = envs[e].context().iter().map(|&v| v as f32).collect();
                 let em = &eyes.emb[i * p.cameras * dim..(i + 1) * p.cameras * dim];
+                let o = match calibration {
+                    // the state rebuilt from the cameras' estimate, the proprioception and the context
+                    Some(cal) => cal
+                        .rebuild(&envs[e], em, &o, &c)
+                        .map_err(model_err("estimated state"))?
+                        .iter()
+                        .map(|&v| v as f32)
+                        .collect(),
+                    None => o,
+                };
                 features
                     .push_row(Some(em), &o, &c, &mut x)
                     .map_err(model_err("features"))?;
@@ -397,6 +427,7 @@ mod tests {
             0,
             &mut act,
             &features,
+            None,
             None,
             None,
             &JobCtx::default(),

@@ -10,6 +10,7 @@ use crate::artifacts::InputFile;
 use crate::error::JobError;
 use cacti_models::ModelError;
 use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc};
+use cacti_models::estimate::{CalibrationFit, DofCalibration};
 use cacti_proto::formats::{self, Tensors};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -29,6 +30,10 @@ enum Input {
     /// `visible-state` and the objects' goal errors; reads the episode shards.
     #[serde(rename = "visible-goals")]
     VisibleGoals,
+    /// The state rebuilt from a supervised encoder's estimate of the object DoFs (embedding shards), calibrated on
+    /// these rows, with the proprioception and the context.
+    #[serde(rename = "estimated-state")]
+    EstimatedState,
 }
 
 /// Which recorded episodes become training rows.
@@ -53,6 +58,9 @@ struct Params {
     /// The encoder's campaign name (visual variants), for the checkpoint's metadata.
     #[serde(default)]
     encoder: Option<serde_json::Value>,
+    /// `estimated-state`: where the object DoFs sit in each camera's estimate (the encoder's `state_targets`).
+    #[serde(default)]
+    dofs_at: Option<usize>,
     seed: u64,
     bc: BcConfig,
 }
@@ -63,6 +71,8 @@ struct ShardRows<'a> {
     input: Input,
     features: Features,
     episodes: Episodes,
+    /// `estimated-state`: the estimate's calibration (fitted on these shards before training).
+    calibration: Option<DofCalibration>,
 }
 
 fn train_err(e: impl std::fmt::Display) -> ModelError {
@@ -91,7 +101,7 @@ fn probe(f: &InputFile, input: Input) -> Result<(Features, usize, Option<String>
         Input::Proprio => Features::Proprio { context_dim },
         Input::VisibleState => Features::VisibleState { context_dim },
         Input::VisibleGoals => Features::VisibleGoals { context_dim },
-        Input::Embeddings => {
+        Input::Embeddings | Input::EstimatedState => {
             let e = t
                 .shape("embeddings")
                 .map_err(format_err("embedding shard"))?;
@@ -100,10 +110,19 @@ fn probe(f: &InputFile, input: Input) -> Result<(Features, usize, Option<String>
                     "tensor `embeddings` has shape {e:?}"
                 )));
             };
-            Features::Visual {
-                cameras,
-                dim,
-                context_dim,
+            if input == Input::EstimatedState {
+                Features::EstimatedState {
+                    obs_dim,
+                    context_dim,
+                    cameras,
+                    dim,
+                }
+            } else {
+                Features::Visual {
+                    cameras,
+                    dim,
+                    context_dim,
+                }
             }
         }
     };
@@ -126,7 +145,9 @@ impl RowSource for ShardRows<'_> {
     }
     fn state_columns(&self) -> std::ops::Range<usize> {
         match self.features {
-            Features::State { obs_dim, .. } => 0..obs_dim,
+            Features::State { obs_dim, .. } | Features::EstimatedState { obs_dim, .. } => {
+                0..obs_dim
+            }
             _ => 0..0,
         }
     }
@@ -155,12 +176,21 @@ impl RowSource for ShardRows<'_> {
             | Features::Visual { context_dim, .. }
             | Features::Proprio { context_dim }
             | Features::VisibleState { context_dim }
-            | Features::VisibleGoals { context_dim } => context_dim,
+            | Features::VisibleGoals { context_dim }
+            | Features::EstimatedState { context_dim, .. } => context_dim,
         };
         let emb = match self.input {
-            Input::Embeddings => Some(t.f32("embeddings").map_err(train_err)?.1),
+            Input::Embeddings | Input::EstimatedState => {
+                Some(t.f32("embeddings").map_err(train_err)?.1)
+            }
             Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => None,
         };
+        // estimated-state: the shard's own layout and task, whose geometry rebuilds the state
+        let rebuild = match &self.calibration {
+            Some(cal) => Some((cal, shard_env(&t).map_err(train_err)?)),
+            None => None,
+        };
+        let mut rebuilt: Vec<f32> = Vec::new();
         let per_step = emb.as_ref().map(|e| e.len() / steps.max(1)).unwrap_or(0);
         // solved steps per episode: more than SUCCESS_MIN_SOLVED_STEPS is a success
         let n_episodes = episode.iter().map(|&e| e as usize + 1).max().unwrap_or(0);
@@ -188,8 +218,13 @@ impl RowSource for ShardRows<'_> {
                 ))
             })?;
             let em = emb.as_ref().map(|v| &v[i * per_step..(i + 1) * per_step]);
-            self.features
-                .push_row(em, &states[i * obs_dim..(i + 1) * obs_dim], c, &mut rows.x)?;
+            let mut o = &states[i * obs_dim..(i + 1) * obs_dim];
+            if let (Some((cal, env)), Some(em)) = (&rebuild, em) {
+                rebuilt.clear();
+                rebuilt.extend(cal.rebuild(env, em, o, c)?.iter().map(|&v| v as f32));
+                o = &rebuilt;
+            }
+            self.features.push_row(em, o, c, &mut rows.x)?;
             rows.y
                 .extend_from_slice(&actions[i * act_dim..(i + 1) * act_dim]);
             rows.episode.push(episode[i]);
@@ -204,7 +239,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         .map_err(|(f, m)| JobError::Fatal(format!("bc `{f}`: {m}")))?;
     let name = match p.input {
         Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => "shard",
-        Input::Embeddings => "embeddings",
+        Input::Embeddings | Input::EstimatedState => "embeddings",
     };
     let files = inputs_named(input.inputs, name);
     let Some(first) = files.first() else {
@@ -214,17 +249,33 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         )));
     };
     let (features, act_dim, weights_sha) = probe(first, p.input)?;
-    let src = ShardRows {
-        files: files.clone(),
-        input: p.input,
-        features,
-        episodes: p.episodes,
+    let (calibration, dof_r2) = match features {
+        Features::EstimatedState { cameras, dim, .. } => {
+            let at = p.dofs_at.ok_or_else(|| {
+                JobError::Fatal(
+                    "train_bc: input `estimated-state` needs `dofs_at` (where the encoder's estimate holds the object DoFs)".into(),
+                )
+            })?;
+            let (cal, r2) = calibrate(&files, cameras, dim, at)?;
+            (Some(cal), Some(r2))
+        }
+        _ => (None, None),
     };
     let mut meta = BTreeMap::from([
         ("variant".to_string(), p.variant.clone()),
         ("features".to_string(), features.to_meta()),
         ("shards".to_string(), files.len().to_string()),
     ]);
+    if let Some(cal) = &calibration {
+        meta.insert("dof_calibration".into(), cal.to_meta());
+    }
+    let src = ShardRows {
+        files: files.clone(),
+        input: p.input,
+        features,
+        episodes: p.episodes,
+        calibration,
+    };
     if let Some(e) = &p.encoder {
         meta.insert("encoder".into(), e.to_string());
     }
@@ -279,8 +330,66 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             "final_train_loss": r.train_curve.last(), "final_val_loss": r.val_curve.last().filter(|v| v.is_finite()),
             "rows_per_s": r.rows_per_s, "epochs": r.train_curve.len(),
             "encoder_weights_sha256": weights_sha, "core_seconds": pool.core_seconds(),
+            "dof_r2": dof_r2,
         }),
         artifacts: vec![("policy".into(), weights), ("curve".into(), curve)],
         metrics,
     })
+}
+
+/// The environment of a shard's (task, layout), from its metadata: the geometry a rebuilt state is computed in.
+fn shard_env(t: &Tensors) -> Result<cacti_sim::Env, String> {
+    let meta = t.metadata();
+    let task = meta
+        .get("task")
+        .ok_or("embedding shard metadata names no `task`")?;
+    let task = super::expert::parse_task(task).map_err(|e| e.to_string())?;
+    let layout: u64 = meta
+        .get("layout_seed")
+        .and_then(|v| v.parse().ok())
+        .ok_or("embedding shard metadata has no numeric `layout_seed`")?;
+    Ok(cacti_sim::Env::new(
+        task,
+        layout,
+        0,
+        cacti_sim::EnvConfig::default(),
+    ))
+}
+
+/// The estimated-state calibration: every row of every shard, the true DoFs on the cameras' mean estimate.
+/// Returns it and the r^2 of each DoF's calibrated estimate.
+fn calibrate(
+    files: &[&InputFile],
+    cameras: usize,
+    dim: usize,
+    dofs_at: usize,
+) -> Result<(DofCalibration, Vec<f64>), JobError> {
+    let mut fit = CalibrationFit::new(cameras, dim, dofs_at).map_err(model_err("calibration"))?;
+    for f in files {
+        let bytes = read(f)?;
+        let plain = formats::decompress(&bytes).map_err(format_err("embedding shard"))?;
+        let t = Tensors::parse(&plain).map_err(format_err("embedding shard"))?;
+        let (_, states) = t.f32("states").map_err(format_err("embedding shard"))?;
+        let (_, emb) = t.f32("embeddings").map_err(format_err("embedding shard"))?;
+        let steps = t
+            .u32("episode")
+            .map_err(format_err("embedding shard"))?
+            .1
+            .len();
+        if steps == 0 || states.len() % steps != 0 || emb.len() != steps * cameras * dim {
+            return Err(JobError::Fatal(format!(
+                "embedding shard {}: {} state values and {} embedding values for {steps} steps of {cameras} x {dim}",
+                f.path.display(),
+                states.len(),
+                emb.len()
+            )));
+        }
+        let od = states.len() / steps;
+        let ed = cameras * dim;
+        for i in 0..steps {
+            fit.add(&emb[i * ed..(i + 1) * ed], &states[i * od..(i + 1) * od])
+                .map_err(model_err("calibration"))?;
+        }
+    }
+    fit.finish().map_err(model_err("calibration"))
 }
