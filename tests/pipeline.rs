@@ -26,6 +26,7 @@ episodes = 2
 episodes_per_shard = 1
 resolution = 32
 cameras = 2
+look_change = "step"       # a fresh look every step
 expert_view = "nominal"    # experts see moved non-target joints at their start (they were trained there)
 
 [compress]
@@ -53,8 +54,20 @@ queue = 256
 name = "random"
 arch = "small"
 weights = "random"
+[[compress.encoders]]
+name = "estimator"
+arch = "small"
+weights = "state"
+frames = 64
+own_shards = 1
+[compress.encoders.moco]
+state_targets = "objects"
+head_output = true
+epochs = 1
+batch = 32
 
 [train]
+episodes = "all"           # the estimated variant learns from one episode per pair (cross-fitting): keep it whatever
 [train.bc]
 hidden = [32]
 epochs = 2
@@ -78,6 +91,12 @@ augmentation = false
 [[train.variants]]
 name = "blind"
 input = "proprio"
+[[train.variants]]
+name = "estimated"
+input = "estimated-state"
+encoder = "estimator"
+[train.variants.bc]
+val_fraction = 0.0
 
 [eval]
 episodes = 2
@@ -85,13 +104,14 @@ held_out_episodes = 2
 pairs_per_job = 1
 "#;
 
-const VARIANTS: [&str; 6] = [
+const VARIANTS: [&str; 7] = [
     "state",
     "in-domain",
     "out-of-domain",
     "random",
     "no-augmentation",
     "blind",
+    "estimated",
 ];
 
 #[test]
@@ -127,15 +147,16 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         .collect();
     assert_eq!(names, ["collect", "augment", "compress", "train", "eval"]);
     let compress = &v["campaigns"][0]["stages"][2];
-    // two MoCo encoders; embeddings: in-domain of both shard sets, out-of-domain and random of the randomized ones
+    // two MoCo encoders and the supervised estimator; embeddings: in-domain of both shard sets, out-of-domain,
+    // random and the estimator of the randomized ones
     assert_eq!(
         compress["succeeded"].as_u64(),
-        Some(2 + 8 * accepted),
+        Some(3 + 10 * accepted),
         "{v}"
     );
-    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 6, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 7, "{v}");
     // every variant on 2 training pairs and 2 held-out pairs, one pair per job
-    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 24, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 28, "{v}");
     let sheet = dir.path().join("sheet.png");
     let out = cli(
         port,
@@ -202,7 +223,7 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             .fetch_all(&pool)
             .await
             .unwrap();
-        assert_eq!(embeds.len() as u64, 8 * accepted);
+        assert_eq!(embeds.len() as u64, 10 * accepted);
         let cas = |sha: &str| std::fs::read(dir.path().join("artifacts/cas").join(&sha[..2]).join(sha)).unwrap();
         let plain = |file: Vec<u8>| if file.starts_with(&zstd::zstd_safe::MAGICNUMBER.to_le_bytes()) { zstd::decode_all(&file[..]).unwrap() } else { file };
         for r in embeds {
@@ -223,7 +244,7 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             }
         }
         let bc_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'bc_train_loss'").fetch_one(&pool).await.unwrap().get(0);
-        assert_eq!(bc_points, 6 * 2, "BC loss curves in the metrics table");
+        assert_eq!(bc_points, 7 * 2, "BC loss curves in the metrics table");
     });
 
     let out_dir = dir.path().join("report");
