@@ -26,7 +26,6 @@ episodes = 2
 episodes_per_shard = 1
 resolution = 32
 cameras = 2
-look_change = "step"       # a fresh look every step
 expert_view = "nominal"    # experts see moved non-target joints at their start (they were trained there)
 
 [compress]
