@@ -99,6 +99,10 @@ pub struct Row {
     pub paper: Option<PaperFigure>,
     pub final_train_loss: Option<f64>,
     pub final_val_loss: Option<f64>,
+    /// `estimated-state` policies: the r^2 of each object DoF's calibrated camera estimate on the policy's
+    /// training rows (the `train_bc` result's `dof_r2`, 15 values).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dof_r2: Option<Vec<f64>>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -520,6 +524,11 @@ pub fn build_report(input: ReportInput) -> Report {
                 paper: paper_figure(v, *l),
                 final_train_loss: policy.and_then(|j| last_loss(&j.result["final_train_loss"])),
                 final_val_loss: policy.and_then(|j| last_loss(&j.result["final_val_loss"])),
+                dof_r2: policy.and_then(|j| {
+                    j.result["dof_r2"]
+                        .as_array()
+                        .map(|a| a.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect())
+                }),
             }
         })
         .collect();

@@ -16,6 +16,19 @@ pub fn pct_ci(c: &Cell) -> String {
     )
 }
 
+/// The kitchen's nine object joints, the first nine of its 15 object DoFs (the kettle's six pose values follow).
+const JOINT_NAMES: [&str; 9] = [
+    "knob1",
+    "knob2",
+    "knob3",
+    "knob4",
+    "light",
+    "slide door",
+    "left door",
+    "right door",
+    "microwave",
+];
+
 fn cell_text(c: &Option<Cell>) -> String {
     c.as_ref().map(pct_ci).unwrap_or_else(|| DASH.into())
 }
@@ -223,6 +236,29 @@ pub fn markdown(r: &Report) -> String {
                 &["variant", "train layouts", "train loss", "val loss"],
                 &losses,
             );
+        }
+        let readings: Vec<Vec<String>> = r
+            .table
+            .iter()
+            .filter_map(|x| {
+                let r2 = x.dof_r2.as_ref()?;
+                let mut row = vec![x.variant.clone(), x.train_layouts.to_string()];
+                row.extend((0..JOINT_NAMES.len()).map(|j| match r2.get(j) {
+                    Some(v) if v.is_finite() => format!("{v:.2}"),
+                    _ => DASH.into(),
+                }));
+                Some(row)
+            })
+            .collect();
+        if !readings.is_empty() {
+            let _ = writeln!(
+                o,
+                "How well the cameras read each object joint (`estimated-state` policies: r^2 of the calibrated \
+                 estimate on the policy's training rows):\n"
+            );
+            let mut head = vec!["variant", "train layouts"];
+            head.extend(JOINT_NAMES);
+            md_table(&mut o, &head, &readings);
         }
     }
     embed(&mut o, r, "success_", "Success per task and variant");

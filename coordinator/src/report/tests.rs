@@ -106,7 +106,8 @@ fn synthetic(with_eval: bool) -> ReportInput {
             "train",
             json!({"variant": v, "train_layouts": l, "input": "state", "seed": 0}),
             json!({"variant": v, "train_layouts": l, "final_train_loss": 0.01, "final_val_loss": 0.02, "epochs": 3,
-                   "core_seconds": 50.0}),
+                   "core_seconds": 50.0,
+                   "dof_r2": if *v == "random" { json!([0.1, 0.2, 0.3, 0.4, 0.5, 0.83, 0.85, 0.59, 0.84, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]) } else { json!(null) }}),
         ));
         curves.insert(
             id,
@@ -314,6 +315,21 @@ fn writes_md_csv_json_and_decodable_pngs() {
     assert!(md.contains(&want), "{want}\n{md}");
     assert!(md.contains("| 14.1% |"));
     assert!(md.contains("| random | 10 |") && md.contains("| no-augmentation | 10 |"));
+    // a policy with a calibrated DoF estimate gets its readings' table, the others no row in it
+    assert!(
+        md.contains(
+            "| random | 10 | 0.10 | 0.20 | 0.30 | 0.40 | 0.50 | 0.83 | 0.85 | 0.59 | 0.84 |"
+        ),
+        "{md}"
+    );
+    assert!(md.contains(
+        "| variant | train layouts | knob1 | knob2 | knob3 | knob4 | light | slide door |"
+    ));
+    assert_eq!(
+        md.matches(" | 0.83 | 0.85 | 0.59 | 0.84 |").count(),
+        1,
+        "one policy has readings"
+    );
     assert!(md.contains("| — |"), "the ablations have no paper figure");
     assert!(md.contains("open-microwave") && md.contains("## Compute per stage"));
     for p in [
