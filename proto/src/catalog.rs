@@ -1,5 +1,5 @@
 //! The task catalogue both planes agree on: the 18 task names in their canonical order, the layout seed ranges, the
-//! context size and the episode horizon. `cacti-sim` owns the tasks themselves (and tests that it agrees with this);
+//! context size, the episode horizon and the names of the object DoFs. `cacti-sim` owns the tasks themselves (and tests that it agrees with this);
 //! the coordinator plans from here without linking the simulator.
 
 use std::ops::Range;
@@ -36,6 +36,25 @@ pub const CONTEXT_DIM: usize = 43;
 pub const HORIZON: usize = 50;
 /// An episode is a success when more than this many of its steps are solved.
 pub const SUCCESS_MIN_SOLVED_STEPS: usize = 5;
+
+/// The kitchen's object DoFs in observation order: its nine 1-DoF joints, then the kettle's pose.
+pub const OBJECT_DOF_NAMES: [&str; 15] = [
+    "knob1",
+    "knob2",
+    "knob3",
+    "knob4",
+    "light",
+    "slide_door",
+    "left_door",
+    "right_door",
+    "microwave_door",
+    "kettle_x",
+    "kettle_y",
+    "kettle_z",
+    "kettle_rx",
+    "kettle_ry",
+    "kettle_rz",
+];
 
 /// Position of a task name in [`TASKS`].
 pub fn task_index(name: &str) -> Option<usize> {

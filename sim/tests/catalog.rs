@@ -1,5 +1,5 @@
 //! The simulator agrees with the contract crate's task catalogue, which the coordinator plans from without linking
-//! the simulator: names in `Task::ALL` order, layout seed ranges, context size and horizon.
+//! the simulator: names in `Task::ALL` order, layout seed ranges, context size, horizon and the object DoFs' names.
 
 use cacti_proto::catalog;
 use cacti_sim::{CONTEXT_DIM, HELD_OUT_SEEDS, HORIZON, TRAIN_SEEDS, Task};
@@ -19,5 +19,9 @@ fn the_simulator_agrees_with_the_catalogue() {
     assert_eq!(
         cacti_sim::task::SUCCESS_MIN_SOLVED_STEPS,
         catalog::SUCCESS_MIN_SOLVED_STEPS
+    );
+    assert_eq!(
+        cacti_sim::kitchen::OBJECT_DOF_NAMES,
+        catalog::OBJECT_DOF_NAMES
     );
 }

@@ -16,18 +16,8 @@ pub fn pct_ci(c: &Cell) -> String {
     )
 }
 
-/// The kitchen's nine object joints, the first nine of its 15 object DoFs (the kettle's six pose values follow).
-const JOINT_NAMES: [&str; 9] = [
-    "knob1",
-    "knob2",
-    "knob3",
-    "knob4",
-    "light",
-    "slide door",
-    "left door",
-    "right door",
-    "microwave",
-];
+/// The kitchen's nine object joints: the first nine of its 15 object DoFs (the kettle's six pose values follow).
+const JOINT_NAMES: &[&str] = cacti_proto::catalog::OBJECT_DOF_NAMES.split_at(9).0;
 
 fn cell_text(c: &Option<Cell>) -> String {
     c.as_ref().map(pct_ci).unwrap_or_else(|| DASH.into())
@@ -257,7 +247,7 @@ pub fn markdown(r: &Report) -> String {
                  estimate on the policy's training rows):\n"
             );
             let mut head = vec!["variant", "train layouts"];
-            head.extend(JOINT_NAMES);
+            head.extend_from_slice(JOINT_NAMES);
             md_table(&mut o, &head, &readings);
         }
     }

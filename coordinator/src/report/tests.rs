@@ -323,7 +323,7 @@ fn writes_md_csv_json_and_decodable_pngs() {
         "{md}"
     );
     assert!(md.contains(
-        "| variant | train layouts | knob1 | knob2 | knob3 | knob4 | light | slide door |"
+        "| variant | train layouts | knob1 | knob2 | knob3 | knob4 | light | slide_door |"
     ));
     assert_eq!(
         md.matches(" | 0.83 | 0.85 | 0.59 | 0.84 |").count(),

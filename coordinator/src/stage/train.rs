@@ -283,11 +283,12 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     for n in t.layouts(f) {
         for v in &t.variants {
             let Ok(bc) = bc_config(t, v) else { continue };
-            let (input, encoder, deps) = match (v.input, &v.encoder) {
+            let (input, encoder, deps, dofs_at) = match (v.input, &v.encoder) {
                 (Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals, _) => (
                     v.input.name(),
                     serde_json::Value::Null,
                     super::compress::renders(ctx, f, v.augmentation, n as u64),
+                    None,
                 ),
                 (Input::Embeddings | Input::EstimatedState, Some(name)) => {
                     let Some(e) = encoders.iter().find(|e| &e.name == name) else {
@@ -300,7 +301,10 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                             super::compress::shard_index(&ctx.params(j)) >= own as u64
                         });
                     }
-                    (v.input.name(), e.params(), deps)
+                    let dofs_at = (v.input == Input::EstimatedState)
+                        .then(|| estimated_dofs_at(e))
+                        .flatten();
+                    (v.input.name(), e.params(), deps, dofs_at)
                 }
                 (Input::Embeddings | Input::EstimatedState, None) => continue,
             };
@@ -309,12 +313,7 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 "augmentation": v.augmentation, "episodes": t.episodes, "seed": t.seed, "bc": bc,
             });
             if v.input == Input::EstimatedState {
-                let at = v
-                    .encoder
-                    .as_ref()
-                    .and_then(|name| encoders.iter().find(|e| &e.name == name))
-                    .and_then(estimated_dofs_at);
-                params["dofs_at"] = json!(at);
+                params["dofs_at"] = json!(dofs_at);
             }
             ctx.add_job(stage, TRAIN_BC, params.to_string(), deps, attempts, None);
         }
