@@ -12,4 +12,6 @@ if ! command -v moto_server >/dev/null 2>&1; then
   PATH="$(python3 -c 'import sysconfig; print(sysconfig.get_path("scripts"))'):$PATH"
   export PATH
 fi
+# every campaign file the repository ships parses and passes the coordinator's validation
+find deploy/campaigns -name '*.toml' -print0 | sort -z | xargs -0 -n 1 target/release/coordinator validate >/dev/null
 cargo test --release --workspace
