@@ -584,11 +584,14 @@ impl Scheduler {
             global.push(ix);
             let job = &mut self.jobs[ix as usize];
             job.memberships.push((c, pj.stage));
-            let (bucket, terminal) = (job.state.bucket(), job.state.is_terminal());
+            let (bucket, terminal, busy_s) =
+                (job.state.bucket(), job.state.is_terminal(), job.busy_s);
             let camp = &mut self.campaigns[c as usize];
             let seq = camp.jobs.len() as i64;
             camp.jobs.push(ix);
             camp.counts[pj.stage as usize][bucket as usize] += 1;
+            // work it reuses counts as a restart's restore counts it (every member job's slot time)
+            camp.busy_s[pj.stage as usize] += busy_s;
             camp.open += u64::from(!terminal);
             self.out.push(Write::CampaignJob {
                 campaign_id: plan.campaign_id.clone(),

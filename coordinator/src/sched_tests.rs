@@ -309,7 +309,11 @@ fn resubmission_is_a_noop_and_bigger_campaigns_reuse_work() {
     let r = submit(&mut s, TWO, t0);
     let w = worker(&mut s, t0);
     for g in s.lease(w, 2, t0) {
-        s.complete(w, done(&g.job_id, 1, serde_json::json!({})), t0);
+        let report = CompletionReport {
+            busy_s: 5.0,
+            ..done(&g.job_id, 1, serde_json::json!({}))
+        };
+        s.complete(w, report, t0);
     }
     let again = submit(&mut s, TWO, t0);
     assert!(!again.created);
@@ -326,6 +330,10 @@ fn resubmission_is_a_noop_and_bigger_campaigns_reuse_work() {
         s.campaigns[c2].counts[0][crate::job::Bucket::Accepted as usize],
         2,
         "finished work counts at once"
+    );
+    assert_eq!(
+        s.campaigns[c2].busy_s[0], 10.0,
+        "and so does the slot time it took, as a restore counts it"
     );
 }
 
