@@ -1,6 +1,6 @@
 //! The task catalogue both planes agree on: the 18 task names in their canonical order, the layout seed ranges, the
-//! context size, the episode horizon and the names of the object DoFs. `cacti-sim` owns the tasks themselves (and tests that it agrees with this);
-//! the coordinator plans from here without linking the simulator.
+//! context size, the episode horizon and the names of the object DoFs. `cacti-sim` owns the tasks themselves (and
+//! tests that it agrees with this); the coordinator plans from here without linking the simulator.
 
 use std::ops::Range;
 
