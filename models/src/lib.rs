@@ -32,6 +32,7 @@ pub mod bcnet;
 pub mod bench;
 pub mod cg;
 pub mod config;
+pub mod cores;
 pub mod encoder;
 pub mod error;
 pub mod estimate;

@@ -647,6 +647,51 @@ fn moco_steps_lower_the_loss() {
     );
 }
 
+/// Every step of a training goes through the `Cores` it is given, and a `Cores` that runs the steps where they
+/// are called trains exactly what `train_moco` does.
+#[test]
+fn moco_runs_each_step_on_the_cores_it_is_given() {
+    struct Counting(std::sync::atomic::AtomicUsize);
+    impl cacti_models::cores::Cores for Counting {
+        fn run(&self, step: &mut (dyn FnMut() + Send)) {
+            self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            step()
+        }
+    }
+    let frames: FrameSet = photo_frames(32, 40, 7).unwrap();
+    let cfg = MocoConfig {
+        queue: 64,
+        batch: 16,
+        epochs: 2,
+        input: 32,
+        shuffle_bn_groups: 2,
+        ..MocoConfig::default()
+    };
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let counting = Counting(Default::default());
+    let lent = one
+        .install(|| {
+            cacti_models::encoder::train_moco_on(
+                Arch::Small,
+                &cfg,
+                &frames,
+                5,
+                &counting,
+                &mut |_| true,
+            )
+        })
+        .unwrap();
+    let plain = one
+        .install(|| train_moco(Arch::Small, &cfg, &frames, 5, &mut |_| true))
+        .unwrap();
+    assert_eq!(counting.0.into_inner(), plain.steps);
+    assert_eq!(lent.epoch_losses, plain.epoch_losses);
+    assert_eq!(lent.encoder.weights_hash(), plain.encoder.weights_hash());
+}
+
 /// At the campaign's frame sizes and batch sizes (the embed job's groups of 64, the eval job's one frame per episode
 /// and camera), a frame's embedding does not depend on the frames embedded with it, in any rayon pool size.
 #[test]

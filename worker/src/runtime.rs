@@ -78,6 +78,8 @@ struct Shared {
     summary: Mutex<Summary>,
     /// Moving average of job run time in microseconds (0 until a job finished).
     job_us: std::sync::atomic::AtomicU64,
+    /// Slots running a job now: a training borrows the idle ones' cores.
+    slot_use: jobs::SlotUse,
 }
 
 fn is_transient(s: &tonic::Status) -> bool {
@@ -227,7 +229,14 @@ pub async fn run(
         .max_decoding_message_size(cacti_proto::MAX_MESSAGE_BYTES)
         .max_encoding_message_size(cacti_proto::MAX_MESSAGE_BYTES);
     let artifacts = Artifacts::new(cfg.cache_dir.clone())?;
+    let slot_use = jobs::SlotUse::new(
+        cfg.slots as usize,
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1),
+    );
     let shared = Arc::new(Shared {
+        slot_use,
         cfg,
         client,
         worker_id: Mutex::new(String::new()),
@@ -574,6 +583,7 @@ async fn execute_loop(
                     params: &params,
                     inputs: &inputs,
                     threads: 1,
+                    slots: None,
                 };
                 let outcome = jobs::run(&lease.kind, &input, &ctx);
                 let f = Finished {
@@ -630,6 +640,7 @@ fn slot_loop(
         let Some(ctx) = start_running(shared, &job.token) else {
             continue;
         };
+        let hold = shared.slot_use.hold();
         let start = Instant::now();
         let input = JobInput {
             job_id: &job.token.job_id,
@@ -637,6 +648,7 @@ fn slot_loop(
             params: &job.params,
             inputs: &job.inputs,
             threads: threads_per_slot(shared.cfg.slots),
+            slots: Some(&shared.slot_use),
         };
         let _log = crate::joblog::enter(ctx.log_handle());
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -653,6 +665,7 @@ fn slot_loop(
             )))
         });
         let busy = start.elapsed().as_secs_f64();
+        drop(hold);
         let _ = done.send(Finished {
             lease: job.lease,
             token: job.token,

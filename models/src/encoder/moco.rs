@@ -7,6 +7,7 @@
 use super::arch::{ConvDesc, Pool, Topology, Unit};
 use super::augment::{AugParams, augment};
 use super::{Arch, Encoder};
+use crate::cores::{Cores, InPlace};
 use crate::error::ModelError;
 use crate::rng::{Rng, mix};
 use candle_core::{DType, Device, Tensor, Var};
@@ -320,7 +321,19 @@ pub fn train_moco(
     seed: u64,
     progress: &mut dyn FnMut(&MocoProgress) -> bool,
 ) -> Result<MocoResult, ModelError> {
-    match train(arch, cfg, frames, seed, progress) {
+    train_moco_on(arch, cfg, frames, seed, &InPlace, progress)
+}
+
+/// [`train_moco`] with every step run by `cores` (which may move it between thread pools from step to step).
+pub fn train_moco_on(
+    arch: Arch,
+    cfg: &MocoConfig,
+    frames: &FrameSet,
+    seed: u64,
+    cores: &dyn Cores,
+    progress: &mut dyn FnMut(&MocoProgress) -> bool,
+) -> Result<MocoResult, ModelError> {
+    match train(arch, cfg, frames, seed, cores, progress) {
         Ok(r) => Ok(r),
         Err(TrainErr::Model(e)) => Err(e),
         Err(TrainErr::Candle(e)) => Err(ModelError::Train(format!("moco (candle): {e}"))),
@@ -332,6 +345,7 @@ fn train(
     cfg: &MocoConfig,
     frames: &FrameSet,
     seed: u64,
+    cores: &dyn Cores,
     progress: &mut dyn FnMut(&MocoProgress) -> bool,
 ) -> Result<MocoResult, TrainErr> {
     cfg.validate()
@@ -466,123 +480,131 @@ fn train(
         }
         let mut esum = 0.0f64;
         for s in 0..per_epoch {
-            let idx = &order[s * b..((s + 1) * b).min(order.len())];
-            // the key batch is written shuffled: sample i's key view sits at slot pos[i]
-            let mut pos: Vec<u32> = (0..b as u32).collect();
-            let mut prng = Rng::new(mix(&[seed, step as u64, 0x5_4ff1e]));
-            for i in (1..b).rev() {
-                let j = (prng.next_u64() % (i as u64 + 1)) as usize;
-                pos.swap(i, j);
-            }
-            // with twins, a coin per sample says which look is the query's (the key gets the other)
-            let swap = |i: usize| mix(&[seed, step as u64, i as u64, 0x7a1]) & 1 == 1;
-            let pick = |i: usize, key: bool| -> &[u8] {
-                let k = idx[i];
-                if frames.twins.is_empty() || key == swap(i) {
-                    &frames.images[k * fb..(k + 1) * fb]
-                } else {
-                    &frames.twins[k * fb..(k + 1) * fb]
+            // one step on the threads `cores` picks for it: the state it mutates is borrowed, nothing is copied
+            let mut one = || -> Result<f64, TrainErr> {
+                let idx = &order[s * b..((s + 1) * b).min(order.len())];
+                // the key batch is written shuffled: sample i's key view sits at slot pos[i]
+                let mut pos: Vec<u32> = (0..b as u32).collect();
+                let mut prng = Rng::new(mix(&[seed, step as u64, 0x5_4ff1e]));
+                for i in (1..b).rev() {
+                    let j = (prng.next_u64() % (i as u64 + 1)) as usize;
+                    pos.swap(i, j);
                 }
-            };
-            // one augmented view of sample i: the query's (key = false) or the key's, each from its own stream
-            let view_of = |i: usize, key: bool, out: &mut [f32]| {
-                let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, key as u64]));
-                augment(
-                    pick(i, key),
-                    frames.h,
-                    frames.w,
-                    &aug,
-                    &mut rng,
-                    out,
-                    &mut Vec::new(),
-                );
-            };
-            xq.par_chunks_mut(view)
-                .enumerate()
-                .for_each(|(i, out)| view_of(i, false, out));
-            let mut inv = vec![0usize; b];
-            for (i, &p) in pos.iter().enumerate() {
-                inv[p as usize] = i;
-            }
-            if !supervised {
-                xk.par_chunks_mut(view)
+                // with twins, a coin per sample says which look is the query's (the key gets the other)
+                let swap = |i: usize| mix(&[seed, step as u64, i as u64, 0x7a1]) & 1 == 1;
+                let pick = |i: usize, key: bool| -> &[u8] {
+                    let k = idx[i];
+                    if frames.twins.is_empty() || key == swap(i) {
+                        &frames.images[k * fb..(k + 1) * fb]
+                    } else {
+                        &frames.twins[k * fb..(k + 1) * fb]
+                    }
+                };
+                // one augmented view of sample i: the query's (key = false) or the key's, each from its own stream
+                let view_of = |i: usize, key: bool, out: &mut [f32]| {
+                    let mut rng = Rng::new(mix(&[seed, step as u64, i as u64, key as u64]));
+                    augment(
+                        pick(i, key),
+                        frames.h,
+                        frames.w,
+                        &aug,
+                        &mut rng,
+                        out,
+                        &mut Vec::new(),
+                    );
+                };
+                xq.par_chunks_mut(view)
                     .enumerate()
-                    .for_each(|(slot, out)| view_of(inv[slot], true, out));
-            }
-            let tq = Tensor::from_slice(&xq, (b, 3, r, r), &dev)?;
-            let tk = Tensor::from_slice(&xk, (b, 3, r, r), &dev)?;
-            let qp: Vec<Tensor> = qvars
-                .iter()
-                .map(|v| {
-                    v.as_ref()
-                        .map_or_else(|| empty.clone(), |v| v.as_tensor().clone())
-                })
-                .collect();
-            let mut stats = Vec::new();
-            let fq = backbone(&topo, &qp[..ns], &tq, groups, &mut stats)?;
-            // the loss: regression on the targets (supervised), or InfoNCE against the key encoder and the queue
-            let (loss, kz) = if supervised {
-                let mut tb = Vec::with_capacity(b * pd);
-                for &i in idx {
-                    tb.extend_from_slice(&targets[i * pd..(i + 1) * pd]);
+                    .for_each(|(i, out)| view_of(i, false, out));
+                let mut inv = vec![0usize; b];
+                for (i, &p) in pos.iter().enumerate() {
+                    inv[p as usize] = i;
                 }
-                let tt = Tensor::from_slice(&tb, (b, pd), &dev)?;
-                let pred = head_raw(&qp[ns..], &fq)?;
-                let se = (pred - tt)?.sqr()?.broadcast_mul(&target_w)?;
-                ((se.sum_all()? / (b as f64 * w_sum))?, None)
-            } else {
-                let q = head(&qp[ns..], &fq)?;
-                let mut kstats = Vec::new();
-                let fk = backbone(&topo, &key[..ns], &tk, groups, &mut kstats)?;
-                let kz = head(&key[ns..], &fk)?;
-                let pos_t = Tensor::from_slice(&pos, b, &dev)?;
-                let kz = kz.index_select(&pos_t, 0)?.detach();
-                let queue_t = Tensor::from_slice(&queue, (k, pd), &dev)?;
-                let lpos = (&q * &kz)?.sum_keepdim(1)?;
-                let lneg = q.matmul(&queue_t.t()?)?;
-                let logits = (Tensor::cat(&[lpos, lneg], 1)? * (1.0 / cfg.temperature))?;
-                let ls = candle_nn::ops::log_softmax(&logits, 1)?;
-                (ls.narrow(1, 0, 1)?.mean_all()?.neg()?, Some(kz))
-            };
-            let lv = loss.to_scalar::<f32>()? as f64;
-            if !lv.is_finite() {
-                let what = if supervised {
-                    "supervised encoder loss"
-                } else {
-                    "moco loss"
-                };
-                return Err(ModelError::NonFinite(what).into());
-            }
-            let grads = loss.backward()?;
-            let lr =
-                cfg.lr * 0.5 * (1.0 + (std::f64::consts::PI * step as f64 / total as f64).cos());
-            for (i, v) in qvars.iter().enumerate() {
-                let Some(v) = v else { continue };
-                let w = v.as_tensor().detach();
-                let g = match grads.get(v.as_tensor()) {
-                    Some(g) => g.detach(),
-                    None => continue,
-                };
-                let dlt = (g + (&w * cfg.weight_decay)?)?;
-                let buf = match &mom[i] {
-                    Some(m) => ((m * cfg.sgd_momentum)? + dlt)?,
-                    None => dlt,
-                };
-                let nw = (&w - (&buf * lr)?)?;
-                v.set(&nw)?;
-                mom[i] = Some(buf);
                 if !supervised {
-                    // key = m key + (1 - m) query
-                    key[i] = ((&key[i] * cfg.momentum)? + (&nw * (1.0 - cfg.momentum))?)?;
+                    xk.par_chunks_mut(view)
+                        .enumerate()
+                        .for_each(|(slot, out)| view_of(inv[slot], true, out));
                 }
-            }
-            update_running(&mut running, stats)?;
-            if let Some(kz) = kz {
-                for row in kz.to_vec2::<f32>()? {
-                    queue[qptr * pd..(qptr + 1) * pd].copy_from_slice(&row);
-                    qptr = (qptr + 1) % k;
+                let tq = Tensor::from_slice(&xq, (b, 3, r, r), &dev)?;
+                let tk = Tensor::from_slice(&xk, (b, 3, r, r), &dev)?;
+                let qp: Vec<Tensor> = qvars
+                    .iter()
+                    .map(|v| {
+                        v.as_ref()
+                            .map_or_else(|| empty.clone(), |v| v.as_tensor().clone())
+                    })
+                    .collect();
+                let mut stats = Vec::new();
+                let fq = backbone(&topo, &qp[..ns], &tq, groups, &mut stats)?;
+                // the loss: regression on the targets (supervised), or InfoNCE against the key encoder and the queue
+                let (loss, kz) = if supervised {
+                    let mut tb = Vec::with_capacity(b * pd);
+                    for &i in idx {
+                        tb.extend_from_slice(&targets[i * pd..(i + 1) * pd]);
+                    }
+                    let tt = Tensor::from_slice(&tb, (b, pd), &dev)?;
+                    let pred = head_raw(&qp[ns..], &fq)?;
+                    let se = (pred - tt)?.sqr()?.broadcast_mul(&target_w)?;
+                    ((se.sum_all()? / (b as f64 * w_sum))?, None)
+                } else {
+                    let q = head(&qp[ns..], &fq)?;
+                    let mut kstats = Vec::new();
+                    let fk = backbone(&topo, &key[..ns], &tk, groups, &mut kstats)?;
+                    let kz = head(&key[ns..], &fk)?;
+                    let pos_t = Tensor::from_slice(&pos, b, &dev)?;
+                    let kz = kz.index_select(&pos_t, 0)?.detach();
+                    let queue_t = Tensor::from_slice(&queue, (k, pd), &dev)?;
+                    let lpos = (&q * &kz)?.sum_keepdim(1)?;
+                    let lneg = q.matmul(&queue_t.t()?)?;
+                    let logits = (Tensor::cat(&[lpos, lneg], 1)? * (1.0 / cfg.temperature))?;
+                    let ls = candle_nn::ops::log_softmax(&logits, 1)?;
+                    (ls.narrow(1, 0, 1)?.mean_all()?.neg()?, Some(kz))
+                };
+                let lv = loss.to_scalar::<f32>()? as f64;
+                if !lv.is_finite() {
+                    let what = if supervised {
+                        "supervised encoder loss"
+                    } else {
+                        "moco loss"
+                    };
+                    return Err(ModelError::NonFinite(what).into());
                 }
-            }
+                let grads = loss.backward()?;
+                let lr = cfg.lr
+                    * 0.5
+                    * (1.0 + (std::f64::consts::PI * step as f64 / total as f64).cos());
+                for (i, v) in qvars.iter().enumerate() {
+                    let Some(v) = v else { continue };
+                    let w = v.as_tensor().detach();
+                    let g = match grads.get(v.as_tensor()) {
+                        Some(g) => g.detach(),
+                        None => continue,
+                    };
+                    let dlt = (g + (&w * cfg.weight_decay)?)?;
+                    let buf = match &mom[i] {
+                        Some(m) => ((m * cfg.sgd_momentum)? + dlt)?,
+                        None => dlt,
+                    };
+                    let nw = (&w - (&buf * lr)?)?;
+                    v.set(&nw)?;
+                    mom[i] = Some(buf);
+                    if !supervised {
+                        // key = m key + (1 - m) query
+                        key[i] = ((&key[i] * cfg.momentum)? + (&nw * (1.0 - cfg.momentum))?)?;
+                    }
+                }
+                update_running(&mut running, stats)?;
+                if let Some(kz) = kz {
+                    for row in kz.to_vec2::<f32>()? {
+                        queue[qptr * pd..(qptr + 1) * pd].copy_from_slice(&row);
+                        qptr = (qptr + 1) % k;
+                    }
+                }
+                Ok(lv)
+            };
+            let mut out = None;
+            cores.run(&mut || out = Some(one()));
+            let lv = out.expect("the step ran")?;
             esum += lv;
             since.0 += lv;
             since.1 += 1;

@@ -19,7 +19,7 @@ mod photos;
 
 pub use arch::{Arch, SMALL_CHANNELS};
 pub use infer::{MEAN, STD};
-pub use moco::{FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco};
+pub use moco::{FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco, train_moco_on};
 pub use photos::{PHOTOS_SOURCE, photo_frames};
 
 use crate::error::ModelError;

@@ -141,6 +141,7 @@ mod tests {
             params: &params,
             inputs: &[],
             threads: 1,
+            slots: None,
         };
         assert!(matches!(
             run(NOOP, &input, &JobCtx::default()),
@@ -153,6 +154,7 @@ mod tests {
             params: &params,
             inputs: &[],
             threads: 1,
+            slots: None,
         };
         let ctx = JobCtx::default();
         ctx.cancel();

@@ -6,7 +6,9 @@
 use super::support::{JobPool, format_err, inputs_named, model_err, parse_params, read};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
-use cacti_models::encoder::{Arch, FrameSet, MocoConfig, MocoProgress, photo_frames, train_moco};
+use cacti_models::encoder::{
+    Arch, FrameSet, MocoConfig, MocoProgress, photo_frames, train_moco_on,
+};
 use cacti_proto::formats::{self, Tensors};
 use cacti_proto::learn::StateTargets;
 use serde::Deserialize;
@@ -260,7 +262,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     p.moco
         .validate()
         .map_err(|(f, m)| JobError::Fatal(format!("moco `{f}`: {m}")))?;
-    let pool = JobPool::new(input, "moco")?;
+    let pool = JobPool::new(input, "moco")?.lend(input);
     let (frames, source) = match p.source {
         Source::Shards | Source::State => {
             let files = inputs_named(input.inputs, "shard");
@@ -295,7 +297,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         !ctx.is_cancelled()
     };
     let r = pool
-        .install(|| train_moco(p.arch, &p.moco, &frames, p.seed, &mut progress))
+        .install(|| train_moco_on(p.arch, &p.moco, &frames, p.seed, &pool, &mut progress))
         .map_err(model_err("moco"))?;
     let metrics = r
         .epoch_losses

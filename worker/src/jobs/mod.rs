@@ -24,6 +24,61 @@ pub struct JobInput<'a> {
     pub inputs: &'a [InputFile],
     /// Threads this job may use (the machine's cores shared among the worker's slots).
     pub threads: usize,
+    /// The worker's slots, when the job may borrow the cores of idle ones (`None`: it keeps to `threads`).
+    pub slots: Option<&'a SlotUse>,
+}
+
+/// How many of a worker's slots are running a job right now. A long training borrows the cores of the idle
+/// slots, step by step ([`support::JobPool`]), so a lone encoder training does not leave half the machine idle.
+#[derive(Debug)]
+pub struct SlotUse {
+    slots: usize,
+    cores: usize,
+    running: std::sync::atomic::AtomicUsize,
+}
+
+/// One running job's hold on a slot; dropping it frees the slot.
+pub struct SlotHold<'a>(&'a SlotUse);
+
+impl Drop for SlotHold<'_> {
+    fn drop(&mut self) {
+        self.0.running.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl SlotUse {
+    pub fn new(slots: usize, cores: usize) -> SlotUse {
+        SlotUse {
+            slots: slots.max(1),
+            cores: cores.max(1),
+            running: Default::default(),
+        }
+    }
+    /// Marks one more slot busy until the hold is dropped.
+    pub fn hold(&self) -> SlotHold<'_> {
+        self.running.fetch_add(1, Ordering::AcqRel);
+        SlotHold(self)
+    }
+    /// One slot's share of the cores (at least one thread).
+    pub fn per_slot(&self) -> usize {
+        (self.cores / self.slots).max(1)
+    }
+    /// How many slots' worth of threads a running job may use now: its own and every idle one's (1..=slots).
+    pub fn shares_now(&self) -> usize {
+        let running = self.running.load(Ordering::Acquire).max(1);
+        1 + self.slots.saturating_sub(running)
+    }
+    /// The threads of `shares` slots' worth: all the cores when it is every slot.
+    pub fn threads_for(&self, shares: usize) -> usize {
+        if shares >= self.slots {
+            self.cores.max(self.per_slot())
+        } else {
+            self.per_slot() * shares.max(1)
+        }
+    }
+    pub fn slots(&self) -> usize {
+        self.slots
+    }
 }
 
 /// What a successful job returns; the runtime uploads the artifacts.

@@ -1,43 +1,104 @@
 //! What the stage 3-5 job kinds share: their thread pool and its core-seconds, the encoder a job names
 //! (random, trained in the campaign, or pretrained at a URL), reading input files, and error mapping.
 
-use super::JobInput;
+use super::{JobInput, SlotUse};
 use crate::artifacts::InputFile;
 use crate::error::JobError;
 use cacti_models::ModelError;
+use cacti_models::cores::Cores;
 use cacti_models::encoder::{Arch, Encoder};
 use serde::{Deserialize, Serialize};
 
-/// A job's own thread pool; `core_seconds` is the CPU time of its threads and of the calling one.
-pub struct JobPool {
+/// A job's own thread pool; `core_seconds` is the CPU time of its threads and of the calling one. A training
+/// that runs its steps through it as [`Cores`] (`lend`) gets, step by step, the cores of the worker's idle slots
+/// as well: a wider pool, built the first time it is needed, while the other slots are idle, and its own one
+/// again the moment another job starts (within one step).
+pub struct JobPool<'a> {
     pool: rayon::ThreadPool,
+    /// `wider[k - 2]`: the pool of k slots' worth of threads (k = 2..=slots).
+    wider: Vec<std::sync::OnceLock<Option<rayon::ThreadPool>>>,
+    slots: Option<&'a SlotUse>,
+    name: &'static str,
     caller_start: f64,
 }
 
-impl JobPool {
-    pub fn new(input: &JobInput, name: &'static str) -> Result<JobPool, JobError> {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(input.threads.max(1))
-            .thread_name(move |i| format!("{name}-{i}"))
-            .build()
-            .map_err(|e| {
-                JobError::Retryable(format!("cannot start {} threads: {e}", input.threads))
-            })?;
+fn build_pool(
+    threads: usize,
+    name: &'static str,
+) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .thread_name(move |i| format!("{name}-{i}"))
+        .build()
+}
+
+impl<'a> JobPool<'a> {
+    pub fn new(input: &JobInput<'a>, name: &'static str) -> Result<JobPool<'a>, JobError> {
+        let pool = build_pool(input.threads, name).map_err(|e| {
+            JobError::Retryable(format!("cannot start {} threads: {e}", input.threads))
+        })?;
         Ok(JobPool {
             pool,
+            wider: Vec::new(),
+            slots: None,
+            name,
             caller_start: cacti_models::expert::thread_cpu_seconds(),
         })
+    }
+    /// This pool, lending its job the cores of idle slots when it runs a training's steps (`Cores`).
+    pub fn lend(mut self, input: &JobInput<'a>) -> JobPool<'a> {
+        if let Some(s) = input.slots {
+            self.wider = (2..=s.slots()).map(|_| Default::default()).collect();
+            self.slots = Some(s);
+        }
+        self
     }
     pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
         self.pool.install(f)
     }
+    /// The pool a step runs on now: the widest the idle slots allow (one that cannot be started is skipped).
+    fn now(&self) -> &rayon::ThreadPool {
+        let Some(s) = self.slots else {
+            return &self.pool;
+        };
+        let shares = s.shares_now().min(self.wider.len() + 1);
+        if shares < 2 {
+            return &self.pool;
+        }
+        let built = self.wider[shares - 2].get_or_init(|| {
+            let threads = s.threads_for(shares);
+            match build_pool(threads, self.name) {
+                Ok(p) => {
+                    tracing::debug!(threads, pool = self.name, "borrowing idle slots' cores");
+                    Some(p)
+                }
+                Err(e) => {
+                    tracing::warn!(threads, error = %e, "cannot start a wider pool; keeping the slot's");
+                    None
+                }
+            }
+        });
+        built.as_ref().unwrap_or(&self.pool)
+    }
     pub fn core_seconds(&self) -> f64 {
-        let threads: f64 = self
-            .pool
-            .broadcast(|_| cacti_models::expert::thread_cpu_seconds())
+        let of = |p: &rayon::ThreadPool| -> f64 {
+            p.broadcast(|_| cacti_models::expert::thread_cpu_seconds())
+                .iter()
+                .sum()
+        };
+        let wider: f64 = self
+            .wider
             .iter()
+            .filter_map(|w| w.get().and_then(|p| p.as_ref()))
+            .map(of)
             .sum();
-        threads + cacti_models::expert::thread_cpu_seconds() - self.caller_start
+        of(&self.pool) + wider + cacti_models::expert::thread_cpu_seconds() - self.caller_start
+    }
+}
+
+impl Cores for JobPool<'_> {
+    fn run(&self, step: &mut (dyn FnMut() + Send)) {
+        self.now().install(step)
     }
 }
 
@@ -166,4 +227,72 @@ pub fn parse_params<T: serde::de::DeserializeOwned>(
 ) -> Result<T, JobError> {
     serde_json::from_value(input.params.clone())
         .map_err(|e| JobError::Fatal(format!("bad {kind} parameters: {e}")))
+}
+
+#[cfg(test)]
+mod lend_tests {
+    use super::*;
+
+    fn input<'a>(slots: Option<&'a SlotUse>, params: &'a serde_json::Value) -> JobInput<'a> {
+        JobInput {
+            job_id: "j",
+            attempt: 1,
+            params,
+            inputs: &[],
+            threads: 1,
+            slots,
+        }
+    }
+
+    /// The threads a step sees: every core while the other slots are idle, its slot's share once they run jobs,
+    /// and its slot's share always for a pool that does not lend.
+    #[test]
+    fn a_step_borrows_the_idle_slots_cores_and_gives_them_back() {
+        let use_ = SlotUse::new(2, 4);
+        let params = serde_json::Value::Null;
+        let threads = |p: &JobPool| {
+            let mut seen = 0;
+            p.run(&mut || seen = rayon::current_num_threads());
+            seen
+        };
+        let lent = JobPool::new(&input(Some(&use_), &params), "t")
+            .unwrap()
+            .lend(&input(Some(&use_), &params));
+        let _mine = use_.hold();
+        assert_eq!(threads(&lent), 4, "alone: all four cores");
+        {
+            let _other = use_.hold();
+            assert_eq!(threads(&lent), 1, "both slots busy: its own share");
+        }
+        assert_eq!(threads(&lent), 4, "the other job ended");
+        let kept = JobPool::new(&input(Some(&use_), &params), "t").unwrap();
+        assert_eq!(
+            threads(&kept),
+            1,
+            "a pool that does not lend keeps to its share"
+        );
+        assert!(lent.core_seconds() >= 0.0);
+    }
+
+    #[test]
+    fn shares_count_the_idle_slots() {
+        let s = SlotUse::new(4, 16);
+        assert_eq!(s.per_slot(), 4);
+        assert_eq!(
+            s.shares_now(),
+            4,
+            "nothing running counts as the asking job alone"
+        );
+        let _a = s.hold();
+        let _b = s.hold();
+        assert_eq!(s.shares_now(), 3);
+        assert_eq!(s.threads_for(3), 12);
+        assert_eq!(s.threads_for(4), 16);
+        assert_eq!(SlotUse::new(3, 2).threads_for(3), 2);
+        assert_eq!(
+            SlotUse::new(3, 2).threads_for(2),
+            2,
+            "at least a thread per share"
+        );
+    }
 }

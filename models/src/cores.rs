@@ -1,0 +1,18 @@
+//! Where a long training runs its steps. A training hands each step to a [`Cores`], which picks the threads it
+//! runs on; the worker lends a job the cores of its idle slots this way, step by step, so a lone encoder
+//! training uses the whole machine and shrinks back to its slot's share the moment another job starts.
+
+/// Runs one step of a training on threads of its choosing (a rayon pool it installs), or on the caller's.
+pub trait Cores: Sync {
+    fn run(&self, step: &mut (dyn FnMut() + Send));
+}
+
+/// Runs every step on the calling thread (and whatever rayon pool the caller is in).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct InPlace;
+
+impl Cores for InPlace {
+    fn run(&self, step: &mut (dyn FnMut() + Send)) {
+        step()
+    }
+}
