@@ -11,6 +11,7 @@
 //! shuffled windows of shards beyond that, so memory stays bounded whatever the campaign's size.
 //! Feature normalisation (per-dimension mean and std of the training rows) is part of the policy.
 
+use crate::cores::{Cores, InPlace};
 use crate::error::ModelError;
 use crate::rng::{Rng, mix};
 use candle_core::{D, DType, Device, Tensor, Var};
@@ -487,6 +488,22 @@ pub fn train_bc(
     meta: BTreeMap<String, String>,
     progress: &mut dyn FnMut(&BcProgress) -> bool,
 ) -> Result<BcResult, ModelError> {
+    train_bc_on(cfg, in_dim, act_dim, src, seed, meta, &InPlace, progress)
+}
+
+/// [`train_bc`] with every minibatch's forward, backward and update run by `cores` (which may move it between
+/// thread pools from step to step); the rows are gathered on the calling thread.
+#[allow(clippy::too_many_arguments)]
+pub fn train_bc_on(
+    cfg: &BcConfig,
+    in_dim: usize,
+    act_dim: usize,
+    src: &dyn RowSource,
+    seed: u64,
+    meta: BTreeMap<String, String>,
+    cores: &dyn Cores,
+    progress: &mut dyn FnMut(&BcProgress) -> bool,
+) -> Result<BcResult, ModelError> {
     cfg.validate()
         .map_err(|(f, m)| ModelError::Train(format!("bc config `{f}`: {m}")))?;
     let dev = Device::Cpu;
@@ -646,26 +663,33 @@ pub fn train_bc(
                 }
                 let n = chunk.len();
                 opt.set_learning_rate(cfg.lr_at(step, total_steps));
-                let xt = Tensor::from_slice(&bx, (n, in_dim), &dev).map_err(terr)?;
-                let yt = Tensor::from_slice(&by, (n, act_dim), &dev).map_err(terr)?;
-                let lt = layers_t(&layers_v);
-                let (mse, loss) = (|| -> candle_core::Result<(f32, Tensor)> {
-                    let mean = forward(&lt, &xt)?;
-                    let err = (&mean - &yt)?;
-                    let mse = err.sqr()?.mean_all()?;
-                    // sigma's likelihood of the (detached) residual: 0.5 r^2 e^{-2 ls} + ls
-                    let r2 = err.detach().sqr()?;
-                    let ls = log_sigma.as_tensor();
-                    let inv = ls.affine(-2.0, 0.0)?.exp()?;
-                    let nll = (r2.broadcast_mul(&inv)?.affine(0.5, 0.0)?.broadcast_add(ls))?
-                        .mean_all()?;
-                    Ok((mse.to_scalar::<f32>()?, (mse + nll)?))
-                })()
-                .map_err(terr)?;
-                if !mse.is_finite() {
-                    return Err(ModelError::NonFinite("BC training loss"));
-                }
-                opt.backward_step(&loss).map_err(terr)?;
+                // the step on the threads `cores` picks for it
+                let mut one = || -> Result<f32, ModelError> {
+                    let xt = Tensor::from_slice(&bx, (n, in_dim), &dev).map_err(terr)?;
+                    let yt = Tensor::from_slice(&by, (n, act_dim), &dev).map_err(terr)?;
+                    let lt = layers_t(&layers_v);
+                    let (mse, loss) = (|| -> candle_core::Result<(f32, Tensor)> {
+                        let mean = forward(&lt, &xt)?;
+                        let err = (&mean - &yt)?;
+                        let mse = err.sqr()?.mean_all()?;
+                        // sigma's likelihood of the (detached) residual: 0.5 r^2 e^{-2 ls} + ls
+                        let r2 = err.detach().sqr()?;
+                        let ls = log_sigma.as_tensor();
+                        let inv = ls.affine(-2.0, 0.0)?.exp()?;
+                        let nll = (r2.broadcast_mul(&inv)?.affine(0.5, 0.0)?.broadcast_add(ls))?
+                            .mean_all()?;
+                        Ok((mse.to_scalar::<f32>()?, (mse + nll)?))
+                    })()
+                    .map_err(terr)?;
+                    if !mse.is_finite() {
+                        return Err(ModelError::NonFinite("BC training loss"));
+                    }
+                    opt.backward_step(&loss).map_err(terr)?;
+                    Ok(mse)
+                };
+                let mut out = None;
+                cores.run(&mut || out = Some(one()));
+                let mse = out.expect("the step ran")?;
                 loss_sum += mse as f64 * n as f64;
                 loss_n += n;
                 step += 1;
@@ -870,6 +894,29 @@ mod tests {
             val_fraction: 0.2,
             ..BcConfig::default()
         }
+    }
+
+    /// Every minibatch goes through the `Cores` it is given, and one that runs them where they are called trains
+    /// exactly what `train_bc` does.
+    #[test]
+    fn each_minibatch_runs_on_the_cores_it_is_given() {
+        struct Counting(std::sync::atomic::AtomicUsize);
+        impl Cores for Counting {
+            fn run(&self, step: &mut (dyn FnMut() + Send)) {
+                self.0.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                step()
+            }
+        }
+        let src = synthetic();
+        let c = BcConfig { epochs: 3, ..cfg() };
+        let counting = Counting(Default::default());
+        let (m, none) = (BTreeMap::new(), &mut |_: &BcProgress| true);
+        let lent = train_bc_on(&c, IN, ACT, &src, 1, m.clone(), &counting, none).unwrap();
+        let plain = train_bc(&c, IN, ACT, &src, 1, m, &mut |_| true).unwrap();
+        let per_epoch = lent.train_rows.div_ceil(c.batch);
+        assert!(counting.0.into_inner() >= 3 * per_epoch);
+        assert_eq!(lent.train_curve, plain.train_curve);
+        assert_eq!(lent.val_curve, plain.val_curve);
     }
 
     #[test]

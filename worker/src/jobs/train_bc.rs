@@ -9,7 +9,7 @@ use super::{JobCtx, JobInput, JobOutput};
 use crate::artifacts::InputFile;
 use crate::error::JobError;
 use cacti_models::ModelError;
-use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc};
+use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc_on};
 use cacti_models::estimate::{CalibrationFit, DofCalibration};
 use cacti_proto::formats::{self, Tensors};
 use serde::Deserialize;
@@ -282,7 +282,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     if let Some(h) = &weights_sha {
         meta.insert("encoder_weights_sha256".into(), h.clone());
     }
-    let pool = JobPool::new(input, "bc")?;
+    let pool = JobPool::new(input, "bc")?.lend(input);
     let mut progress = |b: &BcProgress| {
         let msg = format!(
             "epoch {}/{} train {:.5} val {:.5} ({:.0} rows/s)",
@@ -301,13 +301,14 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     };
     let r = pool
         .install(|| {
-            train_bc(
+            train_bc_on(
                 &p.bc,
                 features.in_dim(),
                 act_dim,
                 &src,
                 p.seed,
                 meta,
+                &pool,
                 &mut progress,
             )
         })
