@@ -1086,20 +1086,27 @@ mod speed {
         }
     }
 
-    /// Rows per second of BC training at the Sim-10 visual shape (2 x 256 + 43 + 18 inputs), one thread per
-    /// batch size: `RAYON_NUM_THREADS=1 cargo test --release -p cacti-models --lib bcnet::speed -- --ignored --nocapture`
+    /// Rows per second of BC training at the Sim-10 visual shape (2 x 256 + 43 + 18 inputs) per width and batch
+    /// size, in as many threads as rayon is given (a lone `train_bc` job borrows the idle slots' cores):
+    /// `RAYON_NUM_THREADS=1 cargo test --release -p cacti-models --lib bcnet::speed -- --ignored --nocapture`
     #[test]
     #[ignore]
     fn rows_per_second() {
-        for batch in [256, 1024] {
-            let cfg = BcConfig {
-                hidden: vec![256, 256],
-                epochs: 2,
-                batch,
-                ..BcConfig::default()
-            };
-            let r = train_bc(&cfg, 573, 9, &Wide(573), 0, BTreeMap::new(), &mut |_| true).unwrap();
-            println!("batch {batch}: {:.0} rows/s", r.rows_per_s);
+        for width in [256, 512, 1024] {
+            for batch in [256, 1024] {
+                let cfg = BcConfig {
+                    hidden: vec![width, width],
+                    epochs: 2,
+                    batch,
+                    ..BcConfig::default()
+                };
+                let r =
+                    train_bc(&cfg, 573, 9, &Wide(573), 0, BTreeMap::new(), &mut |_| true).unwrap();
+                println!(
+                    "MLP {width}-{width}, batch {batch}: {:.0} rows/s",
+                    r.rows_per_s
+                );
+            }
         }
     }
 }
