@@ -687,9 +687,7 @@ pub fn train_bc_on(
                     opt.backward_step(&loss).map_err(terr)?;
                     Ok(mse)
                 };
-                let mut out = None;
-                cores.run(&mut || out = Some(one()));
-                let mse = out.expect("the step ran")?;
+                let mse = crate::cores::step(cores, &mut one)?;
                 loss_sum += mse as f64 * n as f64;
                 loss_n += n;
                 step += 1;

@@ -16,3 +16,10 @@ impl Cores for InPlace {
         step()
     }
 }
+
+/// Runs `f` as one step on `cores` and returns what it returned.
+pub fn step<R: Send>(cores: &dyn Cores, mut f: impl FnMut() -> R + Send) -> R {
+    let mut out = None;
+    cores.run(&mut || out = Some(f()));
+    out.expect("a Cores runs the step it is given")
+}

@@ -173,14 +173,6 @@ impl Shared {
     }
 }
 
-/// The machine's cores shared among the slots (at least one each).
-fn threads_per_slot(slots: u32) -> usize {
-    let cores = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
-    (cores / slots.max(1) as usize).max(1)
-}
-
 /// Sets the calling thread's nice value (Linux: setpriority on the thread id is per thread).
 fn set_thread_nice(nice: i32) {
     // SAFETY: plain syscalls on the calling thread; failure only leaves the priority unchanged.
@@ -647,7 +639,7 @@ fn slot_loop(
             attempt: job.token.attempt,
             params: &job.params,
             inputs: &job.inputs,
-            threads: threads_per_slot(shared.cfg.slots),
+            threads: shared.slot_use.per_slot(),
             slots: Some(&shared.slot_use),
         };
         let _log = crate::joblog::enter(ctx.log_handle());

@@ -602,9 +602,7 @@ fn train(
                 }
                 Ok(lv)
             };
-            let mut out = None;
-            cores.run(&mut || out = Some(one()));
-            let lv = out.expect("the step ran")?;
+            let lv = crate::cores::step(cores, &mut one)?;
             esum += lv;
             since.0 += lv;
             since.1 += 1;
