@@ -17,18 +17,31 @@ pub struct DofCalibration {
     pub dim: usize,
     /// Offset of the 15 object DoFs in each camera's estimate.
     pub dofs_at: usize,
+    /// Per DoF, the weight of each camera's estimate (DoF-major: `cameras` values per DoF), so a camera that sees
+    /// a joint well outweighs one that hardly sees it. Policies trained before 2026-12-20 hold one slope per DoF,
+    /// applied to the cameras' mean: [`DofCalibration::from_meta`] reads them as equal weights.
     pub slope: Vec<f64>,
     pub intercept: Vec<f64>,
 }
 
-/// Sums of a least-squares fit per DoF: true value on the cameras' mean estimate.
+/// Sums of a least-squares fit per DoF: true value on the cameras' estimates (one regressor per camera).
 #[derive(Clone, Debug)]
 pub struct CalibrationFit {
     cameras: usize,
     dim: usize,
     dofs_at: usize,
     n: f64,
-    sums: Vec<[f64; 5]>, // x, y, xx, xy, yy
+    /// Per DoF: sum x (cameras), sum y, sum x x^T (cameras^2), sum x y (cameras), sum y^2.
+    sums: Vec<DofSums>,
+}
+
+#[derive(Clone, Debug)]
+struct DofSums {
+    x: Vec<f64>,
+    y: f64,
+    xx: Vec<f64>,
+    xy: Vec<f64>,
+    yy: f64,
 }
 
 impl CalibrationFit {
@@ -40,12 +53,19 @@ impl CalibrationFit {
                  state estimate (`head_output = true`)"
             )));
         }
+        let zero = DofSums {
+            x: vec![0.0; cameras],
+            y: 0.0,
+            xx: vec![0.0; cameras * cameras],
+            xy: vec![0.0; cameras],
+            yy: 0.0,
+        };
         Ok(CalibrationFit {
             cameras,
             dim,
             dofs_at,
             n: 0.0,
-            sums: vec![[0.0; 5]; OBJECT_DOF],
+            sums: vec![zero; OBJECT_DOF],
         })
     }
 
@@ -60,14 +80,20 @@ impl CalibrationFit {
                 obs.len()
             )));
         }
-        let mean = camera_mean(emb, self.cameras, self.dim, self.dofs_at);
+        let (c, dim, at) = (self.cameras, self.dim, self.dofs_at);
+        let x = |cam: usize, j: usize| emb[cam * dim + at + j] as f64;
         for (j, s) in self.sums.iter_mut().enumerate() {
-            let (x, y) = (mean[j], obs[18 + j] as f64);
-            s[0] += x;
-            s[1] += y;
-            s[2] += x * x;
-            s[3] += x * y;
-            s[4] += y * y;
+            let y = obs[18 + j] as f64;
+            for a in 0..c {
+                let xa = x(a, j);
+                s.x[a] += xa;
+                s.xy[a] += xa * y;
+                for b in 0..c {
+                    s.xx[a * c + b] += xa * x(b, j);
+                }
+            }
+            s.y += y;
+            s.yy += y * y;
         }
         self.n += 1.0;
         Ok(())
@@ -80,22 +106,36 @@ impl CalibrationFit {
                 "calibrating the DoF estimate needs at least two rows".into(),
             ));
         }
-        let n = self.n;
+        let (n, c) = (self.n, self.cameras);
         let (mut slope, mut intercept, mut r2) = (Vec::new(), Vec::new(), Vec::new());
         for s in &self.sums {
-            let (mx, my) = (s[0] / n, s[1] / n);
-            let vx = s[2] / n - mx * mx;
-            let vy = s[4] / n - my * my;
-            let cxy = s[3] / n - mx * my;
-            // an estimate that does not vary (a DoF constant over the encoder's frames) says nothing: the mean
-            let a = if vx > 1e-12 { cxy / vx } else { 0.0 };
-            slope.push(a);
-            intercept.push(my - a * mx);
-            r2.push(if vx > 1e-12 && vy > 1e-12 {
-                cxy * cxy / (vx * vy)
+            let mx: Vec<f64> = s.x.iter().map(|v| v / n).collect();
+            let my = s.y / n;
+            let vy = s.yy / n - my * my;
+            // centred normal equations: cov(x) w = cov(x, y)
+            let mut a: Vec<f64> = (0..c * c)
+                .map(|k| s.xx[k] / n - mx[k / c] * mx[k % c])
+                .collect();
+            let cxy: Vec<f64> = (0..c).map(|k| s.xy[k] / n - mx[k] * my).collect();
+            // an estimate that does not vary (a DoF constant over the encoder's frames, or out of a camera's
+            // view) says nothing: a little ridge gives it no weight, and a DoF no camera reads gets the mean
+            let scale = (0..c).map(|k| a[k * c + k]).fold(0.0, f64::max);
+            let w = if scale > 1e-12 {
+                for k in 0..c {
+                    a[k * c + k] += 1e-6 * scale;
+                }
+                solve(&mut a, cxy.clone(), c)
+            } else {
+                vec![0.0; c]
+            };
+            let explained: f64 = w.iter().zip(&cxy).map(|(w, v)| w * v).sum();
+            r2.push(if vy > 1e-12 {
+                (explained / vy).clamp(0.0, 1.0)
             } else {
                 0.0
             });
+            intercept.push(my - w.iter().zip(&mx).map(|(w, m)| w * m).sum::<f64>());
+            slope.extend(w);
         }
         Ok((
             DofCalibration {
@@ -110,35 +150,69 @@ impl CalibrationFit {
     }
 }
 
-fn camera_mean(emb: &[f32], cameras: usize, dim: usize, at: usize) -> [f64; OBJECT_DOF] {
-    let mut m = [0.0; OBJECT_DOF];
-    for c in 0..cameras {
-        for (j, v) in m.iter_mut().enumerate() {
-            *v += emb[c * dim + at + j] as f64 / cameras as f64;
+/// Solve the `n x n` system `a x = b` (row-major; symmetric positive definite here) by Gaussian elimination with
+/// partial pivoting.
+fn solve(a: &mut [f64], mut b: Vec<f64>, n: usize) -> Vec<f64> {
+    for col in 0..n {
+        let piv = (col..n)
+            .max_by(|&i, &j| a[i * n + col].abs().total_cmp(&a[j * n + col].abs()))
+            .unwrap_or(col);
+        if piv != col {
+            for k in 0..n {
+                a.swap(col * n + k, piv * n + k);
+            }
+            b.swap(col, piv);
+        }
+        let d = a[col * n + col];
+        if d.abs() < 1e-300 {
+            continue;
+        }
+        for r in col + 1..n {
+            let f = a[r * n + col] / d;
+            for k in col..n {
+                a[r * n + k] -= f * a[col * n + k];
+            }
+            b[r] -= f * b[col];
         }
     }
-    m
+    let mut x = vec![0.0; n];
+    for r in (0..n).rev() {
+        let d = a[r * n + r];
+        let s: f64 = (r + 1..n).map(|k| a[r * n + k] * x[k]).sum();
+        x[r] = if d.abs() < 1e-300 {
+            0.0
+        } else {
+            (b[r] - s) / d
+        };
+    }
+    x
 }
 
 impl DofCalibration {
     /// The estimated DoFs, in the simulator's units, from one row's embeddings.
     pub fn dofs(&self, emb: &[f32]) -> Result<[f64; OBJECT_DOF], ModelError> {
-        if emb.len() != self.cameras * self.dim
-            || self.slope.len() != OBJECT_DOF
+        let c = self.cameras;
+        if emb.len() != c * self.dim
+            || self.dofs_at + OBJECT_DOF > self.dim
+            || self.slope.len() != OBJECT_DOF * c
             || self.intercept.len() != OBJECT_DOF
         {
             return Err(ModelError::Weights(format!(
-                "DoF calibration for {} x {} embedding values ({} slopes, {} intercepts) applied to {} values",
-                self.cameras,
+                "DoF calibration for {c} x {} embedding values ({} slopes, {} intercepts) applied to {} values",
                 self.dim,
                 self.slope.len(),
                 self.intercept.len(),
                 emb.len()
             )));
         }
-        let mut d = camera_mean(emb, self.cameras, self.dim, self.dofs_at);
+        let mut d = [0.0; OBJECT_DOF];
         for (j, v) in d.iter_mut().enumerate() {
-            *v = self.slope[j] * *v + self.intercept[j];
+            *v = self.intercept[j]
+                + (0..c)
+                    .map(|cam| {
+                        self.slope[j * c + cam] * emb[cam * self.dim + self.dofs_at + j] as f64
+                    })
+                    .sum::<f64>();
         }
         Ok(d)
     }
@@ -176,8 +250,18 @@ impl DofCalibration {
     }
 
     pub fn from_meta(s: &str) -> Result<DofCalibration, ModelError> {
-        serde_json::from_str(s)
-            .map_err(|e| ModelError::Weights(format!("policy metadata `dof_calibration`: {e}")))
+        let mut cal: DofCalibration = serde_json::from_str(s)
+            .map_err(|e| ModelError::Weights(format!("policy metadata `dof_calibration`: {e}")))?;
+        // before per-camera weights: one slope per DoF on the cameras' mean, i.e. equal weights
+        if cal.cameras > 1 && cal.slope.len() == OBJECT_DOF {
+            let c = cal.cameras;
+            cal.slope = cal
+                .slope
+                .iter()
+                .flat_map(|&a| std::iter::repeat_n(a / c as f64, c))
+                .collect();
+        }
+        Ok(cal)
     }
 }
 
@@ -217,8 +301,9 @@ mod tests {
             fit.add(&estimate(&obs), &obs).unwrap();
         }
         let (cal, r2) = fit.finish().unwrap();
+        // both cameras read the same: the weight splits between them
         assert!(
-            cal.slope.iter().all(|a| (a - 0.5).abs() < 1e-3),
+            cal.slope.iter().all(|a| (a - 0.25).abs() < 1e-3),
             "{:?}",
             cal.slope
         );
@@ -240,10 +325,57 @@ mod tests {
         {
             assert!((a - b).abs() < 1e-12, "{a} vs {b}");
         }
+        // a policy's metadata from before per-camera weights: one slope per DoF on the cameras' mean
+        let mut legacy: serde_json::Value = serde_json::from_str(&cal.to_meta()).unwrap();
+        legacy["slope"] = serde_json::json!(vec![0.5; OBJECT_DOF]);
+        let old = DofCalibration::from_meta(&legacy.to_string()).unwrap();
+        assert_eq!(old.slope.len(), 2 * OBJECT_DOF);
+        let (a, b) = (old.dofs(&emb).unwrap(), cal.dofs(&emb).unwrap());
+        assert!(
+            a.iter().zip(&b).all(|(a, b)| (a - b).abs() < 1e-3),
+            "{a:?} vs {b:?}"
+        );
         // a wrong-sized row or embedding is refused, not read past
         assert!(cal.dofs(&emb[..27]).is_err());
         assert!(CalibrationFit::new(2, 15, 9).is_err());
         assert!(fit.clone().add(&emb[..10], obs).is_err());
         assert!(CalibrationFit::new(2, 27, 9).unwrap().finish().is_err());
+    }
+
+    #[test]
+    fn a_camera_that_reads_a_joint_outweighs_one_that_does_not() {
+        // camera 0 reads every DoF (2 x value); camera 1 reads DoF 4 only as noise, the rest as camera 0 does
+        let mut fit = CalibrationFit::new(2, OBJECT_DOF, 0).unwrap();
+        let mut rng = crate::rng::Rng::new(5);
+        let mut rows = Vec::new();
+        for _ in 0..2000 {
+            let obs: Vec<f32> = (0..33).map(|_| rng.normal() as f32).collect();
+            let mut emb = vec![0.0f32; 2 * OBJECT_DOF];
+            for j in 0..OBJECT_DOF {
+                emb[j] = 2.0 * obs[18 + j] + 0.3 * rng.normal() as f32;
+                emb[OBJECT_DOF + j] = if j == 4 {
+                    rng.normal() as f32
+                } else {
+                    2.0 * obs[18 + j] + 0.3 * rng.normal() as f32
+                };
+            }
+            fit.add(&emb, &obs).unwrap();
+            rows.push((emb, obs));
+        }
+        let (cal, r2) = fit.finish().unwrap();
+        let (w0, w1) = (cal.slope[4 * 2], cal.slope[4 * 2 + 1]);
+        assert!(
+            (w0 - 0.5).abs() < 0.03 && w1.abs() < 0.03,
+            "DoF 4: {w0}, {w1}"
+        );
+        // where both read it, averaging them beats either alone
+        assert!(r2[4] > 0.95 && r2[0] > r2[4], "{r2:?}");
+        // the mean of the two cameras would halve DoF 4's precision: the fit's error is the good camera's
+        let err: f64 = rows
+            .iter()
+            .map(|(e, o)| (cal.dofs(e).unwrap()[4] - o[22] as f64).powi(2))
+            .sum::<f64>()
+            / rows.len() as f64;
+        assert!(err < 0.03, "mean squared error {err}");
     }
 }

@@ -53,7 +53,8 @@ pub struct AugmentSection {
     pub episodes_per_shard: u32,
     #[serde(default = "default_horizon")]
     pub horizon: u32,
-    /// 1 (left) or 2 (left and right).
+    /// 1 (left), 2 (left and right: the paper's two views) or 3 (and ours over the layout's island, which sees
+    /// its knobs and light switch about three times closer).
     #[serde(default = "default_cameras")]
     pub cameras: u32,
     /// Square frames of this many pixels (the paper: 224).
@@ -142,10 +143,10 @@ pub(crate) fn validate(a: &AugmentSection, f: &CampaignFile) -> Result<(), (Vec<
     if a.horizon == 0 || a.horizon > 1000 {
         return Err((at("horizon"), "must be between 1 and 1000".into()));
     }
-    if !(1..=2).contains(&a.cameras) {
+    if !(1..=3).contains(&a.cameras) {
         return Err((
             at("cameras"),
-            "must be 1 (left) or 2 (left and right)".into(),
+            "must be 1 (left), 2 (left and right: the paper's views) or 3 (and one over the island)".into(),
         ));
     }
     if !(16..=512).contains(&a.resolution) {

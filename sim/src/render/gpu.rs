@@ -35,6 +35,24 @@ pub struct Camera {
     pub fov_y_deg: f32,
 }
 
+impl Camera {
+    /// Where a world point lands in a square frame of `size` pixels from this camera (x right, y down, pixel
+    /// centres at .5), and its distance along the view axis; `None` behind the camera.
+    pub fn project(&self, p: [f32; 3], size: f32) -> Option<([f32; 2], f32)> {
+        let vp = mat_mul(
+            perspective(self.fov_y_deg.to_radians(), 1.0, 0.05, 20.0),
+            look_at(self.eye, self.target),
+        );
+        let clip: Vec<f32> = (0..4)
+            .map(|r| vp[0][r] * p[0] + vp[1][r] * p[1] + vp[2][r] * p[2] + vp[3][r])
+            .collect();
+        (clip[3] > 1e-6).then(|| {
+            let (x, y) = (clip[0] / clip[3], clip[1] / clip[3]);
+            ([(x + 1.0) * size / 2.0, (1.0 - y) * size / 2.0], clip[3])
+        })
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct RenderConfig {
     pub width: u32,
@@ -430,6 +448,16 @@ impl Renderer {
 
     pub fn config(&self) -> &RenderConfig {
         &self.cfg
+    }
+
+    /// Point the cameras elsewhere (a rig's island camera follows the layout): frames requested from now on see
+    /// from these; those already requested keep the views they were requested with.
+    pub fn set_cameras(&mut self, cameras: Vec<Camera>) -> Result<(), RenderError> {
+        if cameras.is_empty() {
+            return Err(RenderError::Config("at least one camera".into()));
+        }
+        self.cfg.cameras = cameras;
+        Ok(())
     }
 
     /// Bytes of one RGB frame.

@@ -13,8 +13,8 @@ use cacti_models::encoder::Encoder;
 use cacti_models::estimate::DofCalibration;
 use cacti_models::rng::mix;
 use cacti_proto::formats;
-use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
-use cacti_sim::{ActionMode, Env, EnvConfig, ResetOptions};
+use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, cameras};
+use cacti_sim::{ActionMode, Env, EnvConfig, Layout, ResetOptions};
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, TensorView};
 use serde::Deserialize;
@@ -74,6 +74,13 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             "eval needs at least one pair and one episode".into(),
         ));
     }
+    if !(1..=cacti_sim::render::MAX_CAMERAS).contains(&p.cameras) {
+        return Err(JobError::Fatal(format!(
+            "eval: {} cameras (a rig has 1 to {})",
+            p.cameras,
+            cacti_sim::render::MAX_CAMERAS
+        )));
+    }
     let policy_bytes = read(input(input_.inputs, "policy")?)?;
     let policy = BcPolicy::from_safetensors(&policy_bytes).map_err(model_err("policy"))?;
     let features = Features::from_meta(
@@ -107,11 +114,11 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                     encoder.dim()
                 )));
             }
-            let cams: Vec<_> = default_cameras().into_iter().take(p.cameras).collect();
+            // (the island camera moves to each pair's layout in `rollouts`)
             let renderer = Renderer::new(RenderConfig {
                 width: p.width,
                 height: p.height,
-                cameras: cams,
+                cameras: cacti_sim::render::cameras(&Layout::from_seed(0), p.cameras),
                 batch: (p.episodes * p.cameras).clamp(1, 256),
             })
             .map_err(|e| JobError::Fatal(e.to_string()))?;
@@ -246,6 +253,11 @@ fn rollouts(
     let mut envs: Vec<Env> = (0..p.episodes)
         .map(|_| Env::new(task, layout_seed, 0, cfg))
         .collect();
+    if let Some(eyes) = eyes.as_deref_mut() {
+        eyes.renderer
+            .set_cameras(cameras(envs[0].layout(), p.cameras))
+            .map_err(|e| JobError::Fatal(e.to_string()))?;
+    }
     let mut obs: Vec<Vec<f64>> = Vec::with_capacity(p.episodes);
     let mut visuals = Vec::with_capacity(p.episodes);
     for (e, env) in envs.iter_mut().enumerate() {

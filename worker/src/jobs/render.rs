@@ -9,9 +9,9 @@
 // seed derivation and action noise: `cacti_sim::rng`'s (the streams the shards were always drawn from)
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
-use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, default_cameras};
+use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams};
 use cacti_sim::rng::{MixGauss as Gauss, mix_pair as mix};
-use cacti_sim::{ActionMode, Env, EnvConfig, OBS_DIM, ResetOptions, Task};
+use cacti_sim::{ActionMode, Env, EnvConfig, Layout, OBS_DIM, ResetOptions, Task};
 use safetensors::tensor::{Dtype, TensorView};
 use serde::Deserialize;
 use std::collections::HashMap;
@@ -98,6 +98,13 @@ fn bytes_f32(v: &[f32]) -> Vec<u8> {
 pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     let p: RenderParams = serde_json::from_value(input.params.clone())
         .map_err(|e| JobError::Fatal(format!("bad render parameters: {e}")))?;
+    if !(1..=cacti_sim::render::MAX_CAMERAS).contains(&p.cameras) {
+        return Err(JobError::Fatal(format!(
+            "render: {} cameras (a rig has 1 to {})",
+            p.cameras,
+            cacti_sim::render::MAX_CAMERAS
+        )));
+    }
     let task = super::expert::parse_task(&p.task)?;
     let policy_file = input
         .inputs
@@ -110,10 +117,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         .map_err(|e| JobError::Retryable(format!("policy: {e}")))?;
     let policy =
         cacti_models::load_policy(&bytes).map_err(|e| JobError::Fatal(format!("policy: {e}")))?;
-    let cameras: Vec<_> = default_cameras()
-        .into_iter()
-        .take(p.cameras.max(1))
-        .collect();
+    let cameras = cacti_sim::render::cameras(&Layout::from_seed(p.layout_seed), p.cameras);
     let mut renderer = Renderer::new(RenderConfig {
         width: p.width,
         height: p.height,
@@ -432,7 +436,10 @@ mod tests {
         let mut renderer = Renderer::new(RenderConfig {
             width: 32,
             height: 32,
-            cameras: default_cameras().into_iter().take(1).collect(),
+            cameras: cacti_sim::render::default_cameras()
+                .into_iter()
+                .take(1)
+                .collect(),
             batch: 4,
         })
         .unwrap();
