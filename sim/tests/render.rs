@@ -213,3 +213,76 @@ fn a_frame_is_the_same_alone_and_in_a_mixed_batch() {
         );
     }
 }
+
+/// Pixels of the island's controls (knobs and light switch) in each of a layout's three cameras at 64 x 64: the
+/// frames with and without them, where they differ. With `CACTI_DUMP_RIG=DIR`, also writes the frames as PPM there.
+#[test]
+fn the_island_camera_shows_the_knobs_and_the_switch_many_times_larger_than_the_wall_cameras() {
+    use cacti_sim::render::cameras;
+    let controls = |m: &Material| matches!(m, Material::Knob | Material::LightSwitch);
+    let v = VisualParams::canonical();
+    use cacti_sim::layout::Side;
+    // two layouts with the island on each side
+    let seeds = [Side::Left, Side::Right].into_iter().flat_map(|side| {
+        (0..100u64)
+            .filter(move |&k| cacti_sim::Layout::from_seed(k).island == side)
+            .take(2)
+    });
+    for seed in seeds {
+        let env = Env::new(Task::ALL[0], seed, 5, EnvConfig::default());
+        let rig = cameras(env.layout(), 3);
+        let mut r = Renderer::new(RenderConfig {
+            width: 64,
+            height: 64,
+            cameras: rig.clone(),
+            batch: 8,
+        })
+        .unwrap();
+        let s = env.scene();
+        let mut without = s.clone();
+        without.parts.retain(|p| !controls(&p.material));
+        assert!(without.parts.len() < s.parts.len());
+        let reqs = |scene| -> Vec<FrameRequest> {
+            (0..3)
+                .map(|camera| FrameRequest {
+                    scene,
+                    visual: &v,
+                    camera,
+                })
+                .collect()
+        };
+        let (a, b) = (
+            r.render(&reqs(&s)).unwrap(),
+            r.render(&reqs(&without)).unwrap(),
+        );
+        let f = 64 * 64 * 3;
+        let px: Vec<usize> = (0..3)
+            .map(|c| {
+                a[c * f..(c + 1) * f]
+                    .chunks(3)
+                    .zip(b[c * f..(c + 1) * f].chunks(3))
+                    .filter(|(x, y)| x != y)
+                    .count()
+            })
+            .collect();
+        if let Ok(dir) = std::env::var("CACTI_DUMP_RIG") {
+            for c in 0..3 {
+                let mut ppm = b"P6\n64 64\n255\n".to_vec();
+                ppm.extend_from_slice(&a[c * f..(c + 1) * f]);
+                std::fs::write(format!("{dir}/rig-{seed}-{c}.ppm"), ppm).unwrap();
+            }
+        }
+        println!(
+            "layout {seed} ({:?} island): control pixels left/right/island {px:?}",
+            env.layout().island
+        );
+        assert!(
+            px[2] > 3 * px[0].max(px[1]) && px[2] > 40,
+            "layout {seed}: control pixels left/right/island {px:?}"
+        );
+        // moving the island camera to another layout's rig is a renderer call, not a new renderer
+        r.set_cameras(cameras(&cacti_sim::Layout::from_seed(seed + 1), 3))
+            .unwrap();
+        assert!(r.set_cameras(Vec::new()).is_err());
+    }
+}
