@@ -22,6 +22,28 @@ pub struct DofCalibration {
     /// applied to the cameras' mean: [`DofCalibration::from_meta`] reads them as equal weights.
     pub slope: Vec<f64>,
     pub intercept: Vec<f64>,
+    /// Which DoFs the rebuilt state takes from the cameras.
+    #[serde(default, skip_serializing_if = "DofSource::is_all")]
+    pub source: DofSource,
+}
+
+/// Which object DoFs an estimated state takes from the cameras.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DofSource {
+    /// All 15.
+    #[default]
+    All,
+    /// The task's joint alone; every other DoF at its goal in the context (where the objects the task does not
+    /// name start, and must stay: the success rule fails an episode that moves them). An ablation that tells the
+    /// cost of the cameras' noise on the other objects' joints from the cost of their reading of the task's own.
+    Target,
+}
+
+impl DofSource {
+    fn is_all(&self) -> bool {
+        *self == DofSource::All
+    }
 }
 
 /// Sums of a least-squares fit per DoF: true value on the cameras' estimates (one regressor per camera).
@@ -144,6 +166,7 @@ impl CalibrationFit {
                 dofs_at: self.dofs_at,
                 slope,
                 intercept,
+                source: DofSource::All,
             },
             r2,
         ))
@@ -233,7 +256,7 @@ impl DofCalibration {
                 context.len()
             )));
         }
-        let dofs = self.dofs(emb)?;
+        let mut dofs = self.dofs(emb)?;
         let (mut q, mut qd, mut goal) = ([0.0; 9], [0.0; 9], [0.0; OBJECT_DOF]);
         for i in 0..9 {
             q[i] = obs[i] as f64;
@@ -241,6 +264,14 @@ impl DofCalibration {
         }
         for (g, &c) in goal.iter_mut().zip(context) {
             *g = c as f64;
+        }
+        if self.source == DofSource::Target {
+            let target = env.task().joint();
+            for (j, d) in dofs.iter_mut().enumerate() {
+                if j != target {
+                    *d = goal[j];
+                }
+            }
         }
         Ok(env.observation_from(&q, &qd, &dofs, &goal))
     }
@@ -335,6 +366,37 @@ mod tests {
             a.iter().zip(&b).all(|(a, b)| (a - b).abs() < 1e-3),
             "{a:?} vs {b:?}"
         );
+        // the task's joint alone from the cameras: every other DoF at its goal, the target's as estimated
+        let target = DofCalibration {
+            source: DofSource::Target,
+            ..cal.clone()
+        };
+        let back = DofCalibration::from_meta(&target.to_meta()).unwrap();
+        assert_eq!(back.source, DofSource::Target);
+        let mut off = emb.clone();
+        for c in 0..2 {
+            for j in 0..OBJECT_DOF {
+                off[c * 27 + 9 + j] += 0.4; // every estimate 0.2 off
+            }
+        }
+        let (t, a) = (
+            target.rebuild(&env, &off, obs, &ctx).unwrap(),
+            cal.rebuild(&env, &off, obs, &ctx).unwrap(),
+        );
+        let j = env.task().joint();
+        for i in 0..OBJECT_DOF {
+            let want = if i == j {
+                o[18 + i] + 0.2
+            } else {
+                ctx[i] as f64
+            };
+            assert!(
+                (t[18 + i] - want).abs() < 1e-3,
+                "DoF {i}: {} vs {want}",
+                t[18 + i]
+            );
+            assert!((a[18 + i] - o[18 + i] - 0.2).abs() < 1e-3, "DoF {i}");
+        }
         // a wrong-sized row or embedding is refused, not read past
         assert!(cal.dofs(&emb[..27]).is_err());
         assert!(CalibrationFit::new(2, 15, 9).is_err());

@@ -329,6 +329,42 @@ pairs_per_job = 2
     }
 
     #[test]
+    fn a_variant_that_skips_shards_trains_on_the_others_and_one_that_skips_all_is_refused() {
+        let text = FULL.replace(
+            "name = \"state\"\ninput = \"state\"\n",
+            "name = \"state\"\ninput = \"state\"\n[[train.variants]]\nname = \"state-late\"\ninput = \"state\"\nskip_shards = 1\n",
+        );
+        assert_ne!(text, FULL);
+        let (_, plan) = kinds(&text);
+        let params = |i: u32| -> serde_json::Value {
+            serde_json::from_str(&plan.jobs[i as usize].params_json).unwrap()
+        };
+        let bc = |name: &str| {
+            plan.jobs
+                .iter()
+                .find(|j| {
+                    j.kind == "train_bc"
+                        && serde_json::from_str::<serde_json::Value>(&j.params_json).unwrap()["variant"] == name
+                })
+                .unwrap()
+        };
+        let (all, late) = (bc("state"), bc("state-late"));
+        assert!(all.deps.iter().any(|&d| params(d)["shard"] == 0));
+        assert!(!late.deps.is_empty() && late.deps.iter().all(|&d| params(d)["shard"] == 1));
+        assert_eq!(late.deps.len() * 2, all.deps.len());
+        let e = CampaignSpec::parse(
+            "c.toml",
+            &text.replace("skip_shards = 1", "skip_shards = 2"),
+        )
+        .unwrap_err();
+        assert_eq!(
+            e.key.as_deref(),
+            Some("train.variants[1].skip_shards"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn an_encoder_with_own_shards_trains_on_them_and_its_policies_on_the_others() {
         let text = FULL.replace("frames = 100\n", "frames = 100\nown_shards = 1\n");
         let (_, plan) = kinds(&text);
@@ -416,6 +452,28 @@ pairs_per_job = 2
             .filter(|j| j.kind == "eval" && j.params_json.contains("\"variant\":\"estimated\""))
             .count();
         assert!(evals > 0);
+        assert!(bc.iter().all(|p| p.get("estimate").is_none()), "{bc:?}");
+        // the task's joint alone from the cameras: in the job's parameters; on another input, refused
+        let target = supervised.replace(
+            "name = \"estimated\"\ninput = \"estimated-state\"\n",
+            "name = \"estimated\"\ninput = \"estimated-state\"\nestimate = \"target\"\n",
+        );
+        assert_ne!(target, supervised);
+        let (_, plan) = kinds(&target);
+        assert!(
+            plan.jobs
+                .iter()
+                .any(|j| j.kind == "train_bc" && j.params_json.contains("\"estimate\":\"target\""))
+        );
+        let e = CampaignSpec::parse(
+            "full.toml",
+            &target.replace(
+                "name = \"state\"\ninput = \"state\"\n",
+                "name = \"state\"\ninput = \"state\"\nestimate = \"target\"\n",
+            ),
+        )
+        .unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("train.variants[0].estimate"), "{e}");
         // an encoder whose embedding is not a state estimate is refused, naming the variant's input
         let no_head = supervised.replace("head_output = true", "head_output = false");
         let photos = supervised.replace(

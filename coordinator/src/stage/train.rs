@@ -80,6 +80,35 @@ pub struct VariantSection {
     /// Overrides of the BC fields for this variant alone.
     #[serde(default)]
     pub bc: toml::Table,
+    /// Leave out each (task, layout)'s first N shards: a policy on the same episodes as one whose cross-fitted
+    /// encoder trained on those shards (`own_shards = N`), to tell what the cross-fitting's smaller share of the
+    /// data costs from what the frames cost. 0 (the default) trains on every shard the variant reads.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub skip_shards: u32,
+    /// `estimated-state` only: which object DoFs come from the cameras, `all` (the default) or `target` (the
+    /// task's joint; the others at their goals in the context, where the objects the task does not name start):
+    /// an ablation that tells what the cameras' noise on the other joints costs.
+    #[serde(default, skip_serializing_if = "Estimate::is_all")]
+    pub estimate: Estimate,
+}
+
+/// Which object DoFs an `estimated-state` input takes from the cameras.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimate {
+    #[default]
+    All,
+    Target,
+}
+
+impl Estimate {
+    fn is_all(&self) -> bool {
+        *self == Estimate::All
+    }
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 fn yes() -> bool {
@@ -193,6 +222,24 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                 p("name"),
                 "must be 1 to 64 letters, digits, `-` or `_`".into(),
             ));
+        }
+        if v.estimate != Estimate::All && v.input != Input::EstimatedState {
+            return Err((
+                p("estimate"),
+                "applies to `input = \"estimated-state\"` alone (which DoFs come from the cameras)"
+                    .into(),
+            ));
+        }
+        if let Some(a) = &f.augment {
+            let shards = a.episodes.div_ceil(a.episodes_per_shard.max(1));
+            if v.skip_shards >= shards {
+                return Err((
+                    p("skip_shards"),
+                    format!(
+                        "leaves no shard: each (task, layout) has {shards} ([augment] episodes / episodes_per_shard)"
+                    ),
+                ));
+            }
         }
         if t.variants[..i].iter().any(|o| o.name == v.name) {
             return Err((p("name"), format!("`{}` names two variants", v.name)));
@@ -308,12 +355,21 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 }
                 (Input::Embeddings | Input::EstimatedState, None) => continue,
             };
+            let mut deps = deps;
+            if v.skip_shards > 0 {
+                deps.retain(|&j| {
+                    super::compress::shard_index(&ctx.params(j)) >= v.skip_shards as u64
+                });
+            }
             let mut params = json!({
                 "variant": v.name, "train_layouts": n, "input": input, "encoder": encoder,
                 "augmentation": v.augmentation, "episodes": t.episodes, "seed": t.seed, "bc": bc,
             });
             if v.input == Input::EstimatedState {
                 params["dofs_at"] = json!(dofs_at);
+                if v.estimate != Estimate::All {
+                    params["estimate"] = json!(v.estimate);
+                }
             }
             ctx.add_job(stage, TRAIN_BC, params.to_string(), deps, attempts, None);
         }

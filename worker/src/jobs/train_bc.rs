@@ -10,7 +10,7 @@ use crate::artifacts::InputFile;
 use crate::error::JobError;
 use cacti_models::ModelError;
 use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc_on};
-use cacti_models::estimate::{CalibrationFit, DofCalibration};
+use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource};
 use cacti_proto::formats::{self, Tensors};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -61,6 +61,9 @@ struct Params {
     /// `estimated-state`: where the object DoFs sit in each camera's estimate (the encoder's `state_targets`).
     #[serde(default)]
     dofs_at: Option<usize>,
+    /// `estimated-state`: which DoFs come from the cameras (all, or the task's joint alone).
+    #[serde(default)]
+    estimate: DofSource,
     seed: u64,
     bc: BcConfig,
 }
@@ -256,7 +259,8 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                     "train_bc: input `estimated-state` needs `dofs_at` (where the encoder's estimate holds the object DoFs)".into(),
                 )
             })?;
-            let (cal, r2) = calibrate(&files, cameras, dim, at)?;
+            let (mut cal, r2) = calibrate(&files, cameras, dim, at)?;
+            cal.source = p.estimate;
             (Some(cal), Some(r2))
         }
         _ => (None, None),
