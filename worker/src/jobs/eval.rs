@@ -114,11 +114,15 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                     encoder.dim()
                 )));
             }
-            // (the island camera moves to each pair's layout in `rollouts`)
+            // the first pair's rig (`rollouts` moves the island camera to each pair's layout; `cameras` here is
+            // the policy's count, so the rig is named by its path)
             let renderer = Renderer::new(RenderConfig {
                 width: p.width,
                 height: p.height,
-                cameras: cacti_sim::render::cameras(&Layout::from_seed(0), p.cameras),
+                cameras: cacti_sim::render::cameras(
+                    &Layout::from_seed(p.pairs[0].layout_seed),
+                    p.cameras,
+                ),
                 batch: (p.episodes * p.cameras).clamp(1, 256),
             })
             .map_err(|e| JobError::Fatal(e.to_string()))?;
