@@ -146,7 +146,13 @@ impl CalibrationFit {
                 for k in 0..c {
                     a[k * c + k] += 1e-6 * scale;
                 }
-                solve(&mut a, cxy.clone(), c)
+                // symmetric positive definite: conjugate gradient, exact in `c` steps up to rounding
+                let apply = |v: &[f64]| -> Vec<f64> {
+                    (0..c)
+                        .map(|r| (0..c).map(|k| a[r * c + k] * v[k]).sum())
+                        .collect()
+                };
+                crate::cg::cg_solve(apply, &cxy, &vec![0.0; c], 4 * c, 1e-30)
             } else {
                 vec![0.0; c]
             };
@@ -171,44 +177,6 @@ impl CalibrationFit {
             r2,
         ))
     }
-}
-
-/// Solve the `n x n` system `a x = b` (row-major; symmetric positive definite here) by Gaussian elimination with
-/// partial pivoting.
-fn solve(a: &mut [f64], mut b: Vec<f64>, n: usize) -> Vec<f64> {
-    for col in 0..n {
-        let piv = (col..n)
-            .max_by(|&i, &j| a[i * n + col].abs().total_cmp(&a[j * n + col].abs()))
-            .unwrap_or(col);
-        if piv != col {
-            for k in 0..n {
-                a.swap(col * n + k, piv * n + k);
-            }
-            b.swap(col, piv);
-        }
-        let d = a[col * n + col];
-        if d.abs() < 1e-300 {
-            continue;
-        }
-        for r in col + 1..n {
-            let f = a[r * n + col] / d;
-            for k in col..n {
-                a[r * n + k] -= f * a[col * n + k];
-            }
-            b[r] -= f * b[col];
-        }
-    }
-    let mut x = vec![0.0; n];
-    for r in (0..n).rev() {
-        let d = a[r * n + r];
-        let s: f64 = (r + 1..n).map(|k| a[r * n + k] * x[k]).sum();
-        x[r] = if d.abs() < 1e-300 {
-            0.0
-        } else {
-            (b[r] - s) / d
-        };
-    }
-    x
 }
 
 impl DofCalibration {

@@ -330,7 +330,7 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     for n in t.layouts(f) {
         for v in &t.variants {
             let Ok(bc) = bc_config(t, v) else { continue };
-            let (input, encoder, deps, dofs_at) = match (v.input, &v.encoder) {
+            let (input, encoder, mut deps, dofs_at) = match (v.input, &v.encoder) {
                 (Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals, _) => (
                     v.input.name(),
                     serde_json::Value::Null,
@@ -355,7 +355,6 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 }
                 (Input::Embeddings | Input::EstimatedState, None) => continue,
             };
-            let mut deps = deps;
             if v.skip_shards > 0 {
                 deps.retain(|&j| {
                     super::compress::shard_index(&ctx.params(j)) >= v.skip_shards as u64

@@ -13,7 +13,7 @@ use cacti_models::encoder::Encoder;
 use cacti_models::estimate::DofCalibration;
 use cacti_models::rng::mix;
 use cacti_proto::formats;
-use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams, cameras};
+use cacti_sim::render::{self, FrameRequest, RenderConfig, Renderer, VisualParams};
 use cacti_sim::{ActionMode, Env, EnvConfig, Layout, ResetOptions};
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, TensorView};
@@ -74,11 +74,11 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             "eval needs at least one pair and one episode".into(),
         ));
     }
-    if !(1..=cacti_sim::render::MAX_CAMERAS).contains(&p.cameras) {
+    if !(1..=render::MAX_CAMERAS).contains(&p.cameras) {
         return Err(JobError::Fatal(format!(
             "eval: {} cameras (a rig has 1 to {})",
             p.cameras,
-            cacti_sim::render::MAX_CAMERAS
+            render::MAX_CAMERAS
         )));
     }
     let policy_bytes = read(input(input_.inputs, "policy")?)?;
@@ -114,15 +114,11 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                     encoder.dim()
                 )));
             }
-            // the first pair's rig (`rollouts` moves the island camera to each pair's layout; `cameras` here is
-            // the policy's count, so the rig is named by its path)
+            // the first pair's rig (`rollouts` moves the island camera to each pair's layout)
             let renderer = Renderer::new(RenderConfig {
                 width: p.width,
                 height: p.height,
-                cameras: cacti_sim::render::cameras(
-                    &Layout::from_seed(p.pairs[0].layout_seed),
-                    p.cameras,
-                ),
+                cameras: render::cameras(&Layout::from_seed(p.pairs[0].layout_seed), p.cameras),
                 batch: (p.episodes * p.cameras).clamp(1, 256),
             })
             .map_err(|e| JobError::Fatal(e.to_string()))?;
@@ -259,7 +255,7 @@ fn rollouts(
         .collect();
     if let Some(eyes) = eyes.as_deref_mut() {
         eyes.renderer
-            .set_cameras(cameras(envs[0].layout(), p.cameras))
+            .set_cameras(render::cameras(envs[0].layout(), p.cameras))
             .map_err(|e| JobError::Fatal(e.to_string()))?;
     }
     let mut obs: Vec<Vec<f64>> = Vec::with_capacity(p.episodes);
