@@ -94,6 +94,7 @@ input = "proprio"
 name = "estimated"
 input = "estimated-state"
 encoder = "estimator"
+filter = "ema"              # the estimate smoothed along each episode: fitted in train_bc, applied in eval
 [train.variants.bc]
 val_fraction = 0.0
 

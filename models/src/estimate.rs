@@ -3,8 +3,10 @@
 //! calibration, then the whole state observation rebuilt from it, the robot's proprioception and the context by the
 //! simulator's geometry ([`cacti_sim::Env::observation_from`]). The calibration is the least-squares fit of each
 //! true DoF on the cameras' mean estimate over the policy's training rows; on episodes the encoder never saw
-//! (cross-fitting) it also shrinks a noisy estimate towards the mean, by as much as the estimate is noisy.
+//! (cross-fitting) it also shrinks a noisy estimate towards the mean, by as much as the estimate is noisy. A
+//! calibration may carry a causal filter that smooths the estimate along each episode ([`crate::dof_filter`]).
 
+use crate::dof_filter::{DofFilter, DofTrack};
 use crate::error::ModelError;
 use cacti_sim::{Env, OBJECT_DOF, OBS_DIM};
 use serde::{Deserialize, Serialize};
@@ -25,6 +27,9 @@ pub struct DofCalibration {
     /// Which DoFs the rebuilt state takes from the cameras.
     #[serde(default, skip_serializing_if = "DofSource::is_all")]
     pub source: DofSource,
+    /// Smoothing of the estimate along an episode ([`crate::dof_filter`]); none: each frame on its own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub filter: Option<DofFilter>,
 }
 
 /// Which object DoFs an estimated state takes from the cameras.
@@ -173,6 +178,7 @@ impl CalibrationFit {
                 slope,
                 intercept,
                 source: DofSource::All,
+                filter: None,
             },
             r2,
         ))
@@ -209,13 +215,16 @@ impl DofCalibration {
     }
 
     /// The state observation rebuilt in `env`'s layout and task: proprioception from `obs` (q and velocities,
-    /// its first 18 values; nothing else of it is read), the DoFs from the cameras, goals from `context`.
+    /// its first 18 values; nothing else of it is read), the DoFs from the cameras (smoothed along the episode by
+    /// `track` where the calibration holds a filter: one track per episode, reset at its first step), goals from
+    /// `context`.
     pub fn rebuild(
         &self,
         env: &Env,
         emb: &[f32],
         obs: &[f32],
         context: &[f32],
+        track: &mut DofTrack,
     ) -> Result<[f64; OBS_DIM], ModelError> {
         if obs.len() < 18 || context.len() < OBJECT_DOF {
             return Err(ModelError::Train(format!(
@@ -225,6 +234,9 @@ impl DofCalibration {
             )));
         }
         let mut dofs = self.dofs(emb)?;
+        if let Some(f) = &self.filter {
+            f.step(track, env.task().joint(), &mut dofs);
+        }
         let (mut q, mut qd, mut goal) = ([0.0; 9], [0.0; 9], [0.0; OBJECT_DOF]);
         for i in 0..9 {
             q[i] = obs[i] as f64;
@@ -251,6 +263,9 @@ impl DofCalibration {
     pub fn from_meta(s: &str) -> Result<DofCalibration, ModelError> {
         let mut cal: DofCalibration = serde_json::from_str(s)
             .map_err(|e| ModelError::Weights(format!("policy metadata `dof_calibration`: {e}")))?;
+        if let Some(f) = &cal.filter {
+            f.validate()?;
+        }
         // before per-camera weights: one slope per DoF on the cameras' mean, i.e. equal weights
         if cal.cameras > 1 && cal.slope.len() == OBJECT_DOF {
             let c = cal.cameras;
@@ -309,7 +324,9 @@ mod tests {
         assert!(r2.iter().all(|&r| r > 0.999), "{r2:?}");
         let (emb, obs) = (estimate(&real), &real);
         let ctx: Vec<f32> = env.context().iter().map(|&v| v as f32).collect();
-        let r = cal.rebuild(&env, &emb, obs, &ctx).unwrap();
+        let r = cal
+            .rebuild(&env, &emb, obs, &ctx, &mut DofTrack::new())
+            .unwrap();
         for (i, (a, b)) in r.iter().zip(o.iter()).enumerate() {
             assert!((a - b).abs() < 1e-4, "value {i}: rebuilt {a}, observed {b}");
         }
@@ -348,8 +365,11 @@ mod tests {
             }
         }
         let (t, a) = (
-            target.rebuild(&env, &off, obs, &ctx).unwrap(),
-            cal.rebuild(&env, &off, obs, &ctx).unwrap(),
+            target
+                .rebuild(&env, &off, obs, &ctx, &mut DofTrack::new())
+                .unwrap(),
+            cal.rebuild(&env, &off, obs, &ctx, &mut DofTrack::new())
+                .unwrap(),
         );
         let j = env.task().joint();
         for i in 0..OBJECT_DOF {

@@ -33,6 +33,7 @@ pub mod bench;
 pub mod cg;
 pub mod config;
 pub mod cores;
+pub mod dof_filter;
 pub mod encoder;
 pub mod error;
 pub mod estimate;

@@ -103,6 +103,10 @@ pub struct Row {
     /// training rows (the `train_bc` result's `dof_r2`, 15 values).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dof_r2: Option<Vec<f64>>,
+    /// `estimated-state` policies with `filter = "ema"`: the r^2 of the estimate smoothed along each episode
+    /// (the result's `dof_filter.r2`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dof_r2_smoothed: Option<Vec<f64>>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -524,11 +528,8 @@ pub fn build_report(input: ReportInput) -> Report {
                 paper: paper_figure(v, *l),
                 final_train_loss: policy.and_then(|j| last_loss(&j.result["final_train_loss"])),
                 final_val_loss: policy.and_then(|j| last_loss(&j.result["final_val_loss"])),
-                dof_r2: policy.and_then(|j| {
-                    j.result["dof_r2"]
-                        .as_array()
-                        .map(|a| a.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect())
-                }),
+                dof_r2: policy.and_then(|j| f64s(&j.result["dof_r2"])),
+                dof_r2_smoothed: policy.and_then(|j| f64s(&j.result["dof_filter"]["r2"])),
             }
         })
         .collect();
@@ -799,3 +800,9 @@ pub async fn report(
 
 #[cfg(test)]
 mod tests;
+
+/// A JSON array of numbers (NaN for any that is not).
+fn f64s(v: &Value) -> Option<Vec<f64>> {
+    v.as_array()
+        .map(|a| a.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect())
+}

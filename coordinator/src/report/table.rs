@@ -233,9 +233,15 @@ pub fn markdown(r: &Report) -> String {
             .filter_map(|x| {
                 let r2 = x.dof_r2.as_ref()?;
                 let mut row = vec![x.variant.clone(), x.train_layouts.to_string()];
-                row.extend((0..JOINT_NAMES.len()).map(|j| match r2.get(j) {
-                    Some(v) if v.is_finite() => format!("{v:.2}"),
-                    _ => DASH.into(),
+                let smoothed = x.dof_r2_smoothed.as_ref();
+                row.extend((0..JOINT_NAMES.len()).map(|j| {
+                    match (r2.get(j), smoothed.and_then(|s| s.get(j))) {
+                        (Some(v), Some(s)) if v.is_finite() && s.is_finite() => {
+                            format!("{v:.2} → {s:.2}")
+                        }
+                        (Some(v), _) if v.is_finite() => format!("{v:.2}"),
+                        _ => DASH.into(),
+                    }
                 }));
                 Some(row)
             })
@@ -244,7 +250,7 @@ pub fn markdown(r: &Report) -> String {
             let _ = writeln!(
                 o,
                 "How well the cameras read each object joint (`estimated-state` policies: r^2 of the calibrated \
-                 estimate on the policy's training rows):\n"
+                 estimate on the policy's training rows; `a → b`: b once smoothed along the episode, `filter = \"ema\"`):\n"
             );
             let mut head = vec!["variant", "train layouts"];
             head.extend_from_slice(JOINT_NAMES);

@@ -107,7 +107,9 @@ fn synthetic(with_eval: bool) -> ReportInput {
             json!({"variant": v, "train_layouts": l, "input": "state", "seed": 0}),
             json!({"variant": v, "train_layouts": l, "final_train_loss": 0.01, "final_val_loss": 0.02, "epochs": 3,
                    "core_seconds": 50.0,
-                   "dof_r2": if *v == "random" { json!([0.1, 0.2, 0.3, 0.4, 0.5, 0.83, 0.85, 0.59, 0.84, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]) } else { json!(null) }}),
+                   "dof_r2": match *v { "random" => json!([0.1, 0.2, 0.3, 0.4, 0.5, 0.83, 0.85, 0.59, 0.84, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
+                                        "no-augmentation" => json!(vec![0.5; 15]), _ => json!(null) },
+                   "dof_filter": if *v == "no-augmentation" { json!({"r2": vec![0.7; 15]}) } else { json!(null) }}),
         ));
         curves.insert(
             id,
@@ -325,6 +327,11 @@ fn writes_md_csv_json_and_decodable_pngs() {
     assert!(md.contains(
         "| variant | train layouts | knob1 | knob2 | knob3 | knob4 | light | slide_door |"
     ));
+    // a smoothed estimate shows its r^2 beside the raw one
+    assert!(
+        md.contains("| no-augmentation | 10 | 0.50 → 0.70 | 0.50 → 0.70 |"),
+        "{md}"
+    );
     assert_eq!(
         md.matches(" | 0.83 | 0.85 | 0.59 | 0.84 |").count(),
         1,

@@ -453,27 +453,52 @@ pairs_per_job = 2
             .count();
         assert!(evals > 0);
         assert!(bc.iter().all(|p| p.get("estimate").is_none()), "{bc:?}");
-        // the task's joint alone from the cameras: in the job's parameters; on another input, refused
-        let target = supervised.replace(
-            "name = \"estimated\"\ninput = \"estimated-state\"\n",
-            "name = \"estimated\"\ninput = \"estimated-state\"\nestimate = \"target\"\n",
-        );
-        assert_ne!(target, supervised);
-        let (_, plan) = kinds(&target);
-        assert!(
-            plan.jobs
-                .iter()
-                .any(|j| j.kind == "train_bc" && j.params_json.contains("\"estimate\":\"target\""))
-        );
-        let e = CampaignSpec::parse(
-            "full.toml",
-            &target.replace(
-                "name = \"state\"\ninput = \"state\"\n",
-                "name = \"state\"\ninput = \"state\"\nestimate = \"target\"\n",
+        // the task's joint alone from the cameras, and smoothing along the episode: in the job's parameters; on
+        // another input, refused naming the key
+        for (line, param, key) in [
+            (
+                "estimate = \"target\"",
+                "\"estimate\":\"target\"",
+                "estimate",
             ),
-        )
-        .unwrap_err();
-        assert_eq!(e.key.as_deref(), Some("train.variants[0].estimate"), "{e}");
+            ("filter = \"ema\"", "\"filter\":\"ema\"", "filter"),
+        ] {
+            let text = supervised.replace(
+                "name = \"estimated\"\ninput = \"estimated-state\"\n",
+                &format!("name = \"estimated\"\ninput = \"estimated-state\"\n{line}\n"),
+            );
+            assert_ne!(text, supervised);
+            let (_, plan) = kinds(&text);
+            assert!(
+                plan.jobs
+                    .iter()
+                    .any(|j| j.kind == "train_bc" && j.params_json.contains(param)),
+                "{param}"
+            );
+            let e = CampaignSpec::parse(
+                "full.toml",
+                &text.replace(
+                    "name = \"state\"\ninput = \"state\"\n",
+                    &format!("name = \"state\"\ninput = \"state\"\n{line}\n"),
+                ),
+            )
+            .unwrap_err();
+            assert_eq!(
+                e.key.as_deref(),
+                Some(format!("train.variants[0].{key}").as_str()),
+                "{e}"
+            );
+        }
+        let smooth = supervised.replace(
+            "name = \"estimated\"\ninput = \"estimated-state\"\n",
+            "name = \"estimated\"\ninput = \"estimated-state\"\nfilter = \"ema\"\n",
+        );
+        let e =
+            CampaignSpec::parse("full.toml", &smooth.replace("\"ema\"", "\"kalman\"")).unwrap_err();
+        assert!(
+            e.to_string().contains("kalman") && e.to_string().contains("ema"),
+            "{e}"
+        );
         // an encoder whose embedding is not a state estimate is refused, naming the variant's input
         let no_head = supervised.replace("head_output = true", "head_output = false");
         let photos = supervised.replace(

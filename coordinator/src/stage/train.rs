@@ -90,6 +90,26 @@ pub struct VariantSection {
     /// an ablation that tells what the cameras' noise on the other joints costs.
     #[serde(default, skip_serializing_if = "Estimate::is_all")]
     pub estimate: Estimate,
+    /// `estimated-state` only: `ema` smooths the cameras' estimate along each episode (a moving average per
+    /// DoF, its gain fitted on the policy's training episodes, in training and in evaluation alike); `none` (the
+    /// default) reads each frame on its own.
+    #[serde(default, skip_serializing_if = "Filter::is_none")]
+    pub filter: Filter,
+}
+
+/// Whether an `estimated-state` input smooths the cameras' estimate along the episode.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Filter {
+    #[default]
+    None,
+    Ema,
+}
+
+impl Filter {
+    fn is_none(&self) -> bool {
+        *self == Filter::None
+    }
 }
 
 /// Which object DoFs an `estimated-state` input takes from the cameras.
@@ -227,6 +247,13 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
             return Err((
                 p("estimate"),
                 "applies to `input = \"estimated-state\"` alone (which DoFs come from the cameras)"
+                    .into(),
+            ));
+        }
+        if v.filter != Filter::None && v.input != Input::EstimatedState {
+            return Err((
+                p("filter"),
+                "applies to `input = \"estimated-state\"` alone (it smooths the cameras' estimate)"
                     .into(),
             ));
         }
@@ -368,6 +395,9 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 params["dofs_at"] = json!(dofs_at);
                 if v.estimate != Estimate::All {
                     params["estimate"] = json!(v.estimate);
+                }
+                if v.filter != Filter::None {
+                    params["filter"] = json!(v.filter);
                 }
             }
             ctx.add_job(stage, TRAIN_BC, params.to_string(), deps, attempts, None);

@@ -9,6 +9,7 @@ use super::support::{EncoderParams, JobPool, input, model_err, parse_params, rea
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
 use cacti_models::bcnet::{BcPolicy, Features};
+use cacti_models::dof_filter::DofTrack;
 use cacti_models::encoder::Encoder;
 use cacti_models::estimate::DofCalibration;
 use cacti_models::rng::mix;
@@ -274,6 +275,8 @@ fn rollouts(
     }
     // per episode: still running, and whether it ended in a simulator error
     let mut active: Vec<bool> = vec![true; p.episodes];
+    // estimated-state: each episode's smoothing of the cameras' estimate (where the policy's calibration has a filter)
+    let mut tracks = vec![DofTrack::new(); p.episodes];
     let mut errored = vec![false; p.episodes];
     let mut out = PairOutcome {
         successes: 0,
@@ -329,7 +332,7 @@ fn rollouts(
                 let o = match calibration {
                     // the state rebuilt from the cameras' estimate, the proprioception and the context
                     Some(cal) => cal
-                        .rebuild(&envs[e], em, &o, &c)
+                        .rebuild(&envs[e], em, &o, &c, &mut tracks[e])
                         .map_err(model_err("estimated state"))?
                         .iter()
                         .map(|&v| v as f32)

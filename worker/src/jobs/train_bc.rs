@@ -10,6 +10,7 @@ use crate::artifacts::InputFile;
 use crate::error::JobError;
 use cacti_models::ModelError;
 use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc_on};
+use cacti_models::dof_filter::{DofTrack, FilterFit, FilterGain};
 use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource};
 use cacti_proto::formats::{self, Tensors};
 use serde::Deserialize;
@@ -64,8 +65,22 @@ struct Params {
     /// `estimated-state`: which DoFs come from the cameras (all, or the task's joint alone).
     #[serde(default)]
     estimate: DofSource,
+    /// `estimated-state`: smooth the estimate along each episode with a filter fitted on these shards.
+    #[serde(default)]
+    filter: Filter,
     seed: u64,
     bc: BcConfig,
+}
+
+/// Whether an estimated state is smoothed along its episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum Filter {
+    /// Each frame's estimate on its own.
+    #[default]
+    None,
+    /// [`cacti_models::dof_filter`]: a moving average per DoF whose gain is fitted on the policy's shards.
+    Ema,
 }
 
 /// Shards on local disk, decoded into feature rows on demand.
@@ -194,6 +209,7 @@ impl RowSource for ShardRows<'_> {
             None => None,
         };
         let mut rebuilt: Vec<f32> = Vec::new();
+        let mut track = DofTrack::new();
         let per_step = emb.as_ref().map(|e| e.len() / steps.max(1)).unwrap_or(0);
         // solved steps per episode: more than SUCCESS_MIN_SOLVED_STEPS is a success
         let n_episodes = episode.iter().map(|&e| e as usize + 1).max().unwrap_or(0);
@@ -211,6 +227,9 @@ impl RowSource for ShardRows<'_> {
             episode: Vec::with_capacity(steps),
         };
         for i in 0..steps {
+            if i == 0 || episode[i] != episode[i - 1] {
+                track.reset();
+            }
             if !keep(episode[i]) {
                 continue;
             }
@@ -224,7 +243,11 @@ impl RowSource for ShardRows<'_> {
             let mut o = &states[i * obs_dim..(i + 1) * obs_dim];
             if let (Some((cal, env)), Some(em)) = (&rebuild, em) {
                 rebuilt.clear();
-                rebuilt.extend(cal.rebuild(env, em, o, c)?.iter().map(|&v| v as f32));
+                rebuilt.extend(
+                    cal.rebuild(env, em, o, c, &mut track)?
+                        .iter()
+                        .map(|&v| v as f32),
+                );
                 o = &rebuilt;
             }
             self.features.push_row(em, o, c, &mut rows.x)?;
@@ -252,7 +275,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         )));
     };
     let (features, act_dim, weights_sha) = probe(first, p.input)?;
-    let (calibration, dof_r2) = match features {
+    let (calibration, dof_r2, filter_gain) = match features {
         Features::EstimatedState { cameras, dim, .. } => {
             let at = p.dofs_at.ok_or_else(|| {
                 JobError::Fatal(
@@ -261,9 +284,17 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             })?;
             let (mut cal, r2) = calibrate(&files, cameras, dim, at)?;
             cal.source = p.estimate;
-            (Some(cal), Some(r2))
+            let gain = match p.filter {
+                Filter::None => None,
+                Filter::Ema => {
+                    let (filter, gain) = fit_filter(&files, &cal)?;
+                    cal.filter = Some(filter);
+                    Some(gain)
+                }
+            };
+            (Some(cal), Some(r2), gain)
         }
-        _ => (None, None),
+        _ => (None, None, None),
     };
     let mut meta = BTreeMap::from([
         ("variant".to_string(), p.variant.clone()),
@@ -335,7 +366,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             "final_train_loss": r.train_curve.last(), "final_val_loss": r.val_curve.last().filter(|v| v.is_finite()),
             "rows_per_s": r.rows_per_s, "epochs": r.train_curve.len(),
             "encoder_weights_sha256": weights_sha, "core_seconds": pool.core_seconds(),
-            "dof_r2": dof_r2,
+            "dof_r2": dof_r2, "dof_filter": filter_gain,
         }),
         artifacts: vec![("policy".into(), weights), ("curve".into(), curve)],
         metrics,
@@ -361,6 +392,56 @@ fn shard_env(t: &Tensors) -> Result<cacti_sim::Env, String> {
     ))
 }
 
+/// The smoothing filter of a calibrated estimate: every episode of every shard, in order.
+fn fit_filter(
+    files: &[&InputFile],
+    cal: &DofCalibration,
+) -> Result<(cacti_models::dof_filter::DofFilter, FilterGain), JobError> {
+    let mut fit = FilterFit::new();
+    for f in files {
+        let plain = embedding_shard_bytes(f)?;
+        let t = Tensors::parse(&plain).map_err(format_err("embedding shard"))?;
+        let (_, states) = t.f32("states").map_err(format_err("embedding shard"))?;
+        let (_, emb) = t.f32("embeddings").map_err(format_err("embedding shard"))?;
+        let (_, episode) = t.u32("episode").map_err(format_err("embedding shard"))?;
+        let steps = episode.len();
+        let ed = cal.cameras * cal.dim;
+        let od = states.len() / steps.max(1);
+        if steps == 0
+            || states.len() != steps * od
+            || od < 18 + cacti_sim::OBJECT_DOF
+            || emb.len() != steps * ed
+        {
+            return Err(JobError::Fatal(format!(
+                "embedding shard {}: {} state values and {} embedding values for {steps} steps",
+                f.path.display(),
+                states.len(),
+                emb.len()
+            )));
+        }
+        let target = shard_env(&t).map_err(JobError::Fatal)?.task().joint();
+        for i in 0..steps {
+            if i == 0 || episode[i] != episode[i - 1] {
+                fit.begin_episode();
+            }
+            let raw = cal
+                .dofs(&emb[i * ed..(i + 1) * ed])
+                .map_err(model_err("filter"))?;
+            let truth = &states[i * od + 18..i * od + 18 + cacti_sim::OBJECT_DOF];
+            fit.add(&raw, truth, target).map_err(model_err("filter"))?;
+        }
+    }
+    Ok(fit.finish())
+}
+
+/// An embedding shard's decompressed bytes.
+fn embedding_shard_bytes(f: &InputFile) -> Result<Vec<u8>, JobError> {
+    let bytes = read(f)?;
+    Ok(formats::decompress(&bytes)
+        .map_err(format_err("embedding shard"))?
+        .into_owned())
+}
+
 /// The estimated-state calibration: every row of every shard, the true DoFs on the cameras' mean estimate.
 /// Returns it and the r^2 of each DoF's calibrated estimate.
 fn calibrate(
@@ -371,8 +452,7 @@ fn calibrate(
 ) -> Result<(DofCalibration, Vec<f64>), JobError> {
     let mut fit = CalibrationFit::new(cameras, dim, dofs_at).map_err(model_err("calibration"))?;
     for f in files {
-        let bytes = read(f)?;
-        let plain = formats::decompress(&bytes).map_err(format_err("embedding shard"))?;
+        let plain = embedding_shard_bytes(f)?;
         let t = Tensors::parse(&plain).map_err(format_err("embedding shard"))?;
         let (_, states) = t.f32("states").map_err(format_err("embedding shard"))?;
         let (_, emb) = t.f32("embeddings").map_err(format_err("embedding shard"))?;
