@@ -95,6 +95,7 @@ name = "estimated"
 input = "estimated-state"
 encoder = "estimator"
 filter = "ema"              # the estimate smoothed along each episode: fitted in train_bc, applied in eval
+grasp = true                # and calibrated with the hand's grasp cues
 [train.variants.bc]
 val_fraction = 0.0
 

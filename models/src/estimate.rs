@@ -8,6 +8,7 @@
 
 use crate::dof_filter::{DofFilter, DofTrack};
 use crate::error::ModelError;
+use cacti_sim::kitchen::JOINT_OBJECTS;
 use cacti_sim::{Env, OBJECT_DOF, OBS_DIM};
 use serde::{Deserialize, Serialize};
 
@@ -30,6 +31,46 @@ pub struct DofCalibration {
     /// Smoothing of the estimate along an episode ([`crate::dof_filter`]); none: each frame on its own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub filter: Option<DofFilter>,
+    /// Whether each joint's fit also reads the grasp cue ([`GRASP_REGRESSORS`]): the joint value that puts the
+    /// joint's handle nearest to the hand, weighted by how near the hand is to it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub grasp: bool,
+}
+
+/// The grasp cue of every object joint: the joint value nearest the hand and the hand's distance from the handle
+/// there ([`cacti_sim::Env::grasp_cues`]).
+pub type GraspCues = [(f64, f64); JOINT_OBJECTS];
+
+/// How near (metres) the hand must be to a handle for its grasp cue to count: the cue's weight is
+/// `exp(-(distance / GRASP_NEAR)^2)`.
+pub const GRASP_NEAR: f64 = 0.05;
+
+/// With grasp cues, a joint's regressors are, after its `cameras` estimates: the cue's weight w, w times the cue's
+/// joint value, and w times each camera's estimate (so the fit can trust the cameras differently while the hand,
+/// which may hide the joint from them, is at its handle).
+pub const GRASP_REGRESSORS: usize = 2;
+
+/// One DoF's regressors for one row, into `out` (cleared first).
+fn regressors(
+    cameras: usize,
+    dim: usize,
+    dofs_at: usize,
+    emb: &[f32],
+    j: usize,
+    cues: Option<&GraspCues>,
+    out: &mut Vec<f64>,
+) {
+    out.clear();
+    out.extend((0..cameras).map(|c| emb[c * dim + dofs_at + j] as f64));
+    if let Some(cues) = cues {
+        let (q, d) = cues.get(j).copied().unwrap_or((0.0, f64::INFINITY));
+        let w = (-(d / GRASP_NEAR).powi(2)).exp();
+        out.push(w);
+        out.push(w * q);
+        for c in 0..cameras {
+            out.push(w * out[c]);
+        }
+    }
 }
 
 /// Which object DoFs an estimated state takes from the cameras.
@@ -51,15 +92,18 @@ impl DofSource {
     }
 }
 
-/// Sums of a least-squares fit per DoF: true value on the cameras' estimates (one regressor per camera).
+/// Sums of a least-squares fit per DoF: true value on the cameras' estimates (one regressor per camera), and with
+/// grasp cues on [`GRASP_REGRESSORS`] + `cameras` more.
 #[derive(Clone, Debug)]
 pub struct CalibrationFit {
     cameras: usize,
     dim: usize,
     dofs_at: usize,
+    grasp: bool,
     n: f64,
-    /// Per DoF: sum x (cameras), sum y, sum x x^T (cameras^2), sum x y (cameras), sum y^2.
+    /// Per DoF: sum x (k regressors), sum y, sum x x^T (k^2), sum x y (k), sum y^2.
     sums: Vec<DofSums>,
+    row: Vec<f64>,
 }
 
 #[derive(Clone, Debug)]
@@ -71,6 +115,15 @@ struct DofSums {
     yy: f64,
 }
 
+/// Regressors per DoF.
+fn regressor_count(cameras: usize, grasp: bool) -> usize {
+    if grasp {
+        2 * cameras + GRASP_REGRESSORS
+    } else {
+        cameras
+    }
+}
+
 impl CalibrationFit {
     pub fn new(cameras: usize, dim: usize, dofs_at: usize) -> Result<CalibrationFit, ModelError> {
         if cameras == 0 || dofs_at + OBJECT_DOF > dim {
@@ -80,24 +133,50 @@ impl CalibrationFit {
                  state estimate (`head_output = true`)"
             )));
         }
-        let zero = DofSums {
-            x: vec![0.0; cameras],
-            y: 0.0,
-            xx: vec![0.0; cameras * cameras],
-            xy: vec![0.0; cameras],
-            yy: 0.0,
-        };
         Ok(CalibrationFit {
             cameras,
             dim,
             dofs_at,
+            grasp: false,
             n: 0.0,
-            sums: vec![zero; OBJECT_DOF],
-        })
+            sums: Vec::new(),
+            row: Vec::new(),
+        }
+        .sized())
+    }
+
+    /// The same fit reading grasp cues too ([`CalibrationFit::add_cued`] then gives every row's cues).
+    pub fn with_grasp(mut self) -> CalibrationFit {
+        self.grasp = true;
+        self.sized()
+    }
+
+    fn sized(mut self) -> CalibrationFit {
+        let k = regressor_count(self.cameras, self.grasp);
+        let zero = DofSums {
+            x: vec![0.0; k],
+            y: 0.0,
+            xx: vec![0.0; k * k],
+            xy: vec![0.0; k],
+            yy: 0.0,
+        };
+        self.sums = vec![zero; OBJECT_DOF];
+        self.n = 0.0;
+        self
     }
 
     /// One row: its embeddings (`cameras x dim`) and the true observation (the DoFs at 18..33).
     pub fn add(&mut self, emb: &[f32], obs: &[f32]) -> Result<(), ModelError> {
+        self.add_cued(emb, obs, None)
+    }
+
+    /// One row with its grasp cues (needed, and only read, by a fit [`CalibrationFit::with_grasp`]).
+    pub fn add_cued(
+        &mut self,
+        emb: &[f32],
+        obs: &[f32],
+        cues: Option<&GraspCues>,
+    ) -> Result<(), ModelError> {
         if emb.len() != self.cameras * self.dim || obs.len() < 18 + OBJECT_DOF {
             return Err(ModelError::Train(format!(
                 "calibration row: {} embedding values (expected {} x {}), observation {}",
@@ -107,21 +186,29 @@ impl CalibrationFit {
                 obs.len()
             )));
         }
-        let (c, dim, at) = (self.cameras, self.dim, self.dofs_at);
-        let x = |cam: usize, j: usize| emb[cam * dim + at + j] as f64;
+        if self.grasp && cues.is_none() {
+            return Err(ModelError::Train(
+                "calibration row: a fit with grasp cues was given a row without them".into(),
+            ));
+        }
+        let cues = if self.grasp { cues } else { None };
+        let mut row = std::mem::take(&mut self.row);
         for (j, s) in self.sums.iter_mut().enumerate() {
+            regressors(self.cameras, self.dim, self.dofs_at, emb, j, cues, &mut row);
+            let k = row.len();
             let y = obs[18 + j] as f64;
-            for a in 0..c {
-                let xa = x(a, j);
+            for a in 0..k {
+                let xa = row[a];
                 s.x[a] += xa;
                 s.xy[a] += xa * y;
-                for b in 0..c {
-                    s.xx[a * c + b] += xa * x(b, j);
+                for b in 0..k {
+                    s.xx[a * k + b] += xa * row[b];
                 }
             }
             s.y += y;
             s.yy += y * y;
         }
+        self.row = row;
         self.n += 1.0;
         Ok(())
     }
@@ -133,7 +220,7 @@ impl CalibrationFit {
                 "calibrating the DoF estimate needs at least two rows".into(),
             ));
         }
-        let (n, c) = (self.n, self.cameras);
+        let (n, c) = (self.n, regressor_count(self.cameras, self.grasp));
         let (mut slope, mut intercept, mut r2) = (Vec::new(), Vec::new(), Vec::new());
         for s in &self.sums {
             let mx: Vec<f64> = s.x.iter().map(|v| v / n).collect();
@@ -151,7 +238,7 @@ impl CalibrationFit {
                 for k in 0..c {
                     a[k * c + k] += 1e-6 * scale;
                 }
-                // symmetric positive definite: conjugate gradient, exact in `c` steps up to rounding
+                // symmetric positive definite: conjugate gradient, exact in `c` (regressors) steps up to rounding
                 let apply = |v: &[f64]| -> Vec<f64> {
                     (0..c)
                         .map(|r| (0..c).map(|k| a[r * c + k] * v[k]).sum())
@@ -179,6 +266,7 @@ impl CalibrationFit {
                 intercept,
                 source: DofSource::All,
                 filter: None,
+                grasp: self.grasp,
             },
             r2,
         ))
@@ -186,30 +274,57 @@ impl CalibrationFit {
 }
 
 impl DofCalibration {
-    /// The estimated DoFs, in the simulator's units, from one row's embeddings.
+    /// The estimated DoFs, in the simulator's units, from one row's embeddings (a calibration without grasp cues).
     pub fn dofs(&self, emb: &[f32]) -> Result<[f64; OBJECT_DOF], ModelError> {
+        self.dofs_cued(emb, None)
+    }
+
+    /// The same, with the row's grasp cues (required by a calibration with `grasp`, ignored by one without).
+    pub fn dofs_cued(
+        &self,
+        emb: &[f32],
+        cues: Option<&GraspCues>,
+    ) -> Result<[f64; OBJECT_DOF], ModelError> {
         let c = self.cameras;
+        let k = regressor_count(c, self.grasp);
         if emb.len() != c * self.dim
             || self.dofs_at + OBJECT_DOF > self.dim
-            || self.slope.len() != OBJECT_DOF * c
+            || self.slope.len() != OBJECT_DOF * k
             || self.intercept.len() != OBJECT_DOF
         {
             return Err(ModelError::Weights(format!(
-                "DoF calibration for {c} x {} embedding values ({} slopes, {} intercepts) applied to {} values",
+                "DoF calibration for {c} x {} embedding values{} ({} slopes, {} intercepts) applied to {} values",
                 self.dim,
+                if self.grasp { " and grasp cues" } else { "" },
                 self.slope.len(),
                 self.intercept.len(),
                 emb.len()
             )));
         }
+        let cues = match (self.grasp, cues) {
+            (true, None) => {
+                return Err(ModelError::Weights(
+                    "a DoF calibration with grasp cues applied to a row without them".into(),
+                ));
+            }
+            (true, Some(c)) => Some(c),
+            (false, _) => None,
+        };
         let mut d = [0.0; OBJECT_DOF];
         for (j, v) in d.iter_mut().enumerate() {
-            *v = self.intercept[j]
-                + (0..c)
-                    .map(|cam| {
-                        self.slope[j * c + cam] * emb[cam * self.dim + self.dofs_at + j] as f64
-                    })
+            let w = &self.slope[j * k..(j + 1) * k];
+            let x = |cam: usize| emb[cam * self.dim + self.dofs_at + j] as f64;
+            let mut sum = self.intercept[j] + (0..c).map(|cam| w[cam] * x(cam)).sum::<f64>();
+            if let Some(cues) = cues {
+                // the same regressors as the fit's (`regressors`), without building them
+                let (q, dist) = cues.get(j).copied().unwrap_or((0.0, f64::INFINITY));
+                let near = (-(dist / GRASP_NEAR).powi(2)).exp();
+                sum += w[c] * near + w[c + 1] * near * q;
+                sum += (0..c)
+                    .map(|cam| w[c + 2 + cam] * near * x(cam))
                     .sum::<f64>();
+            }
+            *v = sum;
         }
         Ok(d)
     }
@@ -233,14 +348,15 @@ impl DofCalibration {
                 context.len()
             )));
         }
-        let mut dofs = self.dofs(emb)?;
-        if let Some(f) = &self.filter {
-            f.step(track, env.task().joint(), &mut dofs);
-        }
         let (mut q, mut qd, mut goal) = ([0.0; 9], [0.0; 9], [0.0; OBJECT_DOF]);
         for i in 0..9 {
             q[i] = obs[i] as f64;
             qd[i] = obs[9 + i] as f64;
+        }
+        let cues = self.grasp.then(|| env.grasp_cues(&q));
+        let mut dofs = self.dofs_cued(emb, cues.as_ref())?;
+        if let Some(f) = &self.filter {
+            f.step(track, env.task().joint(), &mut dofs);
         }
         for (g, &c) in goal.iter_mut().zip(context) {
             *g = c as f64;
@@ -390,6 +506,62 @@ mod tests {
         assert!(CalibrationFit::new(2, 15, 9).is_err());
         assert!(fit.clone().add(&emb[..10], obs).is_err());
         assert!(CalibrationFit::new(2, 27, 9).unwrap().finish().is_err());
+    }
+
+    #[test]
+    fn a_grasp_cue_stands_in_for_cameras_the_hand_hides_the_joint_from() {
+        // DoF 5: when the hand is at its handle (every other row) the camera sees noise and the hand's position
+        // implies the value; elsewhere the camera reads it and the cue is far off
+        let mut rng = crate::rng::Rng::new(9);
+        let (mut plain, mut cued) = (
+            CalibrationFit::new(1, OBJECT_DOF, 0).unwrap(),
+            CalibrationFit::new(1, OBJECT_DOF, 0).unwrap().with_grasp(),
+        );
+        let mut rows = Vec::new();
+        for i in 0..4000 {
+            let mut obs = vec![0.0f32; 33];
+            obs[18 + 5] = rng.uniform() as f32;
+            let y = obs[23] as f64;
+            let near = i % 2 == 0;
+            let mut emb = vec![0.0f32; OBJECT_DOF];
+            emb[5] = if near {
+                rng.normal() as f32
+            } else {
+                (y + 0.05 * rng.normal()) as f32
+            };
+            let mut cues = [(0.0, 1.0); JOINT_OBJECTS];
+            cues[5] = if near {
+                (y + 0.01 * rng.normal(), 0.01)
+            } else {
+                (rng.uniform(), 0.5)
+            };
+            plain.add(&emb, &obs).unwrap();
+            cued.add_cued(&emb, &obs, Some(&cues)).unwrap();
+            rows.push((emb, obs, cues));
+        }
+        let ((_, r2_plain), (cal, r2)) = (plain.finish().unwrap(), cued.finish().unwrap());
+        assert!(
+            cal.grasp && cal.slope.len() == OBJECT_DOF * 4,
+            "{}",
+            cal.slope.len()
+        );
+        assert!(
+            r2_plain[5] < 0.6 && r2[5] > 0.95,
+            "{} -> {}",
+            r2_plain[5],
+            r2[5]
+        );
+        let err: f64 = rows
+            .iter()
+            .map(|(e, o, c)| (cal.dofs_cued(e, Some(c)).unwrap()[5] - o[23] as f64).powi(2))
+            .sum::<f64>()
+            / rows.len() as f64;
+        assert!(err < 0.005, "mean squared error {err}");
+        // through the metadata; a cued calibration wants cues, and a cued fit cued rows
+        let back = DofCalibration::from_meta(&cal.to_meta()).unwrap();
+        assert!(back.grasp);
+        assert!(back.dofs(&rows[0].0).is_err());
+        assert!(cued.add(&rows[0].0, &rows[0].1).is_err());
     }
 
     #[test]

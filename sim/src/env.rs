@@ -437,6 +437,14 @@ impl Env {
         o
     }
 
+    /// For each of the nine object joints, the value (within its limits) that brings its handle nearest to the
+    /// TCP of robot joints `q`, and that distance in metres: where the hand holds a handle, the joint value its
+    /// proprioception implies.
+    pub fn grasp_cues(&self, q: &[f64; ROBOT_DOF]) -> [(f64, f64); JOINT_OBJECTS] {
+        let tcp = robot::forward(q).tcp.transform_point3(DVec3::ZERO);
+        std::array::from_fn(|j| self.kitchen.joint_value_nearest(j, tcp))
+    }
+
     /// The 15 object DoFs now.
     pub fn object_dofs(&self) -> [f64; OBJECT_DOF] {
         self.kitchen.object_dofs()

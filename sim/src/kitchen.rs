@@ -831,6 +831,34 @@ impl Kitchen {
         }
     }
 
+    /// The value of object joint `joint`, within its limits, that brings its handle nearest to the point `p`, and
+    /// that least distance: where the hand holds a handle, the joint value its position implies.
+    pub fn joint_value_nearest(&self, joint: usize, p: DVec3) -> (f64, f64) {
+        let o = &self.objects[joint];
+        let (lo, hi) = JOINT_LIMITS[joint];
+        let rest = o.pos0 + o.rot0 * o.handle_local;
+        let free = match o.kind {
+            JointKind::Revolute { pivot, axis } => {
+                // the handle runs on a circle about the axis: the angle from its rest radius to p's
+                let r = rest - pivot;
+                let r_perp = r - axis * r.dot(axis);
+                let v = p - pivot;
+                let v_perp = v - axis * v.dot(axis);
+                axis.dot(r_perp.cross(v_perp)).atan2(r_perp.dot(v_perp))
+            }
+            JointKind::Prismatic { dir } => dir.dot(p - rest) / dir.length_squared().max(1e-12),
+        };
+        let dist = |q: f64| (self.handle_position_at(joint, q) - p).length();
+        let q = if (lo..=hi).contains(&free) {
+            free
+        } else if dist(lo) <= dist(hi) {
+            lo
+        } else {
+            hi
+        };
+        (q, dist(q))
+    }
+
     /// The pivot and axis of a revolute object joint, or the origin and direction of a sliding one.
     pub fn joint_axis(&self, joint: usize) -> (DVec3, DVec3) {
         match self.objects[joint].kind {
@@ -1269,6 +1297,40 @@ mod tests {
             let (p, _) = to_d(k.state.bodies[k.arm_links[i]].position());
             let want = fk.links[i].transform_point3(DVec3::ZERO);
             assert!((p - want).length() < 1e-4, "link {i}: {p} vs {want}");
+        }
+    }
+
+    #[test]
+    fn a_hand_at_a_handle_tells_the_joint_value() {
+        for seed in [1, 4] {
+            let k = kitchen(seed);
+            for j in 0..JOINT_OBJECTS {
+                let (lo, hi) = JOINT_LIMITS[j];
+                // a handle on its joint's axis (none moves if so) tells nothing: skip the check there
+                let moves =
+                    (k.handle_position_at(j, lo) - k.handle_position_at(j, hi)).length() > 0.02;
+                for f in [0.1, 0.5, 0.9] {
+                    let q = lo + f * (hi - lo);
+                    let at = k.handle_position_at(j, q);
+                    let (got, d) = k.joint_value_nearest(j, at);
+                    assert!(d < 1e-9, "joint {j}: {d} m from the handle it should find");
+                    if moves {
+                        assert!((got - q).abs() < 1e-6, "joint {j} at {q}: {got}");
+                    }
+                    // 3 cm off the handle's path: still the nearest value, at 3 cm at most
+                    let (_, d) = k.joint_value_nearest(j, at + DVec3::new(0.0, 0.0, 0.03));
+                    assert!(d <= 0.03 + 1e-9, "joint {j}: {d}");
+                }
+                // beyond the limits: the nearest limit
+                if moves {
+                    let past = k.handle_position_at(j, hi + 0.5 * (hi - lo).abs().min(0.3));
+                    let (got, _) = k.joint_value_nearest(j, past);
+                    assert!(
+                        (got - hi).abs() < 1e-9,
+                        "joint {j}: {got} vs its limit {hi}"
+                    );
+                }
+            }
         }
     }
 

@@ -462,6 +462,7 @@ pairs_per_job = 2
                 "estimate",
             ),
             ("filter = \"ema\"", "\"filter\":\"ema\"", "filter"),
+            ("grasp = true", "\"grasp\":true", "grasp"),
         ] {
             let text = supervised.replace(
                 "name = \"estimated\"\ninput = \"estimated-state\"\n",

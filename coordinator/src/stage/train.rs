@@ -95,6 +95,11 @@ pub struct VariantSection {
     /// default) reads each frame on its own.
     #[serde(default, skip_serializing_if = "Filter::is_none")]
     pub filter: Filter,
+    /// `estimated-state` only: the calibration also reads, per joint, the value that would put its handle at the
+    /// hand and how near the hand is to it (the robot's proprioception and the kitchen's geometry), so the fit can
+    /// rely on the hand where it hides the joint from the cameras. Default false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub grasp: bool,
 }
 
 /// Whether an `estimated-state` input smooths the cameras' estimate along the episode.
@@ -250,6 +255,12 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                     .into(),
             ));
         }
+        if v.grasp && v.input != Input::EstimatedState {
+            return Err((
+                p("grasp"),
+                "applies to `input = \"estimated-state\"` alone (it calibrates the cameras' estimate)".into(),
+            ));
+        }
         if v.filter != Filter::None && v.input != Input::EstimatedState {
             return Err((
                 p("filter"),
@@ -398,6 +409,9 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 }
                 if v.filter != Filter::None {
                     params["filter"] = json!(v.filter);
+                }
+                if v.grasp {
+                    params["grasp"] = json!(true);
                 }
             }
             ctx.add_job(stage, TRAIN_BC, params.to_string(), deps, attempts, None);

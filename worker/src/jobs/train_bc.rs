@@ -11,7 +11,7 @@ use crate::error::JobError;
 use cacti_models::ModelError;
 use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc_on};
 use cacti_models::dof_filter::{DofTrack, FilterFit, FilterGain};
-use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource};
+use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource, GraspCues};
 use cacti_proto::formats::{self, Tensors};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -68,6 +68,9 @@ struct Params {
     /// `estimated-state`: smooth the estimate along each episode with a filter fitted on these shards.
     #[serde(default)]
     filter: Filter,
+    /// `estimated-state`: the calibration also reads where the hand is from each joint's handle.
+    #[serde(default)]
+    grasp: bool,
     seed: u64,
     bc: BcConfig,
 }
@@ -282,7 +285,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                     "train_bc: input `estimated-state` needs `dofs_at` (where the encoder's estimate holds the object DoFs)".into(),
                 )
             })?;
-            let (mut cal, r2) = calibrate(&files, cameras, dim, at)?;
+            let (mut cal, r2) = calibrate(&files, cameras, dim, at, p.grasp)?;
             cal.source = p.estimate;
             let gain = match p.filter {
                 Filter::None => None,
@@ -392,45 +395,72 @@ fn shard_env(t: &Tensors) -> Result<cacti_sim::Env, String> {
     ))
 }
 
-/// The smoothing filter of a calibrated estimate: every episode of every shard, in order.
-fn fit_filter(
+/// Every row of every embedding shard, in order: the shard's environment (its layout's geometry, its task),
+/// whether the row starts an episode, its embeddings (`cameras x dim`) and its true observation.
+fn each_row(
     files: &[&InputFile],
-    cal: &DofCalibration,
-) -> Result<(cacti_models::dof_filter::DofFilter, FilterGain), JobError> {
-    let mut fit = FilterFit::new();
-    for f in files {
-        let plain = embedding_shard_bytes(f)?;
+    cameras: usize,
+    dim: usize,
+    mut f: impl FnMut(&cacti_sim::Env, bool, &[f32], &[f32]) -> Result<(), JobError>,
+) -> Result<(), JobError> {
+    for file in files {
+        let plain = embedding_shard_bytes(file)?;
         let t = Tensors::parse(&plain).map_err(format_err("embedding shard"))?;
         let (_, states) = t.f32("states").map_err(format_err("embedding shard"))?;
         let (_, emb) = t.f32("embeddings").map_err(format_err("embedding shard"))?;
         let (_, episode) = t.u32("episode").map_err(format_err("embedding shard"))?;
         let steps = episode.len();
-        let ed = cal.cameras * cal.dim;
-        let od = states.len() / steps.max(1);
+        let (ed, od) = (cameras * dim, states.len() / steps.max(1));
         if steps == 0
             || states.len() != steps * od
             || od < 18 + cacti_sim::OBJECT_DOF
             || emb.len() != steps * ed
         {
             return Err(JobError::Fatal(format!(
-                "embedding shard {}: {} state values and {} embedding values for {steps} steps",
-                f.path.display(),
+                "embedding shard {}: {} state values and {} embedding values for {steps} steps of {cameras} x {dim}",
+                file.path.display(),
                 states.len(),
                 emb.len()
             )));
         }
-        let target = shard_env(&t).map_err(JobError::Fatal)?.task().joint();
+        let env = shard_env(&t).map_err(JobError::Fatal)?;
         for i in 0..steps {
-            if i == 0 || episode[i] != episode[i - 1] {
-                fit.begin_episode();
-            }
-            let raw = cal
-                .dofs(&emb[i * ed..(i + 1) * ed])
-                .map_err(model_err("filter"))?;
-            let truth = &states[i * od + 18..i * od + 18 + cacti_sim::OBJECT_DOF];
-            fit.add(&raw, truth, target).map_err(model_err("filter"))?;
+            let starts = i == 0 || episode[i] != episode[i - 1];
+            f(
+                &env,
+                starts,
+                &emb[i * ed..(i + 1) * ed],
+                &states[i * od..(i + 1) * od],
+            )?;
         }
     }
+    Ok(())
+}
+
+/// A row's grasp cues, from its robot joints (the observation's first 9 values).
+fn cues(env: &cacti_sim::Env, obs: &[f32]) -> GraspCues {
+    let q: [f64; 9] = std::array::from_fn(|i| obs[i] as f64);
+    env.grasp_cues(&q)
+}
+
+/// The smoothing filter of a calibrated estimate: every episode of every shard, in order.
+fn fit_filter(
+    files: &[&InputFile],
+    cal: &DofCalibration,
+) -> Result<(cacti_models::dof_filter::DofFilter, FilterGain), JobError> {
+    let mut fit = FilterFit::new();
+    each_row(files, cal.cameras, cal.dim, |env, starts, emb, obs| {
+        if starts {
+            fit.begin_episode();
+        }
+        let c = cal.grasp.then(|| cues(env, obs));
+        let raw = cal
+            .dofs_cued(emb, c.as_ref())
+            .map_err(model_err("filter"))?;
+        let truth = &obs[18..18 + cacti_sim::OBJECT_DOF];
+        fit.add(&raw, truth, env.task().joint())
+            .map_err(model_err("filter"))
+    })?;
     Ok(fit.finish())
 }
 
@@ -442,39 +472,23 @@ fn embedding_shard_bytes(f: &InputFile) -> Result<Vec<u8>, JobError> {
         .into_owned())
 }
 
-/// The estimated-state calibration: every row of every shard, the true DoFs on the cameras' mean estimate.
-/// Returns it and the r^2 of each DoF's calibrated estimate.
+/// The estimated-state calibration: every row of every shard, each true DoF on the cameras' estimates (and, with
+/// `grasp`, the rows' grasp cues). Returns it and the r^2 of each DoF's calibrated estimate.
 fn calibrate(
     files: &[&InputFile],
     cameras: usize,
     dim: usize,
     dofs_at: usize,
+    grasp: bool,
 ) -> Result<(DofCalibration, Vec<f64>), JobError> {
     let mut fit = CalibrationFit::new(cameras, dim, dofs_at).map_err(model_err("calibration"))?;
-    for f in files {
-        let plain = embedding_shard_bytes(f)?;
-        let t = Tensors::parse(&plain).map_err(format_err("embedding shard"))?;
-        let (_, states) = t.f32("states").map_err(format_err("embedding shard"))?;
-        let (_, emb) = t.f32("embeddings").map_err(format_err("embedding shard"))?;
-        let steps = t
-            .u32("episode")
-            .map_err(format_err("embedding shard"))?
-            .1
-            .len();
-        if steps == 0 || states.len() % steps != 0 || emb.len() != steps * cameras * dim {
-            return Err(JobError::Fatal(format!(
-                "embedding shard {}: {} state values and {} embedding values for {steps} steps of {cameras} x {dim}",
-                f.path.display(),
-                states.len(),
-                emb.len()
-            )));
-        }
-        let od = states.len() / steps;
-        let ed = cameras * dim;
-        for i in 0..steps {
-            fit.add(&emb[i * ed..(i + 1) * ed], &states[i * od..(i + 1) * od])
-                .map_err(model_err("calibration"))?;
-        }
+    if grasp {
+        fit = fit.with_grasp();
     }
+    each_row(files, cameras, dim, |env, _, emb, obs| {
+        let c = grasp.then(|| cues(env, obs));
+        fit.add_cued(emb, obs, c.as_ref())
+            .map_err(model_err("calibration"))
+    })?;
     fit.finish().map_err(model_err("calibration"))
 }
