@@ -50,6 +50,13 @@ pub const GRASP_NEAR: f64 = 0.05;
 /// which may hide the joint from them, is at its handle).
 pub const GRASP_REGRESSORS: usize = 2;
 
+/// DoF `j`'s grasp cue as regressors: its weight `exp(-(distance / GRASP_NEAR)^2)` and its joint value (weight 0
+/// for the kettle's DoFs, which have no handle).
+fn cue(cues: &GraspCues, j: usize) -> (f64, f64) {
+    let (q, d) = cues.get(j).copied().unwrap_or((0.0, f64::INFINITY));
+    ((-(d / GRASP_NEAR).powi(2)).exp(), q)
+}
+
 /// One DoF's regressors for one row, into `out` (cleared first).
 fn regressors(
     cameras: usize,
@@ -63,8 +70,7 @@ fn regressors(
     out.clear();
     out.extend((0..cameras).map(|c| emb[c * dim + dofs_at + j] as f64));
     if let Some(cues) = cues {
-        let (q, d) = cues.get(j).copied().unwrap_or((0.0, f64::INFINITY));
-        let w = (-(d / GRASP_NEAR).powi(2)).exp();
+        let (w, q) = cue(cues, j);
         out.push(w);
         out.push(w * q);
         for c in 0..cameras {
@@ -317,8 +323,7 @@ impl DofCalibration {
             let mut sum = self.intercept[j] + (0..c).map(|cam| w[cam] * x(cam)).sum::<f64>();
             if let Some(cues) = cues {
                 // the same regressors as the fit's (`regressors`), without building them
-                let (q, dist) = cues.get(j).copied().unwrap_or((0.0, f64::INFINITY));
-                let near = (-(dist / GRASP_NEAR).powi(2)).exp();
+                let (near, q) = cue(cues, j);
                 sum += w[c] * near + w[c + 1] * near * q;
                 sum += (0..c)
                     .map(|cam| w[c + 2 + cam] * near * x(cam))

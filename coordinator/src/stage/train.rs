@@ -248,25 +248,26 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                 "must be 1 to 64 letters, digits, `-` or `_`".into(),
             ));
         }
-        if v.estimate != Estimate::All && v.input != Input::EstimatedState {
-            return Err((
-                p("estimate"),
-                "applies to `input = \"estimated-state\"` alone (which DoFs come from the cameras)"
-                    .into(),
-            ));
-        }
-        if v.grasp && v.input != Input::EstimatedState {
-            return Err((
-                p("grasp"),
-                "applies to `input = \"estimated-state\"` alone (it calibrates the cameras' estimate)".into(),
-            ));
-        }
-        if v.filter != Filter::None && v.input != Input::EstimatedState {
-            return Err((
-                p("filter"),
-                "applies to `input = \"estimated-state\"` alone (it smooths the cameras' estimate)"
-                    .into(),
-            ));
+        // fields that read the cameras' estimate: `estimated-state` alone has one
+        for (set, key, what) in [
+            (
+                v.estimate != Estimate::All,
+                "estimate",
+                "which DoFs come from the cameras",
+            ),
+            (v.grasp, "grasp", "it calibrates the cameras' estimate"),
+            (
+                v.filter != Filter::None,
+                "filter",
+                "it smooths the cameras' estimate",
+            ),
+        ] {
+            if set && v.input != Input::EstimatedState {
+                return Err((
+                    p(key),
+                    format!("applies to `input = \"estimated-state\"` alone ({what})"),
+                ));
+            }
         }
         if let Some(a) = &f.augment {
             let shards = a.episodes.div_ceil(a.episodes_per_shard.max(1));
