@@ -98,6 +98,13 @@ filter = "ema"              # the estimate smoothed along each episode: fitted i
 grasp = true                # and calibrated with the hand's grasp cues
 [train.variants.bc]
 val_fraction = 0.0
+[[train.variants]]
+name = "estimated-contact"
+input = "estimated-state"
+encoder = "estimator"
+filter = "contact"          # a Kalman filter from the task's start, gated by the hand: fitted in train_bc, applied in eval
+[train.variants.bc]
+val_fraction = 0.0
 
 [eval]
 episodes = 2
@@ -105,7 +112,7 @@ held_out_episodes = 2
 pairs_per_job = 1
 "#;
 
-const VARIANTS: [&str; 7] = [
+const VARIANTS: [&str; 8] = [
     "state",
     "in-domain",
     "out-of-domain",
@@ -113,6 +120,7 @@ const VARIANTS: [&str; 7] = [
     "no-augmentation",
     "blind",
     "estimated",
+    "estimated-contact",
 ];
 
 #[test]
@@ -155,9 +163,9 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         Some(3 + 10 * accepted),
         "{v}"
     );
-    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 7, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 8, "{v}");
     // every variant on 2 training pairs and 2 held-out pairs, one pair per job
-    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 28, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 32, "{v}");
     let sheet = dir.path().join("sheet.png");
     let out = cli(
         port,
@@ -245,7 +253,7 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             }
         }
         let bc_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'bc_train_loss'").fetch_one(&pool).await.unwrap().get(0);
-        assert_eq!(bc_points, 7 * 2, "BC loss curves in the metrics table");
+        assert_eq!(bc_points, 8 * 2, "BC loss curves in the metrics table");
     });
 
     let out_dir = dir.path().join("report");

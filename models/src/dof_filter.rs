@@ -1,4 +1,5 @@
-//! Causal smoothing of the cameras' calibrated DoF estimate along an episode, and its fit. Per DoF, an exponential
+//! Causal smoothing of the cameras' calibrated DoF estimate along an episode ([`DofFilter`]: a moving average, or
+//! the hand-gated Kalman filter of [`crate::contact_filter`]), and the moving average's fit. Per DoF, an exponential
 //! moving average whose gain starts at 1/t (the running mean of the first frames) and floors at a fitted gain: a
 //! joint that does not move is averaged over the whole episode, one that moves is followed with little lag. The
 //! floor is fitted per DoF twice, for the episodes whose task turns that joint and for the others (where it
@@ -6,9 +7,48 @@
 //! training episodes, from a fixed grid that includes 1 (no smoothing): on those episodes the filter can only
 //! lower the estimate's error.
 
+use crate::contact_filter::ContactFilter;
 use crate::error::ModelError;
-use cacti_sim::OBJECT_DOF;
+use cacti_sim::{OBJECT_DOF, Task};
 use serde::{Deserialize, Serialize};
+
+/// How a calibrated estimate is smoothed along an episode. Untagged: a policy's metadata from before the Kalman
+/// filter holds a moving average's fields alone.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum DofFilter {
+    Ema(EmaFilter),
+    Contact(ContactFilter),
+}
+
+impl DofFilter {
+    pub fn validate(&self) -> Result<(), ModelError> {
+        match self {
+            DofFilter::Ema(f) => f.validate(),
+            DofFilter::Contact(f) => f.validate(),
+        }
+    }
+
+    /// Whether its steps read the hand's nearness to each joint's handle.
+    pub fn reads_hand(&self) -> bool {
+        matches!(self, DofFilter::Contact(_))
+    }
+
+    /// One step of an episode of `task`: `dofs` (this step's calibrated estimate) becomes the smoothed estimate;
+    /// `near`, each DoF's hand nearness, is read by the Kalman filter alone.
+    pub fn step(
+        &self,
+        track: &mut DofTrack,
+        task: Task,
+        near: &[f64; OBJECT_DOF],
+        dofs: &mut [f64; OBJECT_DOF],
+    ) {
+        match self {
+            DofFilter::Ema(f) => f.step(track, task.joint(), dofs),
+            DofFilter::Contact(f) => f.step(track, task, near, dofs),
+        }
+    }
+}
 
 /// The gains' floors tried by [`FilterFit`], 1 (no smoothing) first.
 pub const GAINS: [f64; 14] = [
@@ -17,16 +57,19 @@ pub const GAINS: [f64; 14] = [
 
 /// Per DoF, the floor of the smoothing gain: `target[j]` where DoF `j` is the task's joint, `other[j]` elsewhere.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct DofFilter {
+#[serde(deny_unknown_fields)]
+pub struct EmaFilter {
     pub target: Vec<f64>,
     pub other: Vec<f64>,
 }
 
-/// One episode's smoothing state: steps seen and the smoothed DoFs. [`DofTrack::reset`] at each episode's start.
+/// One episode's smoothing state: steps seen, the smoothed DoFs and (the Kalman filter's) their variances.
+/// [`DofTrack::reset`] at each episode's start.
 #[derive(Clone, Debug, Default)]
 pub struct DofTrack {
-    steps: usize,
-    value: [f64; OBJECT_DOF],
+    pub(crate) steps: usize,
+    pub(crate) value: [f64; OBJECT_DOF],
+    pub(crate) var: [f64; OBJECT_DOF],
 }
 
 impl DofTrack {
@@ -50,7 +93,7 @@ impl DofTrack {
     }
 }
 
-impl DofFilter {
+impl EmaFilter {
     pub fn validate(&self) -> Result<(), ModelError> {
         let ok = |g: &Vec<f64>| g.len() == OBJECT_DOF && g.iter().all(|&v| v > 0.0 && v <= 1.0);
         if ok(&self.target) && ok(&self.other) {
@@ -156,51 +199,68 @@ impl FilterFit {
     }
 
     /// The least-error gain per DoF and side (1, no smoothing, where a side has no rows), and the errors.
-    pub fn finish(&self) -> (DofFilter, FilterGain) {
+    pub fn finish(&self) -> (EmaFilter, FilterGain) {
         let mut gains = [vec![1.0; OBJECT_DOF], vec![1.0; OBJECT_DOF]];
-        let mut mse = [Vec::new(), Vec::new()];
-        let mut sse_best = [0.0; OBJECT_DOF];
+        let mut best = [[0; OBJECT_DOF]; 2];
         for side in 0..2 {
             for j in 0..OBJECT_DOF {
-                let n = self.rows[side][j];
-                if n == 0.0 {
-                    mse[side].push((f64::NAN, f64::NAN));
-                    continue;
-                }
                 let sse = &self.sse[side][j];
                 // first of the least: ties keep the larger gain (less lag)
-                let best = (0..GAINS.len()).fold(0, |b, g| if sse[g] < sse[b] { g } else { b });
-                gains[side][j] = GAINS[best];
-                sse_best[j] += sse[best];
-                mse[side].push((sse[0] / n, sse[best] / n));
+                best[side][j] =
+                    (0..GAINS.len()).fold(0, |b, g| if sse[g] < sse[b] { g } else { b });
+                gains[side][j] = GAINS[best[side][j]];
             }
         }
-        let r2 = (0..OBJECT_DOF)
-            .map(|j| {
-                let n = self.rows[0][j] + self.rows[1][j];
-                let (sy, syy) = self.y[j];
-                let var = if n > 0.0 {
-                    syy / n - (sy / n).powi(2)
-                } else {
-                    0.0
-                };
-                if var > 1e-12 {
-                    (1.0 - sse_best[j] / n / var).clamp(0.0, 1.0)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let gain = gain_of(&self.rows, &self.y, |side, j| {
+            (self.sse[side][j][0], self.sse[side][j][best[side][j]])
+        });
         let [target, other] = gains;
-        let [target_mse, other_mse] = mse;
-        (
-            DofFilter { target, other },
-            FilterGain {
-                target_mse,
-                other_mse,
-                r2,
-            },
-        )
+        (EmaFilter { target, other }, gain)
+    }
+}
+
+/// A fitted filter's errors: per side and DoF the rows, per DoF the true values' sum and sum of squares, and
+/// `sse(side, j)`, the squared error of the unfiltered and of the filtered estimate there.
+pub(crate) fn gain_of(
+    rows: &[[f64; OBJECT_DOF]; 2],
+    y: &[(f64, f64); OBJECT_DOF],
+    sse: impl Fn(usize, usize) -> (f64, f64),
+) -> FilterGain {
+    let mut mse = [Vec::new(), Vec::new()];
+    let mut sse_best = [0.0; OBJECT_DOF];
+    for side in 0..2 {
+        for j in 0..OBJECT_DOF {
+            let n = rows[side][j];
+            if n == 0.0 {
+                mse[side].push((f64::NAN, f64::NAN));
+                continue;
+            }
+            let (raw, best) = sse(side, j);
+            sse_best[j] += best;
+            mse[side].push((raw / n, best / n));
+        }
+    }
+    let r2 = (0..OBJECT_DOF)
+        .map(|j| {
+            let n = rows[0][j] + rows[1][j];
+            let (sy, syy) = y[j];
+            let var = if n > 0.0 {
+                syy / n - (sy / n).powi(2)
+            } else {
+                0.0
+            };
+            if var > 1e-12 {
+                (1.0 - sse_best[j] / n / var).clamp(0.0, 1.0)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let [target_mse, other_mse] = mse;
+    FilterGain {
+        target_mse,
+        other_mse,
+        r2,
     }
 }
 
@@ -274,7 +334,7 @@ mod tests {
                 .is_err()
         );
         assert!(
-            DofFilter {
+            EmaFilter {
                 target: vec![0.0; OBJECT_DOF],
                 other: vec![1.0; OBJECT_DOF]
             }

@@ -57,6 +57,11 @@ fn cue(cues: &GraspCues, j: usize) -> (f64, f64) {
     ((-(d / GRASP_NEAR).powi(2)).exp(), q)
 }
 
+/// Each DoF's hand nearness, the grasp cue's weight (0 for the kettle's DoFs).
+pub fn nearness(cues: &GraspCues) -> [f64; OBJECT_DOF] {
+    std::array::from_fn(|j| cue(cues, j).0)
+}
+
 /// One DoF's regressors for one row, into `out` (cleared first).
 fn regressors(
     cameras: usize,
@@ -358,10 +363,12 @@ impl DofCalibration {
             q[i] = obs[i] as f64;
             qd[i] = obs[9 + i] as f64;
         }
-        let cues = self.grasp.then(|| env.grasp_cues(&q));
-        let mut dofs = self.dofs_cued(emb, cues.as_ref())?;
+        let hand = self.grasp || self.filter.as_ref().is_some_and(DofFilter::reads_hand);
+        let cues = hand.then(|| env.grasp_cues(&q));
+        let mut dofs = self.dofs_cued(emb, cues.as_ref().filter(|_| self.grasp))?;
         if let Some(f) = &self.filter {
-            f.step(track, env.task().joint(), &mut dofs);
+            let near = cues.as_ref().map(nearness).unwrap_or([0.0; OBJECT_DOF]);
+            f.step(track, env.task(), &near, &mut dofs);
         }
         for (g, &c) in goal.iter_mut().zip(context) {
             *g = c as f64;

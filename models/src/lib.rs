@@ -32,6 +32,7 @@ pub mod bcnet;
 pub mod bench;
 pub mod cg;
 pub mod config;
+pub mod contact_filter;
 pub mod cores;
 pub mod dof_filter;
 pub mod encoder;

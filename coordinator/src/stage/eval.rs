@@ -462,6 +462,7 @@ pairs_per_job = 2
                 "estimate",
             ),
             ("filter = \"ema\"", "\"filter\":\"ema\"", "filter"),
+            ("filter = \"contact\"", "\"filter\":\"contact\"", "filter"),
             ("grasp = true", "\"grasp\":true", "grasp"),
         ] {
             let text = supervised.replace(
@@ -497,7 +498,9 @@ pairs_per_job = 2
         let e =
             CampaignSpec::parse("full.toml", &smooth.replace("\"ema\"", "\"kalman\"")).unwrap_err();
         assert!(
-            e.to_string().contains("kalman") && e.to_string().contains("ema"),
+            e.to_string().contains("kalman")
+                && e.to_string().contains("ema")
+                && e.to_string().contains("contact"),
             "{e}"
         );
         // an encoder whose embedding is not a state estimate is refused, naming the variant's input

@@ -91,8 +91,9 @@ pub struct VariantSection {
     #[serde(default, skip_serializing_if = "Estimate::is_all")]
     pub estimate: Estimate,
     /// `estimated-state` only: `ema` smooths the cameras' estimate along each episode (a moving average per
-    /// DoF, its gain fitted on the policy's training episodes, in training and in evaluation alike); `none` (the
-    /// default) reads each frame on its own.
+    /// DoF, its gain fitted on the policy's training episodes, in training and in evaluation alike); `contact`
+    /// filters it with a Kalman filter per DoF that starts at the task's start and lets a joint move while the
+    /// hand is at its handle (its noises fitted likewise); `none` (the default) reads each frame on its own.
     #[serde(default, skip_serializing_if = "Filter::is_none")]
     pub filter: Filter,
     /// `estimated-state` only: the calibration also reads, per joint, the value that would put its handle at the
@@ -109,6 +110,7 @@ pub enum Filter {
     #[default]
     None,
     Ema,
+    Contact,
 }
 
 impl Filter {

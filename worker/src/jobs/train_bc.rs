@@ -10,8 +10,9 @@ use crate::artifacts::InputFile;
 use crate::error::JobError;
 use cacti_models::ModelError;
 use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc_on};
-use cacti_models::dof_filter::{DofTrack, FilterFit, FilterGain};
-use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource, GraspCues};
+use cacti_models::contact_filter::{ContactFilter, ContactPrior};
+use cacti_models::dof_filter::{DofFilter, DofTrack, EmaFilter, FilterFit, FilterGain};
+use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource, GraspCues, nearness};
 use cacti_proto::formats::{self, Tensors};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -84,6 +85,9 @@ enum Filter {
     None,
     /// [`cacti_models::dof_filter`]: a moving average per DoF whose gain is fitted on the policy's shards.
     Ema,
+    /// [`cacti_models::contact_filter`]: a Kalman filter per DoF from the task's start, its process noise gated
+    /// by the hand's nearness to the joint's handle, fitted on the policy's shards.
+    Contact,
 }
 
 /// Shards on local disk, decoded into feature rows on demand.
@@ -291,7 +295,12 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                 Filter::None => None,
                 Filter::Ema => {
                     let (filter, gain) = fit_filter(&files, &cal)?;
-                    cal.filter = Some(filter);
+                    cal.filter = Some(DofFilter::Ema(filter));
+                    Some(gain)
+                }
+                Filter::Contact => {
+                    let (filter, gain) = fit_contact(&files, &cal)?;
+                    cal.filter = Some(DofFilter::Contact(filter));
                     Some(gain)
                 }
             };
@@ -447,21 +456,55 @@ fn cues(env: &cacti_sim::Env, obs: &[f32]) -> GraspCues {
 fn fit_filter(
     files: &[&InputFile],
     cal: &DofCalibration,
-) -> Result<(cacti_models::dof_filter::DofFilter, FilterGain), JobError> {
+) -> Result<(EmaFilter, FilterGain), JobError> {
     let mut fit = FilterFit::new();
-    each_row(files, cal.cameras, cal.dim, |env, starts, emb, obs| {
+    each_estimate(files, cal, |env, starts, raw, truth, _| {
         if starts {
             fit.begin_episode();
         }
-        let c = cal.grasp.then(|| cues(env, obs));
-        let raw = cal
-            .dofs_cued(emb, c.as_ref())
-            .map_err(model_err("filter"))?;
-        let truth = &obs[18..18 + cacti_sim::OBJECT_DOF];
-        fit.add(&raw, truth, env.task().joint())
-            .map_err(model_err("filter"))
+        fit.add(raw, truth, env.task().joint())
     })?;
     Ok(fit.finish())
+}
+
+/// The hand-gated Kalman filter of a calibrated estimate: the tasks' starts and the estimate's errors over every
+/// episode of every shard, then its process noises over them again.
+fn fit_contact(
+    files: &[&InputFile],
+    cal: &DofCalibration,
+) -> Result<(ContactFilter, FilterGain), JobError> {
+    let mut prior = ContactPrior::new();
+    each_estimate(files, cal, |env, starts, raw, truth, _| {
+        prior.add(env.task(), starts, raw, truth)
+    })?;
+    let mut fit = prior.finish();
+    each_estimate(files, cal, |env, starts, raw, truth, near| {
+        fit.add(env.task(), starts, raw, truth, near)
+    })?;
+    Ok(fit.finish())
+}
+
+/// Every row of every shard as [`each_row`] gives it, with its calibrated (unfiltered) estimate, its true DoFs and
+/// each DoF's hand nearness.
+fn each_estimate(
+    files: &[&InputFile],
+    cal: &DofCalibration,
+    mut f: impl FnMut(
+        &cacti_sim::Env,
+        bool,
+        &[f64; cacti_sim::OBJECT_DOF],
+        &[f32],
+        &[f64; cacti_sim::OBJECT_DOF],
+    ) -> Result<(), ModelError>,
+) -> Result<(), JobError> {
+    each_row(files, cal.cameras, cal.dim, |env, starts, emb, obs| {
+        let c = cues(env, obs);
+        let raw = cal
+            .dofs_cued(emb, cal.grasp.then_some(&c))
+            .map_err(model_err("filter"))?;
+        let truth = &obs[18..18 + cacti_sim::OBJECT_DOF];
+        f(env, starts, &raw, truth, &nearness(&c)).map_err(model_err("filter"))
+    })
 }
 
 /// An embedding shard's decompressed bytes.
