@@ -1,6 +1,8 @@
 //! A Kalman filter per object DoF along an episode that knows where each episode starts and when a joint can
-//! move, and its fit. The state starts at the task's start (the mean and variance of the true DoFs at the first
-//! step of the policy's training episodes of that task: every episode of a task starts its joints alike); its
+//! move, and its fit. The state starts at the episode's start as the task and the context predict it (per task and
+//! DoF, the least-squares line of the true DoF at the first step of the policy's training episodes on that DoF's
+//! goal in the context, and the residual variance: the task's joint starts alike in every episode of a task, and
+//! a joint the task does not name starts at its goal, which the augment stage randomizes per episode); its
 //! process noise is small while the hand is away from the joint's handle, where nothing moves the joint, and large
 //! while the hand is at it (the grasp cue's weight, [`crate::estimate::GRASP_NEAR`]); each step's measurement is the
 //! calibrated camera estimate, its error variance that estimate's mean squared error on the training rows. Per DoF
@@ -31,12 +33,28 @@ pub struct ContactSide {
     pub near: Vec<f64>,
 }
 
-/// The true DoFs at an episode's first step, over the training episodes of one task.
+/// The true DoFs at an episode's first step over the training episodes of one task, per DoF: their mean, and the
+/// line on the DoF's goal in the context, `mean + slope (goal - goal_mean)`, with its residual variance `var`.
+/// Filters fitted before the line (2026-12-20) hold `mean` and `var` alone: a slope of 0.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TaskStart {
     pub mean: Vec<f64>,
     pub var: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub slope: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub goal_mean: Vec<f64>,
+}
+
+impl TaskStart {
+    /// DoF `j`'s predicted start for an episode whose context holds `goal`.
+    fn at(&self, j: usize, goal: &[f64; OBJECT_DOF]) -> f64 {
+        match (self.slope.get(j), self.goal_mean.get(j)) {
+            (Some(b), Some(m)) => self.mean[j] + b * (goal[j] - m),
+            _ => self.mean[j],
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -64,9 +82,14 @@ fn kalman_step(x: &mut f64, p: &mut f64, first: Option<(f64, f64)>, process: f64
 }
 
 /// DoF `j`'s start in units of `noise` (an unknown start: infinite variance, so the first measurement).
-fn start_of(start: Option<&TaskStart>, noise: f64, j: usize) -> (f64, f64) {
+fn start_of(
+    start: Option<&TaskStart>,
+    goal: &[f64; OBJECT_DOF],
+    noise: f64,
+    j: usize,
+) -> (f64, f64) {
     match start {
-        Some(s) => (s.mean[j], s.var[j] / noise.max(1e-12)),
+        Some(s) => (s.at(j, goal), s.var[j] / noise.max(1e-12)),
         None => (0.0, f64::INFINITY),
     }
 }
@@ -80,26 +103,36 @@ impl ContactFilter {
         let side = |s: &ContactSide| {
             all(&s.noise, positive) && all(&s.far, non_negative) && all(&s.near, non_negative)
         };
+        let line = |s: &TaskStart| {
+            let none = s.slope.is_empty() && s.goal_mean.is_empty();
+            none || all(&s.slope, f64::is_finite) && all(&s.goal_mean, f64::is_finite)
+        };
         let starts = self.starts.iter().all(|(t, s)| {
-            t.parse::<Task>().is_ok() && all(&s.mean, f64::is_finite) && all(&s.var, non_negative)
+            t.parse::<Task>().is_ok()
+                && all(&s.mean, f64::is_finite)
+                && all(&s.var, non_negative)
+                && line(s)
         });
         if side(&self.on_target) && side(&self.off_target) && starts {
             Ok(())
         } else {
             Err(ModelError::Weights(format!(
                 "contact filter: expected {OBJECT_DOF} positive noises and {OBJECT_DOF} non-negative process noises per \
-                 side, and {OBJECT_DOF} means and non-negative variances per start of a known task"
+                 side, and {OBJECT_DOF} means, non-negative variances (and slopes and goal means, or none) per start of a \
+                 known task"
             )))
         }
     }
 
     /// One step of an episode of `task`: `near` is each DoF's hand nearness (the grasp cue's weight, 0 for a DoF
-    /// without a handle), `dofs` this step's calibrated estimate, which becomes the filtered one.
+    /// without a handle), `goal` the goals in the episode's context, `dofs` this step's calibrated estimate, which
+    /// becomes the filtered one.
     pub fn step(
         &self,
         track: &mut DofTrack,
         task: Task,
         near: &[f64; OBJECT_DOF],
+        goal: &[f64; OBJECT_DOF],
         dofs: &mut [f64; OBJECT_DOF],
     ) {
         let first = track.steps == 0;
@@ -116,7 +149,7 @@ impl ContactFilter {
             } else {
                 &self.off_target
             };
-            let init = first.then(|| start_of(start, s.noise[j], j));
+            let init = first.then(|| start_of(start, goal, s.noise[j], j));
             let process = s.far[j] + (s.near[j] - s.far[j]) * near[j];
             kalman_step(
                 &mut track.value[j],
@@ -130,11 +163,61 @@ impl ContactFilter {
     }
 }
 
+/// One step of a training episode, as the fit reads it.
+pub struct FitRow<'a> {
+    pub task: Task,
+    /// Whether it is the episode's first step.
+    pub first: bool,
+    /// The calibrated (unfiltered) estimate.
+    pub raw: &'a [f64; OBJECT_DOF],
+    pub truth: &'a [f32],
+    /// Each DoF's hand nearness.
+    pub near: &'a [f64; OBJECT_DOF],
+    /// The goals in the episode's context.
+    pub goal: &'a [f64; OBJECT_DOF],
+}
+
+/// Sums of one task's starts per DoF: of the goal g, the true start y, g^2, y^2 and g y.
+#[derive(Clone, Debug, Default)]
+struct StartSums {
+    n: f64,
+    g: [f64; OBJECT_DOF],
+    y: [f64; OBJECT_DOF],
+    gg: [f64; OBJECT_DOF],
+    yy: [f64; OBJECT_DOF],
+    gy: [f64; OBJECT_DOF],
+}
+
+impl StartSums {
+    fn finish(&self) -> TaskStart {
+        let n = self.n;
+        let (mut mean, mut var, mut slope, mut goal_mean) = (vec![], vec![], vec![], vec![]);
+        for j in 0..OBJECT_DOF {
+            let (mg, my) = (self.g[j] / n, self.y[j] / n);
+            let vg = self.gg[j] / n - mg * mg;
+            let vy = (self.yy[j] / n - my * my).max(0.0);
+            let c = self.gy[j] / n - mg * my;
+            // a goal that does not vary over the task's episodes (its own joint's) says nothing: the mean alone
+            let b = if vg > 1e-9 { c / vg } else { 0.0 };
+            mean.push(my);
+            goal_mean.push(mg);
+            slope.push(b);
+            var.push((vy - b * c).max(0.0));
+        }
+        TaskStart {
+            mean,
+            var,
+            slope,
+            goal_mean,
+        }
+    }
+}
+
 /// The first pass of the fit: the tasks' starts and the estimate's error variance per DoF and side.
 #[derive(Clone, Debug, Default)]
 pub struct ContactPrior {
-    /// By task: rows, sum and sum of squares of the true DoFs at first steps.
-    starts: BTreeMap<String, (f64, [f64; OBJECT_DOF], [f64; OBJECT_DOF])>,
+    /// By task name.
+    starts: BTreeMap<String, StartSums>,
     /// [target or other][DoF]: rows, squared error.
     sse: [[(f64, f64); OBJECT_DOF]; 2],
 }
@@ -154,26 +237,20 @@ impl ContactPrior {
         ContactPrior::default()
     }
 
-    /// One step of an episode of `task` (`first`: its first step): the calibrated estimate and the true DoFs.
-    pub fn add(
-        &mut self,
-        task: Task,
-        first: bool,
-        raw: &[f64; OBJECT_DOF],
-        truth: &[f32],
-    ) -> Result<(), ModelError> {
+    /// One step of a training episode.
+    pub fn add(&mut self, row: &FitRow) -> Result<(), ModelError> {
+        let (task, raw, truth) = (row.task, row.raw, row.truth);
         check(truth, "contact filter's start")?;
-        if first {
-            let e = self.starts.entry(task.name()).or_insert((
-                0.0,
-                [0.0; OBJECT_DOF],
-                [0.0; OBJECT_DOF],
-            ));
-            e.0 += 1.0;
+        if row.first {
+            let e = self.starts.entry(task.name()).or_default();
+            e.n += 1.0;
             for j in 0..OBJECT_DOF {
-                let y = truth[j] as f64;
-                e.1[j] += y;
-                e.2[j] += y * y;
+                let (g, y) = (row.goal[j], truth[j] as f64);
+                e.g[j] += g;
+                e.y[j] += y;
+                e.gg[j] += g * g;
+                e.yy[j] += y * y;
+                e.gy[j] += g * y;
             }
         }
         let target = task.joint();
@@ -191,15 +268,7 @@ impl ContactPrior {
         let starts = self
             .starts
             .iter()
-            .map(|(t, (n, s, ss))| {
-                let mean: Vec<f64> = s.iter().map(|v| v / n).collect();
-                let var = ss
-                    .iter()
-                    .zip(&mean)
-                    .map(|(v, m)| (v / n - m * m).max(0.0))
-                    .collect();
-                (t.clone(), TaskStart { mean, var })
-            })
+            .map(|(t, sums)| (t.clone(), sums.finish()))
             .collect();
         // a DoF never seen on a side, or estimated exactly: a unit variance (its filter is then never used, or
         // follows the cameras)
@@ -244,15 +313,9 @@ impl ContactFit {
         }
     }
 
-    /// One step, as [`ContactPrior::add`], with each DoF's hand nearness.
-    pub fn add(
-        &mut self,
-        task: Task,
-        first: bool,
-        raw: &[f64; OBJECT_DOF],
-        truth: &[f32],
-        near: &[f64; OBJECT_DOF],
-    ) -> Result<(), ModelError> {
+    /// One step, as [`ContactPrior::add`] read it.
+    pub fn add(&mut self, row: &FitRow) -> Result<(), ModelError> {
+        let (task, first, raw, truth, near) = (row.task, row.first, row.raw, row.truth, row.near);
         check(truth, "contact filter fit")?;
         if first {
             self.tracks.iter_mut().for_each(DofTrack::reset);
@@ -267,7 +330,7 @@ impl ContactFit {
             let (far, nr) = (RATIOS[g / RATIOS.len()], RATIOS[g % RATIOS.len()]);
             for j in 0..OBJECT_DOF {
                 let side = usize::from(j != target);
-                let init = first.then(|| start_of(start, self.noise[side][j], j));
+                let init = first.then(|| start_of(start, row.goal, self.noise[side][j], j));
                 let (x, p) = (&mut track.value[j], &mut track.var[j]);
                 kalman_step(x, p, init, far + (nr - far) * near[j], raw[j]);
                 let e = *x - truth[j] as f64;
@@ -343,50 +406,84 @@ mod tests {
     #[test]
     fn a_joint_is_held_at_its_start_until_the_hand_reaches_it_and_then_followed() {
         // sdoor_open: its joint (DoF 5) starts at 0, the hand reaches the handle at step 18 and the door opens to
-        // 0.44 over steps 20..40; every other DoF stays at 0.3 with the hand away. The estimate: the truth plus
-        // white noise (sd 0.1).
+        // 0.44 over steps 20..40; every other DoF stays all episode where it started, at its goal, drawn per episode
+        // from [0, 0.6], with the hand away. The estimate: the truth plus white noise (sd 0.1).
         let task = Task::SlideOpen;
         let j = task.joint();
-        let truth_at = |t: usize| {
-            let mut d = [0.3f32; OBJECT_DOF];
-            d[j] = 0.44 * ((t as f32 - 20.0) / 20.0).clamp(0.0, 1.0);
-            d
+        let truth_at = |t: usize, goal: &[f64; OBJECT_DOF]| -> [f32; OBJECT_DOF] {
+            std::array::from_fn(|k| {
+                if k == j {
+                    0.44 * ((t as f32 - 20.0) / 20.0).clamp(0.0, 1.0)
+                } else {
+                    goal[k] as f32
+                }
+            })
         };
         let near_at = |t: usize| {
             let mut n = [0.0; OBJECT_DOF];
             n[j] = if (18..42).contains(&t) { 1.0 } else { 0.0 };
             n
         };
-        let episodes = |seed: u64| {
-            let mut rng = Rng::new(seed);
-            let mut rows: Vec<(usize, [f64; OBJECT_DOF])> = Vec::new();
-            for _ in 0..30 {
-                for t in 0..50 {
-                    let truth = truth_at(t);
-                    rows.push((
-                        t,
-                        std::array::from_fn(|k| truth[k] as f64 + 0.1 * rng.normal()),
-                    ));
-                }
+        struct Step {
+            t: usize,
+            raw: [f64; OBJECT_DOF],
+            truth: [f32; OBJECT_DOF],
+            goal: [f64; OBJECT_DOF],
+        }
+        let mut rng = Rng::new(5);
+        let mut rows: Vec<Step> = Vec::new();
+        for _ in 0..30 {
+            let mut goal: [f64; OBJECT_DOF] = std::array::from_fn(|_| 0.6 * rng.uniform());
+            goal[j] = 0.44;
+            for t in 0..50 {
+                let truth = truth_at(t, &goal);
+                let raw = std::array::from_fn(|k| truth[k] as f64 + 0.1 * rng.normal());
+                rows.push(Step {
+                    t,
+                    raw,
+                    truth,
+                    goal,
+                });
             }
-            rows
-        };
-        let rows = episodes(5);
+        }
+        let near0 = [0.0; OBJECT_DOF];
         let mut prior = ContactPrior::new();
-        for (t, raw) in &rows {
-            prior.add(task, *t == 0, raw, &truth_at(*t)).unwrap();
+        for r in &rows {
+            let near = near_at(r.t);
+            prior
+                .add(&FitRow {
+                    task,
+                    first: r.t == 0,
+                    raw: &r.raw,
+                    truth: &r.truth,
+                    near: &near,
+                    goal: &r.goal,
+                })
+                .unwrap();
         }
         let mut fit = prior.finish();
-        for (t, raw) in &rows {
-            fit.add(task, *t == 0, raw, &truth_at(*t), &near_at(*t))
-                .unwrap();
+        for r in &rows {
+            let near = near_at(r.t);
+            fit.add(&FitRow {
+                task,
+                first: r.t == 0,
+                raw: &r.raw,
+                truth: &r.truth,
+                near: &near,
+                goal: &r.goal,
+            })
+            .unwrap();
         }
         let (filter, gain) = fit.finish();
         filter.validate().unwrap();
-        // every episode starts alike: the start is the truth's, without variance
+        // the task's joint starts alike in every episode: its mean, without variance; the others at their goals
         let start = &filter.starts["sdoor_open"];
         assert!(
-            (start.mean[j]).abs() < 1e-6 && start.var[j] < 1e-9,
+            start.mean[j].abs() < 1e-6 && start.var[j] < 1e-9 && start.slope[j] == 0.0,
+            "{start:?}"
+        );
+        assert!(
+            (start.slope[0] - 1.0).abs() < 1e-6 && start.var[0] < 1e-9,
             "{start:?}"
         );
         // the measurement noise is the estimate's (0.01), the still joints held, the door followed at the hand
@@ -410,19 +507,21 @@ mod tests {
         // is away from stays; one it is at moves towards the cameras at once
         let mut track = DofTrack::new();
         let mut d = [0.9; OBJECT_DOF];
-        filter.step(&mut track, task, &[0.0; OBJECT_DOF], &mut d);
+        let mut goal = [0.3; OBJECT_DOF];
+        goal[j] = 0.44;
+        filter.step(&mut track, task, &near0, &goal, &mut d);
         assert!(d[j].abs() < 1e-6 && (d[0] - 0.3).abs() < 1e-6, "{d:?}");
         let mut d = [0.9; OBJECT_DOF];
-        filter.step(&mut track, task, &near_at(30), &mut d);
+        filter.step(&mut track, task, &near_at(30), &goal, &mut d);
         assert!(d[j] > 0.2 && (d[0] - 0.3).abs() < 1e-6, "{d:?}");
         track.reset();
         let mut d = [0.9; OBJECT_DOF];
-        filter.step(&mut track, task, &[0.0; OBJECT_DOF], &mut d);
+        filter.step(&mut track, task, &near0, &goal, &mut d);
         assert!(d[j].abs() < 1e-6, "a reset starts over: {d:?}");
         // a task the fit never saw starts from its first measurement
         let mut track = DofTrack::new();
         let mut d = [0.9; OBJECT_DOF];
-        filter.step(&mut track, Task::LightOn, &[0.0; OBJECT_DOF], &mut d);
+        filter.step(&mut track, Task::LightOn, &near0, &goal, &mut d);
         assert_eq!(d, [0.9; OBJECT_DOF]);
         // a policy's metadata keeps the kind apart from a moving average's, which reads as before
         let any = crate::dof_filter::DofFilter::Contact(filter.clone());
@@ -433,13 +532,18 @@ mod tests {
             panic!("{back:?}")
         };
         assert_eq!(
-            (&back.on_target.near, &back.off_target.far, &back.starts),
-            (
-                &filter.on_target.near,
-                &filter.off_target.far,
-                &filter.starts
-            )
+            (&back.on_target.near, &back.off_target.far),
+            (&filter.on_target.near, &filter.off_target.far)
         );
+        assert!(back.starts.keys().eq(filter.starts.keys()));
+        // a start fitted before the line on the goal: its mean
+        let flat: TaskStart = serde_json::from_str(&format!(
+            "{{\"mean\":{:?},\"var\":{:?}}}",
+            vec![0.25; OBJECT_DOF],
+            vec![0.0; OBJECT_DOF]
+        ))
+        .unwrap();
+        assert_eq!(flat.at(0, &goal), 0.25);
         let old = format!(
             "{{\"target\":{:?},\"other\":{:?}}}",
             vec![0.5; OBJECT_DOF],
@@ -450,7 +554,14 @@ mod tests {
         // bad inputs are refused
         assert!(
             ContactPrior::new()
-                .add(task, true, &[0.0; OBJECT_DOF], &[0.0; 3])
+                .add(&FitRow {
+                    task,
+                    first: true,
+                    raw: &[0.0; OBJECT_DOF],
+                    truth: &[0.0; 3],
+                    near: &near0,
+                    goal: &goal
+                })
                 .is_err()
         );
         let mut bad = filter.clone();

@@ -35,17 +35,19 @@ impl DofFilter {
     }
 
     /// One step of an episode of `task`: `dofs` (this step's calibrated estimate) becomes the smoothed estimate;
-    /// `near`, each DoF's hand nearness, is read by the Kalman filter alone.
+    /// `near`, each DoF's hand nearness, and `goal`, the goals in the episode's context, are read by the Kalman
+    /// filter alone.
     pub fn step(
         &self,
         track: &mut DofTrack,
         task: Task,
         near: &[f64; OBJECT_DOF],
+        goal: &[f64; OBJECT_DOF],
         dofs: &mut [f64; OBJECT_DOF],
     ) {
         match self {
             DofFilter::Ema(f) => f.step(track, task.joint(), dofs),
-            DofFilter::Contact(f) => f.step(track, task, near, dofs),
+            DofFilter::Contact(f) => f.step(track, task, near, goal, dofs),
         }
     }
 }

@@ -366,12 +366,12 @@ impl DofCalibration {
         let hand = self.grasp || self.filter.as_ref().is_some_and(DofFilter::reads_hand);
         let cues = hand.then(|| env.grasp_cues(&q));
         let mut dofs = self.dofs_cued(emb, cues.as_ref().filter(|_| self.grasp))?;
-        if let Some(f) = &self.filter {
-            let near = cues.as_ref().map(nearness).unwrap_or([0.0; OBJECT_DOF]);
-            f.step(track, env.task(), &near, &mut dofs);
-        }
         for (g, &c) in goal.iter_mut().zip(context) {
             *g = c as f64;
+        }
+        if let Some(f) = &self.filter {
+            let near = cues.as_ref().map(nearness).unwrap_or([0.0; OBJECT_DOF]);
+            f.step(track, env.task(), &near, &goal, &mut dofs);
         }
         if self.source == DofSource::Target {
             let target = env.task().joint();

@@ -10,7 +10,7 @@ use crate::artifacts::InputFile;
 use crate::error::JobError;
 use cacti_models::ModelError;
 use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc_on};
-use cacti_models::contact_filter::{ContactFilter, ContactPrior};
+use cacti_models::contact_filter::{ContactFilter, ContactPrior, FitRow};
 use cacti_models::dof_filter::{DofFilter, DofTrack, EmaFilter, FilterFit, FilterGain};
 use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource, GraspCues, nearness};
 use cacti_proto::formats::{self, Tensors};
@@ -405,12 +405,13 @@ fn shard_env(t: &Tensors) -> Result<cacti_sim::Env, String> {
 }
 
 /// Every row of every embedding shard, in order: the shard's environment (its layout's geometry, its task),
-/// whether the row starts an episode, its embeddings (`cameras x dim`) and its true observation.
+/// whether the row starts an episode, its embeddings (`cameras x dim`), its true observation and its episode's
+/// goals (the context's first values).
 fn each_row(
     files: &[&InputFile],
     cameras: usize,
     dim: usize,
-    mut f: impl FnMut(&cacti_sim::Env, bool, &[f32], &[f32]) -> Result<(), JobError>,
+    mut f: impl FnMut(&cacti_sim::Env, bool, &[f32], &[f32], &[f32]) -> Result<(), JobError>,
 ) -> Result<(), JobError> {
     for file in files {
         let plain = embedding_shard_bytes(file)?;
@@ -418,28 +419,40 @@ fn each_row(
         let (_, states) = t.f32("states").map_err(format_err("embedding shard"))?;
         let (_, emb) = t.f32("embeddings").map_err(format_err("embedding shard"))?;
         let (_, episode) = t.u32("episode").map_err(format_err("embedding shard"))?;
+        let (_, context) = t.f32("context").map_err(format_err("embedding shard"))?;
         let steps = episode.len();
-        let (ed, od) = (cameras * dim, states.len() / steps.max(1));
+        let episodes = episode.iter().map(|&e| e as usize + 1).max().unwrap_or(0);
+        let (ed, od, cd) = (
+            cameras * dim,
+            states.len() / steps.max(1),
+            context.len() / episodes.max(1),
+        );
         if steps == 0
             || states.len() != steps * od
             || od < 18 + cacti_sim::OBJECT_DOF
             || emb.len() != steps * ed
+            || context.len() != episodes * cd
+            || cd < cacti_sim::OBJECT_DOF
         {
             return Err(JobError::Fatal(format!(
-                "embedding shard {}: {} state values and {} embedding values for {steps} steps of {cameras} x {dim}",
+                "embedding shard {}: {} state values, {} embedding values and {} context values for {steps} steps \
+                 of {cameras} x {dim} in {episodes} episodes",
                 file.path.display(),
                 states.len(),
-                emb.len()
+                emb.len(),
+                context.len()
             )));
         }
         let env = shard_env(&t).map_err(JobError::Fatal)?;
         for i in 0..steps {
             let starts = i == 0 || episode[i] != episode[i - 1];
+            let e = episode[i] as usize;
             f(
                 &env,
                 starts,
                 &emb[i * ed..(i + 1) * ed],
                 &states[i * od..(i + 1) * od],
+                &context[e * cd..e * cd + cacti_sim::OBJECT_DOF],
             )?;
         }
     }
@@ -458,11 +471,11 @@ fn fit_filter(
     cal: &DofCalibration,
 ) -> Result<(EmaFilter, FilterGain), JobError> {
     let mut fit = FilterFit::new();
-    each_estimate(files, cal, |env, starts, raw, truth, _| {
-        if starts {
+    each_estimate(files, cal, |env, row| {
+        if row.first {
             fit.begin_episode();
         }
-        fit.add(raw, truth, env.task().joint())
+        fit.add(row.raw, row.truth, env.task().joint())
     })?;
     Ok(fit.finish())
 }
@@ -474,36 +487,34 @@ fn fit_contact(
     cal: &DofCalibration,
 ) -> Result<(ContactFilter, FilterGain), JobError> {
     let mut prior = ContactPrior::new();
-    each_estimate(files, cal, |env, starts, raw, truth, _| {
-        prior.add(env.task(), starts, raw, truth)
-    })?;
+    each_estimate(files, cal, |_, row| prior.add(row))?;
     let mut fit = prior.finish();
-    each_estimate(files, cal, |env, starts, raw, truth, near| {
-        fit.add(env.task(), starts, raw, truth, near)
-    })?;
+    each_estimate(files, cal, |_, row| fit.add(row))?;
     Ok(fit.finish())
 }
 
-/// Every row of every shard as [`each_row`] gives it, with its calibrated (unfiltered) estimate, its true DoFs and
-/// each DoF's hand nearness.
+/// Every row of every shard as [`each_row`] gives it, as a filter's fit reads it: its calibrated (unfiltered)
+/// estimate, its true DoFs, each DoF's hand nearness and the episode's goals.
 fn each_estimate(
     files: &[&InputFile],
     cal: &DofCalibration,
-    mut f: impl FnMut(
-        &cacti_sim::Env,
-        bool,
-        &[f64; cacti_sim::OBJECT_DOF],
-        &[f32],
-        &[f64; cacti_sim::OBJECT_DOF],
-    ) -> Result<(), ModelError>,
+    mut f: impl FnMut(&cacti_sim::Env, &FitRow) -> Result<(), ModelError>,
 ) -> Result<(), JobError> {
-    each_row(files, cal.cameras, cal.dim, |env, starts, emb, obs| {
+    each_row(files, cal.cameras, cal.dim, |env, first, emb, obs, goal| {
         let c = cues(env, obs);
         let raw = cal
             .dofs_cued(emb, cal.grasp.then_some(&c))
             .map_err(model_err("filter"))?;
-        let truth = &obs[18..18 + cacti_sim::OBJECT_DOF];
-        f(env, starts, &raw, truth, &nearness(&c)).map_err(model_err("filter"))
+        let goal: [f64; cacti_sim::OBJECT_DOF] = std::array::from_fn(|j| goal[j] as f64);
+        let row = FitRow {
+            task: env.task(),
+            first,
+            raw: &raw,
+            truth: &obs[18..18 + cacti_sim::OBJECT_DOF],
+            near: &nearness(&c),
+            goal: &goal,
+        };
+        f(env, &row).map_err(model_err("filter"))
     })
 }
 
@@ -528,7 +539,7 @@ fn calibrate(
     if grasp {
         fit = fit.with_grasp();
     }
-    each_row(files, cameras, dim, |env, _, emb, obs| {
+    each_row(files, cameras, dim, |env, _, emb, obs, _| {
         let c = grasp.then(|| cues(env, obs));
         fit.add_cued(emb, obs, c.as_ref())
             .map_err(model_err("calibration"))
