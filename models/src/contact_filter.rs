@@ -447,33 +447,25 @@ mod tests {
             }
         }
         let near0 = [0.0; OBJECT_DOF];
-        let mut prior = ContactPrior::new();
-        for r in &rows {
-            let near = near_at(r.t);
-            prior
-                .add(&FitRow {
+        // every step as the fit reads it, handed to `add`
+        let each = |add: &mut dyn FnMut(&FitRow) -> Result<(), ModelError>| {
+            for r in &rows {
+                let near = near_at(r.t);
+                let row = FitRow {
                     task,
                     first: r.t == 0,
                     raw: &r.raw,
                     truth: &r.truth,
                     near: &near,
                     goal: &r.goal,
-                })
-                .unwrap();
-        }
+                };
+                add(&row).unwrap();
+            }
+        };
+        let mut prior = ContactPrior::new();
+        each(&mut |row| prior.add(row));
         let mut fit = prior.finish();
-        for r in &rows {
-            let near = near_at(r.t);
-            fit.add(&FitRow {
-                task,
-                first: r.t == 0,
-                raw: &r.raw,
-                truth: &r.truth,
-                near: &near,
-                goal: &r.goal,
-            })
-            .unwrap();
-        }
+        each(&mut |row| fit.add(row));
         let (filter, gain) = fit.finish();
         filter.validate().unwrap();
         // the task's joint starts alike in every episode: its mean, without variance; the others at their goals

@@ -471,11 +471,11 @@ fn fit_filter(
     cal: &DofCalibration,
 ) -> Result<(EmaFilter, FilterGain), JobError> {
     let mut fit = FilterFit::new();
-    each_estimate(files, cal, |env, row| {
+    each_estimate(files, cal, |row| {
         if row.first {
             fit.begin_episode();
         }
-        fit.add(row.raw, row.truth, env.task().joint())
+        fit.add(row.raw, row.truth, row.task.joint())
     })?;
     Ok(fit.finish())
 }
@@ -487,9 +487,9 @@ fn fit_contact(
     cal: &DofCalibration,
 ) -> Result<(ContactFilter, FilterGain), JobError> {
     let mut prior = ContactPrior::new();
-    each_estimate(files, cal, |_, row| prior.add(row))?;
+    each_estimate(files, cal, |row| prior.add(row))?;
     let mut fit = prior.finish();
-    each_estimate(files, cal, |_, row| fit.add(row))?;
+    each_estimate(files, cal, |row| fit.add(row))?;
     Ok(fit.finish())
 }
 
@@ -498,7 +498,7 @@ fn fit_contact(
 fn each_estimate(
     files: &[&InputFile],
     cal: &DofCalibration,
-    mut f: impl FnMut(&cacti_sim::Env, &FitRow) -> Result<(), ModelError>,
+    mut f: impl FnMut(&FitRow) -> Result<(), ModelError>,
 ) -> Result<(), JobError> {
     each_row(files, cal.cameras, cal.dim, |env, first, emb, obs, goal| {
         let c = cues(env, obs);
@@ -514,7 +514,7 @@ fn each_estimate(
             near: &nearness(&c),
             goal: &goal,
         };
-        f(env, &row).map_err(model_err("filter"))
+        f(&row).map_err(model_err("filter"))
     })
 }
 
