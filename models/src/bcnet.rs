@@ -15,7 +15,6 @@ use crate::cores::{Cores, InPlace};
 use crate::error::ModelError;
 use crate::rng::{Rng, mix};
 use candle_core::{D, DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -278,6 +277,25 @@ fn forward(layers: &[(Tensor, Tensor)], x: &Tensor) -> candle_core::Result<Tenso
     let mut h = x.clone();
     for (i, (w, b)) in layers.iter().enumerate() {
         h = h.matmul(w)?.broadcast_add(b)?;
+        if i + 1 < layers.len() {
+            h = h.relu()?;
+        }
+    }
+    Ok(h)
+}
+
+/// [`forward`] for training: each bias enters as the product of a column of ones and the bias as one row, the
+/// same sum, so its gradient is one matrix product (ones^T G) where candle's broadcast would reduce the batch
+/// dimension with a strided sum (a tenth of a step's time at the Sim-10 sizes).
+fn forward_train(
+    layers: &[(Tensor, Tensor)],
+    x: &Tensor,
+    ones: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let mut h = x.clone();
+    for (i, (w, b)) in layers.iter().enumerate() {
+        let row = b.reshape((1, b.elem_count()))?;
+        h = (h.matmul(w)? + ones.matmul(&row)?)?;
         if i + 1 < layers.len() {
             h = h.relu()?;
         }
@@ -566,39 +584,36 @@ pub fn train_bc_on(
     let mut sizes = vec![in_dim];
     sizes.extend(&cfg.hidden);
     sizes.push(act_dim);
-    let mut vars = Vec::new();
-    let mut layers_v = Vec::new();
+    // the parameters, flat per tensor: (weight [in, out], bias [out]) per layer, then log sigma
+    let mut params: Vec<Vec<f32>> = Vec::new();
+    let mut shapes: Vec<Vec<usize>> = Vec::new();
     for l in 0..sizes.len() - 1 {
         let (i, o) = (sizes[l], sizes[l + 1]);
         let k = 1.0 / (i as f64).sqrt();
         let scale = if l + 2 == sizes.len() { 0.1 } else { 1.0 };
-        let w: Vec<f32> = (0..i * o)
-            .map(|_| (rng.range(-k, k) * scale) as f32)
-            .collect();
-        let b: Vec<f32> = (0..o).map(|_| (rng.range(-k, k) * scale) as f32).collect();
-        let w =
-            Var::from_tensor(&Tensor::from_vec(w, (i, o), &dev).map_err(terr)?).map_err(terr)?;
-        let b = Var::from_tensor(&Tensor::from_vec(b, o, &dev).map_err(terr)?).map_err(terr)?;
-        vars.push(w.clone());
-        vars.push(b.clone());
-        layers_v.push((w, b));
+        params.push(
+            (0..i * o)
+                .map(|_| (rng.range(-k, k) * scale) as f32)
+                .collect(),
+        );
+        shapes.push(vec![i, o]);
+        params.push((0..o).map(|_| (rng.range(-k, k) * scale) as f32).collect());
+        shapes.push(vec![o]);
     }
-    let log_sigma =
-        Var::from_tensor(&Tensor::full(cfg.log_sigma_init as f32, act_dim, &dev).map_err(terr)?)
-            .map_err(terr)?;
-    vars.push(log_sigma.clone());
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: cfg.lr,
-            weight_decay: cfg.weight_decay,
-            ..ParamsAdamW::default()
-        },
-    )
-    .map_err(terr)?;
-    let layers_t = |lv: &[(Var, Var)]| -> Vec<(Tensor, Tensor)> {
-        lv.iter()
-            .map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone()))
+    params.push(vec![cfg.log_sigma_init as f32; act_dim]);
+    shapes.push(vec![act_dim]);
+    let mut opt = FusedAdamW::new(&params, cfg.weight_decay);
+    let n_layers = sizes.len() - 1;
+    let layers_t = |params: &[Vec<f32>]| -> Result<Vec<(Tensor, Tensor)>, ModelError> {
+        (0..n_layers)
+            .map(|l| {
+                Ok((
+                    Tensor::from_slice(&params[2 * l], shapes[2 * l].as_slice(), &dev)
+                        .map_err(terr)?,
+                    Tensor::from_slice(&params[2 * l + 1], shapes[2 * l + 1].as_slice(), &dev)
+                        .map_err(terr)?,
+                ))
+            })
             .collect()
     };
 
@@ -662,29 +677,47 @@ pub fn train_bc_on(
                     }
                 }
                 let n = chunk.len();
-                opt.set_learning_rate(cfg.lr_at(step, total_steps));
+                let lr = cfg.lr_at(step, total_steps);
                 // the step on the threads `cores` picks for it
                 let mut one = || -> Result<f32, ModelError> {
                     let xt = Tensor::from_slice(&bx, (n, in_dim), &dev).map_err(terr)?;
                     let yt = Tensor::from_slice(&by, (n, act_dim), &dev).map_err(terr)?;
-                    let lt = layers_t(&layers_v);
-                    let (mse, loss) = (|| -> candle_core::Result<(f32, Tensor)> {
-                        let mean = forward(&lt, &xt)?;
+                    let vars: Vec<Var> = params
+                        .iter()
+                        .zip(&shapes)
+                        .map(|(p, sh)| Var::from_slice(p, sh.as_slice(), &dev))
+                        .collect::<candle_core::Result<_>>()
+                        .map_err(terr)?;
+                    let lt: Vec<(Tensor, Tensor)> = vars[..2 * n_layers]
+                        .chunks(2)
+                        .map(|wb| (wb[0].as_tensor().clone(), wb[1].as_tensor().clone()))
+                        .collect();
+                    let (mse, grads) = (|| -> candle_core::Result<(f32, Vec<Vec<f32>>)> {
+                        let ones = Tensor::ones((n, 1), DType::F32, &dev)?;
+                        let mean = forward_train(&lt, &xt, &ones)?;
                         let err = (&mean - &yt)?;
                         let mse = err.sqr()?.mean_all()?;
                         // sigma's likelihood of the (detached) residual: 0.5 r^2 e^{-2 ls} + ls
                         let r2 = err.detach().sqr()?;
-                        let ls = log_sigma.as_tensor();
+                        let ls = vars[2 * n_layers].as_tensor();
                         let inv = ls.affine(-2.0, 0.0)?.exp()?;
                         let nll = (r2.broadcast_mul(&inv)?.affine(0.5, 0.0)?.broadcast_add(ls))?
                             .mean_all()?;
-                        Ok((mse.to_scalar::<f32>()?, (mse + nll)?))
+                        let store = (&mse + nll)?.backward()?;
+                        let grads = vars
+                            .iter()
+                            .map(|v| match store.get(v) {
+                                Some(g) => g.flatten_all()?.to_vec1::<f32>(),
+                                None => Ok(vec![0f32; v.elem_count()]),
+                            })
+                            .collect::<candle_core::Result<_>>()?;
+                        Ok((mse.to_scalar::<f32>()?, grads))
                     })()
                     .map_err(terr)?;
                     if !mse.is_finite() {
                         return Err(ModelError::NonFinite("BC training loss"));
                     }
-                    opt.backward_step(&loss).map_err(terr)?;
+                    opt.step(&mut params, &grads, lr);
                     Ok(mse)
                 };
                 let mse = crate::cores::step(cores, &mut one)?;
@@ -697,7 +730,7 @@ pub fn train_bc_on(
         let train_loss = loss_sum / loss_n.max(1) as f64;
         let val_loss = validation_loss(
             &mut loader,
-            &layers_t(&layers_v),
+            &layers_t(&params)?,
             (&x_mean, &x_std),
             (in_dim, act_dim),
             seed,
@@ -719,10 +752,10 @@ pub fn train_bc_on(
     }
     let rows_per_s = rows_seen as f64 / started.elapsed().as_secs_f64().max(1e-9);
     let policy = BcPolicy {
-        layers: layers_t(&layers_v),
+        layers: layers_t(&params)?,
         x_mean,
         x_std,
-        log_sigma: log_sigma.as_tensor().to_vec1::<f32>().map_err(terr)?,
+        log_sigma: params[2 * n_layers].clone(),
         meta,
     };
     Ok(BcResult {
@@ -734,6 +767,50 @@ pub fn train_bc_on(
         rows_per_s,
         streamed,
     })
+}
+
+/// PyTorch's AdamW with candle-nn's defaults (betas 0.9 / 0.999, eps 1e-8, decoupled weight decay on every
+/// tensor), over the flat parameter tensors in place: one pass per tensor and step, where candle-nn's `AdamW`
+/// makes fourteen tensor operations, each a new buffer, per tensor (most of a step's time at these sizes).
+struct FusedAdamW {
+    weight_decay: f64,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+    t: i32,
+}
+
+impl FusedAdamW {
+    fn new(params: &[Vec<f32>], weight_decay: f64) -> FusedAdamW {
+        FusedAdamW {
+            weight_decay,
+            m: params.iter().map(|p| vec![0.0; p.len()]).collect(),
+            v: params.iter().map(|p| vec![0.0; p.len()]).collect(),
+            t: 0,
+        }
+    }
+
+    fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>], lr: f64) {
+        const B1: f64 = 0.9;
+        const B2: f64 = 0.999;
+        const EPS: f32 = 1e-8;
+        self.t += 1;
+        let scale_m = (1.0 / (1.0 - B1.powi(self.t))) as f32;
+        let scale_v = (1.0 / (1.0 - B2.powi(self.t))) as f32;
+        let decay = (1.0 - lr * self.weight_decay) as f32;
+        let (b1, b2, lr) = (B1 as f32, B2 as f32, lr as f32);
+        for ((p, g), (m, v)) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(self.m.iter_mut().zip(self.v.iter_mut()))
+        {
+            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = *m * b1 + g * (1.0 - b1);
+                *v = *v * b2 + g * g * (1.0 - b2);
+                let step = (*m * scale_m) / ((*v * scale_v).sqrt() + EPS);
+                *p = *p * decay - step * lr;
+            }
+        }
+    }
 }
 
 fn validation_loss(
@@ -1048,6 +1125,61 @@ mod tests {
             &mut |_| true,
         );
         assert!(r.err().unwrap().to_string().contains("shard 0"));
+    }
+
+    #[test]
+    fn the_fused_adamw_steps_as_candle_nn_adamw_does() {
+        use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(3);
+        let mut params: Vec<Vec<f32>> = vec![
+            (0..12).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+            (0..3).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+        ];
+        let vars: Vec<Var> = params
+            .iter()
+            .map(|p| Var::from_slice(p, p.len(), &dev).unwrap())
+            .collect();
+        let wd = 0.01;
+        let mut theirs = AdamW::new(
+            vars.clone(),
+            ParamsAdamW {
+                lr: 1.0,
+                weight_decay: wd,
+                ..ParamsAdamW::default()
+            },
+        )
+        .unwrap();
+        let mut ours = FusedAdamW::new(&params, wd);
+        for (t, lr) in [(0usize, 1e-2), (1, 3e-3), (2, 1e-3)] {
+            // a loss whose gradient differs per step: sum (p - t)^2 x c
+            let loss = vars
+                .iter()
+                .map(|v| {
+                    v.as_tensor()
+                        .affine(1.0, -(t as f64))
+                        .unwrap()
+                        .sqr()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                })
+                .reduce(|a, b| (a + b).unwrap())
+                .unwrap();
+            let store = loss.backward().unwrap();
+            let grads: Vec<Vec<f32>> = vars
+                .iter()
+                .map(|v| store.get(v).unwrap().to_vec1::<f32>().unwrap())
+                .collect();
+            theirs.set_learning_rate(lr);
+            theirs.step(&store).unwrap();
+            ours.step(&mut params, &grads, lr);
+            for (v, p) in vars.iter().zip(&params) {
+                for (a, b) in v.as_tensor().to_vec1::<f32>().unwrap().iter().zip(p) {
+                    assert!((a - b).abs() < 1e-6, "step {t}: candle-nn {a}, fused {b}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -28,6 +28,7 @@
 pub mod adam;
 pub mod baseline;
 pub mod bc;
+pub mod bc_bench;
 pub mod bcnet;
 pub mod bench;
 pub mod cg;

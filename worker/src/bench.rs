@@ -39,6 +39,27 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
     },
+    /// Rows per second of BC training (`train_bc`) on synthetic rows of a policy's shape, on one thread and on
+    /// every core; the default is the state policy of the Sim-10 campaigns (54 + 43 inputs, MLP 512-512, batch
+    /// 256). The last line is `rows_per_s_1=<f> rows_per_s_all=<f>`.
+    Bc {
+        /// Input features per row (the estimated-state and state policies: 97; a 2-camera visual one: 573).
+        #[arg(long, default_value_t = 97)]
+        in_dim: usize,
+        /// Action dimensions (the robot's 9 joints).
+        #[arg(long, default_value_t = 9)]
+        act_dim: usize,
+        /// Hidden layer widths, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "512,512")]
+        hidden: Vec<usize>,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        /// Synthetic rows (in shards of 5,000; a tenth of the episodes go to validation).
+        #[arg(long, default_value_t = 40_000)]
+        rows: usize,
+        #[arg(long, default_value_t = 2)]
+        epochs: usize,
+    },
     /// Scripted controllers over 18 tasks x N layouts: the success table.
     Scripted {
         #[arg(long, default_value_t = 20)]
@@ -471,6 +492,34 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
                 &anchor_script,
                 moco_frames,
             )
+        }
+        BenchCmd::Bc {
+            in_dim,
+            act_dim,
+            hidden,
+            batch,
+            rows,
+            epochs,
+        } => {
+            if in_dim == 0 || act_dim == 0 || batch == 0 || rows == 0 || epochs == 0 || hidden.contains(&0) {
+                return Err(
+                    "--in-dim, --act-dim, --batch, --rows, --epochs and every --hidden width must be positive"
+                    .into(),
+                );
+            }
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let report = cacti_models::bc_bench::run_bc_bench(
+                in_dim,
+                act_dim,
+                &hidden,
+                batch,
+                rows,
+                epochs,
+                cores,
+            )
+            .map_err(|e| e.to_string())?;
+            println!("{report}");
+            Ok(())
         }
         BenchCmd::Scripted { layouts } => {
             if layouts == 0 {

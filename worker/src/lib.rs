@@ -30,6 +30,22 @@ pub fn keep_freed_memory() {
     }
 }
 
+/// Makes candle run its elementwise operations on the calling thread (`CANDLE_NUM_THREADS=1`, unless the
+/// environment sets it). candle 0.11 runs every large elementwise operation on one process-wide barrier pool (one
+/// lock, workers that spin between operations) sized by the physical cores: when two job slots train at once
+/// (the state policy beside the encoder, two policies side by side) they queue on its lock and its spinning
+/// threads take CPU from the other slot. Its matrix products stay parallel: they run on the rayon pool a job's
+/// cores are lent through ([`cacti_models::cores`]), which candle sizes from `RAYON_NUM_THREADS` or the cores,
+/// not from this variable. Measured on a 2-core machine: `worker bench bc` 5,641 -> 7,026 rows/s on one thread,
+/// MoCo training (`worker bench embed`) 69.0 -> 77.9 images/s. Must be called first thing in main, before other
+/// threads exist.
+pub fn candle_elementwise_inline() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: called before any other thread exists, so nothing reads the environment concurrently.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+}
+
 /// Gives the Vulkan loader's window-system probe a private runtime directory when the environment has none (a
 /// worker started by systemd, Slurm or a container usually has no `XDG_RUNTIME_DIR`). Without it, every renderer
 /// the worker creates makes Mesa's Wayland probe print `error: XDG_RUNTIME_DIR is invalid or not set` on stderr:

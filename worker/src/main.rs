@@ -92,6 +92,7 @@ fn hostname() -> String {
 fn main() -> ExitCode {
     cacti_worker::keep_freed_memory();
     cacti_worker::quiet_window_system_probe();
+    cacti_worker::candle_elementwise_inline();
     let cli = Cli::parse();
     cacti_worker::init_worker_logging(cli.log_format);
     if let Some(Cmd::Bench { what }) = cli.cmd {
