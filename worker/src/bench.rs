@@ -501,7 +501,13 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             rows,
             epochs,
         } => {
-            if in_dim == 0 || act_dim == 0 || batch == 0 || rows == 0 || epochs == 0 || hidden.contains(&0) {
+            if in_dim == 0
+                || act_dim == 0
+                || batch == 0
+                || rows == 0
+                || epochs == 0
+                || hidden.contains(&0)
+            {
                 return Err(
                     "--in-dim, --act-dim, --batch, --rows, --epochs and every --hidden width must be positive"
                     .into(),
@@ -509,13 +515,7 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             }
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
             let report = cacti_models::bc_bench::run_bc_bench(
-                in_dim,
-                act_dim,
-                &hidden,
-                batch,
-                rows,
-                epochs,
-                cores,
+                in_dim, act_dim, &hidden, batch, rows, epochs, cores,
             )
             .map_err(|e| e.to_string())?;
             println!("{report}");
