@@ -149,20 +149,33 @@ fn bn_train(
     stats: &mut BnStats,
 ) -> candle_core::Result<Tensor> {
     let (n, ch, h, w) = y.dims4()?;
-    let y5 = y.reshape((groups, n / groups, ch, h, w))?;
-    let mean = y5.mean_keepdim((1, 3, 4))?;
-    let d = y5.broadcast_sub(&mean)?;
-    let var = d.sqr()?.mean_keepdim((1, 3, 4))?;
+    // As rows of one (image, channel) each: every reduction and broadcast below runs along the contiguous
+    // positions (candle's fast path), or over the small (group, image, channel) table. Per-channel statistics
+    // over the whole (images, positions) block as one strided reduction, and the per-channel broadcasts whose
+    // backward passes are such reductions too, took about half of an encoder training step.
+    let rows = y.reshape((n * ch, h * w))?;
+    let per_row = |t: &Tensor| -> candle_core::Result<Tensor> {
+        t.broadcast_as((groups, n / groups, ch))?
+            .reshape((n * ch, 1))
+    };
+    // a group's mean over its images and positions: the mean over the positions, then over the images
+    let stat = |t: &Tensor| -> candle_core::Result<Tensor> {
+        t.mean_keepdim(1)?
+            .reshape((groups, n / groups, ch))?
+            .mean_keepdim(1)
+    };
+    let mean = stat(&rows)?;
+    let d = rows.broadcast_sub(&per_row(&mean)?)?;
+    let var = stat(&d.sqr()?)?;
     let inv = var
         .affine(1.0, super::arch::BN_EPS as f64)?
         .sqrt()?
         .recip()?;
-    let gamma = p[c.first + 1].reshape((1, 1, ch, 1, 1))?;
-    let beta = p[c.first + 2].reshape((1, 1, ch, 1, 1))?;
+    let gamma = p[c.first + 1].reshape((1, 1, ch))?;
+    let beta = p[c.first + 2].reshape((1, 1, ch))?;
     let out = d
-        .broadcast_mul(&inv)?
-        .broadcast_mul(&gamma)?
-        .broadcast_add(&beta)?
+        .broadcast_mul(&per_row(&inv.broadcast_mul(&gamma)?)?)?
+        .broadcast_add(&per_row(&beta)?)?
         .reshape((n, ch, h, w))?;
     let cnt = ((n / groups) * h * w) as f64;
     let unbiased = if cnt > 1.0 { cnt / (cnt - 1.0) } else { 1.0 };
@@ -670,6 +683,88 @@ fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn batch_norm_per_group_matches_the_textbook_formula_and_its_gradients() {
+        let dev = Device::Cpu;
+        let (n, ch, h, w, groups) = (4, 3, 2, 5, 2);
+        let mut rng = Rng::new(11);
+        let mut rand =
+            |k: usize| -> Vec<f32> { (0..k).map(|_| rng.range(-2.0, 2.0) as f32).collect() };
+        let y = Var::from_vec(rand(n * ch * h * w), (n, ch, h, w), &dev).unwrap();
+        let gamma = Var::from_vec(rand(ch), ch, &dev).unwrap();
+        let beta = Var::from_vec(rand(ch), ch, &dev).unwrap();
+        let weight = Tensor::from_vec(rand(n * ch * h * w), (n, ch, h, w), &dev).unwrap();
+        let c = ConvDesc {
+            cin: ch,
+            cout: ch,
+            k: 1,
+            stride: 1,
+            pad: 0,
+            first: 0,
+        };
+        let p = [
+            Tensor::zeros(1, DType::F32, &dev).unwrap(),
+            gamma.as_tensor().clone(),
+            beta.as_tensor().clone(),
+        ];
+        let mut stats = Vec::new();
+        let ours = bn_train(y.as_tensor(), &c, &p, groups, &mut stats).unwrap();
+        // the textbook form: statistics over (images of the group, rows, columns) in one reduction
+        let y5 = y
+            .as_tensor()
+            .reshape((groups, n / groups, ch, h, w))
+            .unwrap();
+        let mean = y5.mean_keepdim((1, 3, 4)).unwrap();
+        let d = y5.broadcast_sub(&mean).unwrap();
+        let var = d.sqr().unwrap().mean_keepdim((1, 3, 4)).unwrap();
+        let inv = var
+            .affine(1.0, super::super::arch::BN_EPS as f64)
+            .unwrap()
+            .sqrt()
+            .unwrap()
+            .recip()
+            .unwrap();
+        let textbook = d
+            .broadcast_mul(&inv)
+            .unwrap()
+            .broadcast_mul(&gamma.as_tensor().reshape((1, 1, ch, 1, 1)).unwrap())
+            .unwrap()
+            .broadcast_add(&beta.as_tensor().reshape((1, 1, ch, 1, 1)).unwrap())
+            .unwrap()
+            .reshape((n, ch, h, w))
+            .unwrap();
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-4, "{what}: {x} vs {y}");
+            }
+        };
+        close(&ours, &textbook, "output");
+        let g_ours = (&ours * &weight)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g_text = (&textbook * &weight)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (v, what) in [(&y, "dy"), (&gamma, "dgamma"), (&beta, "dbeta")] {
+            close(g_ours.get(v).unwrap(), g_text.get(v).unwrap(), what);
+        }
+        // the running statistics: the groups' mean and (unbiased) variance per channel
+        close(
+            &stats[0].1,
+            &mean.mean(0).unwrap().flatten_all().unwrap(),
+            "running mean",
+        );
+    }
 
     #[test]
     fn jitter_below_a_millimetre_counts_as_constant_and_the_rest_is_standardized() {
