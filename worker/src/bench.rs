@@ -66,8 +66,9 @@ pub enum BenchCmd {
         layouts: usize,
     },
     /// Frames embedded per second by each encoder (small, resnet18) at 128x128 and 224x224 in batches of 32
-    /// (as the `embed` job does), MoCo training images per second on the small encoder, and the ONNX Runtime
-    /// ResNet-18 anchor beside it when `--anchor-python` (a Python with onnx, onnxruntime, numpy) is given.
+    /// (as the `embed` job does), MoCo and supervised training images per second on the small encoder, and the
+    /// ONNX Runtime ResNet-18 anchor beside it when `--anchor-python` (a Python with onnx, onnxruntime, numpy) is
+    /// given.
     Embed {
         /// Seconds measured per encoder and resolution.
         #[arg(long, default_value_t = 4.0)]
@@ -218,12 +219,31 @@ fn bench_embed(
         20_000.0 / res.img_per_s / 60.0,
         res.epoch_losses.last().copied().unwrap_or(f64::NAN)
     );
+    // the supervised encoder of the island campaigns: the same backbone and crops, one view per image, a head
+    // regressing state targets (random here: the speed does not depend on what they mean)
+    let mut sup = frames;
+    sup.target_dim = 24;
+    let mut rng = cacti_models::rng::Rng::new(5);
+    sup.targets = (0..sup.n * sup.target_dim)
+        .map(|_| rng.range(-1.0, 1.0) as f32)
+        .collect();
+    let sres = train_moco(Arch::Small, &cfg, &sup, 1, &mut |_| true).map_err(|e| e.to_string())?;
     println!(
-        "small_fps={:.0} resnet18_128_fps={:.1} resnet18_224_fps={:.1} moco_img_per_s={:.1}",
+        "supervised small (input {}, batch {}, {} targets): {} steps, {:.1} images/s -> an epoch of 20,000 frames in {:.1} min",
+        cfg.input,
+        cfg.batch,
+        sup.target_dim,
+        sres.steps,
+        sres.img_per_s,
+        20_000.0 / sres.img_per_s / 60.0,
+    );
+    println!(
+        "small_fps={:.0} resnet18_128_fps={:.1} resnet18_224_fps={:.1} moco_img_per_s={:.1} supervised_img_per_s={:.1}",
         fps[&(Arch::Small, 128)],
         fps[&(Arch::Resnet18, 128)],
         fps[&(Arch::Resnet18, 224)],
-        res.img_per_s
+        res.img_per_s,
+        sres.img_per_s
     );
     Ok(())
 }
