@@ -680,40 +680,35 @@ pub fn train_bc_on(
                 let lr = cfg.lr_at(step, total_steps);
                 // the step on the threads `cores` picks for it
                 let mut one = || -> Result<f32, ModelError> {
-                    let xt = Tensor::from_slice(&bx, (n, in_dim), &dev).map_err(terr)?;
-                    let yt = Tensor::from_slice(&by, (n, act_dim), &dev).map_err(terr)?;
-                    let vars: Vec<Var> = params
-                        .iter()
-                        .zip(&shapes)
-                        .map(|(p, sh)| Var::from_slice(p, sh.as_slice(), &dev))
-                        .collect::<candle_core::Result<_>>()
-                        .map_err(terr)?;
-                    let lt: Vec<(Tensor, Tensor)> = vars[..2 * n_layers]
-                        .chunks(2)
-                        .map(|wb| (wb[0].as_tensor().clone(), wb[1].as_tensor().clone()))
-                        .collect();
-                    let (mse, grads) = (|| -> candle_core::Result<(f32, Vec<Vec<f32>>)> {
-                        let ones = Tensor::ones((n, 1), DType::F32, &dev)?;
-                        let mean = forward_train(&lt, &xt, &ones)?;
-                        let err = (&mean - &yt)?;
-                        let mse = err.sqr()?.mean_all()?;
-                        // sigma's likelihood of the (detached) residual: 0.5 r^2 e^{-2 ls} + ls
-                        let r2 = err.detach().sqr()?;
-                        let ls = vars[2 * n_layers].as_tensor();
-                        let inv = ls.affine(-2.0, 0.0)?.exp()?;
-                        let nll = (r2.broadcast_mul(&inv)?.affine(0.5, 0.0)?.broadcast_add(ls))?
-                            .mean_all()?;
-                        let store = (&mse + nll)?.backward()?;
-                        let grads = vars
-                            .iter()
-                            .map(|v| match store.get(v) {
-                                Some(g) => g.flatten_all()?.to_vec1::<f32>(),
-                                None => Ok(vec![0f32; v.elem_count()]),
+                    // two halves of the minibatch, on two threads where the step has them: the gradient of a
+                    // mean is the rows-weighted mean of the halves' gradients. Always split, so the result does
+                    // not depend on how many cores the worker lends the step.
+                    let h = if n >= 2 * SPLIT_MIN_ROWS { n / 2 } else { n };
+                    let (a, b) = rayon::join(
+                        || batch_grads(&params, &shapes, &bx[..h * in_dim], &by[..h * act_dim], h),
+                        || {
+                            (h < n).then(|| {
+                                batch_grads(
+                                    &params,
+                                    &shapes,
+                                    &bx[h * in_dim..],
+                                    &by[h * act_dim..],
+                                    n - h,
+                                )
                             })
-                            .collect::<candle_core::Result<_>>()?;
-                        Ok((mse.to_scalar::<f32>()?, grads))
-                    })()
-                    .map_err(terr)?;
+                        },
+                    );
+                    let (mut mse, mut grads) = a.map_err(terr)?;
+                    if let Some(b) = b {
+                        let (mb, gb) = b.map_err(terr)?;
+                        let (wa, wb) = (h as f32 / n as f32, (n - h) as f32 / n as f32);
+                        mse = mse * wa + mb * wb;
+                        for (ga, gb) in grads.iter_mut().zip(&gb) {
+                            for (u, v) in ga.iter_mut().zip(gb) {
+                                *u = *u * wa + v * wb;
+                            }
+                        }
+                    }
                     if !mse.is_finite() {
                         return Err(ModelError::NonFinite("BC training loss"));
                     }
@@ -767,6 +762,52 @@ pub fn train_bc_on(
         rows_per_s,
         streamed,
     })
+}
+
+/// A minibatch is split in two halves (see [`batch_grads`]) from this many rows per half.
+const SPLIT_MIN_ROWS: usize = 32;
+
+/// The MSE of `n` rows and the gradient, per parameter tensor (layers' weight and bias, then log sigma), of the
+/// step's loss: the MSE on the clean expert action plus log sigma's likelihood of the (detached) residual, both
+/// means over the rows.
+fn batch_grads(
+    params: &[Vec<f32>],
+    shapes: &[Vec<usize>],
+    x: &[f32],
+    y: &[f32],
+    n: usize,
+) -> candle_core::Result<(f32, Vec<Vec<f32>>)> {
+    let dev = Device::Cpu;
+    let n_layers = (params.len() - 1) / 2;
+    let xt = Tensor::from_slice(x, (n, x.len() / n), &dev)?;
+    let yt = Tensor::from_slice(y, (n, y.len() / n), &dev)?;
+    let vars: Vec<Var> = params
+        .iter()
+        .zip(shapes)
+        .map(|(p, sh)| Var::from_slice(p, sh.as_slice(), &dev))
+        .collect::<candle_core::Result<_>>()?;
+    let lt: Vec<(Tensor, Tensor)> = vars[..2 * n_layers]
+        .chunks(2)
+        .map(|wb| (wb[0].as_tensor().clone(), wb[1].as_tensor().clone()))
+        .collect();
+    let ones = Tensor::ones((n, 1), DType::F32, &dev)?;
+    let mean = forward_train(&lt, &xt, &ones)?;
+    let err = (&mean - &yt)?;
+    let mse = err.sqr()?.mean_all()?;
+    // sigma's likelihood of the (detached) residual: 0.5 r^2 e^{-2 ls} + ls
+    let r2 = err.detach().sqr()?;
+    let ls = vars[2 * n_layers].as_tensor();
+    let inv = ls.affine(-2.0, 0.0)?.exp()?;
+    let nll = (r2.broadcast_mul(&inv)?.affine(0.5, 0.0)?.broadcast_add(ls))?.mean_all()?;
+    let store = (&mse + nll)?.backward()?;
+    let grads = vars
+        .iter()
+        .map(|v| match store.get(v) {
+            Some(g) => g.flatten_all()?.to_vec1::<f32>(),
+            None => Ok(vec![0f32; v.elem_count()]),
+        })
+        .collect::<candle_core::Result<_>>()?;
+    Ok((mse.to_scalar::<f32>()?, grads))
 }
 
 /// PyTorch's AdamW with candle-nn's defaults (betas 0.9 / 0.999, eps 1e-8, decoupled weight decay on every
@@ -992,6 +1033,34 @@ mod tests {
         assert!(counting.0.into_inner() >= 3 * per_epoch);
         assert_eq!(lent.train_curve, plain.train_curve);
         assert_eq!(lent.val_curve, plain.val_curve);
+    }
+
+    /// A minibatch's halves run on two threads where the step has them, and the policy is the same either way.
+    #[test]
+    fn the_policy_does_not_depend_on_how_many_threads_its_steps_get() {
+        struct Pool(rayon::ThreadPool);
+        impl Cores for Pool {
+            fn run(&self, step: &mut (dyn FnMut() + Send)) {
+                self.0.install(step)
+            }
+        }
+        let src = synthetic();
+        let c = BcConfig { epochs: 2, ..cfg() };
+        let on = |threads: usize| {
+            let pool = Pool(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap(),
+            );
+            train_bc_on(&c, IN, ACT, &src, 1, BTreeMap::new(), &pool, &mut |_| true).unwrap()
+        };
+        let (one, two) = (on(1), on(2));
+        assert_eq!(one.train_curve, two.train_curve);
+        assert_eq!(
+            one.policy.to_safetensors().unwrap(),
+            two.policy.to_safetensors().unwrap()
+        );
     }
 
     #[test]
