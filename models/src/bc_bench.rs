@@ -4,7 +4,7 @@
 //! fit's does. The last line is `rows_per_s_1=<f> rows_per_s_all=<f>`.
 
 use crate::bcnet::{BcConfig, RowSource, Rows, train_bc_on};
-use crate::cores::Cores;
+use crate::cores::Fixed;
 use crate::error::ModelError;
 use crate::rng::Rng;
 use std::collections::BTreeMap;
@@ -63,15 +63,6 @@ impl RowSource for Synthetic {
     }
 }
 
-/// Runs every step in one rayon pool of a fixed size.
-struct Pool(rayon::ThreadPool);
-
-impl Cores for Pool {
-    fn run(&self, step: &mut (dyn FnMut() + Send)) {
-        self.0.install(step)
-    }
-}
-
 /// One measurement.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BcRun {
@@ -121,9 +112,7 @@ pub fn run_bc_bench(
         sizes.push(cores);
     }
     for threads in sizes {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
+        let pool = Fixed::new(threads)
             .map_err(|e| ModelError::Train(format!("bc bench: thread pool: {e}")))?;
         let r = train_bc_on(
             &cfg,
@@ -132,7 +121,7 @@ pub fn run_bc_bench(
             &src,
             7,
             BTreeMap::new(),
-            &Pool(pool),
+            &pool,
             &mut |_| true,
         )?;
         runs.push(BcRun {

@@ -684,17 +684,17 @@ pub fn train_bc_on(
                     // mean is the rows-weighted mean of the halves' gradients. Always split, so the result does
                     // not depend on how many cores the worker lends the step.
                     let h = if n >= 2 * SPLIT_MIN_ROWS { n / 2 } else { n };
+                    let vars: Vec<Var> = params
+                        .iter()
+                        .zip(&shapes)
+                        .map(|(p, sh)| Var::from_slice(p, sh.as_slice(), &dev))
+                        .collect::<candle_core::Result<_>>()
+                        .map_err(terr)?;
                     let (a, b) = rayon::join(
-                        || batch_grads(&params, &shapes, &bx[..h * in_dim], &by[..h * act_dim], h),
+                        || batch_grads(&vars, &bx[..h * in_dim], &by[..h * act_dim], h),
                         || {
                             (h < n).then(|| {
-                                batch_grads(
-                                    &params,
-                                    &shapes,
-                                    &bx[h * in_dim..],
-                                    &by[h * act_dim..],
-                                    n - h,
-                                )
+                                batch_grads(&vars, &bx[h * in_dim..], &by[h * act_dim..], n - h)
                             })
                         },
                     );
@@ -767,25 +767,19 @@ pub fn train_bc_on(
 /// A minibatch is split in two halves (see [`batch_grads`]) from this many rows per half.
 const SPLIT_MIN_ROWS: usize = 32;
 
-/// The MSE of `n` rows and the gradient, per parameter tensor (layers' weight and bias, then log sigma), of the
+/// The MSE of `n` rows and the gradient, per parameter tensor `vars` (layers' weight and bias, then log sigma), of the
 /// step's loss: the MSE on the clean expert action plus log sigma's likelihood of the (detached) residual, both
 /// means over the rows.
 fn batch_grads(
-    params: &[Vec<f32>],
-    shapes: &[Vec<usize>],
+    vars: &[Var],
     x: &[f32],
     y: &[f32],
     n: usize,
 ) -> candle_core::Result<(f32, Vec<Vec<f32>>)> {
     let dev = Device::Cpu;
-    let n_layers = (params.len() - 1) / 2;
+    let n_layers = (vars.len() - 1) / 2;
     let xt = Tensor::from_slice(x, (n, x.len() / n), &dev)?;
     let yt = Tensor::from_slice(y, (n, y.len() / n), &dev)?;
-    let vars: Vec<Var> = params
-        .iter()
-        .zip(shapes)
-        .map(|(p, sh)| Var::from_slice(p, sh.as_slice(), &dev))
-        .collect::<candle_core::Result<_>>()?;
     let lt: Vec<(Tensor, Tensor)> = vars[..2 * n_layers]
         .chunks(2)
         .map(|wb| (wb[0].as_tensor().clone(), wb[1].as_tensor().clone()))
@@ -1038,21 +1032,10 @@ mod tests {
     /// A minibatch's halves run on two threads where the step has them, and the policy is the same either way.
     #[test]
     fn the_policy_does_not_depend_on_how_many_threads_its_steps_get() {
-        struct Pool(rayon::ThreadPool);
-        impl Cores for Pool {
-            fn run(&self, step: &mut (dyn FnMut() + Send)) {
-                self.0.install(step)
-            }
-        }
         let src = synthetic();
         let c = BcConfig { epochs: 2, ..cfg() };
         let on = |threads: usize| {
-            let pool = Pool(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .unwrap(),
-            );
+            let pool = crate::cores::Fixed::new(threads).unwrap();
             train_bc_on(&c, IN, ACT, &src, 1, BTreeMap::new(), &pool, &mut |_| true).unwrap()
         };
         let (one, two) = (on(1), on(2));

@@ -17,6 +17,24 @@ impl Cores for InPlace {
     }
 }
 
+/// Runs every step in one rayon pool of a fixed size (benchmarks and tests that pin a thread count).
+pub struct Fixed(rayon::ThreadPool);
+
+impl Fixed {
+    pub fn new(threads: usize) -> Result<Fixed, rayon::ThreadPoolBuildError> {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map(Fixed)
+    }
+}
+
+impl Cores for Fixed {
+    fn run(&self, step: &mut (dyn FnMut() + Send)) {
+        self.0.install(step)
+    }
+}
+
 /// Runs `f` as one step on `cores` and returns what it returned.
 pub fn step<R: Send>(cores: &dyn Cores, mut f: impl FnMut() -> R + Send) -> R {
     let mut out = None;
