@@ -372,7 +372,7 @@ impl BcPolicy {
         let mut meta: HashMap<String, String> = self.meta.clone().into_iter().collect();
         meta.insert("format".into(), POLICY_FORMAT.into());
         meta.insert("layers".into(), self.layers.len().to_string());
-        safetensors::serialize(views, Some(meta)).map_err(terr)
+        cacti_proto::formats::safetensors_bytes(views, meta).map_err(terr)
     }
 
     pub fn from_safetensors(bytes: &[u8]) -> Result<BcPolicy, ModelError> {

@@ -51,6 +51,61 @@ pub fn decompress(file: &[u8]) -> Result<Cow<'_, [u8]>, FormatError> {
     }
 }
 
+/// A safetensors buffer of `tensors` with `meta` as its `__metadata__`, written so that one content gives one byte
+/// string: `safetensors::serialize` takes the metadata as a `HashMap` and writes its keys in that map's random
+/// order, so two writes of the same policy or shard differ in their header. Here the tensors are laid out as the
+/// crate lays them out (by alignment, then name) and the metadata keys are written sorted.
+pub fn safetensors_bytes<S, V, I, K, M>(tensors: I, meta: M) -> Result<Vec<u8>, FormatError>
+where
+    S: AsRef<str> + Ord + std::fmt::Display,
+    V: safetensors::View,
+    I: IntoIterator<Item = (S, V)>,
+    K: Into<String>,
+    M: IntoIterator<Item = (K, String)>,
+{
+    let serr = |e: &dyn std::fmt::Display| FormatError::Safetensors(e.to_string());
+    let plain = safetensors::serialize(tensors, None).map_err(|e| serr(&e))?;
+    let meta: std::collections::BTreeMap<String, String> =
+        meta.into_iter().map(|(k, v)| (k.into(), v)).collect();
+    if meta.is_empty() {
+        return Ok(plain);
+    }
+    let n = u64::from_le_bytes(
+        plain[..8]
+            .try_into()
+            .expect("a safetensors buffer starts with its header size"),
+    );
+    let body = 8 + n as usize;
+    let header: Vec<(String, serde_json::Value)> =
+        serde_json::from_slice::<serde_json::Map<String, serde_json::Value>>(&plain[8..body])
+            .map_err(|e| serr(&e))?
+            .into_iter()
+            .collect();
+    // `__metadata__` first, as safetensors writes it, then the tensors in the order of their data
+    let mut json = String::from("{");
+    json.push_str(&serde_json::to_string("__metadata__").map_err(|e| serr(&e))?);
+    json.push(':');
+    json.push_str(&serde_json::to_string(&meta).map_err(|e| serr(&e))?);
+    let mut tensors = header;
+    tensors.sort_by_key(|(_, info)| info["data_offsets"][0].as_u64());
+    for (name, info) in &tensors {
+        json.push(',');
+        json.push_str(&serde_json::to_string(name).map_err(|e| serr(&e))?);
+        json.push(':');
+        json.push_str(&serde_json::to_string(info).map_err(|e| serr(&e))?);
+    }
+    json.push('}');
+    // the header is padded with spaces to a multiple of 8 bytes, so the data stays aligned
+    while json.len() % 8 != 0 {
+        json.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + json.len() + plain.len() - body);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(json.as_bytes());
+    out.extend_from_slice(&plain[body..]);
+    Ok(out)
+}
+
 /// A file as stored: `plain` compressed at `level` (0: as is).
 pub fn compress(plain: Vec<u8>, level: i32) -> Result<Vec<u8>, FormatError> {
     if level == 0 {
@@ -180,6 +235,42 @@ pub fn f16_bytes(v: &[f32]) -> Vec<u8> {
 mod tests {
     use super::*;
     use safetensors::tensor::TensorView;
+
+    /// The same tensors and metadata give the same bytes whatever order the metadata map holds its keys in, and
+    /// safetensors reads them back.
+    #[test]
+    fn one_content_gives_one_byte_string() {
+        let (a, b) = (f32_bytes(&[1.0, 2.0]), f16_bytes(&[3.0; 3]));
+        let keys: Vec<(String, String)> = (0..12)
+            .map(|i| (format!("k{i}"), format!("v{i}")))
+            .collect();
+        let write = |keys: Vec<(String, String)>| {
+            let views = vec![
+                ("b", TensorView::new(Dtype::F16, vec![3], &b).unwrap()),
+                ("a", TensorView::new(Dtype::F32, vec![2], &a).unwrap()),
+            ];
+            safetensors_bytes(views, keys.into_iter().collect::<HashMap<_, _>>()).unwrap()
+        };
+        let first = write(keys.clone());
+        for _ in 0..8 {
+            assert_eq!(write(keys.iter().rev().cloned().collect()), first);
+        }
+        let n = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+        assert_eq!(n % 8, 0, "the data starts 8-aligned");
+        let st = safetensors::SafeTensors::deserialize(&first).unwrap();
+        assert_eq!(st.tensor("a").unwrap().data(), &a[..]);
+        assert_eq!(st.tensor("b").unwrap().data(), &b[..]);
+        let t = Tensors::parse(&first).unwrap();
+        assert_eq!(t.metadata().len(), 12);
+        assert_eq!(t.metadata()["k7"], "v7");
+        // no metadata: exactly what safetensors writes
+        let views = vec![("a", TensorView::new(Dtype::F32, vec![2], &a).unwrap())];
+        let plain = safetensors::serialize(views.clone(), None).unwrap();
+        assert_eq!(
+            safetensors_bytes(views, Vec::<(String, String)>::new()).unwrap(),
+            plain
+        );
+    }
 
     #[test]
     fn roundtrip_plain_and_zstd_with_named_errors() {

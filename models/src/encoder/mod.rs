@@ -218,7 +218,8 @@ impl Encoder {
             CHECKPOINT_META_KEY.to_string(),
             self.arch.name().to_string(),
         )]);
-        safetensors::serialize(views, Some(meta)).map_err(|e| ModelError::Checkpoint(e.to_string()))
+        cacti_proto::formats::safetensors_bytes(views, meta)
+            .map_err(|e| ModelError::Checkpoint(e.to_string()))
     }
 
     pub fn arch(&self) -> Arch {

@@ -213,7 +213,8 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             ("split".to_string(), p.split.clone()),
             ("success".to_string(), success.to_string()),
         ]);
-        let plain = safetensors::serialize(vec![("frames", view)], Some(meta)).map_err(ferr)?;
+        let plain = cacti_proto::formats::safetensors_bytes(vec![("frames", view)], meta)
+            .map_err(|x| JobError::Fatal(format!("episode: {x}")))?;
         let file = formats::compress(plain, 3).map_err(super::support::format_err("episode"))?;
         artifacts.push(("episode".to_string(), file));
     }

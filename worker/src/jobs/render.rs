@@ -262,7 +262,8 @@ impl Shard {
                 TensorView::new(Dtype::U32, vec![pairs], &alt_steps).map_err(e)?,
             ));
         }
-        safetensors::serialize(views, Some(meta)).map_err(e)
+        cacti_proto::formats::safetensors_bytes(views, meta)
+            .map_err(|x| JobError::Fatal(format!("shard: {x}")))
     }
 }
 
