@@ -14,10 +14,12 @@ pub enum Activation {
 }
 
 impl Activation {
-    fn apply(self, z: f64) -> f64 {
+    /// The activation over a layer's outputs in place (one pass, so the tanh loop vectorizes).
+    #[inline(always)]
+    fn apply_all(self, z: &mut [f64]) {
         match self {
-            Activation::Tanh => z.tanh(),
-            Activation::Relu => z.max(0.0),
+            Activation::Tanh => z.iter_mut().for_each(|v| *v = tanh(*v)),
+            Activation::Relu => z.iter_mut().for_each(|v| *v = v.max(0.0)),
         }
     }
     /// Derivative expressed through the activation's output h.
@@ -27,6 +29,56 @@ impl Activation {
             Activation::Relu => (h > 0.0) as u8 as f64,
         }
     }
+}
+
+/// tanh, branch-free so that a layer's loop vectorizes (libm's `tanh`, one call per unit, was a fifth of a cheap
+/// expert's time): tanh|x| = (1 - e) / (1 + e) with e = exp(-2|x|), |x| capped at 20 (tanh 20 rounds to 1).
+/// Absolute error below 1e-15 against libm (relative near 0, where 1 - e cancels: the network only ever adds
+/// these values to others); NaN stays NaN.
+#[inline(always)]
+pub fn tanh(x: f64) -> f64 {
+    let a = x.abs();
+    let a = if a > 20.0 { 20.0 } else { a };
+    let e = exp_nonpositive(-2.0 * a);
+    ((1.0 - e) / (1.0 + e)).copysign(x)
+}
+
+/// e^y for y in [-40, 0] (and NaN): Cody-Waite reduction y = k ln2 + r, |r| <= ln2 / 2, a degree-13 Taylor
+/// polynomial for e^r (remainder below 5e-18), and 2^k put in the exponent bits; integer-free rounding (the
+/// 1.5 * 2^52 trick), so it vectorizes with AVX2.
+#[inline(always)]
+fn exp_nonpositive(y: f64) -> f64 {
+    const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    const INV_LN2: f64 = std::f64::consts::LOG2_E;
+    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
+    let m = y * INV_LN2 + ROUND;
+    let kf = m - ROUND;
+    let k = (m.to_bits() as i64).wrapping_sub(ROUND.to_bits() as i64);
+    let r = (y - kf * LN2_HI) - kf * LN2_LO;
+    // 1/13!, ..., 1/2!, 1, 1
+    const C: [f64; 14] = [
+        1.0 / 6_227_020_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5_040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ];
+    let mut p = C[0];
+    for c in &C[1..] {
+        p = p * r + c;
+    }
+    let scale = f64::from_bits((k.wrapping_add(1023) as u64) << 52);
+    p * scale
 }
 
 /// A fully connected network with a flat parameter vector.
@@ -186,8 +238,10 @@ impl Mlp {
                 let xr = &input[r * i..(r + 1) * i];
                 let yr = &mut y[r * o..(r + 1) * o];
                 for k in 0..o {
-                    let z = b[k] + dot(&w[k * i..(k + 1) * i], xr);
-                    yr[k] = if hidden { self.act.apply(z) } else { z };
+                    yr[k] = b[k] + dot(&w[k * i..(k + 1) * i], xr);
+                }
+                if hidden {
+                    self.act.apply_all(yr);
                 }
             }
             layers.push(y);
@@ -318,6 +372,27 @@ impl Mlp {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tanh_matches_libm_to_1e15_and_keeps_nan() {
+        let mut worst = 0f64;
+        for i in -400_000..=400_000 {
+            let x = i as f64 * 1e-4; // [-40, 40] in steps of 1e-4
+            worst = worst.max((tanh(x) - x.tanh()).abs());
+        }
+        for x in [1e-300, 1e-12, 1e-6, 0.1, 0.5, 0.9, 19.999, 20.0, 700.0, 1e300] {
+            for x in [x, -x] {
+                worst = worst.max((tanh(x) - x.tanh()).abs());
+                assert!(tanh(x).abs() <= 1.0);
+            }
+        }
+        assert!(worst < 1e-15, "max |error| {worst:e}");
+        assert!(tanh(f64::NAN).is_nan());
+        assert_eq!(tanh(f64::INFINITY), 1.0);
+        assert_eq!(tanh(f64::NEG_INFINITY), -1.0);
+        assert_eq!(tanh(0.0).to_bits(), 0f64.to_bits());
+        assert_eq!(tanh(-0.0).to_bits(), (-0f64).to_bits());
+    }
 
     fn finite_diff_check(act: Activation) {
         let mut rng = Rng::new(7);
