@@ -380,7 +380,9 @@ mod tests {
             let x = i as f64 * 1e-4; // [-40, 40] in steps of 1e-4
             worst = worst.max((tanh(x) - x.tanh()).abs());
         }
-        for x in [1e-300, 1e-12, 1e-6, 0.1, 0.5, 0.9, 19.999, 20.0, 700.0, 1e300] {
+        for x in [
+            1e-300, 1e-12, 1e-6, 0.1, 0.5, 0.9, 19.999, 20.0, 700.0, 1e300,
+        ] {
             for x in [x, -x] {
                 worst = worst.max((tanh(x) - x.tanh()).abs());
                 assert!(tanh(x).abs() <= 1.0);
