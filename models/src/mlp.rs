@@ -36,7 +36,7 @@ impl Activation {
 /// Absolute error below 1e-15 against libm (relative near 0, where 1 - e cancels: the network only ever adds
 /// these values to others); NaN stays NaN.
 #[inline(always)]
-pub fn tanh(x: f64) -> f64 {
+fn tanh(x: f64) -> f64 {
     let a = x.abs();
     let a = if a > 20.0 { 20.0 } else { a };
     let e = exp_nonpositive(-2.0 * a);

@@ -76,25 +76,17 @@ where
             .expect("a safetensors buffer starts with its header size"),
     );
     let body = 8 + n as usize;
-    let header: Vec<(String, serde_json::Value)> =
-        serde_json::from_slice::<serde_json::Map<String, serde_json::Value>>(&plain[8..body])
-            .map_err(|e| serr(&e))?
-            .into_iter()
-            .collect();
-    // `__metadata__` first, as safetensors writes it, then the tensors in the order of their data
-    let mut json = String::from("{");
-    json.push_str(&serde_json::to_string("__metadata__").map_err(|e| serr(&e))?);
-    json.push(':');
-    json.push_str(&serde_json::to_string(&meta).map_err(|e| serr(&e))?);
-    let mut tensors = header;
-    tensors.sort_by_key(|(_, info)| info["data_offsets"][0].as_u64());
-    for (name, info) in &tensors {
-        json.push(',');
-        json.push_str(&serde_json::to_string(name).map_err(|e| serr(&e))?);
-        json.push(':');
-        json.push_str(&serde_json::to_string(info).map_err(|e| serr(&e))?);
-    }
-    json.push('}');
+    // the crate's own header, `{"name":{...},...}` padded with spaces, with `__metadata__` spliced in first, as the
+    // crate writes it
+    let header = std::str::from_utf8(&plain[8..body])
+        .map_err(|e| serr(&e))?
+        .trim_end();
+    let entries = header
+        .strip_prefix('{')
+        .ok_or_else(|| serr(&"the header is not a JSON object"))?;
+    let meta = serde_json::to_string(&meta).map_err(|e| serr(&e))?;
+    let comma = if entries.starts_with('}') { "" } else { "," };
+    let mut json = format!("{{\"__metadata__\":{meta}{comma}{entries}");
     // the header is padded with spaces to a multiple of 8 bytes, so the data stays aligned
     while json.len() % 8 != 0 {
         json.push(' ');
@@ -263,6 +255,10 @@ mod tests {
         let t = Tensors::parse(&first).unwrap();
         assert_eq!(t.metadata().len(), 12);
         assert_eq!(t.metadata()["k7"], "v7");
+        // metadata and no tensors: still a file safetensors reads
+        let empty: Vec<(&str, TensorView)> = Vec::new();
+        let only_meta = safetensors_bytes(empty, [("k".to_string(), "v".to_string())]).unwrap();
+        assert_eq!(Tensors::parse(&only_meta).unwrap().metadata()["k"], "v");
         // no metadata: exactly what safetensors writes
         let views = vec![("a", TensorView::new(Dtype::F32, vec![2], &a).unwrap())];
         let plain = safetensors::serialize(views.clone(), None).unwrap();

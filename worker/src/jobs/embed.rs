@@ -122,8 +122,7 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         "source_shard_sha256".into(),
         input(input_.inputs, "shard")?.sha256.clone(),
     );
-    let out = cacti_proto::formats::safetensors_bytes(views, meta)
-        .map_err(|x| JobError::Fatal(format!("embedding shard: {x}")))?;
+    let out = formats::safetensors_bytes(views, meta).map_err(format_err("embedding shard"))?;
     let file = formats::compress(out, p.zstd_level).map_err(format_err("embedding shard"))?;
     let fps = frames as f64 / seconds.max(1e-9);
     Ok(JobOutput {

@@ -213,8 +213,8 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             ("split".to_string(), p.split.clone()),
             ("success".to_string(), success.to_string()),
         ]);
-        let plain = cacti_proto::formats::safetensors_bytes(vec![("frames", view)], meta)
-            .map_err(|x| JobError::Fatal(format!("episode: {x}")))?;
+        let plain = formats::safetensors_bytes(vec![("frames", view)], meta)
+            .map_err(super::support::format_err("episode"))?;
         let file = formats::compress(plain, 3).map_err(super::support::format_err("episode"))?;
         artifacts.push(("episode".to_string(), file));
     }

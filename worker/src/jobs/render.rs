@@ -263,7 +263,7 @@ impl Shard {
             ));
         }
         cacti_proto::formats::safetensors_bytes(views, meta)
-            .map_err(|x| JobError::Fatal(format!("shard: {x}")))
+            .map_err(super::support::format_err("shard"))
     }
 }
 
