@@ -960,6 +960,28 @@ fn give_back_logs(shared: &Shared, progress: Vec<pb::Progress>) {
     }
 }
 
+/// Stops the held jobs whose leases the coordinator revoked and frees their slots; returns how many it stopped.
+/// A job whose report is on its way is left alone: its heartbeat crossed that report, whose answer (not this)
+/// ends it here, whether the coordinator took the report or refused it as stale.
+fn stop_revoked(held: &mut HashMap<String, Held>, revoked: &[pb::LeaseToken]) -> usize {
+    let mut stopped = 0;
+    for t in revoked {
+        match held.get(&t.job_id) {
+            Some(h) if h.attempt == t.attempt && h.phase == Phase::Reporting => {
+                tracing::debug!(job = %t.job_id, attempt = t.attempt, "lease ended while its report was on its way");
+            }
+            Some(h) if h.attempt == t.attempt => {
+                tracing::info!(job = %t.job_id, attempt = t.attempt, "lease revoked; stopping the job");
+                h.ctx.cancel();
+                held.remove(&t.job_id);
+                stopped += 1;
+            }
+            _ => {}
+        }
+    }
+    stopped
+}
+
 async fn heartbeat_loop(shared: Arc<Shared>) {
     loop {
         let interval = *shared.heartbeat.lock().unwrap_or_else(|e| e.into_inner());
@@ -1018,19 +1040,7 @@ async fn heartbeat_loop(shared: Arc<Shared>) {
                         }
                     }
                 }
-                let revoked = r.revoked;
-                if !revoked.is_empty() {
-                    let mut held = shared.lock_held();
-                    for t in revoked {
-                        if let Some(h) = held.get(&t.job_id)
-                            && h.attempt == t.attempt
-                        {
-                            tracing::info!(job = %t.job_id, attempt = t.attempt, "lease revoked; stopping the job");
-                            h.ctx.cancel();
-                            held.remove(&t.job_id);
-                        }
-                    }
-                    drop(held);
+                if !r.revoked.is_empty() && stop_revoked(&mut shared.lock_held(), &r.revoked) > 0 {
                     shared.space.notify_one();
                 }
             }
@@ -1042,5 +1052,51 @@ async fn heartbeat_loop(shared: Arc<Shared>) {
                 give_back_logs(&shared, sent_logs);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn held(attempt: u32, phase: Phase) -> Held {
+        Held {
+            attempt,
+            ctx: JobCtx::default(),
+            phase,
+            deadline_ms: 0,
+        }
+    }
+
+    fn token(job: &str, attempt: u32) -> pb::LeaseToken {
+        pb::LeaseToken {
+            job_id: job.into(),
+            attempt,
+        }
+    }
+
+    #[test]
+    fn a_revocation_stops_a_running_job_but_not_one_whose_report_is_on_its_way() {
+        let mut h = HashMap::new();
+        h.insert("run".to_string(), held(1, Phase::Running));
+        h.insert("done".to_string(), held(1, Phase::Reporting));
+        h.insert("old".to_string(), held(3, Phase::Running));
+        let run_ctx = h["run"].ctx.clone();
+        let done_ctx = h["done"].ctx.clone();
+        let stopped = stop_revoked(
+            &mut h,
+            &[
+                token("run", 1),
+                token("done", 1),
+                token("old", 2),
+                token("gone", 1),
+            ],
+        );
+        assert_eq!(stopped, 1);
+        assert!(run_ctx.is_cancelled() && !h.contains_key("run"));
+        // the report's answer removes it, not the heartbeat that crossed it
+        assert!(!done_ctx.is_cancelled() && h.contains_key("done"));
+        // a revocation of an earlier attempt leaves the current one running
+        assert!(!h["old"].ctx.is_cancelled());
     }
 }
