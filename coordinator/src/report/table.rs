@@ -250,7 +250,8 @@ pub fn markdown(r: &Report) -> String {
             let _ = writeln!(
                 o,
                 "How well the cameras read each object joint (`estimated-state` policies: r^2 of the calibrated \
-                 estimate on the policy's training rows; `a → b`: b once filtered along the episode, `filter = \"ema\"` or `\"contact\"`):\n"
+                 estimate on the policy's training rows; `a → b`: b once filtered along the episode, \
+                 `filter = \"ema\"` or `\"contact\"`):\n"
             );
             let mut head = vec!["variant", "train layouts"];
             head.extend_from_slice(JOINT_NAMES);

@@ -5,7 +5,7 @@
 //! soon as that is certain. With `randomize_visuals`, colour, lighting and texture are re-sampled per episode.
 //! Result: per pair episodes and successes; artifact `episode`: the first episode's frames of camera 0.
 
-use super::support::{EncoderParams, JobPool, input, model_err, parse_params, read};
+use super::support::{EncoderParams, JobPool, format_err, input, model_err, parse_params, read};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
 use cacti_models::bcnet::{BcPolicy, Features};
@@ -214,8 +214,8 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             ("success".to_string(), success.to_string()),
         ]);
         let plain = formats::safetensors_bytes(vec![("frames", view)], meta)
-            .map_err(super::support::format_err("episode"))?;
-        let file = formats::compress(plain, 3).map_err(super::support::format_err("episode"))?;
+            .map_err(format_err("episode"))?;
+        let file = formats::compress(plain, 3).map_err(format_err("episode"))?;
         artifacts.push(("episode".to_string(), file));
     }
     Ok(JobOutput {
