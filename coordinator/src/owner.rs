@@ -592,7 +592,7 @@ impl Owner {
                             cancelled: g(Bucket::Cancelled),
                             accepted: g(Bucket::Accepted),
                             rejected: g(Bucket::Rejected),
-                            busy_seconds: camp.busy_s[i],
+                            busy_seconds: camp.busy_ms[i] as f64 / 1000.0,
                         }
                     })
                     .collect();

@@ -188,7 +188,7 @@ impl Scheduler {
                 finished_ms: row.finished_ms,
                 jobs: Vec::with_capacity(members.len()),
                 counts: vec![[0; BUCKETS]; stages.len()],
-                busy_s: vec![0.0; stages.len()],
+                busy_ms: vec![0; stages.len()],
                 open: 0,
                 stages,
             };
@@ -206,7 +206,7 @@ impl Scheduler {
                 job.memberships.push((c, st));
                 camp.jobs.push(ix);
                 camp.counts[st as usize][job.state.bucket() as usize] += 1;
-                camp.busy_s[st as usize] += job.busy_s;
+                camp.busy_ms[st as usize] += crate::sched::whole_ms(job.busy_s);
                 camp.open += u64::from(!job.state.is_terminal());
             }
             s.campaign_ix.insert(camp.id.clone(), c);

@@ -114,9 +114,20 @@ pub struct Campaign {
     pub jobs: Vec<JobIx>,
     /// Per stage, jobs per bucket.
     pub counts: Vec<[u64; BUCKETS]>,
-    pub busy_s: Vec<f64>,
+    /// Per stage, the member jobs' slot time in whole milliseconds: an integer sum, so the total does not depend
+    /// on the order jobs finished or were restored in.
+    pub busy_ms: Vec<u64>,
     /// Jobs not yet terminal.
     pub open: u64,
+}
+
+/// A job's slot seconds as whole milliseconds for the per-stage sums (negative or non-finite reads as 0).
+pub(crate) fn whole_ms(seconds: f64) -> u64 {
+    if seconds.is_finite() && seconds > 0.0 {
+        (seconds * 1000.0).round() as u64
+    } else {
+        0
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -560,7 +571,7 @@ impl Scheduler {
             finished_ms: None,
             jobs: Vec::with_capacity(plan.jobs.len()),
             counts: vec![[0; BUCKETS]; plan.stages.len()],
-            busy_s: vec![0.0; plan.stages.len()],
+            busy_ms: vec![0; plan.stages.len()],
             open: 0,
         });
         self.campaign_ix.insert(id.clone(), c);
@@ -591,7 +602,7 @@ impl Scheduler {
             camp.jobs.push(ix);
             camp.counts[pj.stage as usize][bucket as usize] += 1;
             // work it reuses counts as a restart's restore counts it (every member job's slot time)
-            camp.busy_s[pj.stage as usize] += busy_s;
+            camp.busy_ms[pj.stage as usize] += whole_ms(busy_s);
             camp.open += u64::from(!terminal);
             self.out.push(Write::CampaignJob {
                 campaign_id: plan.campaign_id.clone(),
@@ -936,7 +947,7 @@ impl Scheduler {
         job.artifacts = report.artifacts;
         job.busy_s = report.busy_s;
         for &(c, stage) in &job.memberships {
-            self.campaigns[c as usize].busy_s[stage as usize] += report.busy_s;
+            self.campaigns[c as usize].busy_ms[stage as usize] += whole_ms(report.busy_s);
         }
         self.workers[wx as usize].completed += 1;
         let detail = (gate != GateOutcome::Open).then(|| gate.as_str().to_string());

@@ -332,7 +332,7 @@ fn resubmission_is_a_noop_and_bigger_campaigns_reuse_work() {
         "finished work counts at once"
     );
     assert_eq!(
-        s.campaigns[c2].busy_s[0], 10.0,
+        s.campaigns[c2].busy_ms[0], 10_000,
         "and so does the slot time it took, as a restore counts it"
     );
 }
@@ -583,4 +583,14 @@ fn a_filtered_role_filters_the_job() {
         s.jobs[embeds[1] as usize].state,
         JobState::Skipped(SkipCause::Filtered)
     );
+}
+
+#[test]
+fn a_stages_slot_time_sums_the_same_in_any_order() {
+    let xs = [0.1, 0.7, 1e-4, 1234.5678, 0.2, 0.3];
+    let forward: u64 = xs.iter().map(|&x| whole_ms(x)).sum();
+    let backward: u64 = xs.iter().rev().map(|&x| whole_ms(x)).sum();
+    assert_eq!(forward, backward);
+    assert_eq!(forward, 100 + 700 + 1_234_568 + 200 + 300);
+    assert_eq!(whole_ms(-1.0) + whole_ms(f64::NAN), 0);
 }
