@@ -13,5 +13,5 @@ if ! command -v moto_server >/dev/null 2>&1; then
   export PATH
 fi
 # every campaign file the repository ships parses and passes the coordinator's validation
-find deploy/campaigns -name '*.toml' -print0 | sort -z | xargs -0 -n 1 target/release/coordinator validate >/dev/null
+find deploy/campaigns docs/experiments -name '*.toml' -print0 | sort -z | xargs -0 -n 1 target/release/coordinator validate >/dev/null
 cargo test --release --workspace
