@@ -1,29 +1,14 @@
-//! The CACTI coordinator: campaign spec, planner, scheduler, SQLite store, gRPC services and the CLI behind the
-//! `coordinator` binary.
+//! The CACTI coordinator, in three parts that import downward only:
+//! - [`compile`]: the campaign compiler. A `campaign.toml` parsed and validated into a `CampaignSpec`, then planned
+//!   into a DAG of jobs with deterministic ids, each job's parameters typed by `cacti_core::params`.
+//! - [`service`]: the running coordinator. The scheduler (a pure state machine), the owner task that alone drives
+//!   it, the SQLite store, the gRPC services, the Prometheus endpoint, and the restore on start.
+//! - [`client`]: everything behind the CLI that talks to a coordinator: the commands, the dashboard, the report,
+//!   `coordinator up`, `preview`, and the benchmarks.
+//!
+//! The coordinator links no simulator, model or worker code: what it shares with the workers is `cacti-core`
+//! (the vocabulary) and `cacti-proto` (the wire).
 
-pub mod bench;
-pub mod cli;
-pub mod dash;
-pub mod error;
-pub mod fleet;
-pub mod grpc;
-pub mod job;
-pub mod metrics;
-pub mod owner;
-pub mod plan;
-pub mod preview;
-mod rawsql;
-pub mod records;
-pub mod render;
-pub mod report;
-pub mod restore;
-pub mod sched;
-#[cfg(test)]
-mod sched_recovery_tests;
-#[cfg(test)]
-mod sched_tests;
-pub mod server;
-pub mod spec;
-pub mod stage;
-pub mod store;
-pub mod up;
+pub mod client;
+pub mod compile;
+pub mod service;

@@ -1,8 +1,8 @@
 //! `coordinator`: serve, submit, observe and steer CACTI campaigns; `up` runs one end to end on this machine.
 
-use cacti_coordinator::cli::{self, CliError, JobsArgs};
-use cacti_coordinator::server::{self, ServeConfig};
-use cacti_coordinator::{bench, up};
+use cacti_coordinator::client::cli::{self, CliError, JobsArgs};
+use cacti_coordinator::client::{bench, up};
+use cacti_coordinator::service::server::{self, ServeConfig};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -206,7 +206,7 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             tls_client_ca,
         } => {
             let tls = match (&cli.tls_cert, &cli.tls_key) {
-                (Some(cert), Some(key)) => Some(cacti_coordinator::server::ServerTls {
+                (Some(cert), Some(key)) => Some(cacti_coordinator::service::server::ServerTls {
                     cert: cert.clone(),
                     key: key.clone(),
                     client_ca: tls_client_ca,
@@ -247,7 +247,9 @@ async fn run(cli: Cli) -> Result<(), CliError> {
                     .transpose()?,
             };
             let running = server::start(cfg).await.map_err(|e| match e {
-                cacti_coordinator::error::CoordError::InvalidArgument(m) => CliError::bad_input(m),
+                cacti_coordinator::service::error::CoordError::InvalidArgument(m) => {
+                    CliError::bad_input(m)
+                }
                 other => CliError::failed(other.to_string()),
             })?;
             cacti_proto::common::shutdown_signal().await;
@@ -258,7 +260,7 @@ async fn run(cli: Cli) -> Result<(), CliError> {
         }
         Cmd::Backup { db, out } => {
             let t = std::time::Instant::now();
-            let bytes = cacti_coordinator::store::backup(&db, &out)
+            let bytes = cacti_coordinator::service::store::backup(&db, &out)
                 .await
                 .map_err(|e| CliError::failed(e.to_string()))?;
             println!(
@@ -332,9 +334,9 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             episodes,
             every,
         } => {
-            cacti_coordinator::preview::preview(
+            cacti_coordinator::client::preview::preview(
                 &mut connect()?,
-                cacti_coordinator::preview::PreviewArgs {
+                cacti_coordinator::client::preview::PreviewArgs {
                     campaign,
                     task,
                     layout,
@@ -349,7 +351,7 @@ async fn run(cli: Cli) -> Result<(), CliError> {
             campaign,
             out,
             json,
-        } => cacti_coordinator::report::report(&mut connect()?, &campaign, out, json).await,
+        } => cacti_coordinator::client::report::report(&mut connect()?, &campaign, out, json).await,
         Cmd::Experts { campaign, json } => cli::experts(&mut connect()?, &campaign, json).await,
         Cmd::Logs { job, follow } => cli::logs(&mut connect()?, &job, follow).await,
         Cmd::Cancel { campaign } => {

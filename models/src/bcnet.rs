@@ -27,7 +27,7 @@ fn terr(e: impl std::fmt::Display) -> ModelError {
     ModelError::Train(e.to_string())
 }
 
-pub use cacti_proto::learn::BcConfig;
+pub use cacti_core::learn::BcConfig;
 
 /// Robot proprioception at the head of the simulator's observation: joint positions and velocities (9 + 9).
 pub const PROPRIO_DIM: usize = 18;
@@ -372,7 +372,7 @@ impl BcPolicy {
         let mut meta: HashMap<String, String> = self.meta.clone().into_iter().collect();
         meta.insert("format".into(), POLICY_FORMAT.into());
         meta.insert("layers".into(), self.layers.len().to_string());
-        cacti_proto::formats::safetensors_bytes(views, meta).map_err(terr)
+        cacti_core::formats::safetensors_bytes(views, meta).map_err(terr)
     }
 
     pub fn from_safetensors(bytes: &[u8]) -> Result<BcPolicy, ModelError> {

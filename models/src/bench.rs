@@ -2,7 +2,7 @@
 //! pair, success reached, iterations and core-seconds; the last line is
 //! `median_core_s=<f> accepted_frac=<f>` (median over accepted experts' core-seconds).
 
-use crate::config::{ExpertConfig, ToSim};
+use crate::ExpertConfig;
 use crate::expert::{KitchenBatch, train_expert};
 use crate::rng::mix;
 use crate::rollout::collect;
@@ -73,7 +73,7 @@ pub fn recheck(
 ) -> Result<f64, crate::ModelError> {
     let policy = crate::load_policy(weights)?;
     let env_cfg = cacti_sim::EnvConfig {
-        action_mode: cfg.action_mode.to_sim(),
+        action_mode: cfg.action_mode,
         ..cacti_sim::EnvConfig::default()
     };
     let mut env = KitchenBatch::new(task, layout_seed, episodes, env_cfg);

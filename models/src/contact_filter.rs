@@ -11,7 +11,7 @@
 //! fixed grid whose largest value follows the cameras (in effect no filter). Unlike a moving average
 //! ([`crate::dof_filter::EmaFilter`]) it follows a joint the hand moves at once and holds one the hand leaves.
 
-use crate::dof_filter::{DofTrack, FilterGain, gain_of};
+use crate::dof_track::{DofTrack, FilterGain, gain_of};
 use crate::error::ModelError;
 use cacti_sim::{OBJECT_DOF, Task};
 use serde::{Deserialize, Serialize};

@@ -1,6 +1,6 @@
 //! The crate's error type: what can go wrong while training, saving or loading a model.
 
-use crate::config::ConfigError;
+use cacti_core::recipe::ConfigError;
 
 /// Errors of the learning code.
 #[derive(Debug, thiserror::Error)]

@@ -26,8 +26,8 @@ pub struct DofCalibration {
     pub slope: Vec<f64>,
     pub intercept: Vec<f64>,
     /// Which DoFs the rebuilt state takes from the cameras.
-    #[serde(default, skip_serializing_if = "DofSource::is_all")]
-    pub source: DofSource,
+    #[serde(default, skip_serializing_if = "is_all")]
+    pub source: Estimate,
     /// Smoothing of the estimate along an episode ([`crate::dof_filter`]); none: each frame on its own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub filter: Option<DofFilter>,
@@ -84,23 +84,12 @@ fn regressors(
     }
 }
 
-/// Which object DoFs an estimated state takes from the cameras.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum DofSource {
-    /// All 15.
-    #[default]
-    All,
-    /// The task's joint alone; every other DoF at its goal in the context (where the objects the task does not
-    /// name start, and must stay: the success rule fails an episode that moves them). An ablation that tells the
-    /// cost of the cameras' noise on the other objects' joints from the cost of their reading of the task's own.
-    Target,
-}
+/// Which object DoFs an estimated state takes from the cameras, as the `train_bc`
+/// job's parameters name it.
+pub use cacti_core::params::Estimate;
 
-impl DofSource {
-    fn is_all(&self) -> bool {
-        *self == DofSource::All
-    }
+fn is_all(s: &Estimate) -> bool {
+    *s == Estimate::All
 }
 
 /// Sums of a least-squares fit per DoF: true value on the cameras' estimates (one regressor per camera), and with
@@ -275,7 +264,7 @@ impl CalibrationFit {
                 dofs_at: self.dofs_at,
                 slope,
                 intercept,
-                source: DofSource::All,
+                source: Estimate::All,
                 filter: None,
                 grasp: self.grasp,
             },
@@ -373,7 +362,7 @@ impl DofCalibration {
             let near = cues.as_ref().map(nearness).unwrap_or([0.0; OBJECT_DOF]);
             f.step(track, env.task(), &near, &goal, &mut dofs);
         }
-        if self.source == DofSource::Target {
+        if self.source == Estimate::Target {
             let target = env.task().joint();
             for (j, d) in dofs.iter_mut().enumerate() {
                 if j != target {
@@ -481,11 +470,11 @@ mod tests {
         );
         // the task's joint alone from the cameras: every other DoF at its goal, the target's as estimated
         let target = DofCalibration {
-            source: DofSource::Target,
+            source: Estimate::Target,
             ..cal.clone()
         };
         let back = DofCalibration::from_meta(&target.to_meta()).unwrap();
-        assert_eq!(back.source, DofSource::Target);
+        assert_eq!(back.source, Estimate::Target);
         let mut off = emb.clone();
         for c in 0..2 {
             for j in 0..OBJECT_DOF {

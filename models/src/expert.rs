@@ -3,9 +3,9 @@
 //! evaluation with the mean action every k iterations, early stop, and the result (safetensors
 //! weights, learning curve, evaluation success, iterations, core-seconds).
 
+use crate::ExpertConfig;
 use crate::baseline::Baseline;
 use crate::bc::behaviour_clone;
-use crate::config::{ExpertConfig, ToSim};
 use crate::error::ModelError;
 use crate::npg::{DemoTerm, NpgSettings, npg_iteration};
 use crate::policy::Policy;
@@ -551,7 +551,7 @@ pub fn train_expert(
     cfg.validate()?;
     let t0 = Instant::now();
     let env_cfg = EnvConfig {
-        action_mode: cfg.action_mode.to_sim(),
+        action_mode: cfg.action_mode,
         ..EnvConfig::default()
     };
     // Every episode set is drawn for this (task, layout, seed), so experts of a campaign are
@@ -562,7 +562,7 @@ pub fn train_expert(
         task,
         layout_seed,
         env_cfg,
-        act_dim: cfg.action_mode.to_sim().dim(),
+        act_dim: cfg.action_mode.dim(),
         rng: Rng::new(mix(&[seed, layout_seed, task.index() as u64, 0x1])),
         eval_env: KitchenBatch::new(task, layout_seed, cfg.eval_rollouts, env_cfg),
         train_env: KitchenBatch::new(task, layout_seed, cfg.trajectories, env_cfg),

@@ -78,7 +78,7 @@ pub fn save_policy(p: &Policy) -> Result<Vec<u8>, ModelError> {
         .to_string(),
     );
     meta.insert("min_log_std".to_string(), format!("{:?}", p.min_log_std));
-    cacti_proto::formats::safetensors_bytes(views, meta).map_err(werr)
+    cacti_core::formats::safetensors_bytes(views, meta).map_err(werr)
 }
 
 fn read_f64(st: &SafeTensors<'_>, name: &str, len: usize) -> Result<Vec<f64>, ModelError> {

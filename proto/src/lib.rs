@@ -1,12 +1,9 @@
-//! The wire API between the coordinator, its workers and its CLI: generated from `proto/cacti.proto`.
-//! Nothing here knows about scheduling or storage; it is only the contract.
+//! The wire API between the coordinator, its workers and its CLI: generated from `proto/cacti.proto`, the client
+//! channel (token, TLS) and, behind the `store` feature, the content-addressed artifact client. Nothing here knows
+//! about scheduling; what the two planes say to each other inside a job's parameters is `cacti-core`'s vocabulary.
 
 #[cfg(feature = "store")]
 pub mod artifacts;
-pub mod catalog;
-pub mod formats;
-pub mod learn;
-pub mod recipe;
 
 #[allow(clippy::all, missing_docs)]
 pub mod v1 {

@@ -19,7 +19,6 @@ use crate::robot::{self, ARM_DOF, Frame, IkParams, ROBOT_DOF};
 use crate::scene::SceneDescription;
 use crate::task::{self, CONTEXT_DIM, HORIZON, Task};
 use rapier3d::glamx::{DQuat, DVec3};
-use serde::{Deserialize, Serialize};
 
 /// Seconds per control step.
 pub const CONTROL_DT: f64 = 0.08;
@@ -43,21 +42,8 @@ pub const HANDLE_OFFSETS_DIM: usize = 3 * JOINT_OBJECTS;
 /// Largest lead of a joint target over the measured joint (rad or m): limits wind-up when blocked.
 const MAX_TARGET_LEAD: f64 = 0.3;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-pub enum ActionMode {
-    #[default]
-    JointVelocity,
-    EndEffectorDelta,
-}
-
-impl ActionMode {
-    pub fn dim(self) -> usize {
-        match self {
-            ActionMode::JointVelocity => ROBOT_DOF,
-            ActionMode::EndEffectorDelta => 7,
-        }
-    }
-}
+/// The action space: the vocabulary crate's type, so the recipe, the job parameters and the simulator share it.
+pub use cacti_core::ActionMode;
 
 /// Environment settings.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -1,7 +1,7 @@
-//! The simulator agrees with the contract crate's task catalogue, which the coordinator plans from without linking
+//! The simulator agrees with the vocabulary crate's task catalogue, which the coordinator plans from without linking
 //! the simulator: names in `Task::ALL` order, layout seed ranges, context size, horizon and the object DoFs' names.
 
-use cacti_proto::catalog;
+use cacti_core::catalog;
 use cacti_sim::{CONTEXT_DIM, HELD_OUT_SEEDS, HORIZON, TRAIN_SEEDS, Task};
 
 #[test]
@@ -23,5 +23,10 @@ fn the_simulator_agrees_with_the_catalogue() {
     assert_eq!(
         cacti_sim::kitchen::OBJECT_DOF_NAMES,
         catalog::OBJECT_DOF_NAMES
+    );
+    // the action space is the vocabulary's type; its joint-velocity actions move every robot joint
+    assert_eq!(
+        cacti_sim::ActionMode::JointVelocity.dim(),
+        cacti_sim::robot::ROBOT_DOF
     );
 }

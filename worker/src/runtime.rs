@@ -132,7 +132,7 @@ impl Shared {
     /// Registers, retrying with backoff while the coordinator cannot be reached.
     async fn register(&self) -> Result<(), WorkerError> {
         let kinds = if self.cfg.kinds.is_empty() {
-            jobs::KINDS.iter().map(|k| k.to_string()).collect()
+            jobs::kinds().iter().map(|k| k.to_string()).collect()
         } else {
             self.cfg.kinds.clone()
         };
@@ -204,10 +204,10 @@ pub async fn run(
         return Err(WorkerError::Config("--slots must be at least 1".into()));
     }
     for k in &cfg.kinds {
-        if !jobs::KINDS.contains(&k.as_str()) {
+        if !jobs::kinds().contains(&k.as_str()) {
             return Err(WorkerError::Config(format!(
                 "unknown job kind `{k}`: this worker knows {}",
-                jobs::KINDS.join(", ")
+                jobs::kinds().join(", ")
             )));
         }
     }

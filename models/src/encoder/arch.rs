@@ -4,24 +4,8 @@
 
 use crate::rng::{Rng, mix};
 
-/// An encoder architecture.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Arch {
-    /// Ours, for CPU fleets: a stride-4 4x4 patchify stem (3 -> 32) and three stride-2 3x3 stages
-    /// (32 -> 48 -> 96 -> 256), each conv + batch norm + ReLU, then global average pooling: 256 dims,
-    /// about 11 M multiply-adds a frame at 128 x 128.
-    Small,
-    /// torchvision's ResNet-18 without its final layer: 512 dims.
-    Resnet18,
-    /// Ours, for reading where things are (the supervised encoder of the scene's state): the small encoder's
-    /// stride-4 4x4 stem (3 -> 32), a 3x3 stage (32 -> 48), a stride-2 3x3 stage (48 -> 64), a 3x3 stage
-    /// (64 -> 64), each conv + batch norm + ReLU, then 64 keypoint maps (3x3 conv + batch norm, no ReLU) and a
-    /// spatial softmax: each map's expected (x, y) in [-1, 1] (the keypoints of Levine et al. 2016 and
-    /// robomimic's visual policies) instead of an average that forgets where a feature was: 128 dims, about
-    /// 9 M multiply-adds a frame at 64 x 64.
-    Keypoints,
-}
+/// An encoder architecture: the vocabulary crate's type (job parameters name it); its layers are here.
+pub use cacti_core::params::Arch;
 
 /// Channels of the small encoder: stem, then each stride-2 stage.
 pub const SMALL_CHANNELS: [usize; 4] = [32, 48, 96, 256];
@@ -39,50 +23,18 @@ pub(crate) enum Pool {
     SpatialSoftmax,
 }
 
-impl Arch {
-    pub const ALL: [Arch; 3] = [Arch::Small, Arch::Resnet18, Arch::Keypoints];
+/// Each architecture's layers (the description every other part of the encoder walks).
+pub(crate) trait Layers {
+    fn topology(self) -> Topology;
+}
 
-    /// Output size.
-    pub fn dim(self) -> usize {
-        match self {
-            Arch::Small => SMALL_CHANNELS[3],
-            Arch::Resnet18 => 512,
-            Arch::Keypoints => 2 * KEYPOINT_LAYERS[4].0,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Arch::Small => "small",
-            Arch::Resnet18 => "resnet18",
-            Arch::Keypoints => "keypoints",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Arch> {
-        Arch::ALL.into_iter().find(|a| a.name() == s)
-    }
-
-    /// Smallest input height and width.
-    pub fn min_input(self) -> usize {
-        match self {
-            Arch::Small | Arch::Keypoints => 32,
-            Arch::Resnet18 => 64,
-        }
-    }
-
-    pub(crate) fn topology(self) -> Topology {
+impl Layers for Arch {
+    fn topology(self) -> Topology {
         match self {
             Arch::Small => small_topology(),
             Arch::Resnet18 => resnet18_topology(),
             Arch::Keypoints => keypoint_topology(),
         }
-    }
-}
-
-impl std::fmt::Display for Arch {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
     }
 }
 
@@ -311,5 +263,18 @@ impl Topology {
             params[c.first + 4].fill(1.0);
         }
         params
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The vocabulary crate states each architecture's output size without linking the layers: they agree.
+    #[test]
+    fn the_vocabularys_output_sizes_are_the_layers_own() {
+        assert_eq!(Arch::Small.dim(), SMALL_CHANNELS[3]);
+        assert_eq!(Arch::Keypoints.dim(), 2 * KEYPOINT_LAYERS[4].0);
+        assert_eq!(Arch::Resnet18.dim(), 512);
     }
 }

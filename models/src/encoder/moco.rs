@@ -4,7 +4,7 @@
 //! of negatives, InfoNCE with temperature, an MLP head d -> d -> proj_dim, the MoCo v2 augmentations and SGD
 //! with momentum, weight decay and a cosine schedule.
 
-use super::arch::{ConvDesc, Pool, Topology, Unit};
+use super::arch::{ConvDesc, Layers, Pool, Topology, Unit};
 use super::augment::{AugParams, augment};
 use super::{Arch, Encoder};
 use crate::cores::{Cores, InPlace};
@@ -14,7 +14,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use rayon::prelude::*;
 use std::time::Instant;
 
-pub use cacti_proto::learn::MocoConfig;
+pub use cacti_core::learn::MocoConfig;
 
 /// The augmentation parameters of a MoCo recipe.
 fn aug_params(cfg: &MocoConfig) -> AugParams {

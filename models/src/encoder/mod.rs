@@ -23,7 +23,7 @@ pub use moco::{FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco, train
 pub use photos::{PHOTOS_SOURCE, photo_frames};
 
 use crate::error::ModelError;
-use arch::{BN_SUFFIXES, Topology};
+use arch::{BN_SUFFIXES, Layers, Topology};
 use infer::{FNet, SCRATCH};
 use rayon::prelude::*;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -218,7 +218,7 @@ impl Encoder {
             CHECKPOINT_META_KEY.to_string(),
             self.arch.name().to_string(),
         )]);
-        cacti_proto::formats::safetensors_bytes(views, meta)
+        cacti_core::formats::safetensors_bytes(views, meta)
             .map_err(|e| ModelError::Checkpoint(e.to_string()))
     }
 

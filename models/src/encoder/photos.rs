@@ -1,5 +1,6 @@
 //! The bundled natural photographs (the out-of-domain pretraining set), compiled into the binary.
 
+use super::augment::random_crop;
 use super::moco::FrameSet;
 use crate::error::ModelError;
 use crate::rng::{Rng, mix};
@@ -177,29 +178,6 @@ pub fn photo_frames(n: usize, res: usize, seed: u64) -> Result<FrameSet, ModelEr
         targets: Vec::new(),
         target_dim: 0,
     })
-}
-
-/// torchvision's RandomResizedCrop rectangle: area fraction in `scale`, log-uniform aspect in [3/4, 4/3],
-/// ten tries, then the whole image.
-pub(crate) fn random_crop(
-    rng: &mut Rng,
-    h: usize,
-    w: usize,
-    scale: (f64, f64),
-) -> (f64, f64, f64, f64) {
-    let area = (h * w) as f64;
-    for _ in 0..10 {
-        let a = area * rng.range(scale.0, scale.1);
-        let r = rng.range((3.0f64 / 4.0).ln(), (4.0f64 / 3.0).ln()).exp();
-        let cw = (a * r).sqrt();
-        let ch = (a / r).sqrt();
-        if cw <= w as f64 && ch <= h as f64 && cw >= 1.0 && ch >= 1.0 {
-            let x0 = rng.range(0.0, w as f64 - cw + 1e-9);
-            let y0 = rng.range(0.0, h as f64 - ch + 1e-9);
-            return (x0, y0, cw, ch);
-        }
-    }
-    (0.0, 0.0, w as f64, h as f64)
 }
 
 #[cfg(test)]

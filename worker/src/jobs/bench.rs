@@ -3,23 +3,9 @@
 
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
-use serde::Deserialize;
+use cacti_core::params::{BenchParams, BenchWork};
 use sha2::{Digest, Sha256};
 use std::time::{Duration, Instant};
-
-pub const NOOP: &str = "bench.noop";
-pub const SLEEP: &str = "bench.sleep";
-pub const BUSY: &str = "bench.busy";
-
-#[derive(Debug, Deserialize)]
-struct Params {
-    #[serde(default)]
-    duration_ms: u64,
-    #[serde(default)]
-    fail_prob: f64,
-    #[serde(default)]
-    artifact_bytes: u64,
-}
 
 /// A number in [0, 1) drawn from the bytes: the same input always gives the same draw.
 pub fn unit_draw(parts: &[&[u8]]) -> f64 {
@@ -50,9 +36,12 @@ fn filler(job_id: &str, n: usize) -> Vec<u8> {
     out
 }
 
-pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: Params = serde_json::from_value(input.params.clone())
-        .map_err(|e| JobError::Fatal(format!("bad bench parameters: {e}")))?;
+pub fn run(
+    work: BenchWork,
+    p: &BenchParams,
+    input: &JobInput,
+    ctx: &JobCtx,
+) -> Result<JobOutput, JobError> {
     for f in input.inputs {
         let bytes = std::fs::read(&f.path)
             .map_err(|e| JobError::Retryable(format!("input {}: {e}", f.name)))?;
@@ -65,8 +54,8 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
     }
     let d = Duration::from_millis(p.duration_ms);
     let start = Instant::now();
-    match kind {
-        SLEEP => {
+    match work {
+        BenchWork::Sleep => {
             while start.elapsed() < d {
                 ctx.check()?;
                 let left = d.saturating_sub(start.elapsed());
@@ -78,7 +67,7 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
                 );
             }
         }
-        BUSY => {
+        BenchWork::Busy => {
             let mut x = 0u64;
             let mut n = 0u32;
             while start.elapsed() < d {
@@ -94,7 +83,7 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
                 }
             }
         }
-        _ => {}
+        BenchWork::Noop => {}
     }
     if p.fail_prob > 0.0
         && unit_draw(&[input.job_id.as_bytes(), &input.attempt.to_le_bytes()]) < p.fail_prob
@@ -144,7 +133,7 @@ mod tests {
             slots: None,
         };
         assert!(matches!(
-            run(NOOP, &input, &JobCtx::default()),
+            crate::jobs::run("bench.noop", &input, &JobCtx::default()),
             Err(JobError::Retryable(_))
         ));
         let params = serde_json::json!({"duration_ms": 10_000});
@@ -158,6 +147,9 @@ mod tests {
         };
         let ctx = JobCtx::default();
         ctx.cancel();
-        assert_eq!(run(SLEEP, &input, &ctx).unwrap_err(), JobError::Cancelled);
+        assert_eq!(
+            crate::jobs::run("bench.sleep", &input, &ctx).unwrap_err(),
+            JobError::Cancelled
+        );
     }
 }

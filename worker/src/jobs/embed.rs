@@ -2,55 +2,23 @@
 //! `embeddings [steps, cameras, dim]` (f16 or f32); every other tensor of the shard is carried over as it is, and
 //! the metadata names the encoder, its architecture and its weights' hash, so stage 4 reads embeddings alone.
 
-use super::support::{EncoderParams, JobPool, format_err, input, model_err, parse_params, read};
+use super::support::{JobPool, format_err, input, load_encoder, model_err, read};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
-use cacti_proto::formats::{self, EMBED_FORMAT, Tensors};
+use cacti_core::formats::{self, EMBED_FORMAT, Tensors};
+use cacti_core::params::{Dtype as EmbedDtype, EmbedParams};
 use safetensors::tensor::{Dtype, TensorView};
-use serde::Deserialize;
 use std::collections::HashMap;
 use std::time::Instant;
-
-pub const EMBED: &str = "embed";
 
 /// Tensors of the episode shard that the embedding shard carries over unchanged.
 pub const CARRIED: [&str; 7] = [
     "states", "actions", "executed", "solved", "episode", "context", "seeds",
 ];
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum EmbedDtype {
-    F16,
-    F32,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Params {
-    encoder: EncoderParams,
-    /// Where the shard comes from (also in its metadata): carried into the result.
-    task: String,
-    layout_seed: u64,
-    shard: u64,
-    /// Whether the shard was rendered with visual and semantic randomization.
-    augmented: bool,
-    dtype: EmbedDtype,
-    /// Frames per encoder call.
-    #[serde(default = "default_batch")]
-    batch: usize,
-    #[serde(default)]
-    zstd_level: i32,
-}
-
-fn default_batch() -> usize {
-    64
-}
-
-pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: Params = parse_params(input_, EMBED)?;
+pub fn run(p: &EmbedParams, input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     let pool = JobPool::new(input_, "embed")?;
-    let encoder = p.encoder.load(input_.inputs)?;
+    let encoder = load_encoder(&p.encoder, input_.inputs)?;
     let shard_file = read(input(input_.inputs, "shard")?)?;
     let plain = formats::decompress(&shard_file).map_err(format_err("shard"))?;
     let t = Tensors::parse(&plain).map_err(format_err("shard"))?;

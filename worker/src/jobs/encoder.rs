@@ -3,43 +3,13 @@
 //! out-of-domain encoder of campaigns that cannot download one). Writes the encoder's checkpoint (safetensors)
 //! and its loss curve; heartbeats carry epoch and loss.
 
-use super::support::{JobPool, format_err, inputs_named, model_err, parse_params, read};
+use super::support::{JobPool, format_err, inputs_named, model_err, read};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
-use cacti_models::encoder::{
-    Arch, FrameSet, MocoConfig, MocoProgress, photo_frames, train_moco_on,
-};
-use cacti_proto::formats::{self, Tensors};
-use cacti_proto::learn::StateTargets;
-use serde::Deserialize;
-
-pub const TRAIN_ENCODER: &str = "train_encoder";
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-enum Source {
-    /// The campaign's rendered shards (the job's `shard` inputs).
-    Shards,
-    /// The bundled natural photographs.
-    Photos,
-    /// The campaign's rendered shards, each frame with the simulator state of its step: a supervised in-domain
-    /// encoder (the head regresses the state) instead of MoCo.
-    State,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Params {
-    name: String,
-    arch: Arch,
-    source: Source,
-    /// Frames to train on (sampled without replacement across shards; photo crops for `photos`).
-    frames: usize,
-    /// Side of the photo crops (`photos` only; shards keep their resolution).
-    resolution: usize,
-    seed: u64,
-    moco: MocoConfig,
-}
+use cacti_core::formats::{self, Tensors};
+use cacti_core::learn::StateTargets;
+use cacti_core::params::{Source, TrainEncoderParams};
+use cacti_models::encoder::{FrameSet, MocoProgress, photo_frames, train_moco_on};
 
 /// An environment of a shard's layout (its metadata's `task` and `layout_seed`), for the layout's geometry.
 fn layout_env(t: &Tensors) -> Result<cacti_sim::Env, JobError> {
@@ -257,8 +227,7 @@ fn sample_frames(
     })
 }
 
-pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: Params = parse_params(input, TRAIN_ENCODER)?;
+pub fn run(p: &TrainEncoderParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     p.moco
         .validate()
         .map_err(|(f, m)| JobError::Fatal(format!("moco `{f}`: {m}")))?;

@@ -5,53 +5,21 @@
 //! soon as that is certain. With `randomize_visuals`, colour, lighting and texture are re-sampled per episode.
 //! Result: per pair episodes and successes; artifact `episode`: the first episode's frames of camera 0.
 
-use super::support::{EncoderParams, JobPool, format_err, input, model_err, parse_params, read};
+use super::support::{JobPool, format_err, input, load_encoder, model_err, read};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
+use cacti_core::formats;
+use cacti_core::params::EvalParams as Params;
 use cacti_models::bcnet::{BcPolicy, Features};
 use cacti_models::dof_filter::DofTrack;
 use cacti_models::encoder::Encoder;
 use cacti_models::estimate::DofCalibration;
 use cacti_models::rng::mix;
-use cacti_proto::formats;
 use cacti_sim::render::{self, FrameRequest, RenderConfig, Renderer, VisualParams};
-use cacti_sim::{ActionMode, Env, EnvConfig, Layout, ResetOptions};
+use cacti_sim::{Env, EnvConfig, Layout, ResetOptions};
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, TensorView};
-use serde::Deserialize;
 use std::collections::HashMap;
-
-pub const EVAL: &str = "eval";
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Pair {
-    task: String,
-    layout_seed: u64,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Params {
-    variant: String,
-    /// Training layouts per task of the policy (the row of the scaling sweep).
-    train_layouts: usize,
-    /// `train` or `held_out`: carried into the result for the report.
-    split: String,
-    pairs: Vec<Pair>,
-    episodes: usize,
-    seed: u64,
-    /// The variant's encoder (absent for the state-based policy).
-    #[serde(default)]
-    encoder: Option<EncoderParams>,
-    width: u32,
-    height: u32,
-    cameras: usize,
-    horizon: usize,
-    action_mode: ActionMode,
-    randomize_visuals: bool,
-    record: bool,
-}
 
 /// What one pair's rollouts gave.
 struct PairOutcome {
@@ -68,8 +36,7 @@ struct Eyes {
     emb: Vec<f32>,
 }
 
-pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: Params = parse_params(input_, EVAL)?;
+pub fn run(p: &Params, input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     if p.episodes == 0 || p.pairs.is_empty() {
         return Err(JobError::Fatal(
             "eval needs at least one pair and one episode".into(),
@@ -105,7 +72,7 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
             Features::Visual { cameras, dim, .. } | Features::EstimatedState { cameras, dim, .. },
             Some(enc),
         ) => {
-            let encoder = enc.load(input_.inputs)?;
+            let encoder = load_encoder(enc, input_.inputs)?;
             if encoder.dim() != *dim || *cameras != p.cameras {
                 return Err(JobError::Fatal(format!(
                     "policy `{}` reads {cameras} cameras x {dim} dims; the eval has {} cameras and encoder `{}` gives {}",
@@ -167,7 +134,7 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         };
         let o = pool.install(|| {
             rollouts(
-                &p,
+                p,
                 k,
                 task,
                 pair.layout_seed,
@@ -210,7 +177,7 @@ pub fn run(input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
                 p.pairs[0].layout_seed.to_string(),
             ),
             ("variant".to_string(), p.variant.clone()),
-            ("split".to_string(), p.split.clone()),
+            ("split".to_string(), p.split.name().to_string()),
             ("success".to_string(), success.to_string()),
         ]);
         let plain = formats::safetensors_bytes(vec![("frames", view)], meta)

@@ -4,20 +4,9 @@
 
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
-use cacti_models::{ExpertConfig, IterStats, ModelError};
+use cacti_core::params::TrainExpertParams;
+use cacti_models::{IterStats, ModelError};
 use cacti_sim::Task;
-use serde::Deserialize;
-
-pub const TRAIN_EXPERT: &str = "train_expert";
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Params {
-    task: String,
-    layout_seed: u64,
-    seed: u64,
-    config: ExpertConfig,
-}
 
 pub fn parse_task(name: &str) -> Result<Task, JobError> {
     Task::ALL
@@ -27,9 +16,7 @@ pub fn parse_task(name: &str) -> Result<Task, JobError> {
         .ok_or_else(|| JobError::Fatal(format!("unknown task `{name}`")))
 }
 
-pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: Params = serde_json::from_value(input.params.clone())
-        .map_err(|e| JobError::Fatal(format!("bad train_expert parameters: {e}")))?;
+pub fn run(p: &TrainExpertParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     let task = parse_task(&p.task)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(input.threads.max(1))

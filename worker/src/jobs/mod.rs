@@ -1,5 +1,6 @@
-//! Job kinds. A job is a function of (parameters, input artifacts) -> (result, output artifacts), reporting progress
-//! through its context and checking it for cancellation; the runtime does all talking to the coordinator.
+//! Job kinds. A job is a function of (its kind's typed parameters, `cacti_core::params`; input artifacts) ->
+//! (result, output artifacts), reporting progress through its context and checking it for cancellation; the
+//! runtime does all talking to the coordinator.
 
 pub mod bench;
 pub mod embed;
@@ -12,6 +13,7 @@ pub mod train_bc;
 
 use crate::artifacts::InputFile;
 use crate::error::JobError;
+use cacti_core::params::{BenchWork, Job, JobKind, ParamsError};
 use std::sync::Arc;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -255,36 +257,32 @@ impl JobCtx {
     }
 }
 
-/// Every kind this worker can run.
-pub const KINDS: &[&str] = &[
-    bench::NOOP,
-    bench::SLEEP,
-    bench::BUSY,
-    expert::TRAIN_EXPERT,
-    render::RENDER,
-    encoder::TRAIN_ENCODER,
-    embed::EMBED,
-    train_bc::TRAIN_BC,
-    eval::EVAL,
-];
+/// Every kind this worker can run: the vocabulary's.
+pub fn kinds() -> Vec<&'static str> {
+    JobKind::ALL.iter().map(|k| k.name()).collect()
+}
 
 /// Whether a kind finishes at once and may run on the async runtime instead of its own thread.
 pub fn is_inline(kind: &str) -> bool {
-    kind == bench::NOOP
+    JobKind::parse(kind) == Some(JobKind::Bench(BenchWork::Noop))
 }
 
+/// Runs a job: its parameters read as its kind's type, then that kind's function of them and the inputs.
 pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    match kind {
-        bench::NOOP | bench::SLEEP | bench::BUSY => bench::run(kind, input, ctx),
-        expert::TRAIN_EXPERT => expert::run(input, ctx),
-        render::RENDER => render::run(input, ctx),
-        encoder::TRAIN_ENCODER => encoder::run(input, ctx),
-        embed::EMBED => embed::run(input, ctx),
-        train_bc::TRAIN_BC => train_bc::run(input, ctx),
-        eval::EVAL => eval::run(input, ctx),
-        other => Err(JobError::Fatal(format!(
+    let job = Job::decode(kind, input.params).map_err(|e| match e {
+        ParamsError::UnknownKind(other) => JobError::Fatal(format!(
             "this worker cannot run jobs of kind `{other}` (it knows {})",
-            KINDS.join(", ")
-        ))),
+            kinds().join(", ")
+        )),
+        bad => JobError::Fatal(bad.to_string()),
+    })?;
+    match &job {
+        Job::Bench(work, p) => bench::run(*work, p, input, ctx),
+        Job::TrainExpert(p) => expert::run(p, input, ctx),
+        Job::Render(p) => render::run(p, input, ctx),
+        Job::TrainEncoder(p) => encoder::run(p, input, ctx),
+        Job::Embed(p) => embed::run(p, input, ctx),
+        Job::TrainBc(p) => train_bc::run(p, input, ctx),
+        Job::Eval(p) => eval::run(p, input, ctx),
     }
 }

@@ -9,76 +9,14 @@
 // seed derivation and action noise: `cacti_sim::rng`'s (the streams the shards were always drawn from)
 use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
+use cacti_core::formats::SHARD_FORMAT;
 use cacti_sim::render::{FrameRequest, RenderConfig, Renderer, VisualParams};
 use cacti_sim::rng::{MixGauss as Gauss, mix_pair as mix};
-use cacti_sim::{ActionMode, Env, EnvConfig, Layout, OBS_DIM, ResetOptions, Task};
+use cacti_sim::{Env, EnvConfig, Layout, OBS_DIM, ResetOptions, Task};
 use safetensors::tensor::{Dtype, TensorView};
-use serde::Deserialize;
 use std::collections::HashMap;
 
-pub const RENDER: &str = "render";
-
-/// The shard layout, also written into the file's metadata as `format`.
-pub const SHARD_FORMAT: &str = "cacti-shard-v1: images u8 [steps, cameras, height, width, 3]; states f32 [steps, obs]; \
-actions f32 [steps, act] (expert, clean); executed f32 [steps, act] (with noise); solved u8 [steps]; \
-episode u32 [steps]; context f32 [episodes, 43]; seeds u64 [episodes, 3] (episode, visual, semantic); \
-optional (look pairs): images_alt u8 [pairs, cameras, height, width, 3], the steps alt_steps u32 [pairs] rendered again \
-under a second random look. With look_change = step, step t of an episode is seen under VisualParams::random(mix(visual_seed, t)) \
-instead of the episode's one look VisualParams::random(visual_seed)";
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RenderParams {
-    pub task: String,
-    pub layout_seed: u64,
-    pub shard: u64,
-    pub episodes: usize,
-    pub horizon: usize,
-    pub width: u32,
-    pub height: u32,
-    pub cameras: usize,
-    pub visual: bool,
-    pub semantic: bool,
-    pub max_random_joints: usize,
-    pub action_noise: f64,
-    pub action_mode: ActionMode,
-    pub seed: u64,
-    /// zstd level of the written shard (0: plain safetensors).
-    #[serde(default)]
-    pub zstd_level: i32,
-    /// What the expert is shown when semantic randomization moved non-target joints.
-    #[serde(default)]
-    pub expert_view: ExpertView,
-    /// Steps per episode (evenly spaced) rendered again under a second random look: MoCo's positive pairs.
-    #[serde(default)]
-    pub look_pairs: usize,
-    /// How often visual randomization draws a new look: once per episode (the paper), or every step.
-    #[serde(default)]
-    pub look_change: LookChange,
-}
-
-/// When a shard's episodes change looks. `Episode`: one look per episode, as the paper replays its experts.
-/// `Step`: a fresh look every step (both cameras share it), so an encoder trained on the shard sees as many
-/// looks as frames and cannot tell an episode by its colours; the physics and records are the same.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LookChange {
-    #[default]
-    Episode,
-    Step,
-}
-
-/// The observation an expert acts on during replay. Stage-1 experts were trained in the nominal arrangement, where
-/// every non-target joint rests at its start; shown joints moved away from it (inputs they never saw vary), they
-/// fail almost always. `Nominal` shows them the start values of the joints the randomization moved (the scene, the
-/// physics and the recorded states keep the moved joints); `Full` shows the true state.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ExpertView {
-    #[default]
-    Full,
-    Nominal,
-}
+pub use cacti_core::params::{ExpertView, LookChange, RenderParams};
 
 /// Offset of the object DoFs in the observation (after 9 joint positions and 9 velocities).
 const OBS_OBJECT_DOFS: usize = 18;
@@ -95,9 +33,7 @@ fn bytes_f32(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: RenderParams = serde_json::from_value(input.params.clone())
-        .map_err(|e| JobError::Fatal(format!("bad render parameters: {e}")))?;
+pub fn run(p: &RenderParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     if !(1..=cacti_sim::render::MAX_CAMERAS).contains(&p.cameras) {
         return Err(JobError::Fatal(format!(
             "render: {} cameras (a rig has 1 to {})",
@@ -127,7 +63,7 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     })
     .map_err(|e| JobError::Fatal(e.to_string()))?;
     let mut expert = |obs: &[f64]| policy.act(obs);
-    let shard = render_shard(task, &p, &mut expert, &mut renderer, ctx)?;
+    let shard = render_shard(task, p, &mut expert, &mut renderer, ctx)?;
     let mut meta = HashMap::new();
     meta.insert("format".to_string(), SHARD_FORMAT.to_string());
     meta.insert("task".to_string(), p.task.clone());
@@ -262,7 +198,7 @@ impl Shard {
                 TensorView::new(Dtype::U32, vec![pairs], &alt_steps).map_err(e)?,
             ));
         }
-        cacti_proto::formats::safetensors_bytes(views, meta)
+        cacti_core::formats::safetensors_bytes(views, meta)
             .map_err(super::support::format_err("shard"))
     }
 }
@@ -427,7 +363,7 @@ mod tests {
             semantic: false,
             max_random_joints: 0,
             action_noise: 0.0,
-            action_mode: ActionMode::JointVelocity,
+            action_mode: cacti_core::ActionMode::JointVelocity,
             seed: 7,
             zstd_level: 0,
             expert_view: ExpertView::Full,

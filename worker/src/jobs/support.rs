@@ -4,10 +4,10 @@
 use super::{JobInput, SlotUse};
 use crate::artifacts::InputFile;
 use crate::error::JobError;
+use cacti_core::params::{EncoderParams, WeightsParams};
 use cacti_models::ModelError;
 use cacti_models::cores::Cores;
-use cacti_models::encoder::{Arch, Encoder};
-use serde::{Deserialize, Serialize};
+use cacti_models::encoder::Encoder;
 
 /// A job's own thread pool; `core_seconds` is the CPU time of its threads and of the calling one. A training
 /// that runs its steps through it as [`Cores`] (`lend`) gets, step by step, the cores of the worker's idle slots
@@ -102,42 +102,16 @@ impl Cores for JobPool<'_> {
     }
 }
 
-/// Where an encoder's weights come from.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, tag = "kind", rename_all = "lowercase")]
-pub enum WeightsParams {
-    /// Frozen seeded random weights.
-    Random { seed: u64 },
-    /// Trained in the campaign: the job's `encoder` input artifact.
-    Trained,
-    /// A safetensors checkpoint at an object-store URL (checked against `sha256` when given).
-    Pretrained {
-        uri: String,
-        #[serde(default)]
-        sha256: Option<String>,
-    },
-}
-
-/// The encoder a job uses, as the planner writes it into the job's parameters.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EncoderParams {
-    /// The campaign's name for this encoder (its variant).
-    pub name: String,
-    pub arch: Arch,
-    pub weights: WeightsParams,
-}
-
-impl EncoderParams {
-    /// Builds the frozen encoder from its weights.
-    pub fn load(&self, inputs: &[InputFile]) -> Result<Encoder, JobError> {
-        match &self.weights {
-            WeightsParams::Random { seed } => Ok(Encoder::random(self.arch, *seed)),
+/// Builds the frozen encoder a job names from its weights.
+pub fn load_encoder(enc: &EncoderParams, inputs: &[InputFile]) -> Result<Encoder, JobError> {
+    {
+        match &enc.weights {
+            WeightsParams::Random { seed } => Ok(Encoder::random(enc.arch, *seed)),
             WeightsParams::Trained => {
                 let f = input(inputs, "encoder")?;
                 let bytes = read(f)?;
-                Encoder::from_safetensors(self.arch, &bytes)
-                    .map_err(|e| JobError::Fatal(format!("encoder `{}`: {e}", self.name)))
+                Encoder::from_safetensors(enc.arch, &bytes)
+                    .map_err(|e| JobError::Fatal(format!("encoder `{}`: {e}", enc.name)))
             }
             WeightsParams::Pretrained { uri, sha256 } => {
                 let bytes = fetch_url(uri)?;
@@ -149,8 +123,8 @@ impl EncoderParams {
                         )));
                     }
                 }
-                Encoder::from_safetensors(self.arch, &bytes).map_err(|e| {
-                    JobError::Fatal(format!("pretrained weights {uri} for `{}`: {e}", self.name))
+                Encoder::from_safetensors(enc.arch, &bytes).map_err(|e| {
+                    JobError::Fatal(format!("pretrained weights {uri} for `{}`: {e}", enc.name))
                 })
             }
         }
@@ -217,16 +191,8 @@ pub fn model_err(what: &str) -> impl Fn(ModelError) -> JobError + '_ {
     }
 }
 
-pub fn format_err(what: &str) -> impl Fn(cacti_proto::formats::FormatError) -> JobError + '_ {
+pub fn format_err(what: &str) -> impl Fn(cacti_core::formats::FormatError) -> JobError + '_ {
     move |e| JobError::Fatal(format!("{what}: {e}"))
-}
-
-pub fn parse_params<T: serde::de::DeserializeOwned>(
-    input: &JobInput,
-    kind: &str,
-) -> Result<T, JobError> {
-    serde_json::from_value(input.params.clone())
-        .map_err(|e| JobError::Fatal(format!("bad {kind} parameters: {e}")))
 }
 
 #[cfg(test)]

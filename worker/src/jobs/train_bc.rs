@@ -4,91 +4,18 @@
 //! to the metrics table and the heartbeats; the policy is written as safetensors with metadata naming the
 //! variant, the features, the encoder and its weights' hash.
 
-use super::support::{JobPool, format_err, inputs_named, model_err, parse_params, read};
+use super::support::{JobPool, format_err, inputs_named, model_err, read};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::artifacts::InputFile;
 use crate::error::JobError;
+use cacti_core::formats::{self, Tensors};
+use cacti_core::params::{Episodes, Filter, Input, TrainBcParams};
 use cacti_models::ModelError;
-use cacti_models::bcnet::{BcConfig, BcProgress, Features, RowSource, Rows, train_bc_on};
+use cacti_models::bcnet::{BcProgress, Features, RowSource, Rows, train_bc_on};
 use cacti_models::contact_filter::{ContactFilter, ContactPrior, FitRow};
 use cacti_models::dof_filter::{DofFilter, DofTrack, EmaFilter, FilterFit, FilterGain};
-use cacti_models::estimate::{CalibrationFit, DofCalibration, DofSource, GraspCues, nearness};
-use cacti_proto::formats::{self, Tensors};
-use serde::Deserialize;
+use cacti_models::estimate::{CalibrationFit, DofCalibration, GraspCues, nearness};
 use std::collections::BTreeMap;
-
-pub const TRAIN_BC: &str = "train_bc";
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-enum Input {
-    State,
-    Embeddings,
-    /// Context and proprioception only (the blind ablation); reads the episode shards.
-    Proprio,
-    /// The visible part of the simulator state, the velocities and the context; reads the episode shards.
-    #[serde(rename = "visible-state")]
-    VisibleState,
-    /// `visible-state` and the objects' goal errors; reads the episode shards.
-    #[serde(rename = "visible-goals")]
-    VisibleGoals,
-    /// The state rebuilt from a supervised encoder's estimate of the object DoFs (embedding shards), calibrated on
-    /// these rows, with the proprioception and the context.
-    #[serde(rename = "estimated-state")]
-    EstimatedState,
-}
-
-/// Which recorded episodes become training rows.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-enum Episodes {
-    /// Those the expert solved (the reference rule: more than 5 solved steps).
-    Successful,
-    All,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct Params {
-    variant: String,
-    /// Training layouts per task (the row of the scaling sweep).
-    train_layouts: usize,
-    input: Input,
-    /// Whether the shards were rendered with visual and semantic randomization.
-    augmentation: bool,
-    episodes: Episodes,
-    /// The encoder's campaign name (visual variants), for the checkpoint's metadata.
-    #[serde(default)]
-    encoder: Option<serde_json::Value>,
-    /// `estimated-state`: where the object DoFs sit in each camera's estimate (the encoder's `state_targets`).
-    #[serde(default)]
-    dofs_at: Option<usize>,
-    /// `estimated-state`: which DoFs come from the cameras (all, or the task's joint alone).
-    #[serde(default)]
-    estimate: DofSource,
-    /// `estimated-state`: smooth the estimate along each episode with a filter fitted on these shards.
-    #[serde(default)]
-    filter: Filter,
-    /// `estimated-state`: the calibration also reads where the hand is from each joint's handle.
-    #[serde(default)]
-    grasp: bool,
-    seed: u64,
-    bc: BcConfig,
-}
-
-/// Whether an estimated state is smoothed along its episode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "lowercase")]
-enum Filter {
-    /// Each frame's estimate on its own.
-    #[default]
-    None,
-    /// [`cacti_models::dof_filter`]: a moving average per DoF whose gain is fitted on the policy's shards.
-    Ema,
-    /// [`cacti_models::contact_filter`]: a Kalman filter per DoF from the task's start, its process noise gated
-    /// by the hand's nearness to the joint's handle, fitted on the policy's shards.
-    Contact,
-}
 
 /// Shards on local disk, decoded into feature rows on demand.
 struct ShardRows<'a> {
@@ -226,7 +153,7 @@ impl RowSource for ShardRows<'_> {
         }
         let keep = |e: u32| {
             self.episodes == Episodes::All
-                || solved_steps[e as usize] > cacti_proto::catalog::SUCCESS_MIN_SOLVED_STEPS
+                || solved_steps[e as usize] > cacti_core::catalog::SUCCESS_MIN_SOLVED_STEPS
         };
         let mut rows = Rows {
             x: Vec::with_capacity(steps * self.features.in_dim()),
@@ -266,8 +193,7 @@ impl RowSource for ShardRows<'_> {
     }
 }
 
-pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
-    let p: Params = parse_params(input, TRAIN_BC)?;
+pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     p.bc.validate()
         .map_err(|(f, m)| JobError::Fatal(format!("bc `{f}`: {m}")))?;
     let name = match p.input {
@@ -324,6 +250,8 @@ pub fn run(input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
         calibration,
     };
     if let Some(e) = &p.encoder {
+        // as the JSON object with sorted keys that policies always carried
+        let e = serde_json::to_value(e).map_err(|e| JobError::Fatal(e.to_string()))?;
         meta.insert("encoder".into(), e.to_string());
     }
     if let Some(h) = &weights_sha {

@@ -1,0 +1,46 @@
+//! `[collect]`: the stage-1 experts, their recipe and the 90% filter.
+
+use serde::{Deserialize, Serialize};
+
+/// Stage 1: one NPG expert per (task, training layout, seed), kept iff its evaluation success passes the filter.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSection {
+    /// Task names (`knob1_on`, ...); absent: all 18.
+    #[serde(default)]
+    pub tasks: Option<Vec<String>>,
+    /// Training layouts per task: the first N seeds of the training range.
+    pub train_layouts: u32,
+    /// Held-out layouts per task (the first N seeds of the held-out range), kept for evaluation; not trained on.
+    #[serde(default)]
+    pub heldout_layouts: u32,
+    /// Experts trained per (task, layout), with different seeds.
+    #[serde(default = "default_seeds")]
+    pub seeds: u32,
+    /// Base recipe: `reference` (mjrl NPG with CACTI's settings) or `fast` (scripted demos + BC + NPG).
+    #[serde(default)]
+    pub preset: Preset,
+    /// The 90% filter: an expert is accepted iff its evaluation success is at least this.
+    #[serde(default = "default_success_filter")]
+    pub success_filter: f64,
+    #[serde(default)]
+    pub max_attempts: Option<u32>,
+    /// Overrides of any expert-recipe field on top of the preset (see `cacti_core::recipe::ExpertConfig`).
+    #[serde(default)]
+    pub npg: toml::Table,
+}
+
+fn default_seeds() -> u32 {
+    1
+}
+fn default_success_filter() -> f64 {
+    0.90
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    #[default]
+    Reference,
+    Fast,
+}

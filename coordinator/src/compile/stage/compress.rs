@@ -1,0 +1,329 @@
+//! Stage 3, Compress: the `[compress]` section (encoders, MoCo hyperparameters, embedding dtype), its validation,
+//! and its planning: one `train_encoder` job per trained encoder (MoCo on the campaign's accepted shards, or on the
+//! bundled photographs), and one `embed` job per (shard, encoder) that some variant reads.
+
+use crate::compile::checks::{valid_name, with_overrides};
+use crate::compile::dag::PlanCtx;
+use crate::compile::locate::{Seg, key_path as at};
+use crate::compile::section::{CampaignFile, CompressSection, EncoderSection, Weights};
+use cacti_core::catalog::TRAIN_SEEDS;
+use cacti_core::params::{Arch, EmbedParams, Job, RenderParams, Source, TrainEncoderParams};
+
+/// MoCo hyperparameters: the defaults (small-data variant, or the supervised encoder's for `weights = "state"`)
+/// with the section's overrides.
+pub fn moco_config(
+    e: &EncoderSection,
+) -> Result<cacti_core::learn::MocoConfig, (Option<String>, String)> {
+    use cacti_core::learn::MocoConfig;
+    let base = match e.weights {
+        Weights::State => MocoConfig::supervised(),
+        _ => MocoConfig::default(),
+    };
+    let cfg: MocoConfig = with_overrides(&base, &e.moco)?;
+    if cfg.head_output && e.weights != Weights::State {
+        return Err((
+            Some("head_output".into()),
+            "only the supervised encoder (weights = \"state\") has a head whose output is meaningful".into(),
+        ));
+    }
+    if e.moco.contains_key("state_targets") && e.weights != Weights::State {
+        return Err((
+            Some("state_targets".into()),
+            "only the supervised encoder (weights = \"state\") regresses the simulator state"
+                .into(),
+        ));
+    }
+    cfg.validate().map_err(|(f, m)| (Some(f), m))?;
+    Ok(cfg)
+}
+
+pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
+    if f.augment.is_none() {
+        return Err((
+            at(&["compress"]),
+            "embeds the shards of [augment]: add an [augment] section".into(),
+        ));
+    }
+    if c.batch == 0 || c.batch > 4096 {
+        return Err((
+            at(&["compress", "batch"]),
+            "must be between 1 and 4096".into(),
+        ));
+    }
+    if !(0..=19).contains(&c.zstd_level) {
+        return Err((
+            at(&["compress", "zstd_level"]),
+            "must be between 0 (plain) and 19".into(),
+        ));
+    }
+    if c.encoders.is_empty() {
+        return Err((
+            at(&["compress", "encoders"]),
+            "lists no encoder: add a [[compress.encoders]] table".into(),
+        ));
+    }
+    let res = f.augment.as_ref().map(|a| a.resolution).unwrap_or(0);
+    for (i, e) in c.encoders.iter().enumerate() {
+        let p = |key: &str| {
+            vec![
+                Seg::Key("compress".into()),
+                Seg::Key("encoders".into()),
+                Seg::Index(i),
+                Seg::Key(key.into()),
+            ]
+        };
+        if !valid_name(&e.name) {
+            return Err((
+                p("name"),
+                "must be 1 to 64 letters, digits, `-` or `_`".into(),
+            ));
+        }
+        if c.encoders[..i].iter().any(|o| o.name == e.name) {
+            return Err((p("name"), format!("`{}` names two encoders", e.name)));
+        }
+        let Some(min) = Arch::parse(&e.arch).map(|a| a.min_input() as u32) else {
+            let known: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
+            return Err((
+                p("arch"),
+                format!(
+                    "unknown architecture `{}` (known: {})",
+                    e.arch,
+                    known.join(", ")
+                ),
+            ));
+        };
+        if res < min {
+            return Err((
+                p("arch"),
+                format!(
+                    "{} needs frames of at least {min} pixels; [augment] resolution is {res}",
+                    e.arch
+                ),
+            ));
+        }
+        match (e.weights, &e.pretrained) {
+            (Weights::Pretrained, None) => {
+                return Err((
+                    p("pretrained"),
+                    "weights = \"pretrained\" needs the checkpoint's URL here".into(),
+                ));
+            }
+            (Weights::Pretrained, Some(url)) => {
+                crate::compile::checks::validate_store_url(url)
+                    .map_err(|m| (p("pretrained"), m))?;
+            }
+            (_, Some(_)) => {
+                return Err((
+                    p("pretrained"),
+                    "is only read with weights = \"pretrained\"".into(),
+                ));
+            }
+            (_, None) => {}
+        }
+        if let Some(h) = &e.pretrained_sha256
+            && (h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()))
+        {
+            return Err((p("pretrained_sha256"), "must be 64 hex digits".into()));
+        }
+        if e.trained() {
+            if e.frames == 0 || e.frames > 10_000_000 {
+                return Err((p("frames"), "must be between 1 and 10000000".into()));
+            }
+            if let Some(r) = e.resolution
+                && !(32..=1024).contains(&r)
+            {
+                return Err((p("resolution"), "must be between 32 and 1024".into()));
+            }
+            if let Some(l) = e.layouts {
+                let max = f.collect.as_ref().map(|c| c.train_layouts).unwrap_or(0);
+                if l == 0 || l > max {
+                    return Err((
+                        p("layouts"),
+                        format!("must be between 1 and [collect] train_layouts ({max})"),
+                    ));
+                }
+            }
+            if let Some(n) = e.own_shards {
+                let per_pair = f
+                    .augment
+                    .as_ref()
+                    .map_or(0, |a| a.episodes.div_ceil(a.episodes_per_shard.max(1)));
+                if !matches!(e.weights, Weights::Moco | Weights::State) {
+                    return Err((
+                        p("own_shards"),
+                        "only an encoder trained on the shards (weights = \"moco\" or \"state\") has shards \
+                         of its own"
+                            .into(),
+                    ));
+                }
+                if n == 0 || n >= per_pair {
+                    return Err((
+                        p("own_shards"),
+                        format!(
+                            "must be between 1 and {} ([augment] gives {per_pair} shards per (task, layout): \
+                             episodes / episodes_per_shard, and the policies need at least one)",
+                            per_pair.saturating_sub(1)
+                        ),
+                    ));
+                }
+            }
+            if let Err((field, m)) = moco_config(e) {
+                let mut path = p("moco");
+                if let Some(fl) = field.filter(|fl| e.moco.contains_key(fl)) {
+                    path.push(Seg::Key(fl));
+                }
+                return Err((path, m));
+            }
+        } else if !e.moco.is_empty() {
+            return Err((
+                p("moco"),
+                "is only read by trained encoders (weights = \"moco\", \"photos\" or \"state\")"
+                    .into(),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Which shard sets an encoder is needed on: (randomized, plain).
+fn uses(f: &CampaignFile, name: &str) -> (bool, bool) {
+    match &f.train {
+        None => (true, false),
+        Some(t) => (
+            t.variants
+                .iter()
+                .any(|v| v.encoder.as_deref() == Some(name) && v.augmentation),
+            t.variants
+                .iter()
+                .any(|v| v.encoder.as_deref() == Some(name) && !v.augmentation),
+        ),
+    }
+}
+
+pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
+    let stage = ctx.begin_stage("compress");
+    let attempts = ctx.default_attempts;
+    let res = f.augment.as_ref().map(|a| a.resolution).unwrap_or(128);
+    let smallest = f
+        .train
+        .as_ref()
+        .and_then(|t| t.layouts(train_layouts_of(f)).into_iter().min())
+        .or(f.collect.as_ref().map(|c| c.train_layouts))
+        .unwrap_or(1);
+    for e in &c.encoders {
+        let (on_aug, on_plain) = uses(f, &e.name);
+        if !on_aug && !on_plain {
+            continue;
+        }
+        let encoder_job = if e.trained() {
+            let Ok(moco) = moco_config(e) else { continue };
+            let (source, deps) = match e.weights {
+                Weights::Moco | Weights::State => {
+                    let n = e.layouts.unwrap_or(smallest) as u64;
+                    let source = if e.weights == Weights::State {
+                        Source::State
+                    } else {
+                        Source::Shards
+                    };
+                    let mut deps = renders(ctx, f, true, n);
+                    if let Some(own) = e.own_shards {
+                        deps.retain(|&r| shard_of(ctx, r) < own as u64);
+                    }
+                    (source, deps)
+                }
+                _ => (Source::Photos, vec![]),
+            };
+            let params = TrainEncoderParams {
+                name: e.name.clone(),
+                arch: e.arch(),
+                source,
+                frames: e.frames as usize,
+                resolution: e.resolution.unwrap_or(res) as usize,
+                seed: e.seed,
+                moco,
+            };
+            Some(ctx.add(stage, Job::TrainEncoder(params), deps, attempts, None))
+        } else {
+            None
+        };
+        let encoder = e.params();
+        for (augmented, wanted) in [(true, on_aug), (false, on_plain)] {
+            if !wanted {
+                continue;
+            }
+            for r in renders(ctx, f, augmented, u64::MAX) {
+                let Some(rp) = ctx.params::<RenderParams>(r) else {
+                    continue;
+                };
+                let params = EmbedParams {
+                    encoder: encoder.clone(),
+                    task: rp.task.clone(),
+                    layout_seed: rp.layout_seed,
+                    shard: rp.shard,
+                    augmented,
+                    dtype: c.dtype,
+                    batch: c.batch as usize,
+                    zstd_level: c.zstd_level,
+                };
+                let mut deps = vec![r];
+                deps.extend(encoder_job);
+                ctx.add(stage, Job::Embed(params), deps, attempts, None);
+            }
+        }
+    }
+}
+
+/// `[collect] train_layouts` (0 without a collect section).
+pub fn train_layouts_of(f: &CampaignFile) -> u32 {
+    f.collect.as_ref().map(|c| c.train_layouts).unwrap_or(0)
+}
+
+/// The shard index of a planned `render` or `embed` job (within its task and layout).
+pub fn shard_of(ctx: &PlanCtx, ix: u32) -> u64 {
+    match (
+        ctx.params::<RenderParams>(ix),
+        ctx.params::<EmbedParams>(ix),
+    ) {
+        (Some(r), _) => r.shard,
+        (_, Some(e)) => e.shard,
+        // the stages ask this of render and embed jobs only
+        _ => unreachable!("job {ix} is neither a render nor an embed job"),
+    }
+}
+
+/// Training layout index of a `layout_seed`.
+fn layout_index(layout_seed: u64) -> u64 {
+    layout_seed.saturating_sub(TRAIN_SEEDS.start)
+}
+
+/// The `render` jobs of the randomized shard set (`augmented`, as `[augment]` says) or of the plain one (no visual
+/// and no semantic randomization), of the first `layouts` training layouts.
+pub fn renders(ctx: &PlanCtx, f: &CampaignFile, augmented: bool, layouts: u64) -> Vec<u32> {
+    let (visual, semantic) = match (&f.augment, augmented) {
+        (Some(a), true) => (a.visual, a.semantic),
+        _ => (false, false),
+    };
+    ctx.jobs_of::<RenderParams>()
+        .filter(|(_, p)| p.randomized_as(visual, semantic) && layout_index(p.layout_seed) < layouts)
+        .map(|(i, _)| i)
+        .collect()
+}
+
+/// The `embed` jobs of one encoder over one shard set, of the first `layouts` training layouts.
+pub fn embeds(ctx: &PlanCtx, encoder: &str, augmented: bool, layouts: u64) -> Vec<u32> {
+    ctx.jobs_of::<EmbedParams>()
+        .filter(|(_, p)| {
+            p.encoder.name == encoder
+                && p.augmented == augmented
+                && layout_index(p.layout_seed) < layouts
+        })
+        .map(|(i, _)| i)
+        .collect()
+}
+
+/// Whether some variant trains on shards rendered without randomization (the augment stage then renders them).
+pub fn needs_plain_renders(f: &CampaignFile) -> bool {
+    f.train
+        .as_ref()
+        .is_some_and(|t| t.variants.iter().any(|v| !v.augmentation))
+}

@@ -1,0 +1,119 @@
+//! `train_bc` (stage 4): one behaviour-cloning policy over a variant's shards, and the variant's choices that its
+//! evaluation repeats (its input, the estimate's source and filter).
+
+use super::encoder::EncoderParams;
+use super::is_default;
+use crate::learn::BcConfig;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainBcParams {
+    /// The campaign's name for the variant.
+    pub variant: String,
+    /// Training layouts per task (the row of the scaling sweep).
+    pub train_layouts: usize,
+    pub input: Input,
+    /// The variant's encoder (`null` for the inputs that read the episode shards).
+    #[serde(default)]
+    pub encoder: Option<EncoderParams>,
+    /// Whether the shards were rendered with visual and semantic randomization.
+    pub augmentation: bool,
+    pub episodes: Episodes,
+    pub seed: u64,
+    pub bc: BcConfig,
+    /// `estimated-state`: where the object DoFs sit in each camera's estimate (the encoder's `state_targets`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dofs_at: Option<usize>,
+    /// `estimated-state`: which DoFs come from the cameras (all, or the task's joint alone).
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub estimate: Estimate,
+    /// `estimated-state`: smooth the estimate along each episode with a filter fitted on these shards.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub filter: Filter,
+    /// `estimated-state`: the calibration also reads where the hand is from each joint's handle.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub grasp: bool,
+}
+
+/// What a policy reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Input {
+    /// Every camera's embedding (the variant names its encoder).
+    #[default]
+    Embeddings,
+    /// The simulator state (the paper's state-based upper reference).
+    State,
+    /// Nothing of the scene: the 43-dim context and the robot's proprioception alone (the blind ablation, the floor
+    /// a visual policy must beat).
+    Proprio,
+    /// The part of the simulator state a frame shows (robot q, object DoFs, TCP), the joint velocities and the
+    /// context: the ceiling of a policy on a perfect visible-state encoder (`state_targets = "visible"`).
+    #[serde(rename = "visible-state")]
+    VisibleState,
+    /// `visible-state` and each object's goal error (its goal, in the context, minus its DoF).
+    #[serde(rename = "visible-goals")]
+    VisibleGoals,
+    /// State estimation from the cameras: a supervised encoder's estimate of the object DoFs (`weights =
+    /// "state"`, `head_output = true`), calibrated on the policy's training rows, rebuilt with the proprioception
+    /// and the context into the state policy's input. Not the paper's method.
+    #[serde(rename = "estimated-state")]
+    EstimatedState,
+}
+
+impl Input {
+    /// The name the campaign file and the job's parameters give it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Input::Embeddings => "embeddings",
+            Input::State => "state",
+            Input::Proprio => "proprio",
+            Input::VisibleState => "visible-state",
+            Input::VisibleGoals => "visible-goals",
+            Input::EstimatedState => "estimated-state",
+        }
+    }
+
+    /// Whether the policy reads embedding shards (and so names an encoder) rather than the episode shards.
+    pub fn reads_embeddings(self) -> bool {
+        matches!(self, Input::Embeddings | Input::EstimatedState)
+    }
+}
+
+/// Which recorded episodes become training rows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Episodes {
+    /// Those the expert solved (the reference rule: more than 5 solved steps).
+    #[default]
+    Successful,
+    All,
+}
+
+/// Which object DoFs an estimated state takes from the cameras.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimate {
+    /// All 15.
+    #[default]
+    All,
+    /// The task's joint alone; every other DoF at its goal in the context (where the objects the task does not
+    /// name start, and must stay: the success rule fails an episode that moves them). An ablation that tells the
+    /// cost of the cameras' noise on the other objects' joints from the cost of their reading of the task's own.
+    Target,
+}
+
+/// Whether an estimated state is smoothed along its episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Filter {
+    /// Each frame's estimate on its own.
+    #[default]
+    None,
+    /// `cacti_models::dof_filter`: a moving average per DoF whose gain is fitted on the policy's shards.
+    Ema,
+    /// `cacti_models::contact_filter`: a Kalman filter per DoF from the task's start, its process noise gated by
+    /// the hand's nearness to the joint's handle, fitted on the policy's shards.
+    Contact,
+}
