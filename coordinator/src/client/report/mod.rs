@@ -432,6 +432,8 @@ fn missing_stages(c: &pb::CampaignStatus, jobs: &[JobRecord]) -> Vec<String> {
 }
 
 /// Builds the report from plain data.
+/// The campaign's report from its jobs, curves and recorded episodes: the success table per variant and split,
+/// per task, the expert filter, compute per stage and the plots' data. Pure: tested without a server.
 pub fn build_report(input: ReportInput) -> Report {
     let ReportInput {
         campaign: c,
@@ -440,12 +442,51 @@ pub fn build_report(input: ReportInput) -> Report {
         episodes,
         warnings,
     } = input;
+    let bc = of_kind(&jobs, JobKind::TrainBc);
+    let evals = of_kind(&jobs, JobKind::Eval);
+    let experts = of_kind(&jobs, JobKind::TrainExpert);
+    let Successes {
+        variants,
+        table,
+        per_task,
+    } = successes(&bc, &evals);
+    let (compute, compute_total) = stage_compute(&c, &jobs);
+    let plot_data = plot_data(&jobs, &experts, &bc, &curves, episodes);
+    let mut missing = missing_stages(&c, &jobs);
+    if table.is_empty() {
+        missing
+            .push("no policy variants yet: the campaign has no `train_bc` or `eval` jobs".into());
+    } else if evals.iter().all(|j| j.state != "succeeded") {
+        missing.push("no evaluation results yet: the success table is empty".into());
+    }
+    Report {
+        campaign: campaign_info(&c),
+        missing,
+        warnings,
+        variants,
+        table,
+        per_task,
+        experts: expert_summary(&experts),
+        compute,
+        compute_total,
+        plots: Vec::new(),
+        plot_data,
+    }
+}
+
+/// The jobs of one kind.
+fn of_kind(jobs: &[JobRecord], kind: JobKind) -> Vec<&JobRecord> {
+    jobs.iter().filter(|j| j.kind == kind.name()).collect()
+}
+
+/// The campaign's name, state and times.
+fn campaign_info(c: &pb::CampaignStatus) -> CampaignInfo {
     let wall_end = if c.finished_unix_ms > 0 {
         c.finished_unix_ms
     } else {
         crate::client::tables::now_ms()
     };
-    let campaign = CampaignInfo {
+    CampaignInfo {
         id: c.id.clone(),
         name: c.name.clone(),
         state: c.state.clone(),
@@ -454,26 +495,27 @@ pub fn build_report(input: ReportInput) -> Report {
         finished_unix_ms: c.finished_unix_ms,
         wall_seconds: (c.started_unix_ms > 0)
             .then(|| wall_end.saturating_sub(c.started_unix_ms) as f64 / 1000.0),
-    };
+    }
+}
 
-    // --- variants and the main table
-    let bc: Vec<&JobRecord> = jobs
-        .iter()
-        .filter(|j| j.kind == JobKind::TrainBc.name())
-        .collect();
-    let evals: Vec<&JobRecord> = jobs
-        .iter()
-        .filter(|j| j.kind == JobKind::Eval.name())
-        .collect();
+/// The success tables: variants in order, one row per (variant, training layouts), one per task.
+struct Successes {
+    variants: Vec<String>,
+    table: Vec<Row>,
+    per_task: Vec<TaskRow>,
+}
+
+/// Episodes, successes and simulator errors of every evaluation, per (variant, layouts, split) and per task.
+fn successes(bc: &[&JobRecord], evals: &[&JobRecord]) -> Successes {
     let mut keys: BTreeSet<((usize, String), u64)> = BTreeSet::new();
-    for j in bc.iter().chain(&evals) {
+    for j in bc.iter().chain(evals) {
         if let Some((v, l)) = variant_of(j) {
             keys.insert((variant_key(&v), l));
         }
     }
     let mut acc: HashMap<(String, u64, String), Acc> = HashMap::new();
     let mut task_acc: BTreeMap<(String, String, u64, String), Acc> = BTreeMap::new();
-    for j in &evals {
+    for j in evals {
         let Some((v, l)) = variant_of(j) else {
             continue;
         };
@@ -547,7 +589,6 @@ pub fn build_report(input: ReportInput) -> Report {
         }
     }
 
-    // --- per task
     let mut per_task_keys: BTreeSet<(String, (usize, String), u64)> = BTreeSet::new();
     for (t, v, l, _) in task_acc.keys() {
         per_task_keys.insert((t.clone(), variant_key(v), *l));
@@ -571,11 +612,15 @@ pub fn build_report(input: ReportInput) -> Report {
         .filter(|t| t.train.is_some() || t.held_out.is_some())
         .collect();
 
-    // --- experts
-    let experts: Vec<&JobRecord> = jobs
-        .iter()
-        .filter(|j| j.kind == JobKind::TrainExpert.name())
-        .collect();
+    Successes {
+        variants,
+        table,
+        per_task,
+    }
+}
+
+/// The expert filter's figures, per task and over all.
+fn expert_summary(experts: &[&JobRecord]) -> ExpertSummary {
     let mut tasks: Vec<String> = experts
         .iter()
         .filter_map(|j| {
@@ -595,7 +640,7 @@ pub fn build_report(input: ReportInput) -> Report {
             .unwrap_or("")
             .to_string()
     };
-    let expert_summary = ExpertSummary {
+    ExpertSummary {
         tasks: tasks
             .iter()
             .map(|t| {
@@ -607,12 +652,14 @@ pub fn build_report(input: ReportInput) -> Report {
                 expert_stats(t, &js)
             })
             .collect(),
-        all: expert_stats("all", &experts),
-    };
+        all: expert_stats("all", experts),
+    }
+}
 
-    // --- compute per stage
+/// Jobs, outcomes, core-seconds, busy slot-seconds and bytes per stage, and their total.
+fn stage_compute(c: &pb::CampaignStatus, jobs: &[JobRecord]) -> (Vec<StageCompute>, StageCompute) {
     let mut stage_names: Vec<String> = c.stages.iter().map(|s| s.name.clone()).collect();
-    for j in &jobs {
+    for j in jobs {
         if !stage_names.contains(&j.stage) {
             stage_names.push(j.stage.clone());
         }
@@ -661,10 +708,19 @@ pub fn build_report(input: ReportInput) -> Report {
             t
         },
     );
+    (compute, compute_total)
+}
 
-    // --- plot data
+/// The plots' data: the experts' learning curves, the policies' loss curves, the encoders' losses, the episodes.
+fn plot_data(
+    jobs: &[JobRecord],
+    experts: &[&JobRecord],
+    bc: &[&JobRecord],
+    curves: &HashMap<String, Value>,
+    mut episodes: Vec<Episode>,
+) -> Plots {
     let mut plot_data = Plots::default();
-    for j in &experts {
+    for j in experts {
         if let Some(cv) = curves.get(&j.id) {
             let pts = expert_curve(cv);
             if !pts.is_empty() {
@@ -672,7 +728,7 @@ pub fn build_report(input: ReportInput) -> Report {
             }
         }
     }
-    let mut bc_sorted = bc.clone();
+    let mut bc_sorted = bc.to_vec();
     bc_sorted.sort_by_key(|j| variant_of(j).map(|(v, l)| (variant_key(&v), l)));
     for j in bc_sorted {
         let (Some((v, l)), Some(cv)) = (variant_of(j), curves.get(&j.id)) else {
@@ -713,30 +769,9 @@ pub fn build_report(input: ReportInput) -> Report {
         plot_data.moco.push((name, losses));
     }
     plot_data.moco.sort_by(|a, b| a.0.cmp(&b.0));
-    let mut episodes = episodes;
     episodes.sort_by_key(|e| variant_key(&e.variant));
     plot_data.episodes = episodes;
-
-    let mut missing = missing_stages(&c, &jobs);
-    if table.is_empty() {
-        missing
-            .push("no policy variants yet: the campaign has no `train_bc` or `eval` jobs".into());
-    } else if evals.iter().all(|j| j.state != "succeeded") {
-        missing.push("no evaluation results yet: the success table is empty".into());
-    }
-    Report {
-        campaign,
-        missing,
-        warnings,
-        variants,
-        table,
-        per_task,
-        experts: expert_summary,
-        compute,
-        compute_total,
-        plots: Vec::new(),
-        plot_data,
-    }
+    plot_data
 }
 
 /// Writes report.md, report.csv, report.json and the PNGs into `dir`; returns the path of report.md.
