@@ -10,6 +10,7 @@
 use cacti_core::params::JobKind;
 pub mod charts;
 pub mod fetch;
+pub mod method;
 pub mod plot;
 pub mod table;
 
@@ -21,6 +22,7 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
 pub use fetch::fetch_input;
+pub use method::{Method, method_of};
 
 /// The stages a full campaign has, in order.
 pub const STAGES: [&str; 5] = ["collect", "augment", "compress", "train", "eval"];
@@ -96,7 +98,9 @@ pub struct Row {
     pub train_layouts: u64,
     pub train: Option<Cell>,
     pub held_out: Option<Cell>,
-    /// Table 1 of the paper, in percent, where it has this row.
+    /// What the policy's method is (by its input and its encoder's weights, not its name).
+    pub method: Method,
+    /// Table 1 of the paper, in percent, where the paper has this row's method.
     pub paper: Option<PaperFigure>,
     pub final_train_loss: Option<f64>,
     pub final_val_loss: Option<f64>,
@@ -239,14 +243,9 @@ fn cell(successes: u64, episodes: u64, sim_errors: u64, jobs_done: u64, jobs_tot
     }
 }
 
-/// Table 1 of the paper (train %, held-out %), by our variant names and the number of training layouts.
-pub fn paper_figure(variant: &str, train_layouts: u64) -> Option<PaperFigure> {
-    let row: [(f64, f64); 3] = match variant {
-        "state" => [(81.2, 14.1), (83.3, 31.6), (91.3, 47.2)],
-        "out-of-domain" => [(51.3, 9.5), (64.7, 30.4), (62.0, 33.1)],
-        "in-domain" => [(88.7, 18.8), (72.1, 30.2), (75.9, 38.4)],
-        _ => return None,
-    };
+/// Table 1 of the paper (train %, held-out %) for a method the paper has, at its number of training layouts.
+pub fn paper_figure(method: Method, train_layouts: u64) -> Option<PaperFigure> {
+    let row = method.paper_row()?;
     let (train, held_out) = match train_layouts {
         10 => row[0],
         50 => row[1],
@@ -449,7 +448,7 @@ pub fn build_report(input: ReportInput) -> Report {
         variants,
         table,
         per_task,
-    } = successes(&bc, &evals);
+    } = successes(&bc, &evals, &of_kind(&jobs, JobKind::TrainEncoder));
     let (compute, compute_total) = stage_compute(&c, &jobs);
     let plot_data = plot_data(&jobs, &experts, &bc, &curves, episodes);
     let mut missing = missing_stages(&c, &jobs);
@@ -506,7 +505,7 @@ struct Successes {
 }
 
 /// Episodes, successes and simulator errors of every evaluation, per (variant, layouts, split) and per task.
-fn successes(bc: &[&JobRecord], evals: &[&JobRecord]) -> Successes {
+fn successes(bc: &[&JobRecord], evals: &[&JobRecord], encoders: &[&JobRecord]) -> Successes {
     let mut keys: BTreeSet<((usize, String), u64)> = BTreeSet::new();
     for j in bc.iter().chain(evals) {
         if let Some((v, l)) = variant_of(j) {
@@ -569,12 +568,25 @@ fn successes(bc: &[&JobRecord], evals: &[&JobRecord]) -> Successes {
             let policy = bc.iter().find(|j| {
                 j.state == "succeeded" && variant_of(j).as_ref() == Some(&(v.clone(), *l))
             });
+            let method = bc
+                .iter()
+                .find(|j| variant_of(j).as_ref() == Some(&(v.clone(), *l)))
+                .map(|j| {
+                    method_of(&j.params, |name| {
+                        encoders
+                            .iter()
+                            .find(|e| e.params["name"].as_str() == Some(name))
+                            .and_then(|e| e.params["source"].as_str())
+                    })
+                })
+                .unwrap_or(Method::Unknown);
             Row {
                 variant: v.clone(),
                 train_layouts: *l,
                 train: get("train"),
                 held_out: get("held_out"),
-                paper: paper_figure(v, *l),
+                method,
+                paper: paper_figure(method, *l),
                 final_train_loss: policy.and_then(|j| last_loss(&j.result["final_train_loss"])),
                 final_val_loss: policy.and_then(|j| last_loss(&j.result["final_val_loss"])),
                 dof_r2: policy.and_then(|j| f64s(&j.result["dof_r2"])),

@@ -131,6 +131,7 @@ fn main_rows(r: &Report) -> Vec<Vec<String>> {
         .map(|row| {
             vec![
                 row.variant.clone(),
+                row.method.label().to_string(),
                 row.train_layouts.to_string(),
                 cell_text(&row.train),
                 n_text(&row.train),
@@ -143,8 +144,9 @@ fn main_rows(r: &Report) -> Vec<Vec<String>> {
         .collect()
 }
 
-const MAIN_HEAD: [&str; 8] = [
+const MAIN_HEAD: [&str; 9] = [
     "variant",
+    "method",
     "train layouts",
     "train success [95% CI]",
     "n",
@@ -557,7 +559,7 @@ pub fn terminal(r: &Report) -> String {
                 .enumerate()
                 .map(|(i, s)| {
                     let pad = widths[i].saturating_sub(s.chars().count());
-                    if i == 0 {
+                    if i < 2 {
                         format!("{s}{}", " ".repeat(pad))
                     } else {
                         format!("{}{s}", " ".repeat(pad))

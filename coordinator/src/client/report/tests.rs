@@ -42,6 +42,22 @@ fn job(id: &str, kind: &str, stage: &str, params: Value, result: Value) -> JobRe
     }
 }
 
+/// A `train_bc` job's parameters for each of the synthetic variants: the method each name suggests (the report
+/// decides it from these, not from the name).
+fn bc_params(v: &str, l: u64) -> Value {
+    let enc =
+        |name: &str, kind: &str| json!({"name": name, "arch": "small", "weights": {"kind": kind}});
+    let (input, encoder, augmentation) = match v {
+        "state" => ("state", Value::Null, true),
+        "out-of-domain" => ("embeddings", enc("ood", "trained"), true),
+        "in-domain" => ("embeddings", enc("moco", "trained"), true),
+        "random" => ("embeddings", enc("random", "random"), true),
+        _ => ("embeddings", enc("moco", "trained"), false),
+    };
+    json!({"variant": v, "train_layouts": l, "input": input, "encoder": encoder, "augmentation": augmentation,
+           "seed": 0})
+}
+
 const VARIANTS: [&str; 5] = [
     "no-augmentation",
     "random",
@@ -96,6 +112,13 @@ fn synthetic(with_eval: bool) -> ReportInput {
         json!({"name": "moco", "final_loss": 2.0, "core_seconds": 100.0}),
     ));
     curves.insert("enc".into(), json!([5.0, 4.0, 3.0, 2.0]));
+    jobs.push(job(
+        "enc-ood",
+        "train_encoder",
+        "compress",
+        json!({"name": "ood", "arch": "small", "source": "photos"}),
+        json!({"name": "ood", "final_loss": 3.0, "core_seconds": 100.0}),
+    ));
     let mut sizes: Vec<(&str, u64)> = VARIANTS.iter().map(|v| (*v, 10)).collect();
     sizes.push(("state", 50));
     for (v, l) in &sizes {
@@ -104,7 +127,7 @@ fn synthetic(with_eval: bool) -> ReportInput {
             &id,
             "train_bc",
             "train",
-            json!({"variant": v, "train_layouts": l, "input": "state", "seed": 0}),
+            bc_params(v, *l),
             json!({"variant": v, "train_layouts": l, "final_train_loss": 0.01, "final_val_loss": 0.02, "epochs": 3,
                    "core_seconds": 50.0,
                    "dof_r2": match *v { "random" => json!([0.1, 0.2, 0.3, 0.4, 0.5, 0.83, 0.85, 0.59, 0.84, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
@@ -239,6 +262,18 @@ fn table_has_every_variant_with_the_papers_figures() {
     let p = r.table[3].paper.as_ref().unwrap();
     assert_eq!((p.train, p.held_out), (88.7, 18.8));
     assert!(r.table[4].paper.is_none() && r.table[5].paper.is_none());
+    let methods: Vec<Method> = r.table.iter().map(|x| x.method).collect();
+    assert_eq!(
+        methods,
+        [
+            Method::State,
+            Method::State,
+            Method::FrozenOutOfDomain,
+            Method::FrozenInDomain,
+            Method::FrozenRandom,
+            Method::NoAugmentation
+        ]
+    );
     assert_eq!(state10.final_val_loss, Some(0.02));
     assert!(r.missing.is_empty(), "{:?}", r.missing);
 
@@ -304,19 +339,20 @@ fn writes_md_csv_json_and_decodable_pngs() {
     assert_eq!(md_path, dir.path().join("report.md"));
     let md = std::fs::read_to_string(&md_path).unwrap();
     assert!(
-        md.contains("| variant | train layouts | train success [95% CI] |"),
+        md.contains("| variant | method | train layouts | train success [95% CI] |"),
         "{md}"
     );
     // state at 10 layouts: 17/20 with the paper's 81.2 / 14.1 beside it
     let (lo, hi) = wilson(17, 20);
     let want = format!(
-        "| state | 10 | 85.0% [{:.1}, {:.1}] | 20 | 81.2% | 30.0%",
+        "| state | state (paper) | 10 | 85.0% [{:.1}, {:.1}] | 20 | 81.2% | 30.0%",
         100.0 * lo,
         100.0 * hi
     );
     assert!(md.contains(&want), "{want}\n{md}");
     assert!(md.contains("| 14.1% |"));
-    assert!(md.contains("| random | 10 |") && md.contains("| no-augmentation | 10 |"));
+    assert!(md.contains("| random | frozen random encoder (ablation) | 10 |"));
+    assert!(md.contains("| no-augmentation | no augmentation (ablation) | 10 |"));
     // a policy with a calibrated DoF estimate gets its readings' table, the others no row in it
     assert!(
         md.contains(
@@ -457,4 +493,26 @@ fn episode_artifact_parses() {
     assert_eq!(e.train_layouts, 10);
     assert_eq!(charts::strip_steps(100, 16).len(), 16);
     assert_eq!(charts::strip_steps(23, 16), vec![0, 5, 10, 15, 20, 22]);
+}
+
+/// A variant named like the paper's in-domain row whose method is state estimation from the cameras gets no paper
+/// figure, and its row says what it is.
+#[test]
+fn a_paper_figure_stands_only_beside_the_papers_method() {
+    let mut input = synthetic(true);
+    for j in input.jobs.iter_mut().filter(|j| j.kind == "train_bc") {
+        if j.params["variant"] == "in-domain" {
+            j.params["input"] = json!("estimated-state");
+            j.params["encoder"] =
+                json!({"name": "moco", "arch": "small", "weights": {"kind": "trained"}});
+        }
+    }
+    let r = build_report(input);
+    let row = r.table.iter().find(|x| x.variant == "in-domain").unwrap();
+    assert_eq!(row.method, Method::StateEstimation);
+    assert!(row.paper.is_none());
+    let md = table::markdown(&r);
+    let line = md.lines().find(|l| l.starts_with("| in-domain |")).unwrap();
+    assert!(line.contains("state estimation from cameras"), "{line}");
+    assert!(!line.contains("88.7"), "{line}");
 }

@@ -1,0 +1,141 @@
+//! What a policy's method is, decided by what it reads and where its encoder's weights come from, never by the
+//! variant's name: the report prints a paper figure only beside a row whose method is the paper's, and labels every
+//! other row for what it is (an ablation, a privileged ceiling, state estimation from the cameras).
+
+use serde::Serialize;
+use serde_json::Value;
+
+/// A policy's method.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The simulator state: the paper's state-based reference.
+    State,
+    /// Frozen embeddings of an encoder trained by MoCo on the campaign's own frames: the paper's in-domain row.
+    FrozenInDomain,
+    /// Frozen embeddings of an encoder that never saw kitchen frames (MoCo on photographs, or user-supplied
+    /// pretrained weights): the paper's out-of-domain row.
+    FrozenOutOfDomain,
+    /// One of the two above trained on shards rendered without randomization: the paper's no-augmentation ablation,
+    /// which has no figure in its Table 1.
+    NoAugmentation,
+    /// Frozen embeddings of a randomly initialised encoder: a floor for the learned encoders.
+    FrozenRandom,
+    /// Embeddings of an encoder trained to regress the simulator state (privileged labels): not the paper's.
+    Supervised,
+    /// The state input rebuilt from a supervised encoder's estimate (calibration, filters): state estimation from
+    /// the cameras, not the paper's method.
+    StateEstimation,
+    /// The part of the simulator state a frame shows (privileged): a ceiling for a perfect encoder.
+    VisibleState,
+    /// The context and proprioception alone: the floor a visual policy must beat.
+    Blind,
+    /// Not enough in the job's parameters to tell.
+    Unknown,
+}
+
+impl Method {
+    /// How the report labels the row.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::State => "state (paper)",
+            Method::FrozenInDomain => "frozen in-domain MoCo (paper)",
+            Method::FrozenOutOfDomain => "frozen out-of-domain (paper)",
+            Method::NoAugmentation => "no augmentation (ablation)",
+            Method::FrozenRandom => "frozen random encoder (ablation)",
+            Method::Supervised => "supervised encoder, privileged labels (not the paper's)",
+            Method::StateEstimation => "state estimation from cameras (not the paper's)",
+            Method::VisibleState => "privileged visible state (ceiling)",
+            Method::Blind => "context + proprioception (floor)",
+            Method::Unknown => "unknown",
+        }
+    }
+
+    /// Table 1 of the paper (train %, held-out %) at Sim 10, 50 and 100, for the methods it has.
+    pub fn paper_row(self) -> Option<[(f64, f64); 3]> {
+        match self {
+            Method::State => Some([(81.2, 14.1), (83.3, 31.6), (91.3, 47.2)]),
+            Method::FrozenOutOfDomain => Some([(51.3, 9.5), (64.7, 30.4), (62.0, 33.1)]),
+            Method::FrozenInDomain => Some([(88.7, 18.8), (72.1, 30.2), (75.9, 38.4)]),
+            _ => None,
+        }
+    }
+}
+
+/// The method of a `train_bc` job, from its parameters (`input`, `encoder`, `augmentation`) and, for an encoder
+/// trained in the campaign, what the `train_encoder` job of that name trained on (`source_of(name)`: `shards`,
+/// `photos` or `state`).
+pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> Method {
+    let augmented = p["augmentation"].as_bool().unwrap_or(true);
+    match p["input"].as_str().unwrap_or("embeddings") {
+        "state" => Method::State,
+        "proprio" => Method::Blind,
+        "visible-state" | "visible-goals" => Method::VisibleState,
+        "estimated-state" => Method::StateEstimation,
+        "embeddings" => {
+            let frozen = match p["encoder"]["weights"]["kind"].as_str() {
+                Some("random") => return Method::FrozenRandom,
+                Some("pretrained") => Method::FrozenOutOfDomain,
+                Some("trained") => match p["encoder"]["name"].as_str().and_then(source_of) {
+                    Some("shards") => Method::FrozenInDomain,
+                    Some("photos") => Method::FrozenOutOfDomain,
+                    Some("state") => return Method::Supervised,
+                    _ => return Method::Unknown,
+                },
+                _ => return Method::Unknown,
+            };
+            if augmented {
+                frozen
+            } else {
+                Method::NoAugmentation
+            }
+        }
+        _ => Method::Unknown,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn sources(name: &str) -> Option<&'static str> {
+        match name {
+            "moco" => Some("shards"),
+            "ood" => Some("photos"),
+            "sup" => Some("state"),
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn the_method_comes_from_the_inputs_and_the_weights_never_from_the_name() {
+        let m = |p: Value| method_of(&p, sources);
+        let enc = |name: &str, kind: &str| json!({"name": name, "arch": "small", "weights": {"kind": kind}});
+        assert_eq!(m(json!({"variant": "x", "input": "state"})), Method::State);
+        let moco =
+            json!({"variant": "x", "input": "embeddings", "encoder": enc("moco", "trained")});
+        assert_eq!(m(moco), Method::FrozenInDomain);
+        let ood = json!({"input": "embeddings", "encoder": enc("ood", "trained")});
+        assert_eq!(m(ood), Method::FrozenOutOfDomain);
+        let given = json!({"input": "embeddings", "encoder": enc("given", "pretrained")});
+        assert_eq!(m(given), Method::FrozenOutOfDomain);
+        let plain = json!({"input": "embeddings", "encoder": enc("moco", "trained"), "augmentation": false});
+        assert_eq!(m(plain), Method::NoAugmentation);
+        assert_eq!(
+            m(json!({"input": "embeddings", "encoder": enc("r", "random")})),
+            Method::FrozenRandom
+        );
+        assert_eq!(
+            m(json!({"input": "embeddings", "encoder": enc("sup", "trained")})),
+            Method::Supervised
+        );
+        // a variant named like the paper's row, whose method is not the paper's, gets no paper figure
+        let named = json!({"variant": "in-domain", "input": "estimated-state", "encoder": enc("sup", "trained")});
+        assert_eq!(m(named), Method::StateEstimation);
+        assert!(Method::StateEstimation.paper_row().is_none());
+        assert!(Method::Supervised.paper_row().is_none());
+        assert_eq!(m(json!({"input": "proprio"})), Method::Blind);
+        assert_eq!(m(json!({"input": "visible-goals"})), Method::VisibleState);
+    }
+}
