@@ -363,6 +363,7 @@ fn bench_render(resolution: u32, seconds: f64) -> Result<(), String> {
         expert_view: crate::jobs::render::ExpertView::Nominal,
         look_pairs: 10, // the campaign default: the render loop measured as campaigns run it
         look_change: crate::jobs::render::LookChange::Episode,
+        camera_jitter: false,
     };
     let mut t_step = 0.0f64;
     let mut actor = |obs: &[f64]| {

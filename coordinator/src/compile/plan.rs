@@ -122,6 +122,8 @@ trajectories = 20
 [augment]
 episodes = 3
 episodes_per_shard = 2
+# the jittered cameras of every look, as all shards had before the knob (absent from the params, as then)
+camera_jitter = true
 [[bench.stages]]
 name = "a"
 count = 2
@@ -172,7 +174,8 @@ gate_min_score = 0.5
         assert_eq!(r.jobs[0].id, "092f175382d7c40d79be327a8c3b3417");
         // the campaign id hashes the parsed file's JSON: a stage section added later must not serialize when absent
         let c = plan_campaign("pin.toml", PINNED).unwrap();
-        assert_eq!(c.campaign_id, "aa60ebcb639fac8b4003877cbfeb7dc8");
+        // (the file says `camera_jitter = true` since that knob came: its text, and so its id, changed then)
+        assert_eq!(c.campaign_id, "10489f4c6246b5bde430bd57b1a3a808");
         assert_eq!(plan_digest(&c), plan_digest(&p));
     }
 
@@ -196,6 +199,7 @@ cameras = 3
 look_pairs = 3
 look_change = "step"
 expert_view = "nominal"
+camera_jitter = true
 [compress]
 dtype = "f16"
 zstd_level = 0

@@ -54,4 +54,8 @@ pub struct EvalParams {
     pub randomize_visuals: bool,
     /// Whether this job records its first episodes' frames for the report.
     pub record: bool,
+    /// Whether a random look also moves the cameras, as in the policy's shards. Absent means yes, as for the
+    /// evaluations planned before this field.
+    #[serde(default = "super::yes", skip_serializing_if = "super::is_true")]
+    pub camera_jitter: bool,
 }

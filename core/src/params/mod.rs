@@ -205,6 +205,15 @@ pub(crate) fn is_default<T: Default + PartialEq>(v: &T) -> bool {
     *v == T::default()
 }
 
+/// `skip_serializing_if` for a field added later whose old behaviour is `true`.
+pub(crate) fn is_true(v: &bool) -> bool {
+    *v
+}
+
+pub(crate) fn yes() -> bool {
+    true
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

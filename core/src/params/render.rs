@@ -38,6 +38,10 @@ pub struct RenderParams {
     /// How often visual randomization draws a new look: once per episode (the paper), or every step.
     #[serde(default, skip_serializing_if = "is_default")]
     pub look_change: LookChange,
+    /// Whether a random look also moves the cameras (up to 2 cm). Absent means yes: the shards planned before this
+    /// field had jittered cameras, and their ids stay as they were.
+    #[serde(default = "super::yes", skip_serializing_if = "super::is_true")]
+    pub camera_jitter: bool,
 }
 
 impl RenderParams {

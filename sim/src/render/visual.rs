@@ -160,6 +160,13 @@ impl VisualParams {
         }
     }
 
+    /// This look with the cameras where the rig puts them: colours, textures and light as drawn, no jitter (the
+    /// paper varies colour, texture and lighting; a jittered camera is `[augment] camera_jitter`'s to ask for).
+    pub fn without_camera_jitter(mut self) -> Self {
+        self.camera_jitter = [0.0; 3];
+        self
+    }
+
     /// Visual augmentation: textures of surfaces, object colours, light direction, colour and ambient, specular
     /// strength, and a camera jitter of up to 2 cm, all drawn from `seed`.
     pub fn random(seed: u64) -> Self {
@@ -236,6 +243,18 @@ pub fn all_materials() -> Vec<Material> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_look_without_camera_jitter_keeps_its_colours_and_its_cameras_still() {
+        let v = VisualParams::random(9);
+        assert_ne!(v.camera_jitter, [0.0; 3]);
+        let still = v.clone().without_camera_jitter();
+        assert_eq!(still.camera_jitter, [0.0; 3]);
+        assert_eq!(
+            (still.surfaces, still.light_dir, still.seed),
+            (v.surfaces, v.light_dir, v.seed)
+        );
+    }
 
     #[test]
     fn random_looks_are_deterministic_and_differ() {

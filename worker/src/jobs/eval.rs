@@ -236,7 +236,12 @@ fn rollouts(
                 .to_vec(),
         );
         visuals.push(if p.randomize_visuals {
-            VisualParams::random(mix(&[s, 2]))
+            let look = VisualParams::random(mix(&[s, 2]));
+            if p.camera_jitter {
+                look
+            } else {
+                look.without_camera_jitter()
+            }
         } else {
             VisualParams::canonical()
         });

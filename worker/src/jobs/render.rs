@@ -212,6 +212,14 @@ pub fn render_shard(
     ctx: &JobCtx,
 ) -> Result<Shard, JobError> {
     let cams = renderer.config().cameras.len();
+    // a random look moves the cameras only where the campaign asks for it
+    let jitter = |v: VisualParams| {
+        if p.camera_jitter {
+            v
+        } else {
+            v.without_camera_jitter()
+        }
+    };
     let env_cfg = EnvConfig {
         action_mode: p.action_mode,
         horizon: p.horizon,
@@ -244,7 +252,7 @@ pub fn render_shard(
         let base = mix(p.seed, mix(p.shard, e as u64));
         let (episode_seed, visual_seed, semantic_seed) = (mix(base, 1), mix(base, 2), mix(base, 3));
         let visual = if p.visual {
-            VisualParams::random(visual_seed)
+            jitter(VisualParams::random(visual_seed))
         } else {
             VisualParams::canonical()
         };
@@ -299,7 +307,7 @@ pub fn render_shard(
         step_looks.clear();
         if p.visual && p.look_change == LookChange::Step {
             step_looks.extend(
-                (0..scenes.len()).map(|t| VisualParams::random(mix(visual_seed, t as u64))),
+                (0..scenes.len()).map(|t| jitter(VisualParams::random(mix(visual_seed, t as u64)))),
             );
         }
         let look_at = |t: usize| step_looks.get(t).unwrap_or(&visual);
@@ -322,7 +330,7 @@ pub fn render_shard(
             0
         };
         if pairs > 0 {
-            let second = VisualParams::random(mix(base, 5));
+            let second = jitter(VisualParams::random(mix(base, 5)));
             let first_step = s.steps - scenes.len();
             let picked: Vec<usize> = (0..pairs).map(|i| i * scenes.len() / pairs).collect();
             let requests: Vec<FrameRequest> = picked
@@ -369,6 +377,7 @@ mod tests {
             expert_view: ExpertView::Full,
             look_pairs: 0,
             look_change,
+            camera_jitter: true,
         };
         let mut renderer = Renderer::new(RenderConfig {
             width: 32,

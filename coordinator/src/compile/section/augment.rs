@@ -48,6 +48,10 @@ pub struct AugmentSection {
     /// With visual randomization: a new look per `episode` (the default, the paper) or per `step`.
     #[serde(default, skip_serializing_if = "is_default")]
     pub look_change: LookChange,
+    /// With visual randomization: whether a random look also moves each camera by up to 2 cm. Default false: the
+    /// paper varies colour, texture and lighting, and training and evaluation cameras stay where the rig puts them.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub camera_jitter: bool,
 }
 
 fn is_zero(n: &u32) -> bool {

@@ -128,6 +128,8 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 } else {
                     LookChange::Episode
                 },
+                // without random looks there is nothing to jitter: written as before (absent)
+                camera_jitter: a.camera_jitter || !a.visual,
             };
             ctx.add(
                 stage,
@@ -150,6 +152,7 @@ pub fn plan(a: &AugmentSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 semantic: false,
                 look_pairs: 0,
                 look_change: LookChange::Episode,
+                camera_jitter: true,
                 ..p
             };
             let dep = ctx.jobs[r as usize].deps.clone();
@@ -198,5 +201,27 @@ mod tests {
         let e =
             CampaignSpec::parse("c.toml", &format!("{base}look_change = \"frame\"\n")).unwrap_err();
         assert!(e.to_string().contains("look_change"), "{e}");
+    }
+
+    #[test]
+    fn random_looks_keep_the_cameras_still_unless_asked() {
+        let base = "[campaign]\nname = \"c\"\n[collect]\ntasks = [\"knob1_on\"]\ntrain_layouts = 1\n[augment]\n";
+        let renders = |text: &str| -> Vec<serde_json::Value> {
+            let s = CampaignSpec::parse("c.toml", text).unwrap();
+            crate::compile::plan::plan(&s, text)
+                .jobs
+                .iter()
+                .filter(|j| j.kind == "render")
+                .map(|j| serde_json::from_str(&j.params_json).unwrap())
+                .collect()
+        };
+        // off by default: written, so these shards are not taken for the jittered ones planned before the knob
+        assert!(renders(base).iter().all(|p| p["camera_jitter"] == false));
+        // asked for: absent, as the jittered shards were planned
+        let on = renders(&format!("{base}camera_jitter = true\n"));
+        assert!(on.iter().all(|p| p.get("camera_jitter").is_none()));
+        // no random looks: nothing to jitter, planned as before
+        let plain = renders(&format!("{base}visual = false\n"));
+        assert!(plain.iter().all(|p| p.get("camera_jitter").is_none()));
     }
 }

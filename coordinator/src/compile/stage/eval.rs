@@ -131,6 +131,7 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                     action_mode: cfg.action_mode,
                     randomize_visuals: randomize,
                     record: k == 0,
+                    camera_jitter: a.camera_jitter || !randomize,
                 };
                 ctx.add(stage, Job::Eval(params), deps.clone(), attempts, None);
             }
