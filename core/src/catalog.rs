@@ -30,6 +30,8 @@ pub const TASKS: [&str; 18] = [
 pub const TRAIN_SEEDS: Range<u64> = 0..1_000_000;
 /// Layout seeds held out for evaluation.
 pub const HELD_OUT_SEEDS: Range<u64> = 1_000_000..2_000_000;
+/// Validation layouts: for choosing a recipe without looking at the held-out (test) layouts. Disjoint from both.
+pub const VALIDATION_SEEDS: Range<u64> = 2_000_000..3_000_000;
 /// Length of a task's context vector.
 pub const CONTEXT_DIM: usize = 43;
 /// Control steps per episode.

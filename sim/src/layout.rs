@@ -8,12 +8,10 @@
 use crate::rng::SplitMix64;
 use rapier3d::glamx::DVec3;
 use serde::{Deserialize, Serialize};
-use std::ops::Range;
 
-/// Training layout seeds (documented): 0 .. 1_000_000.
-pub const TRAIN_SEEDS: Range<u64> = 0..1_000_000;
-/// Held-out layout seeds (documented, disjoint from training): 1_000_000 .. 2_000_000.
-pub const HELD_OUT_SEEDS: Range<u64> = 1_000_000..2_000_000;
+/// The layout seed ranges: training 0 .. 1_000_000, held-out 1_000_000 .. 2_000_000, validation 2_000_000 ..
+/// 3_000_000 (the vocabulary's catalogue; disjoint).
+pub use cacti_core::catalog::{HELD_OUT_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
 
 pub const WALL_FRONT_X: f64 = 0.80;
 pub const WALL_SIDE_Y: f64 = 0.80;

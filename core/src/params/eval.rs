@@ -18,8 +18,11 @@ pub struct Pair {
 pub enum Split {
     /// The policy's training layouts.
     Train,
-    /// Layouts no expert, shard or policy saw.
+    /// Layouts no expert, shard or policy saw: the test set.
     HeldOut,
+    /// Other unseen layouts, for choosing recipes (`[eval] validation_layouts`), so the held-out layouts stay a
+    /// test set.
+    Validation,
 }
 
 impl Split {
@@ -27,6 +30,7 @@ impl Split {
         match self {
             Split::Train => "train",
             Split::HeldOut => "held_out",
+            Split::Validation => "validation",
         }
     }
 }

@@ -98,6 +98,9 @@ pub struct Row {
     pub train_layouts: u64,
     pub train: Option<Cell>,
     pub held_out: Option<Cell>,
+    /// `[eval] validation_layouts`: the layouts recipes are chosen by (the held-out ones being the test set).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation: Option<Cell>,
     /// What the policy's method is (by its input and its encoder's weights, not its name).
     pub method: Method,
     /// Table 1 of the paper, in percent, where the paper has this row's method.
@@ -585,6 +588,7 @@ fn successes(bc: &[&JobRecord], evals: &[&JobRecord], encoders: &[&JobRecord]) -
                 train_layouts: *l,
                 train: get("train"),
                 held_out: get("held_out"),
+                validation: get("validation"),
                 method,
                 paper: paper_figure(method, *l),
                 final_train_loss: policy.and_then(|j| last_loss(&j.result["final_train_loss"])),

@@ -125,11 +125,25 @@ fn md_table(out: &mut String, head: &[&str], rows: &[Vec<String>]) {
     out.push('\n');
 }
 
+/// Whether some row was evaluated on validation layouts (the table then has their columns).
+fn with_validation(r: &Report) -> bool {
+    r.table.iter().any(|x| x.validation.is_some())
+}
+
+fn main_head(r: &Report) -> Vec<&'static str> {
+    let mut h = MAIN_HEAD.to_vec();
+    if with_validation(r) {
+        h.extend(["validation success [95% CI]", "n"]);
+    }
+    h
+}
+
 fn main_rows(r: &Report) -> Vec<Vec<String>> {
+    let val = with_validation(r);
     r.table
         .iter()
         .map(|row| {
-            vec![
+            let mut cells = vec![
                 row.variant.clone(),
                 row.method.label().to_string(),
                 row.train_layouts.to_string(),
@@ -139,7 +153,11 @@ fn main_rows(r: &Report) -> Vec<Vec<String>> {
                 cell_text(&row.held_out),
                 n_text(&row.held_out),
                 paper_text(row, true),
-            ]
+            ];
+            if val {
+                cells.extend([cell_text(&row.validation), n_text(&row.validation)]);
+            }
+            cells
         })
         .collect()
 }
@@ -207,7 +225,7 @@ pub fn markdown(r: &Report) -> String {
     if r.table.is_empty() {
         let _ = writeln!(o, "No policy variants yet.\n");
     } else {
-        md_table(&mut o, &MAIN_HEAD, &main_rows(r));
+        md_table(&mut o, &main_head(r), &main_rows(r));
         let losses: Vec<Vec<String>> = r
             .table
             .iter()
@@ -543,7 +561,7 @@ pub fn terminal(r: &Report) -> String {
     if r.table.is_empty() {
         let _ = writeln!(o, "no policy variants yet");
     } else {
-        let head: Vec<String> = MAIN_HEAD.iter().map(|s| s.to_string()).collect();
+        let head: Vec<String> = main_head(r).iter().map(|s| s.to_string()).collect();
         let rows = main_rows(r);
         let widths: Vec<usize> = (0..head.len())
             .map(|i| {

@@ -21,6 +21,28 @@ pub struct EvalSection {
     /// policy's failure under random looks from its failure in closed loop).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub train_looks: Option<TrainLooks>,
+    /// Validation layouts per task (the first N seeds of the validation range, `cacti_core::catalog::
+    /// VALIDATION_SEEDS`), evaluated like the held-out ones: choose recipes by these, and report the held-out
+    /// layouts as the test set. Default 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub validation_layouts: u32,
+    /// The first seed of the held-out layouts (default: the start of the held-out range,
+    /// `cacti_core::catalog::HELD_OUT_SEEDS`); a user may evaluate any seeds that are neither training nor
+    /// validation layouts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_out_first_seed: Option<u64>,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
+}
+
+impl EvalSection {
+    /// The first held-out seed.
+    pub fn held_out_start(&self) -> u64 {
+        self.held_out_first_seed
+            .unwrap_or(cacti_core::catalog::HELD_OUT_SEEDS.start)
+    }
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq)]

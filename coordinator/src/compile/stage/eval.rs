@@ -7,7 +7,7 @@ use super::collect::{collect_tasks, expert_config};
 use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{CampaignFile, EvalSection, TrainLooks};
-use cacti_core::catalog::{HELD_OUT_SEEDS, TRAIN_SEEDS};
+use cacti_core::catalog::{TRAIN_SEEDS, VALIDATION_SEEDS};
 use cacti_core::params::{EvalParams, Job, Pair, Split, TrainBcParams, TrainEncoderParams};
 
 pub(crate) fn validate(e: &EvalSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
@@ -44,6 +44,44 @@ pub(crate) fn validate(e: &EvalSection, f: &CampaignFile) -> Result<(), (Vec<Seg
             at(&["eval", "held_out_episodes"]),
             "asks for held-out episodes but [collect] heldout_layouts is 0".into(),
         ));
+    }
+    if e.validation_layouts > 100_000 {
+        return Err((
+            at(&["eval", "validation_layouts"]),
+            "must be at most 100000".into(),
+        ));
+    }
+    if e.validation_layouts > 0 && e.held_out_episodes == 0 {
+        return Err((
+            at(&["eval", "validation_layouts"]),
+            "validation layouts are evaluated with held_out_episodes episodes each, which is 0"
+                .into(),
+        ));
+    }
+    let train = f.collect.as_ref().map(|c| c.train_layouts).unwrap_or(0) as u64;
+    let ranges = [
+        ("training", TRAIN_SEEDS.start, train),
+        (
+            "validation",
+            VALIDATION_SEEDS.start,
+            e.validation_layouts as u64,
+        ),
+    ];
+    let (start, n) = (e.held_out_start(), held_out as u64);
+    if start.checked_add(n).is_none() {
+        return Err((at(&["eval", "held_out_first_seed"]), "is too large".into()));
+    }
+    for (what, first, len) in ranges {
+        if n > 0 && len > 0 && start < first + len && first < start + n {
+            return Err((
+                at(&["eval", "held_out_first_seed"]),
+                format!(
+                    "the held-out layouts (seeds {start}..{}) overlap the {what} layouts (seeds {first}..{})",
+                    start + n,
+                    first + len
+                ),
+            ));
+        }
     }
     Ok(())
 }
@@ -97,8 +135,15 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             (
                 Split::HeldOut,
                 e.held_out_episodes,
-                HELD_OUT_SEEDS.start,
+                e.held_out_start(),
                 c.heldout_layouts as u64,
+                true,
+            ),
+            (
+                Split::Validation,
+                e.held_out_episodes,
+                VALIDATION_SEEDS.start,
+                e.validation_layouts as u64,
                 true,
             ),
         ];
@@ -531,6 +576,67 @@ pairs_per_job = 2
             let text = FULL.replacen(from, to, 1);
             let e = CampaignSpec::parse("full.toml", &text).unwrap_err();
             assert_eq!(e.key.as_deref(), Some(key), "{e}");
+        }
+    }
+
+    #[test]
+    fn validation_layouts_are_their_own_unseen_seeds_and_the_held_out_seeds_may_move_but_not_overlap()
+     {
+        use cacti_core::catalog::{HELD_OUT_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS};
+        // the three ranges are disjoint
+        assert!(
+            TRAIN_SEEDS.end <= HELD_OUT_SEEDS.start && HELD_OUT_SEEDS.end <= VALIDATION_SEEDS.start
+        );
+        let text = FULL.replace("[eval]", "[eval]\nvalidation_layouts = 3");
+        let (_, p) = kinds(&text);
+        let seeds = |split: &str| -> Vec<u64> {
+            p.jobs
+                .iter()
+                .filter(|j| j.kind == "eval")
+                .map(|j| serde_json::from_str::<serde_json::Value>(&j.params_json).unwrap())
+                .filter(|v| v["split"] == split)
+                .flat_map(|v| {
+                    v["pairs"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x["layout_seed"].as_u64().unwrap())
+                        .collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        let val = seeds("validation");
+        assert!(
+            !val.is_empty()
+                && val
+                    .iter()
+                    .all(|s| VALIDATION_SEEDS.contains(s) && *s < VALIDATION_SEEDS.start + 3)
+        );
+        let held = seeds("held_out");
+        assert!(!held.is_empty() && held.iter().all(|s| HELD_OUT_SEEDS.contains(s)));
+        assert!(seeds("train").iter().all(|s| TRAIN_SEEDS.contains(s)));
+        // without the key: no validation jobs, and the eval jobs are planned as before
+        assert!(
+            kinds(FULL)
+                .1
+                .jobs
+                .iter()
+                .all(|j| !j.params_json.contains("validation"))
+        );
+        // the held-out layouts may start elsewhere...
+        let moved = FULL.replace("[eval]", "[eval]\nheld_out_first_seed = 5000000");
+        let (_, p) = kinds(&moved);
+        assert!(
+            p.jobs
+                .iter()
+                .any(|j| j.kind == "eval" && j.params_json.contains("5000000"))
+        );
+        // ...but not on training or validation layouts
+        for (first, what) in [("1", "training"), ("2000001", "validation")] {
+            let bad = text.replace("[eval]", &format!("[eval]\nheld_out_first_seed = {first}"));
+            let e = CampaignSpec::parse("c.toml", &bad).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some("eval.held_out_first_seed"), "{e}");
+            assert!(e.message.contains(what), "{e}");
         }
     }
 }
