@@ -218,3 +218,48 @@ pub(crate) fn random_crop(
     }
     (0.0, 0.0, w as f64, h as f64)
 }
+
+#[cfg(test)]
+mod geometry_tests {
+    use super::*;
+
+    /// An encoder trains on crops resized to the side of the frames it is then applied to (the campaign
+    /// compiler's rule): a view of the whole frame without colour changes is then exactly what `embed` feeds the
+    /// encoder, the frame normalised pixel for pixel, so the objects' scale is the same in training and in use.
+    #[test]
+    fn a_whole_frame_view_at_the_frames_side_is_the_frame_the_encoder_embeds() {
+        let (h, w) = (32, 32);
+        let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 37 % 251) as u8).collect();
+        let p = AugParams {
+            res: w,
+            crop_scale: [1.0, 1.0],
+            jitter: [0.0; 4],
+            jitter_p: 0.0,
+            grayscale_p: 0.0,
+            blur_p: 0.0,
+            flip_p: 0.0,
+        };
+        let mut out = vec![0.0f32; 3 * h * w];
+        augment(
+            &frame,
+            h,
+            w,
+            &p,
+            &mut Rng::new(1),
+            &mut out,
+            &mut Vec::new(),
+        );
+        for y in 0..h {
+            for x in 0..w {
+                for c in 0..3 {
+                    let want = (frame[(y * w + x) * 3 + c] as f32 / 255.0 - MEAN[c]) / STD[c];
+                    let got = out[c * h * w + y * w + x];
+                    assert!(
+                        (got - want).abs() < 1e-5,
+                        "({y}, {x}, {c}): {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}

@@ -11,15 +11,32 @@ use cacti_core::params::{Arch, EmbedParams, Job, RenderParams, Source, TrainEnco
 
 /// MoCo hyperparameters: the defaults (small-data variant, or the supervised encoder's for `weights = "state"`)
 /// with the section's overrides.
+///
+/// One geometry for training and use: `embed` applies an encoder to whole frames of the shards' resolution `res`
+/// (`[augment] resolution`), so the encoder trains on crops resized to that side (`input` follows `res` unless the
+/// section names it), and an `input` that differs from `res` is refused: the objects' scale and the batch-norm
+/// statistics would differ between training and use.
 pub fn moco_config(
     e: &EncoderSection,
+    res: u32,
 ) -> Result<cacti_core::learn::MocoConfig, (Option<String>, String)> {
     use cacti_core::learn::MocoConfig;
-    let base = match e.weights {
+    let mut base = match e.weights {
         Weights::State => MocoConfig::supervised(),
         _ => MocoConfig::default(),
     };
+    base.input = res as usize;
     let cfg: MocoConfig = with_overrides(&base, &e.moco)?;
+    if cfg.input != res as usize {
+        return Err((
+            Some("input".into()),
+            format!(
+                "encoder `{}` would train on {} px crops but embeds whole {res} px frames ([augment] resolution): \
+                 leave `input` out (it follows the frames) or set [augment] resolution = {}",
+                e.name, cfg.input, cfg.input
+            ),
+        ));
+    }
     if cfg.head_output && e.weights != Weights::State {
         return Err((
             Some("head_output".into()),
@@ -167,7 +184,7 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
                     ));
                 }
             }
-            if let Err((field, m)) = moco_config(e) {
+            if let Err((field, m)) = moco_config(e, res) {
                 let mut path = p("moco");
                 if let Some(fl) = field.filter(|fl| e.moco.contains_key(fl)) {
                     path.push(Seg::Key(fl));
@@ -216,7 +233,9 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             continue;
         }
         let encoder_job = if e.trained() {
-            let Ok(moco) = moco_config(e) else { continue };
+            let Ok(moco) = moco_config(e, res) else {
+                continue;
+            };
             let (source, deps) = match e.weights {
                 Weights::Moco | Weights::State => {
                     let n = e.layouts.unwrap_or(smallest) as u64;
@@ -326,4 +345,57 @@ pub fn needs_plain_renders(f: &CampaignFile) -> bool {
     f.train
         .as_ref()
         .is_some_and(|t| t.variants.iter().any(|v| !v.augmentation))
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::compile::spec::CampaignSpec;
+
+    const TEXT: &str = r#"
+[campaign]
+name = "g"
+[collect]
+tasks = ["sdoor_open"]
+train_layouts = 1
+[augment]
+resolution = 96
+[compress]
+[[compress.encoders]]
+name = "in-domain"
+arch = "small"
+weights = "moco"
+frames = 100
+[train]
+[[train.variants]]
+name = "in-domain"
+encoder = "in-domain"
+"#;
+
+    #[test]
+    fn an_encoder_trains_at_the_side_of_the_frames_it_embeds_and_a_mismatch_is_refused() {
+        let s = CampaignSpec::parse("g.toml", TEXT).unwrap();
+        let p = crate::compile::plan::plan(&s, TEXT);
+        let enc = p.jobs.iter().find(|j| j.kind == "train_encoder").unwrap();
+        let v: serde_json::Value = serde_json::from_str(&enc.params_json).unwrap();
+        assert_eq!(v["moco"]["input"], 96, "input follows [augment] resolution");
+        let bad = TEXT.replace(
+            "frames = 100",
+            "frames = 100\n[compress.encoders.moco]\ninput = 64",
+        );
+        let e = CampaignSpec::parse("g.toml", &bad).unwrap_err();
+        assert_eq!(
+            e.key.as_deref(),
+            Some("compress.encoders[0].moco.input"),
+            "{e}"
+        );
+        assert!(
+            e.message.contains("64 px crops") && e.message.contains("96 px frames"),
+            "{e}"
+        );
+        let same = TEXT.replace(
+            "frames = 100",
+            "frames = 100\n[compress.encoders.moco]\ninput = 96",
+        );
+        assert!(CampaignSpec::parse("g.toml", &same).is_ok());
+    }
 }

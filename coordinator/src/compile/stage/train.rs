@@ -168,7 +168,7 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                 let estimates = sections
                     .iter()
                     .find(|s| &s.name == e)
-                    .and_then(estimated_dofs_at)
+                    .and_then(|e| estimated_dofs_at(e, frames_of(f)))
                     .is_some();
                 if !estimates {
                     return Err((
@@ -228,7 +228,7 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                     deps.retain(|&j| shard_of(ctx, j) >= own as u64);
                 }
                 let dofs_at = (v.input == Input::EstimatedState)
-                    .then(|| estimated_dofs_at(e))
+                    .then(|| estimated_dofs_at(e, frames_of(f)))
                     .flatten();
                 (Some(e.params()), deps, dofs_at)
             } else {
@@ -258,7 +258,12 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     }
 }
 
-fn estimated_dofs_at(e: &EncoderSection) -> Option<usize> {
-    let cfg = moco_config(e).ok()?;
+/// The side of the shards' frames (`[augment] resolution`).
+fn frames_of(f: &CampaignFile) -> u32 {
+    f.augment.as_ref().map(|a| a.resolution).unwrap_or(0)
+}
+
+fn estimated_dofs_at(e: &EncoderSection, res: u32) -> Option<usize> {
+    let cfg = moco_config(e, res).ok()?;
     (e.weights == Weights::State && cfg.head_output).then(|| cfg.state_targets.object_dofs_at())
 }
