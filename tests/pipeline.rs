@@ -154,7 +154,13 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         .iter()
         .map(|s| s["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["collect", "augment", "compress", "train", "eval"]);
+    assert_eq!(
+        names,
+        ["collect", "augment", "compress", "train", "eval", "probe"]
+    );
+    // one probe of the object DoFs per encoder (two MoCo, the random one, the supervised estimator), each r^2
+    // per DoF across and within episodes
+    assert_eq!(v["campaigns"][0]["stages"][5]["succeeded"], 4, "{v}");
     let compress = &v["campaigns"][0]["stages"][2];
     // two MoCo encoders and the supervised estimator; embeddings: in-domain of both shard sets, out-of-domain,
     // random and the estimator of the randomized ones
@@ -266,6 +272,17 @@ fn every_stage_runs_and_the_report_has_every_variant() {
     let md = std::fs::read_to_string(out_dir.join("report.md")).unwrap();
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    assert!(
+        md.contains("## Encoder probes"),
+        "report.md lacks the probes:\n{md}"
+    );
+    let probes = json["probes"].as_array().unwrap();
+    assert_eq!(probes.len(), 4, "{json}");
+    assert!(
+        probes
+            .iter()
+            .all(|p| p["across"].as_array().unwrap().len() == 15)
+    );
     for variant in VARIANTS {
         assert!(md.contains(variant), "report.md lacks {variant}:\n{md}");
         assert!(

@@ -43,6 +43,7 @@ pub mod expert;
 pub mod mlp;
 pub mod npg;
 pub mod policy;
+pub mod probe;
 pub mod rng;
 pub mod rollout;
 pub mod weights;

@@ -53,6 +53,9 @@ fn plan_stages(f: &CampaignFile, ctx: &mut PlanCtx) {
     if let Some(b) = &f.bench {
         stage::bench::plan(b, f, ctx);
     }
+    if let Some(c) = &f.compress {
+        stage::compress::plan_probes(c, f, ctx);
+    }
 }
 
 #[cfg(test)]
@@ -297,7 +300,12 @@ train_looks = "canonical"
 
     #[test]
     fn pinned_job_ids_of_every_stage_do_not_change() {
-        let p = plan(&spec(PINNED_ALL), "pin-all");
+        let mut p = plan(&spec(PINNED_ALL), "pin-all");
+        // the probes came later, in their own stage at the end: the jobs before them are pinned
+        let probes = p.jobs.iter().filter(|j| j.kind == "probe").count();
+        assert_eq!(probes, 5, "one probe per encoder");
+        assert_eq!(p.stages.pop().as_deref(), Some("probe"));
+        p.jobs.retain(|j| j.kind != "probe");
         let mut count = std::collections::BTreeMap::new();
         for j in &p.jobs {
             *count.entry(j.kind.as_str()).or_insert(0) += 1;

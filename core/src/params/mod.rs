@@ -10,6 +10,7 @@ mod embed;
 mod encoder;
 mod eval;
 mod expert;
+mod probe;
 mod render;
 
 pub use bc::{Episodes, Estimate, Filter, Input, TrainBcParams};
@@ -18,6 +19,7 @@ pub use embed::{Dtype, EmbedParams};
 pub use encoder::{Arch, EncoderParams, Source, TrainEncoderParams, WeightsParams};
 pub use eval::{EvalParams, Pair, Split};
 pub use expert::TrainExpertParams;
+pub use probe::ProbeParams;
 pub use render::{ExpertView, LookChange, RenderParams};
 
 use serde::Serialize;
@@ -39,19 +41,22 @@ pub enum JobKind {
     TrainBc,
     /// Stage 5: rollouts of one policy on a slice of (task, layout) pairs.
     Eval,
+    /// After stage 3: a linear probe of the object DoFs from one encoder's embeddings.
+    Probe,
     /// A synthetic job for exercising and measuring the scheduler.
     Bench(BenchWork),
 }
 
 impl JobKind {
     /// Every kind a worker runs.
-    pub const ALL: [JobKind; 9] = [
+    pub const ALL: [JobKind; 10] = [
         JobKind::TrainExpert,
         JobKind::Render,
         JobKind::TrainEncoder,
         JobKind::Embed,
         JobKind::TrainBc,
         JobKind::Eval,
+        JobKind::Probe,
         JobKind::Bench(BenchWork::Noop),
         JobKind::Bench(BenchWork::Sleep),
         JobKind::Bench(BenchWork::Busy),
@@ -65,6 +70,7 @@ impl JobKind {
             JobKind::Embed => "embed",
             JobKind::TrainBc => "train_bc",
             JobKind::Eval => "eval",
+            JobKind::Probe => "probe",
             JobKind::Bench(BenchWork::Noop) => "bench.noop",
             JobKind::Bench(BenchWork::Sleep) => "bench.sleep",
             JobKind::Bench(BenchWork::Busy) => "bench.busy",
@@ -103,6 +109,7 @@ pub enum Job {
     Embed(EmbedParams),
     TrainBc(TrainBcParams),
     Eval(EvalParams),
+    Probe(ProbeParams),
     Bench(BenchWork, BenchParams),
 }
 
@@ -115,6 +122,7 @@ impl Job {
             Job::Embed(_) => JobKind::Embed,
             Job::TrainBc(_) => JobKind::TrainBc,
             Job::Eval(_) => JobKind::Eval,
+            Job::Probe(_) => JobKind::Probe,
             Job::Bench(w, _) => JobKind::Bench(*w),
         }
     }
@@ -129,6 +137,7 @@ impl Job {
             Job::Embed(p) => canonical(p),
             Job::TrainBc(p) => canonical(p),
             Job::Eval(p) => canonical(p),
+            Job::Probe(p) => canonical(p),
             Job::Bench(_, p) => canonical(p),
         }
     }
@@ -149,6 +158,7 @@ impl Job {
             JobKind::Embed => Job::Embed(read(kind, params)?),
             JobKind::TrainBc => Job::TrainBc(read(kind, params)?),
             JobKind::Eval => Job::Eval(read(kind, params)?),
+            JobKind::Probe => Job::Probe(read(kind, params)?),
             JobKind::Bench(w) => Job::Bench(w, read(kind, params)?),
         })
     }
@@ -180,6 +190,7 @@ job_params!(
     EmbedParams => Embed,
     TrainBcParams => TrainBc,
     EvalParams => Eval,
+    ProbeParams => Probe,
 );
 
 impl JobParams for BenchParams {

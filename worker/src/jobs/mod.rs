@@ -7,6 +7,7 @@ pub mod embed;
 pub mod encoder;
 pub mod eval;
 pub mod expert;
+pub mod probe;
 pub mod render;
 pub mod support;
 pub mod train_bc;
@@ -284,5 +285,6 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
         Job::Embed(p) => embed::run(p, input, ctx),
         Job::TrainBc(p) => train_bc::run(p, input, ctx),
         Job::Eval(p) => eval::run(p, input, ctx),
+        Job::Probe(p) => probe::run(p, input, ctx),
     }
 }

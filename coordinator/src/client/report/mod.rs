@@ -117,6 +117,18 @@ pub struct Row {
     pub dof_r2_smoothed: Option<Vec<f64>>,
 }
 
+/// How well an encoder's embeddings tell the object DoFs: r^2 per DoF of a ridge probe on unseen episodes,
+/// across episodes and within them (each episode's mean removed), `None` where a DoF does not vary.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProbeRow {
+    pub encoder: String,
+    pub augmented: bool,
+    pub across: Vec<Option<f64>>,
+    pub within: Vec<Option<f64>>,
+    pub mean_across: Option<f64>,
+    pub mean_within: Option<f64>,
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct TaskRow {
     pub task: String,
@@ -194,6 +206,8 @@ pub struct Report {
     pub table: Vec<Row>,
     pub per_task: Vec<TaskRow>,
     pub experts: ExpertSummary,
+    /// Each encoder's linear probe of the object DoFs (the `probe` jobs).
+    pub probes: Vec<ProbeRow>,
     pub compute: Vec<StageCompute>,
     pub compute_total: StageCompute,
     /// PNG file names written beside report.md.
@@ -469,11 +483,41 @@ pub fn build_report(input: ReportInput) -> Report {
         table,
         per_task,
         experts: expert_summary(&experts),
+        probes: probes(&of_kind(&jobs, JobKind::Probe)),
         compute,
         compute_total,
         plots: Vec::new(),
         plot_data,
     }
+}
+
+/// The succeeded probes, by encoder name.
+fn probes(jobs: &[&JobRecord]) -> Vec<ProbeRow> {
+    let opts = |v: &Value| -> Vec<Option<f64>> {
+        v.as_array()
+            .into_iter()
+            .flatten()
+            .map(Value::as_f64)
+            .collect()
+    };
+    let mut rows: Vec<ProbeRow> = jobs
+        .iter()
+        .filter(|j| j.state == "succeeded")
+        .map(|j| ProbeRow {
+            encoder: j.result["encoder"]
+                .as_str()
+                .or_else(|| j.params["encoder"].as_str())
+                .unwrap_or(&j.id)
+                .to_string(),
+            augmented: j.result["augmented"].as_bool().unwrap_or(true),
+            across: opts(&j.result["r2_across"]),
+            within: opts(&j.result["r2_within"]),
+            mean_across: j.result["mean_r2_across"].as_f64(),
+            mean_within: j.result["mean_r2_within"].as_f64(),
+        })
+        .collect();
+    rows.sort_by(|a, b| a.encoder.cmp(&b.encoder));
+    rows
 }
 
 /// The jobs of one kind.

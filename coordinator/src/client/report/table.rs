@@ -278,6 +278,46 @@ pub fn markdown(r: &Report) -> String {
             md_table(&mut o, &head, &readings);
         }
     }
+    if !r.probes.is_empty() {
+        let _ = writeln!(
+            o,
+            "## Encoder probes
+"
+        );
+        let _ = writeln!(
+            o,
+            "How well a linear (ridge) probe reads each object joint off an encoder's embeddings, r^2 on episodes \
+             the probe was not fitted on: `across / within` episodes (within: each episode's mean removed, what a \
+             task's moving joint leaves; a joint set once per episode has nothing within). A policy on an encoder \
+             that cannot read a joint cannot act on it.\n"
+        );
+        let r2 = |v: Option<&Option<f64>>| match v {
+            Some(Some(x)) => format!("{x:.2}"),
+            _ => DASH.into(),
+        };
+        let rows: Vec<Vec<String>> = r
+            .probes
+            .iter()
+            .map(|p| {
+                let mut row = vec![
+                    p.encoder.clone(),
+                    format!(
+                        "{} / {}",
+                        r2(Some(&p.mean_across)),
+                        r2(Some(&p.mean_within))
+                    ),
+                ];
+                row.extend(
+                    (0..JOINT_NAMES.len())
+                        .map(|j| format!("{} / {}", r2(p.across.get(j)), r2(p.within.get(j)))),
+                );
+                row
+            })
+            .collect();
+        let mut head = vec!["encoder", "mean"];
+        head.extend_from_slice(JOINT_NAMES);
+        md_table(&mut o, &head, &rows);
+    }
     embed(&mut o, r, "success_", "Success per task and variant");
 
     if !r.per_task.is_empty() {

@@ -516,3 +516,27 @@ fn a_paper_figure_stands_only_beside_the_papers_method() {
     assert!(line.contains("state estimation from cameras"), "{line}");
     assert!(!line.contains("88.7"), "{line}");
 }
+
+#[test]
+fn each_encoders_probe_is_a_row_of_r2_across_and_within_episodes() {
+    let mut input = synthetic(true);
+    let mut across = vec![json!(0.9); 15];
+    across[1] = Value::Null;
+    input.jobs.push(job(
+        "probe-moco",
+        "probe",
+        "probe",
+        json!({"encoder": "moco", "augmented": true, "max_rows": 100, "test_every": 5}),
+        json!({"encoder": "moco", "augmented": true, "r2_across": across, "r2_within": vec![0.25; 15],
+               "mean_r2_across": 0.9, "mean_r2_within": 0.25}),
+    ));
+    let r = build_report(input);
+    assert_eq!(r.probes.len(), 1);
+    assert_eq!(r.probes[0].across[1], None);
+    let md = table::markdown(&r);
+    assert!(md.contains("## Encoder probes"), "{md}");
+    assert!(
+        md.contains("| moco | 0.90 / 0.25 | 0.90 / 0.25 | — / 0.25 |"),
+        "{md}"
+    );
+}

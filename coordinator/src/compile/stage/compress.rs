@@ -7,7 +7,9 @@ use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{CampaignFile, CompressSection, EncoderSection, Weights};
 use cacti_core::catalog::TRAIN_SEEDS;
-use cacti_core::params::{Arch, EmbedParams, Job, RenderParams, Source, TrainEncoderParams};
+use cacti_core::params::{
+    Arch, EmbedParams, Job, ProbeParams, RenderParams, Source, TrainEncoderParams,
+};
 
 /// MoCo hyperparameters: the defaults (small-data variant, or the supervised encoder's for `weights = "state"`)
 /// with the section's overrides.
@@ -289,6 +291,45 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 ctx.add(stage, Job::Embed(params), deps, attempts, None);
             }
         }
+    }
+}
+
+/// Rows a probe reads at most, and how many of the first training layouts' shards it reads them from.
+const PROBE_ROWS: usize = 20_000;
+const PROBE_LAYOUTS: u64 = 2;
+
+/// The `probe` stage, planned after every other: one ridge probe of the object DoFs per encoder, on the embeddings
+/// of the first training layouts' shards (of the randomized set where some variant reads it), the shards an
+/// encoder trained on (`own_shards`) left out. Its own stage at the end, so that adding it moved no other job.
+pub fn plan_probes(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
+    let wanted: Vec<(&EncoderSection, bool)> = c
+        .encoders
+        .iter()
+        .filter_map(|e| match uses(f, &e.name) {
+            (true, _) => Some((e, true)),
+            (false, true) => Some((e, false)),
+            _ => None,
+        })
+        .collect();
+    if wanted.is_empty() {
+        return;
+    }
+    let stage = ctx.begin_stage("probe");
+    for (e, augmented) in wanted {
+        let mut deps = embeds(ctx, &e.name, augmented, PROBE_LAYOUTS);
+        if let Some(own) = e.own_shards {
+            deps.retain(|&j| shard_of(ctx, j) >= own as u64);
+        }
+        if deps.is_empty() {
+            continue;
+        }
+        let params = ProbeParams {
+            encoder: e.name.clone(),
+            augmented,
+            max_rows: PROBE_ROWS,
+            test_every: 5,
+        };
+        ctx.add(stage, Job::Probe(params), deps, ctx.default_attempts, None);
     }
 }
 

@@ -283,8 +283,10 @@ pairs_per_job = 2
         let (k, plan) = kinds(FULL);
         assert_eq!(
             plan.stages,
-            ["collect", "augment", "compress", "train", "eval"]
+            ["collect", "augment", "compress", "train", "eval", "probe"]
         );
+        // one probe per encoder
+        assert_eq!(k["probe"], 3);
         // 4 experts; 2 randomized + 2 plain shards each
         assert_eq!(k["train_expert"], 4);
         assert_eq!(k["render"], 16);
@@ -335,11 +337,13 @@ pairs_per_job = 2
         let (_, a) = kinds(&small);
         let (_, b) = kinds(FULL);
         let big: std::collections::HashSet<_> = b.jobs.iter().map(|j| &j.id).collect();
-        let shared = a.jobs.iter().filter(|j| big.contains(&j.id)).count();
+        // the probes read the shards of the first layouts there are: those differ
+        let mine: Vec<_> = a.jobs.iter().filter(|j| j.kind != "probe").collect();
+        let shared = mine.iter().filter(|j| big.contains(&j.id)).count();
         // everything but the held-out eval jobs... and those are shared too: same policy, same pairs
         assert_eq!(
             shared,
-            a.jobs.len(),
+            mine.len(),
             "every job of Sim-small is a job of Sim-big"
         );
     }
