@@ -159,6 +159,35 @@ pub struct MocoConfig {
     /// Supervised encoder only: which parts of the simulator state the head regresses.
     #[serde(skip_serializing_if = "StateTargets::is_all")]
     pub state_targets: StateTargets,
+    /// Train until the loss flattens: with a window W > 0, `epochs` is the most the training may take, and it stops
+    /// after the first epoch where the mean loss of the last W epochs is within [`FLAT_TOLERANCE`] of the mean of
+    /// the W before them. 0 (the default) trains exactly `epochs`.
+    #[serde(skip_serializing_if = "no_window")]
+    pub flat_window: usize,
+}
+
+/// The relative improvement of a window's mean loss over the window before it under which a loss is flat.
+pub const FLAT_TOLERANCE: f64 = 0.005;
+
+fn no_window(n: &usize) -> bool {
+    *n == 0
+}
+
+impl MocoConfig {
+    /// Whether a training with these per-epoch losses so far has flattened ([`MocoConfig::flat_window`]).
+    pub fn flattened(&self, epoch_losses: &[f64]) -> bool {
+        let w = self.flat_window;
+        if w == 0 || epoch_losses.len() < 2 * w {
+            return false;
+        }
+        let n = epoch_losses.len();
+        let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len() as f64;
+        let (before, last) = (
+            mean(&epoch_losses[n - 2 * w..n - w]),
+            mean(&epoch_losses[n - w..]),
+        );
+        last > before - FLAT_TOLERANCE * before.abs()
+    }
 }
 
 /// What a supervised encoder's head learns to read from a frame.
@@ -218,6 +247,7 @@ impl Default for MocoConfig {
             shuffle_bn_groups: 4,
             head_output: false,
             state_targets: StateTargets::All,
+            flat_window: 0,
         }
     }
 }
@@ -277,6 +307,12 @@ impl MocoConfig {
         if self.epochs == 0 || self.epochs > 10_000 {
             return e("epochs", "must be within 1..=10000");
         }
+        if self.flat_window > 0 && 2 * self.flat_window > self.epochs {
+            return e(
+                "flat_window",
+                "needs two windows of epochs to compare: at most epochs / 2 (epochs is the most it may take)",
+            );
+        }
         if self.batch < 2 || self.batch > 4096 {
             return e("batch", "must be within 2..=4096");
         }
@@ -322,5 +358,43 @@ impl MocoConfig {
             return e("shuffle_bn_groups", "each group needs at least 2 images");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_loss_is_flat_when_a_windows_mean_stops_falling() {
+        let cfg = MocoConfig {
+            flat_window: 2,
+            ..MocoConfig::default()
+        };
+        assert!(
+            !cfg.flattened(&[6.0, 5.0, 4.0]),
+            "too few epochs to compare two windows"
+        );
+        assert!(!cfg.flattened(&[6.0, 5.0, 4.0, 3.0]), "still falling");
+        assert!(
+            cfg.flattened(&[3.0, 3.0, 3.0, 2.995]),
+            "within the tolerance"
+        );
+        assert!(
+            !MocoConfig::default().flattened(&[1.0; 10]),
+            "off by default: trains every epoch"
+        );
+        // off by default, so a recipe that does not ask for it serializes as before (job ids)
+        assert!(
+            !serde_json::to_string(&MocoConfig::default())
+                .unwrap()
+                .contains("flat_window")
+        );
+        let bad = MocoConfig {
+            flat_window: 6,
+            epochs: 10,
+            ..MocoConfig::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().0, "flat_window");
     }
 }

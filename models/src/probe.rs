@@ -124,6 +124,12 @@ fn fit_and_score(x: &[f64], y: &[f64], r: &ProbeRows) -> Result<(Vec<f64>, Vec<f
     Ok((r2, alpha))
 }
 
+/// Whether the episode with this key is one of the scored ones: about one in `every`, spread over shards and tasks
+/// by a hash of the key.
+pub fn scored(key: u64, every: u64) -> bool {
+    mix(key ^ 0x5C0_4ED) % every.max(2) == 0
+}
+
 fn mix(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);

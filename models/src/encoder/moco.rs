@@ -636,6 +636,9 @@ fn train(
             }
         }
         epoch_losses.push(esum / per_epoch as f64);
+        if cfg.flattened(&epoch_losses) {
+            break;
+        }
     }
     let mut params = Vec::with_capacity(ns);
     for (i, (name, _)) in topo.spec.iter().enumerate() {

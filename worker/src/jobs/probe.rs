@@ -9,7 +9,7 @@ use crate::error::JobError;
 use cacti_core::catalog::OBJECT_DOF_NAMES;
 use cacti_core::formats::{self, Tensors};
 use cacti_core::params::ProbeParams;
-use cacti_models::probe::{ProbeRows, ridge_probe};
+use cacti_models::probe::{ProbeRows, ridge_probe, scored};
 
 /// Offset of the object DoFs in the simulator state (after 9 joint positions and 9 velocities).
 const OBJECT_DOFS_AT: usize = 18;
@@ -92,7 +92,7 @@ pub fn run(p: &ProbeParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput,
             x.extend_from_slice(&s.x[r * dim..(r + 1) * dim]);
             y.extend_from_slice(&s.y[r * dofs..(r + 1) * dofs]);
             episode.push(key);
-            test.push(spread(key) % p.test_every.max(2) == 0);
+            test.push(scored(key, p.test_every));
         }
     }
     ctx.check()?;
@@ -120,12 +120,4 @@ pub fn run(p: &ProbeParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput,
         }),
         ..Default::default()
     })
-}
-
-/// A well-mixed hash of an episode's key, so the scored episodes spread over shards and tasks.
-fn spread(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }

@@ -220,7 +220,7 @@ pub fn markdown(r: &Report) -> String {
         o,
         "One multi-task policy per variant and number of training layouts per task, rolled out on its training layouts \
          and on held-out layouts (re-sampled colour, lighting and texture each episode). Success in % with the 95% Wilson \
-         interval; n = episodes. Paper: CACTI Table 1 (Sim 10 / 50 / 100); `random` and `no-augmentation` are not in it.\n"
+         interval; n = episodes. Paper: CACTI Table 1 (Sim 10 / 50 / 100), beside the rows whose method is the paper's (by the input and the encoder's weights, not the name); its other rows are not in it.\n"
     );
     if r.table.is_empty() {
         let _ = writeln!(o, "No policy variants yet.\n");
