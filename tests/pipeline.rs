@@ -156,11 +156,20 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         .collect();
     assert_eq!(
         names,
-        ["collect", "augment", "compress", "train", "eval", "probe"]
+        [
+            "collect", "augment", "compress", "train", "eval", "controls", "probe"
+        ]
+    );
+    // beside each of the two estimators, its policy with the cameras ignored, trained and evaluated (the
+    // campaign has a blind variant of its own): 2 policies + 2 x (2 training + 2 held-out pairs, one per job)
+    assert_eq!(
+        v["campaigns"][0]["stages"][5]["succeeded"],
+        2 + 2 * 4,
+        "{v}"
     );
     // one probe of the object DoFs per encoder (two MoCo, the random one, the supervised estimator), each r^2
     // per DoF across and within episodes
-    assert_eq!(v["campaigns"][0]["stages"][5]["succeeded"], 4, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][6]["succeeded"], 4, "{v}");
     let compress = &v["campaigns"][0]["stages"][2];
     // two MoCo encoders and the supervised estimator; embeddings: in-domain of both shard sets, out-of-domain,
     // random and the estimator of the randomized ones
@@ -259,7 +268,8 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             }
         }
         let bc_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'bc_train_loss'").fetch_one(&pool).await.unwrap().get(0);
-        assert_eq!(bc_points, 8 * 2, "BC loss curves in the metrics table");
+        // the 8 variants and the 2 controls, 2 epochs each
+        assert_eq!(bc_points, (8 + 2) * 2, "BC loss curves in the metrics table");
     });
 
     let out_dir = dir.path().join("report");

@@ -53,6 +53,9 @@ fn plan_stages(f: &CampaignFile, ctx: &mut PlanCtx) {
     if let Some(b) = &f.bench {
         stage::bench::plan(b, f, ctx);
     }
+    if let Some(t) = &f.train {
+        stage::train::plan_controls(t, f.eval.as_ref(), f, ctx);
+    }
     if let Some(c) = &f.compress {
         stage::compress::plan_probes(c, f, ctx);
     }
@@ -301,11 +304,25 @@ train_looks = "canonical"
     #[test]
     fn pinned_job_ids_of_every_stage_do_not_change() {
         let mut p = plan(&spec(PINNED_ALL), "pin-all");
-        // the probes came later, in their own stage at the end: the jobs before them are pinned
+        // the controls and the probes came later, in their own stages at the end: the jobs before them are pinned
+        let later: Vec<u16> = ["controls", "probe"]
+            .iter()
+            .map(|s| p.stages.iter().position(|x| x == s).unwrap() as u16)
+            .collect();
         let probes = p.jobs.iter().filter(|j| j.kind == "probe").count();
         assert_eq!(probes, 5, "one probe per encoder");
-        assert_eq!(p.stages.pop().as_deref(), Some("probe"));
-        p.jobs.retain(|j| j.kind != "probe");
+        // three estimators at two sizes, each with its no-cameras control (the campaign has a blind variant)
+        let controls = p
+            .jobs
+            .iter()
+            .filter(|j| j.stage == later[0] && j.kind == "train_bc")
+            .count();
+        assert_eq!(controls, 3 * 2);
+        assert_eq!(
+            p.stages.split_off(p.stages.len() - 2),
+            ["controls", "probe"]
+        );
+        p.jobs.retain(|j| !later.contains(&j.stage));
         let mut count = std::collections::BTreeMap::new();
         for j in &p.jobs {
             *count.entry(j.kind.as_str()).or_insert(0) += 1;

@@ -34,6 +34,10 @@ pub struct TrainBcParams {
     /// `estimated-state`: the calibration also reads where the hand is from each joint's handle.
     #[serde(default, skip_serializing_if = "is_default")]
     pub grasp: bool,
+    /// `estimated-state`: false for the control that ignores the cameras (the calibration fitted on no camera
+    /// reading, so the estimate is the prior, the filter and the grasp cues alone). Absent means true.
+    #[serde(default = "super::yes", skip_serializing_if = "super::is_true")]
+    pub cameras: bool,
 }
 
 /// What a policy reads.

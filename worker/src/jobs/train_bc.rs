@@ -215,7 +215,7 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
                     "train_bc: input `estimated-state` needs `dofs_at` (where the encoder's estimate holds the object DoFs)".into(),
                 )
             })?;
-            let (mut cal, r2) = calibrate(&files, cameras, dim, at, p.grasp)?;
+            let (mut cal, r2) = calibrate(&files, cameras, dim, at, p.grasp, p.cameras)?;
             cal.source = p.estimate;
             let gain = match p.filter {
                 Filter::None => None,
@@ -455,20 +455,25 @@ fn embedding_shard_bytes(f: &InputFile) -> Result<Vec<u8>, JobError> {
 }
 
 /// The estimated-state calibration: every row of every shard, each true DoF on the cameras' estimates (and, with
-/// `grasp`, the rows' grasp cues). Returns it and the r^2 of each DoF's calibrated estimate.
+/// `grasp`, the rows' grasp cues). Returns it and the r^2 of each DoF's calibrated estimate. With `read_cameras`
+/// false (the control), the fit sees every camera reading as 0: it gives the cameras no weight, so the estimate is
+/// the DoF's mean (and the grasp cues' fit), at training and at evaluation alike.
 fn calibrate(
     files: &[&InputFile],
     cameras: usize,
     dim: usize,
     dofs_at: usize,
     grasp: bool,
+    read_cameras: bool,
 ) -> Result<(DofCalibration, Vec<f64>), JobError> {
+    let blank = vec![0.0f32; cameras * dim];
     let mut fit = CalibrationFit::new(cameras, dim, dofs_at).map_err(model_err("calibration"))?;
     if grasp {
         fit = fit.with_grasp();
     }
     each_row(files, cameras, dim, |env, _, emb, obs, _| {
         let c = grasp.then(|| cues(env, obs));
+        let emb = if read_cameras { emb } else { &blank[..] };
         fit.add_cued(emb, obs, c.as_ref())
             .map_err(model_err("calibration"))
     })?;

@@ -26,6 +26,8 @@ pub enum Method {
     /// The state input rebuilt from a supervised encoder's estimate (calibration, filters): state estimation from
     /// the cameras, not the paper's method.
     StateEstimation,
+    /// A state estimation's control: the same filter, prior and grasp cues with the cameras ignored.
+    CamerasIgnored,
     /// The part of the simulator state a frame shows (privileged): a ceiling for a perfect encoder.
     VisibleState,
     /// The context and proprioception alone: the floor a visual policy must beat.
@@ -45,6 +47,7 @@ impl Method {
             Method::FrozenRandom => "frozen random encoder (ablation)",
             Method::Supervised => "supervised encoder, privileged labels (not the paper's)",
             Method::StateEstimation => "state estimation from cameras (not the paper's)",
+            Method::CamerasIgnored => "state estimation with the cameras ignored (control)",
             Method::VisibleState => "privileged visible state (ceiling)",
             Method::Blind => "context + proprioception (floor)",
             Method::Unknown => "unknown",
@@ -71,6 +74,7 @@ pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> 
         "state" => Method::State,
         "proprio" => Method::Blind,
         "visible-state" | "visible-goals" => Method::VisibleState,
+        "estimated-state" if p["cameras"] == false => Method::CamerasIgnored,
         "estimated-state" => Method::StateEstimation,
         "embeddings" => {
             let frozen = match p["encoder"]["weights"]["kind"].as_str() {
@@ -136,6 +140,9 @@ mod tests {
         assert!(Method::StateEstimation.paper_row().is_none());
         assert!(Method::Supervised.paper_row().is_none());
         assert_eq!(m(json!({"input": "proprio"})), Method::Blind);
+        let ignored =
+            json!({"input": "estimated-state", "encoder": enc("sup", "trained"), "cameras": false});
+        assert_eq!(m(ignored), Method::CamerasIgnored);
         assert_eq!(m(json!({"input": "visible-goals"})), Method::VisibleState);
     }
 }

@@ -8,7 +8,9 @@ use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{CampaignFile, EvalSection, TrainLooks};
 use cacti_core::catalog::{TRAIN_SEEDS, VALIDATION_SEEDS};
-use cacti_core::params::{EvalParams, Job, Pair, Split, TrainBcParams, TrainEncoderParams};
+use cacti_core::params::{
+    EvalParams, Job, Pair, Split, TrainBcParams, TrainEncoderParams, WeightsParams,
+};
 
 pub(crate) fn validate(e: &EvalSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
     if f.train.is_none() {
@@ -88,36 +90,40 @@ pub(crate) fn validate(e: &EvalSection, f: &CampaignFile) -> Result<(), (Vec<Seg
 
 pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     let stage = ctx.begin_stage("eval");
+    let policies: Vec<(u32, TrainBcParams)> = ctx
+        .jobs_of::<TrainBcParams>()
+        .map(|(i, p)| (i, p.clone()))
+        .collect();
+    plan_policies(e, f, ctx, stage, &policies);
+}
+
+/// The `eval` jobs of the given policies, into `stage`: read from each policy's own parameters (its variant,
+/// layouts, encoder and shard set), so the controls the planner adds are evaluated like the campaign's variants.
+pub fn plan_policies(
+    e: &EvalSection,
+    f: &CampaignFile,
+    ctx: &mut PlanCtx,
+    stage: u16,
+    policies: &[(u32, TrainBcParams)],
+) {
     let attempts = ctx.default_attempts;
-    let (Some(c), Some(a), Some(t)) = (&f.collect, &f.augment, &f.train) else {
+    let (Some(c), Some(a)) = (&f.collect, &f.augment) else {
         return;
     };
     let Ok(tasks) = collect_tasks(c) else {
         return;
     };
-    let encoders = f
-        .compress
-        .as_ref()
-        .map(|c| c.encoders.clone())
-        .unwrap_or_default();
     let Ok(cfg) = expert_config(c) else {
         return;
     };
-    let policies: Vec<(u32, TrainBcParams)> = ctx
-        .jobs_of::<TrainBcParams>()
-        .map(|(i, p)| (i, p.clone()))
-        .collect();
     for (policy, p) in policies {
         let n = p.train_layouts as u64;
-        let Some(v) = t.variants.iter().find(|v| v.name == p.variant) else {
-            continue;
-        };
-        let encoder = v
+        let mut deps = vec![*policy];
+        if let Some(enc) = p
             .encoder
             .as_ref()
-            .and_then(|name| encoders.iter().find(|e| &e.name == name));
-        let mut deps = vec![policy];
-        if let Some(enc) = encoder.filter(|e| e.trained()) {
+            .filter(|x| x.weights == WeightsParams::Trained)
+        {
             deps.extend(
                 ctx.jobs_of::<TrainEncoderParams>()
                     .filter(|(_, j)| j.name == enc.name)
@@ -130,7 +136,7 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 e.episodes,
                 TRAIN_SEEDS.start,
                 n,
-                v.augmentation && e.train_looks != Some(TrainLooks::Canonical),
+                p.augmentation && e.train_looks != Some(TrainLooks::Canonical),
             ),
             (
                 Split::HeldOut,
@@ -168,7 +174,7 @@ pub fn plan(e: &EvalSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                     pairs: slice.to_vec(),
                     episodes: episodes as usize,
                     seed: e.seed,
-                    encoder: encoder.map(|x| x.params()),
+                    encoder: p.encoder.clone(),
                     width: a.resolution,
                     height: a.resolution,
                     cameras: a.cameras as usize,

@@ -7,7 +7,7 @@ use crate::compile::checks::{valid_name, with_overrides};
 use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{
-    CampaignFile, EncoderSection, TrainSection, VariantSection, Weights,
+    CampaignFile, EncoderSection, EvalSection, TrainSection, VariantSection, Weights,
 };
 use cacti_core::params::{Estimate, Filter, Input, Job, TrainBcParams};
 
@@ -92,6 +92,15 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
             return Err((
                 p("name"),
                 "must be 1 to 64 letters, digits, `-` or `_`".into(),
+            ));
+        }
+        if v.name.ends_with(NO_CAMERAS) || v.name == BLIND_CONTROL {
+            return Err((
+                p("name"),
+                format!(
+                    "`{BLIND_CONTROL}` and names ending in `{NO_CAMERAS}` are the controls the planner adds beside \
+                     every estimated-state variant: choose another name"
+                ),
             ));
         }
         // fields that read the cameras' estimate: `estimated-state` alone has one
@@ -252,9 +261,72 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 estimate: if estimated { v.estimate } else { Estimate::All },
                 filter: if estimated { v.filter } else { Filter::None },
                 grasp: estimated && v.grasp,
+                cameras: true,
             };
             ctx.add(stage, Job::TrainBc(params), deps, attempts, None);
         }
+    }
+}
+
+/// The suffix of the control that ignores an estimated-state variant's cameras, and the name of the blind control.
+pub const NO_CAMERAS: &str = "-no-cameras";
+pub const BLIND_CONTROL: &str = "blind-control";
+
+/// The `controls` stage, planned after the others: beside every state estimation from the cameras
+/// (`estimated-state`), at its scale, the same filter, prior and grasp cues with the cameras ignored
+/// (`<variant>-no-cameras`), and the blind policy (`blind-control`: context and proprioception alone, unless a
+/// variant already is one), each evaluated like the variants. What the estimate gains from the cameras is the
+/// estimator row's lead over the first; what the state estimation gains at all, over the second.
+pub fn plan_controls(
+    t: &TrainSection,
+    e: Option<&EvalSection>,
+    f: &CampaignFile,
+    ctx: &mut PlanCtx,
+) {
+    let estimators: Vec<(u32, TrainBcParams)> = ctx
+        .jobs_of::<TrainBcParams>()
+        .filter(|(_, p)| p.input == Input::EstimatedState)
+        .map(|(i, p)| (i, p.clone()))
+        .collect();
+    if estimators.is_empty() {
+        return;
+    }
+    let stage = ctx.begin_stage("controls");
+    let attempts = ctx.default_attempts;
+    let has_blind = t.variants.iter().any(|v| v.input == Input::Proprio);
+    let mut blind_at = std::collections::BTreeSet::new();
+    let mut controls = Vec::new();
+    for (ix, p) in estimators {
+        let deps = ctx.jobs[ix as usize].deps.clone();
+        let ignored = TrainBcParams {
+            variant: format!("{}{NO_CAMERAS}", p.variant),
+            cameras: false,
+            ..p.clone()
+        };
+        controls.push((
+            ctx.add(stage, Job::TrainBc(ignored.clone()), deps, attempts, None),
+            ignored,
+        ));
+        if !has_blind && blind_at.insert((p.train_layouts, p.augmentation)) {
+            let blind = TrainBcParams {
+                variant: BLIND_CONTROL.into(),
+                input: Input::Proprio,
+                encoder: None,
+                dofs_at: None,
+                estimate: Estimate::All,
+                filter: Filter::None,
+                grasp: false,
+                ..p.clone()
+            };
+            let deps = renders(ctx, f, p.augmentation, p.train_layouts as u64);
+            controls.push((
+                ctx.add(stage, Job::TrainBc(blind.clone()), deps, attempts, None),
+                blind,
+            ));
+        }
+    }
+    if let Some(e) = e {
+        super::eval::plan_policies(e, f, ctx, stage, &controls);
     }
 }
 
@@ -266,4 +338,91 @@ fn frames_of(f: &CampaignFile) -> u32 {
 fn estimated_dofs_at(e: &EncoderSection, res: u32) -> Option<usize> {
     let cfg = moco_config(e, res).ok()?;
     (e.weights == Weights::State && cfg.head_output).then(|| cfg.state_targets.object_dofs_at())
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::compile::spec::CampaignSpec;
+
+    const TEXT: &str = r#"
+[campaign]
+name = "c"
+[collect]
+tasks = ["sdoor_open"]
+train_layouts = 1
+heldout_layouts = 1
+[augment]
+resolution = 64
+[compress]
+[[compress.encoders]]
+name = "sup"
+arch = "small"
+weights = "state"
+frames = 100
+[compress.encoders.moco]
+head_output = true
+[train]
+[[train.variants]]
+name = "state"
+input = "state"
+[[train.variants]]
+name = "est"
+input = "estimated-state"
+encoder = "sup"
+filter = "contact"
+[eval]
+episodes = 2
+held_out_episodes = 2
+"#;
+
+    #[test]
+    fn every_state_estimation_gets_its_no_cameras_and_blind_controls_evaluated_beside_it() {
+        let s = CampaignSpec::parse("c.toml", TEXT).unwrap();
+        let p = crate::compile::plan::plan(&s, TEXT);
+        let controls = p.stages.iter().position(|x| x == "controls").unwrap() as u16;
+        let params = |kind: &str| -> Vec<serde_json::Value> {
+            p.jobs
+                .iter()
+                .filter(|j| j.stage == controls && j.kind == kind)
+                .map(|j| serde_json::from_str(&j.params_json).unwrap())
+                .collect()
+        };
+        let bc = params("train_bc");
+        assert_eq!(bc.len(), 2, "{bc:?}");
+        let ignored = bc
+            .iter()
+            .find(|v| v["variant"] == "est-no-cameras")
+            .unwrap();
+        assert_eq!(ignored["cameras"], false);
+        assert_eq!(
+            (ignored["input"].as_str(), ignored["filter"].as_str()),
+            (Some("estimated-state"), Some("contact"))
+        );
+        let blind = bc.iter().find(|v| v["variant"] == "blind-control").unwrap();
+        assert_eq!(blind["input"], "proprio");
+        assert!(blind.get("cameras").is_none() && blind["encoder"].is_null());
+        // both evaluated on the training and the held-out layouts
+        let evals = params("eval");
+        for v in ["est-no-cameras", "blind-control"] {
+            for split in ["train", "held_out"] {
+                assert!(
+                    evals
+                        .iter()
+                        .any(|e| e["variant"] == v && e["split"] == split),
+                    "{v} {split}"
+                );
+            }
+        }
+        // the estimator's own policy reads the cameras, as before the controls (`cameras` absent)
+        let own = p
+            .jobs
+            .iter()
+            .find(|j| j.kind == "train_bc" && j.params_json.contains("\"variant\":\"est\""))
+            .unwrap();
+        assert!(!own.params_json.contains("cameras"));
+        // the controls' names are the planner's
+        let bad = TEXT.replace("name = \"est\"", "name = \"x-no-cameras\"");
+        let e = CampaignSpec::parse("c.toml", &bad).unwrap_err();
+        assert_eq!(e.key.as_deref(), Some("train.variants[1].name"), "{e}");
+    }
 }
