@@ -300,296 +300,11 @@ impl Kitchen {
             ground,
         };
 
-        // Fixed furniture: counter, walls, island, sink.
-        b.fixed_box(
-            DVec3::new(0.0, 0.0, -0.03),
-            DVec3::new(0.85, 0.85, 0.03),
-            0.0,
-            Material::Counter,
-            true,
-        );
-        b.fixed_box(
-            DVec3::new(0.83, 0.0, 0.45),
-            DVec3::new(0.03, 0.85, 0.45),
-            0.0,
-            Material::Wall,
-            true,
-        );
-        b.fixed_box(
-            DVec3::new(0.0, 0.83, 0.45),
-            DVec3::new(0.85, 0.03, 0.45),
-            0.0,
-            Material::Wall,
-            true,
-        );
-        b.fixed_box(
-            DVec3::new(0.0, -0.83, 0.45),
-            DVec3::new(0.85, 0.03, 0.45),
-            0.0,
-            Material::Wall,
-            true,
-        );
-        let s = layout.island.sign();
-        let iy = s * (ISLAND_ABS_Y.0 + ISLAND_ABS_Y.1) / 2.0;
-        let ix = (ISLAND_X.0 + ISLAND_X.1) / 2.0;
-        b.fixed_box(
-            DVec3::new(ix, iy, ISLAND_TOP / 2.0),
-            DVec3::new(
-                (ISLAND_X.1 - ISLAND_X.0) / 2.0,
-                (ISLAND_ABS_Y.1 - ISLAND_ABS_Y.0) / 2.0,
-                ISLAND_TOP / 2.0,
-            ),
-            0.0,
-            Material::Island,
-            true,
-        );
-        let ks = layout.sink.sign();
-        b.fixed_box(
-            DVec3::new(0.35, ks * 0.69, 0.002),
-            DVec3::new(0.3, 0.09, 0.003),
-            0.0,
-            Material::Sink,
-            false,
-        );
-
-        // Articulated objects. Order: knob1..4, light, slide door, left door, right door, microwave door.
+        build_furniture(&mut b, &layout);
         let mut objects = Vec::with_capacity(JOINT_OBJECTS);
-        for k in 0..4 {
-            let p = knob_center(&layout, k);
-            let u0 = DVec3::new(0.0, s, 0.0);
-            objects.push(add_revolute(
-                &mut b,
-                p,
-                DVec3::Z,
-                JOINT_LIMITS[k],
-                0.05,
-                |b, body, bp| {
-                    b.part(
-                        body,
-                        bp,
-                        Shape::Cylinder {
-                            radius: 0.02,
-                            half_height: 0.015,
-                        },
-                        p + DVec3::Z * 0.015,
-                        y_to(DVec3::Z),
-                        Material::Knob,
-                        groups(G_OBJ),
-                        3000.0,
-                        0.6,
-                    );
-                    b.part(
-                        body,
-                        bp,
-                        boxs(0.03, 0.007, 0.015),
-                        p + u0 * 0.035 + DVec3::Z * 0.015,
-                        DQuat::from_rotation_z(u0.y.atan2(u0.x)),
-                        Material::Knob,
-                        groups(G_OBJ),
-                        3000.0,
-                        0.6,
-                    );
-                    DVec3::new(0.0, 0.0, 0.0) // filled below
-                },
-            ));
-            let o = objects.last_mut().unwrap();
-            o.handle_local = o.rot0.conjugate() * (p + u0 * 0.05 + DVec3::Z * 0.015 - o.pos0);
-        }
-        {
-            let p = light_pivot(&layout);
-            objects.push(add_revolute(
-                &mut b,
-                p,
-                DVec3::Y,
-                JOINT_LIMITS[4],
-                0.05,
-                |b, body, bp| {
-                    b.part(
-                        body,
-                        bp,
-                        boxs(0.008, 0.012, 0.035),
-                        p + DVec3::Z * 0.04,
-                        DQuat::IDENTITY,
-                        Material::LightSwitch,
-                        groups(G_OBJ),
-                        3000.0,
-                        0.6,
-                    );
-                    DVec3::ZERO
-                },
-            ));
-            let o = objects.last_mut().unwrap();
-            o.handle_local = o.rot0.conjugate() * (p + DVec3::Z * 0.065 - o.pos0);
-            b.fixed_box(
-                p - DVec3::Z * 0.004,
-                DVec3::new(0.03, 0.03, 0.006),
-                0.0,
-                Material::LightSwitch,
-                false,
-            );
-        }
-        // Wall-mounted objects.
-        let mounted = [
-            Mounted::SlideCabinet,
-            Mounted::HingeCabinet,
-            Mounted::Microwave,
-        ];
-        for m in mounted {
-            let slot = layout.slot_of(m);
-            let mt = slot.mount();
-            let (w, d, h) = m.size();
-            let mat = match m {
-                Mounted::Microwave => Material::Microwave(layout.microwave_variant),
-                _ => Material::Cabinet,
-            };
-            b.fixed_box(
-                mt.point(0.0, d / 2.0, 0.0),
-                DVec3::new(w / 2.0, d / 2.0, h / 2.0),
-                mt.yaw(),
-                mat,
-                true,
-            );
-        }
-        {
-            let slot = layout.slide_cabinet;
-            let mt = slot.mount();
-            let (_, d, _) = Mounted::SlideCabinet.size();
-            let dir = mt.t * slide_direction(slot);
-            let c = mt.point(0.0, d + 0.008, 0.0) - dir * 0.085;
-            let bar = c + mt.n * 0.045;
-            objects.push(add_prismatic(
-                &mut b,
-                c,
-                dir,
-                JOINT_LIMITS[5],
-                2.0,
-                |b, body, bp| {
-                    b.part(
-                        body,
-                        bp,
-                        boxs(0.085, 0.006, 0.09),
-                        c,
-                        DQuat::from_rotation_z(mt.yaw()),
-                        Material::CabinetDoor,
-                        groups(G_OBJ),
-                        2000.0,
-                        0.6,
-                    );
-                    add_bar(b, body, bp, bar, mt.n, DVec3::Z, 0.05, Material::Handle);
-                    DVec3::ZERO
-                },
-            ));
-            let o = objects.last_mut().unwrap();
-            o.handle_local = o.rot0.conjugate() * (bar - o.pos0);
-        }
-        for (side, idx) in [(-1.0, 6usize), (1.0, 7usize)] {
-            let mt = layout.hinge_cabinet.mount();
-            let (_, d, _) = Mounted::HingeCabinet.size();
-            let pivot = mt.point(side * 0.17, d + 0.008, 0.0);
-            let center = mt.point(side * 0.0875, d + 0.008, 0.0);
-            let bar = mt.point(side * 0.06, d + 0.054, 0.0);
-            objects.push(add_revolute(
-                &mut b,
-                pivot,
-                DVec3::Z,
-                JOINT_LIMITS[idx],
-                1.0,
-                |b, body, bp| {
-                    b.part(
-                        body,
-                        bp,
-                        boxs(0.0825, 0.006, 0.09),
-                        center,
-                        DQuat::from_rotation_z(mt.yaw()),
-                        Material::CabinetDoor,
-                        groups(G_OBJ),
-                        2000.0,
-                        0.6,
-                    );
-                    add_bar(b, body, bp, bar, mt.n, mt.t, 0.04, Material::Handle);
-                    DVec3::ZERO
-                },
-            ));
-            let o = objects.last_mut().unwrap();
-            o.handle_local = o.rot0.conjugate() * (bar - o.pos0);
-        }
-        {
-            let mt = layout.microwave.mount();
-            let (_, d, _) = Mounted::Microwave.size();
-            let pivot = mt.point(-0.15, d + 0.008, 0.0);
-            let center = mt.point(0.0, d + 0.008, 0.0);
-            let bar = mt.point(0.09, d + 0.054, 0.0);
-            let v = layout.microwave_variant;
-            objects.push(add_revolute(
-                &mut b,
-                pivot,
-                DVec3::Z,
-                JOINT_LIMITS[8],
-                0.6,
-                |b, body, bp| {
-                    b.part(
-                        body,
-                        bp,
-                        boxs(0.15, 0.006, 0.095),
-                        center,
-                        DQuat::from_rotation_z(mt.yaw()),
-                        Material::MicrowaveDoor(v),
-                        groups(G_OBJ),
-                        800.0,
-                        0.6,
-                    );
-                    add_bar(b, body, bp, bar, mt.n, mt.t, 0.04, Material::Handle);
-                    DVec3::ZERO
-                },
-            ));
-            let o = objects.last_mut().unwrap();
-            o.handle_local = o.rot0.conjugate() * (bar - o.pos0);
-        }
-
-        // Kettle (free body).
-        let kettle_pos0 = DVec3::new(layout.kettle_xy.0, layout.kettle_xy.1, 0.0705);
-        let kettle = b
-            .state
-            .bodies
-            .insert(RigidBodyBuilder::dynamic().pose(pose(kettle_pos0, DQuat::IDENTITY)));
-        let kp = (kettle_pos0, DQuat::IDENTITY);
-        let kv = layout.kettle_variant;
-        b.part(
-            kettle,
-            kp,
-            Shape::Cylinder {
-                radius: KETTLE_RADIUS as f32,
-                half_height: 0.07,
-            },
-            kettle_pos0,
-            y_to(DVec3::Z),
-            Material::Kettle(kv),
-            groups(G_KETTLE),
-            550.0,
-            0.8,
-        );
-        b.part(
-            kettle,
-            kp,
-            boxs(0.05, 0.012, 0.012),
-            kettle_pos0 + DVec3::Z * 0.12,
-            DQuat::IDENTITY,
-            Material::Kettle(kv),
-            groups(G_KETTLE),
-            100.0,
-            0.8,
-        );
-        b.part(
-            kettle,
-            kp,
-            boxs(0.04, 0.012, 0.012),
-            kettle_pos0 + DVec3::new(0.09, 0.0, 0.02),
-            DQuat::from_rotation_y(0.6),
-            Material::Kettle(kv),
-            visual_only(),
-            0.0,
-            0.8,
-        );
+        build_island_objects(&mut b, &layout, &mut objects);
+        build_mounted_objects(&mut b, &layout, &mut objects);
+        let (kettle, kettle_pos0) = build_kettle(&mut b, &layout);
 
         // The arm.
         let (arm_links, link_ids) = build_arm(&mut b);
@@ -1271,6 +986,308 @@ fn build_arm(b: &mut Builder) -> ([RigidBodyHandle; ROBOT_DOF], [usize; ROBOT_DO
     mb.forward_kinematics(&b.state.bodies, false);
     mb.update_rigid_bodies(&mut b.state.bodies, true);
     (handles, link_ids)
+}
+
+/// The fixed furniture: counter, walls, the island (on the layout's side) and the sink.
+fn build_furniture(b: &mut Builder, layout: &Layout) {
+    b.fixed_box(
+        DVec3::new(0.0, 0.0, -0.03),
+        DVec3::new(0.85, 0.85, 0.03),
+        0.0,
+        Material::Counter,
+        true,
+    );
+    b.fixed_box(
+        DVec3::new(0.83, 0.0, 0.45),
+        DVec3::new(0.03, 0.85, 0.45),
+        0.0,
+        Material::Wall,
+        true,
+    );
+    b.fixed_box(
+        DVec3::new(0.0, 0.83, 0.45),
+        DVec3::new(0.85, 0.03, 0.45),
+        0.0,
+        Material::Wall,
+        true,
+    );
+    b.fixed_box(
+        DVec3::new(0.0, -0.83, 0.45),
+        DVec3::new(0.85, 0.03, 0.45),
+        0.0,
+        Material::Wall,
+        true,
+    );
+    let s = layout.island.sign();
+    let iy = s * (ISLAND_ABS_Y.0 + ISLAND_ABS_Y.1) / 2.0;
+    let ix = (ISLAND_X.0 + ISLAND_X.1) / 2.0;
+    b.fixed_box(
+        DVec3::new(ix, iy, ISLAND_TOP / 2.0),
+        DVec3::new(
+            (ISLAND_X.1 - ISLAND_X.0) / 2.0,
+            (ISLAND_ABS_Y.1 - ISLAND_ABS_Y.0) / 2.0,
+            ISLAND_TOP / 2.0,
+        ),
+        0.0,
+        Material::Island,
+        true,
+    );
+    let ks = layout.sink.sign();
+    b.fixed_box(
+        DVec3::new(0.35, ks * 0.69, 0.002),
+        DVec3::new(0.3, 0.09, 0.003),
+        0.0,
+        Material::Sink,
+        false,
+    );
+}
+
+/// The island's articulated objects, knobs 1-4 and the light switch, in that order.
+fn build_island_objects(b: &mut Builder, layout: &Layout, objects: &mut Vec<ObjectJoint>) {
+    let s = layout.island.sign();
+    for k in 0..4 {
+        let p = knob_center(&layout, k);
+        let u0 = DVec3::new(0.0, s, 0.0);
+        objects.push(add_revolute(
+            b,
+            p,
+            DVec3::Z,
+            JOINT_LIMITS[k],
+            0.05,
+            |b, body, bp| {
+                b.part(
+                    body,
+                    bp,
+                    Shape::Cylinder {
+                        radius: 0.02,
+                        half_height: 0.015,
+                    },
+                    p + DVec3::Z * 0.015,
+                    y_to(DVec3::Z),
+                    Material::Knob,
+                    groups(G_OBJ),
+                    3000.0,
+                    0.6,
+                );
+                b.part(
+                    body,
+                    bp,
+                    boxs(0.03, 0.007, 0.015),
+                    p + u0 * 0.035 + DVec3::Z * 0.015,
+                    DQuat::from_rotation_z(u0.y.atan2(u0.x)),
+                    Material::Knob,
+                    groups(G_OBJ),
+                    3000.0,
+                    0.6,
+                );
+                DVec3::new(0.0, 0.0, 0.0) // filled below
+            },
+        ));
+        let o = objects.last_mut().unwrap();
+        o.handle_local = o.rot0.conjugate() * (p + u0 * 0.05 + DVec3::Z * 0.015 - o.pos0);
+    }
+    {
+        let p = light_pivot(&layout);
+        objects.push(add_revolute(
+            b,
+            p,
+            DVec3::Y,
+            JOINT_LIMITS[4],
+            0.05,
+            |b, body, bp| {
+                b.part(
+                    body,
+                    bp,
+                    boxs(0.008, 0.012, 0.035),
+                    p + DVec3::Z * 0.04,
+                    DQuat::IDENTITY,
+                    Material::LightSwitch,
+                    groups(G_OBJ),
+                    3000.0,
+                    0.6,
+                );
+                DVec3::ZERO
+            },
+        ));
+        let o = objects.last_mut().unwrap();
+        o.handle_local = o.rot0.conjugate() * (p + DVec3::Z * 0.065 - o.pos0);
+        b.fixed_box(
+            p - DVec3::Z * 0.004,
+            DVec3::new(0.03, 0.03, 0.006),
+            0.0,
+            Material::LightSwitch,
+            false,
+        );
+    }
+}
+
+/// The wall-mounted objects in the layout's slots: the slide door, the left and right doors, the microwave door.
+fn build_mounted_objects(b: &mut Builder, layout: &Layout, objects: &mut Vec<ObjectJoint>) {
+    let mounted = [
+        Mounted::SlideCabinet,
+        Mounted::HingeCabinet,
+        Mounted::Microwave,
+    ];
+    for m in mounted {
+        let slot = layout.slot_of(m);
+        let mt = slot.mount();
+        let (w, d, h) = m.size();
+        let mat = match m {
+            Mounted::Microwave => Material::Microwave(layout.microwave_variant),
+            _ => Material::Cabinet,
+        };
+        b.fixed_box(
+            mt.point(0.0, d / 2.0, 0.0),
+            DVec3::new(w / 2.0, d / 2.0, h / 2.0),
+            mt.yaw(),
+            mat,
+            true,
+        );
+    }
+    {
+        let slot = layout.slide_cabinet;
+        let mt = slot.mount();
+        let (_, d, _) = Mounted::SlideCabinet.size();
+        let dir = mt.t * slide_direction(slot);
+        let c = mt.point(0.0, d + 0.008, 0.0) - dir * 0.085;
+        let bar = c + mt.n * 0.045;
+        objects.push(add_prismatic(
+            b,
+            c,
+            dir,
+            JOINT_LIMITS[5],
+            2.0,
+            |b, body, bp| {
+                b.part(
+                    body,
+                    bp,
+                    boxs(0.085, 0.006, 0.09),
+                    c,
+                    DQuat::from_rotation_z(mt.yaw()),
+                    Material::CabinetDoor,
+                    groups(G_OBJ),
+                    2000.0,
+                    0.6,
+                );
+                add_bar(b, body, bp, bar, mt.n, DVec3::Z, 0.05, Material::Handle);
+                DVec3::ZERO
+            },
+        ));
+        let o = objects.last_mut().unwrap();
+        o.handle_local = o.rot0.conjugate() * (bar - o.pos0);
+    }
+    for (side, idx) in [(-1.0, 6usize), (1.0, 7usize)] {
+        let mt = layout.hinge_cabinet.mount();
+        let (_, d, _) = Mounted::HingeCabinet.size();
+        let pivot = mt.point(side * 0.17, d + 0.008, 0.0);
+        let center = mt.point(side * 0.0875, d + 0.008, 0.0);
+        let bar = mt.point(side * 0.06, d + 0.054, 0.0);
+        objects.push(add_revolute(
+            b,
+            pivot,
+            DVec3::Z,
+            JOINT_LIMITS[idx],
+            1.0,
+            |b, body, bp| {
+                b.part(
+                    body,
+                    bp,
+                    boxs(0.0825, 0.006, 0.09),
+                    center,
+                    DQuat::from_rotation_z(mt.yaw()),
+                    Material::CabinetDoor,
+                    groups(G_OBJ),
+                    2000.0,
+                    0.6,
+                );
+                add_bar(b, body, bp, bar, mt.n, mt.t, 0.04, Material::Handle);
+                DVec3::ZERO
+            },
+        ));
+        let o = objects.last_mut().unwrap();
+        o.handle_local = o.rot0.conjugate() * (bar - o.pos0);
+    }
+    {
+        let mt = layout.microwave.mount();
+        let (_, d, _) = Mounted::Microwave.size();
+        let pivot = mt.point(-0.15, d + 0.008, 0.0);
+        let center = mt.point(0.0, d + 0.008, 0.0);
+        let bar = mt.point(0.09, d + 0.054, 0.0);
+        let v = layout.microwave_variant;
+        objects.push(add_revolute(
+            b,
+            pivot,
+            DVec3::Z,
+            JOINT_LIMITS[8],
+            0.6,
+            |b, body, bp| {
+                b.part(
+                    body,
+                    bp,
+                    boxs(0.15, 0.006, 0.095),
+                    center,
+                    DQuat::from_rotation_z(mt.yaw()),
+                    Material::MicrowaveDoor(v),
+                    groups(G_OBJ),
+                    800.0,
+                    0.6,
+                );
+                add_bar(b, body, bp, bar, mt.n, mt.t, 0.04, Material::Handle);
+                DVec3::ZERO
+            },
+        ));
+        let o = objects.last_mut().unwrap();
+        o.handle_local = o.rot0.conjugate() * (bar - o.pos0);
+    }
+}
+
+/// The kettle, a free body at the layout's spot: its body and its starting position.
+fn build_kettle(b: &mut Builder, layout: &Layout) -> (RigidBodyHandle, DVec3) {
+    let kettle_pos0 = DVec3::new(layout.kettle_xy.0, layout.kettle_xy.1, 0.0705);
+    let kettle = b
+        .state
+        .bodies
+        .insert(RigidBodyBuilder::dynamic().pose(pose(kettle_pos0, DQuat::IDENTITY)));
+    let kp = (kettle_pos0, DQuat::IDENTITY);
+    let kv = layout.kettle_variant;
+    b.part(
+        kettle,
+        kp,
+        Shape::Cylinder {
+            radius: KETTLE_RADIUS as f32,
+            half_height: 0.07,
+        },
+        kettle_pos0,
+        y_to(DVec3::Z),
+        Material::Kettle(kv),
+        groups(G_KETTLE),
+        550.0,
+        0.8,
+    );
+    b.part(
+        kettle,
+        kp,
+        boxs(0.05, 0.012, 0.012),
+        kettle_pos0 + DVec3::Z * 0.12,
+        DQuat::IDENTITY,
+        Material::Kettle(kv),
+        groups(G_KETTLE),
+        100.0,
+        0.8,
+    );
+    b.part(
+        kettle,
+        kp,
+        boxs(0.04, 0.012, 0.012),
+        kettle_pos0 + DVec3::new(0.09, 0.0, 0.02),
+        DQuat::from_rotation_y(0.6),
+        Material::Kettle(kv),
+        visual_only(),
+        0.0,
+        0.8,
+    );
+
+    (kettle, kettle_pos0)
 }
 
 #[cfg(test)]
