@@ -14,6 +14,10 @@ use std::collections::HashMap;
 /// entry of the Gram matrix is about that number).
 const ALPHAS: [f64; 5] = [1e-4, 1e-3, 1e-2, 1e-1, 1.0];
 
+/// The smallest share of a target's variance on the scored rows that must lie within episodes for it to get a
+/// within-episode score.
+const WITHIN_MIN_SHARE: f64 = 0.01;
+
 /// The rows a probe reads: `x` is `rows x dim` features, `y` is `rows x targets`, `episode[r]` names row `r`'s
 /// episode and `test[r]` says whether it is scored (whole episodes are on one side).
 pub struct ProbeRows<'a> {
@@ -64,7 +68,22 @@ pub fn ridge_probe(r: &ProbeRows) -> Result<ProbeScore, ModelError> {
         demean(&x, r.dim, r.episode),
         demean(&y, r.targets, r.episode),
     );
-    let (within, alpha_within) = fit_and_score(&xw, &yw, r)?;
+    let (mut within, alpha_within) = fit_and_score(&xw, &yw, r)?;
+    // a target that hardly moves within the scored episodes (a joint no task there turns) has no within score:
+    // its r^2 would be the ratio of two noises
+    for (t, w) in within.iter_mut().enumerate() {
+        let var = |v: &[f64]| {
+            let col: Vec<f64> = (0..n)
+                .filter(|&i| r.test[i])
+                .map(|i| v[i * r.targets + t])
+                .collect();
+            let m = col.iter().sum::<f64>() / col.len() as f64;
+            col.iter().map(|x| (x - m).powi(2)).sum::<f64>() / col.len() as f64
+        };
+        if var(&yw) < WITHIN_MIN_SHARE * var(&y) {
+            *w = f64::NAN;
+        }
+    }
     Ok(ProbeScore {
         across,
         within,

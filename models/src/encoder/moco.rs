@@ -482,6 +482,7 @@ fn train(
     let mut xk = vec![0.0f32; b * view];
     let t0 = Instant::now();
     let mut epoch_losses = Vec::with_capacity(cfg.epochs);
+    let mut first_full: Option<usize> = None;
     let mut step = 0usize;
     let mut since = (0.0f64, 0usize);
     for epoch in 0..cfg.epochs {
@@ -636,7 +637,12 @@ fn train(
             }
         }
         epoch_losses.push(esum / per_epoch as f64);
-        if cfg.flattened(&epoch_losses) {
+        // the loss rises while the queue's random initial keys give way to real ones: flatness is judged only on
+        // the epochs that began with a queue of real keys
+        if first_full.is_none() && step * b >= k {
+            first_full = Some(epoch_losses.len());
+        }
+        if first_full.is_some_and(|f| cfg.flattened(&epoch_losses[f..])) {
             break;
         }
     }
