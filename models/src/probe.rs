@@ -121,8 +121,9 @@ fn fit_and_score(x: &[f64], y: &[f64], r: &ProbeRows) -> Result<(Vec<f64>, Vec<f
     let mut alpha = vec![ALPHAS[2]; r.targets];
     if choose.len() >= 2 && learn.len() >= 2 {
         let mut best = vec![f64::NEG_INFINITY; r.targets];
+        let normal = Ridge::normal_equations(x, y, r.dim, r.targets, &learn);
         for a in ALPHAS {
-            let scores = Ridge::fit(x, y, r.dim, r.targets, &learn, a)?.r2(x, y, &choose);
+            let scores = normal.solve(a)?.r2(x, y, &choose);
             for t in 0..r.targets {
                 if scores[t] > best[t] {
                     (best[t], alpha[t]) = (scores[t], a);
@@ -131,11 +132,12 @@ fn fit_and_score(x: &[f64], y: &[f64], r: &ProbeRows) -> Result<(Vec<f64>, Vec<f
         }
     }
     let mut r2 = vec![f64::NAN; r.targets];
+    let normal = Ridge::normal_equations(x, y, r.dim, r.targets, &fit);
     for a in ALPHAS {
         if !alpha.contains(&a) {
             continue;
         }
-        let scores = Ridge::fit(x, y, r.dim, r.targets, &fit, a)?.r2(x, y, &test);
+        let scores = normal.solve(a)?.r2(x, y, &test);
         for t in (0..r.targets).filter(|&t| alpha[t] == a) {
             r2[t] = scores[t];
         }
@@ -168,14 +170,14 @@ struct Ridge {
 }
 
 impl Ridge {
-    fn fit(
+    /// The standardised normal equations of `rows`, once: every penalty tried on them changes only the diagonal.
+    fn normal_equations(
         x: &[f64],
         y: &[f64],
         dim: usize,
         targets: usize,
         rows: &[usize],
-        alpha: f64,
-    ) -> Result<Ridge, ModelError> {
+    ) -> Normal {
         let n = rows.len() as f64;
         let mut x_mean = vec![0.0; dim];
         let mut y_mean = vec![0.0; targets];
@@ -227,17 +229,20 @@ impl Ridge {
             for k in 0..j {
                 g[j * dim + k] = g[k * dim + j];
             }
-            g[j * dim + j] += alpha * n;
         }
-        let w = cholesky_solve(&mut g, dim, &b, targets)?;
-        Ok(Ridge {
-            dim,
-            targets,
-            x_mean,
-            x_scale,
-            y_mean,
-            w,
-        })
+        Normal {
+            n,
+            g,
+            b,
+            ridge: Ridge {
+                dim,
+                targets,
+                x_mean,
+                x_scale,
+                y_mean,
+                w: Vec::new(),
+            },
+        }
     }
 
     /// r^2 per target over `rows` (NaN where the target does not vary there).
@@ -273,6 +278,33 @@ impl Ridge {
                 }
             })
             .collect()
+    }
+}
+
+/// A row set's standardised Gram matrix `G` and `B = Z^T (y - mean)`, with the standardisation they were made with.
+struct Normal {
+    n: f64,
+    g: Vec<f64>,
+    b: Vec<f64>,
+    ridge: Ridge,
+}
+
+impl Normal {
+    /// The ridge regression with penalty `alpha` (a multiple of the rows).
+    fn solve(&self, alpha: f64) -> Result<Ridge, ModelError> {
+        let d = self.ridge.dim;
+        let mut g = self.g.clone();
+        for j in 0..d {
+            g[j * d + j] += alpha * self.n;
+        }
+        let w = cholesky_solve(&mut g, d, &self.b, self.ridge.targets)?;
+        Ok(Ridge {
+            w,
+            x_mean: self.ridge.x_mean.clone(),
+            x_scale: self.ridge.x_scale.clone(),
+            y_mean: self.ridge.y_mean.clone(),
+            ..self.ridge
+        })
     }
 }
 

@@ -22,24 +22,8 @@ use rapier3d::prelude::*;
 pub const OBJECT_DOF: usize = 15;
 /// Number of articulated (1-DoF) object joints.
 pub const JOINT_OBJECTS: usize = 9;
-/// Object DoF names, in observation order.
-pub const OBJECT_DOF_NAMES: [&str; OBJECT_DOF] = [
-    "knob1",
-    "knob2",
-    "knob3",
-    "knob4",
-    "light",
-    "slide_door",
-    "left_door",
-    "right_door",
-    "microwave_door",
-    "kettle_x",
-    "kettle_y",
-    "kettle_z",
-    "kettle_rx",
-    "kettle_ry",
-    "kettle_rz",
-];
+/// Object DoF names, in observation order (the vocabulary's catalogue).
+pub use cacti_core::catalog::OBJECT_DOF_NAMES;
 /// Limits of the nine object joints (rad or m).
 pub const JOINT_LIMITS: [(f64, f64); JOINT_OBJECTS] = [
     (-1.57, 0.0),

@@ -7,14 +7,11 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-/// Control steps per episode.
-pub const HORIZON: usize = 50;
 /// Solved-rule tolerance as a fraction of each DoF's range.
 pub const SOLVED_FRACTION: f64 = 0.15;
-/// An episode succeeds with more than this many solved steps.
-pub const SUCCESS_MIN_SOLVED_STEPS: usize = 5;
-/// Context vector length: goal (15) + pose (3 + 4) of hinge cabinet, microwave, kettle, slide cabinet.
-pub const CONTEXT_DIM: usize = 43;
+/// Control steps per episode, the success rule's count of solved steps, and the context vector's length (goal (15)
+/// + pose (3 + 4) of hinge cabinet, microwave, kettle, slide cabinet): the vocabulary's catalogue.
+pub use cacti_core::catalog::{CONTEXT_DIM, HORIZON, SUCCESS_MIN_SOLVED_STEPS};
 
 /// One of the 18 tasks. Knob indices are 0..4 for knob1..knob4.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -4,7 +4,7 @@
 //! A job id is a hash of (kind, canonical parameters, ids of the jobs it depends on), so the same work planned twice,
 //! by the same campaign or by a larger one that shares it, is the same job and is never redone.
 
-use cacti_core::params::{Job, JobKind, JobParams};
+use cacti_core::params::{Job, JobParams};
 use sha2::{Digest, Sha256};
 
 /// Upper bound on the jobs one campaign may plan (protects the coordinator's memory).
@@ -140,17 +140,5 @@ impl PlanCtx {
     /// A planned job's parameters, if they are of type `P`.
     pub fn params<P: JobParams>(&self, ix: u32) -> Option<&P> {
         self.typed.get(ix as usize).and_then(P::of)
-    }
-
-    /// A planned job's kind.
-    pub fn kind(&self, ix: u32) -> JobKind {
-        self.typed[ix as usize].kind()
-    }
-
-    /// Indices of the jobs of one stage (by index), in planning order.
-    pub fn jobs_of_stage(&self, stage: u16) -> Vec<u32> {
-        (0..self.jobs.len() as u32)
-            .filter(|&i| self.jobs[i as usize].stage == stage)
-            .collect()
     }
 }

@@ -10,9 +10,7 @@ use cacti_core::catalog::OBJECT_DOF_NAMES;
 use cacti_core::formats::{self, Tensors};
 use cacti_core::params::ProbeParams;
 use cacti_models::probe::{ProbeRows, ridge_probe, scored};
-
-/// Offset of the object DoFs in the simulator state (after 9 joint positions and 9 velocities).
-const OBJECT_DOFS_AT: usize = 18;
+use cacti_sim::OBJECT_STATE;
 
 /// One shard's embeddings and object DoFs, every camera's embedding concatenated per step.
 struct ShardRows {
@@ -33,10 +31,9 @@ fn shard_rows(file: &[u8]) -> Result<ShardRows, JobError> {
             "embedding shard tensor `embeddings` has shape {eshape:?}, expected [steps, cameras, dim]"
         )));
     };
-    let dofs = OBJECT_DOF_NAMES.len();
     if sshape.len() != 2
         || sshape[0] != steps
-        || sshape[1] < OBJECT_DOFS_AT + dofs
+        || sshape[1] < OBJECT_STATE.end
         || episode.len() != steps
     {
         return Err(JobError::Fatal(format!(
@@ -46,7 +43,7 @@ fn shard_rows(file: &[u8]) -> Result<ShardRows, JobError> {
     }
     let obs = sshape[1];
     let y = (0..steps)
-        .flat_map(|s| states[s * obs + OBJECT_DOFS_AT..s * obs + OBJECT_DOFS_AT + dofs].to_vec())
+        .flat_map(|s| states[s * obs + OBJECT_STATE.start..s * obs + OBJECT_STATE.end].to_vec())
         .collect();
     Ok(ShardRows {
         dim: cams * dim,
