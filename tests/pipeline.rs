@@ -426,6 +426,74 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         err.contains("key `observation.joints` is not a feature of the dataset"),
         "{err}"
     );
+
+    // the real-robot path on the good import: every other episode of each task held out, two frozen encoders (random
+    // weights, and MoCo on the bundled photographs), one policy each and the blind control the planner adds, each
+    // scored offline on the held-out episodes, in the report
+    let text = format!(
+        "[campaign]\nname = \"recorded-policy\"\n[retry]\nmax_attempts = 1\n[collect]\ndemonstrations = \"{}\"\n\
+         held_out_every = 2\n[collect.keys]\ncameras = {{ left = \"observation.images.cam_high\", right = \
+         \"observation.images.cam_low\" }}\nstate = \"observation.state\"\naction = \"action\"\n\
+         [compress]\n[[compress.encoders]]\nname = \"random\"\narch = \"small\"\nweights = \"random\"\n\
+         [[compress.encoders]]\nname = \"photos\"\narch = \"small\"\nweights = \"photos\"\nresolution = 32\n\
+         frames = 256\n[compress.encoders.moco]\nepochs = 1\nbatch = 64\n\
+         [train]\n[train.bc]\nhidden = [32]\nepochs = 3\n\
+         [[train.variants]]\nname = \"cams\"\nencoder = \"random\"\n\
+         [[train.variants]]\nname = \"photos\"\nencoder = \"photos\"\n",
+        good.display()
+    );
+    let cid = submit_text(port, dir.path(), "recorded-policy.toml", &text);
+    let v = wait_until(port, &cid, Duration::from_secs(600), |v| {
+        v["campaigns"][0]["state"] != "running"
+    });
+    let out = cli(port, &["jobs", "--campaign", &cid, "--json"], &[]);
+    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let errors: Vec<&str> = jobs["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|j| j["error"].as_str())
+        .filter(|e| !e.is_empty())
+        .collect();
+    assert_eq!(v["campaigns"][0]["state"], "succeeded", "{errors:?}");
+    let v = jobs;
+    let kinds: Vec<&str> = v["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|j| j["kind"].as_str())
+        .collect();
+    for (kind, n) in [
+        ("import_demos", 1),
+        ("train_encoder", 1),
+        ("embed_demos", 2),
+        ("train_bc", 3),
+        ("eval_offline", 3),
+    ] {
+        assert_eq!(
+            kinds.iter().filter(|k| **k == kind).count(),
+            n,
+            "{kind}: {kinds:?}"
+        );
+    }
+    let rep = dir.path().join("report-recorded");
+    let out = cli(port, &["report", &cid, "--out", rep.to_str().unwrap()], &[]);
+    assert!(out.status.success(), "report: {}", stderr(&out));
+    let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
+    for says in [
+        "## Offline evaluation (recorded demonstrations)",
+        "| cams | 2 cameras through frozen encoder `random`",
+        "| photos | 2 cameras through frozen encoder `photos`",
+        "| blind-control | blind control",
+        "Per task:",
+    ] {
+        assert!(md.contains(says), "{says}: {md}");
+    }
+    assert!(!md.contains("no evaluation results yet"), "{md}");
+    assert!(
+        !md.contains("## Success (the shape"),
+        "no rollouts, no success table: {md}"
+    );
 }
 
 /// A worker started without `XDG_RUNTIME_DIR` (as systemd, Slurm and containers start it) renders without the

@@ -12,8 +12,16 @@ use super::stage;
 pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
     let f = &spec.file;
     let mut ctx = PlanCtx::new(f.retry.max_attempts);
-    plan_stages(f, &mut ctx);
-    stage::exec::plan(f, &spec.files, &mut ctx);
+    let planned = if stage::recorded::applies(f) {
+        if let Some(c) = &f.collect {
+            stage::collect::plan(c, f, &mut ctx);
+        }
+        stage::recorded::plan(f, &spec.files, &mut ctx)
+    } else {
+        plan_stages(f, &mut ctx);
+        Vec::new()
+    };
+    stage::exec::plan(f, &spec.files, &planned, &mut ctx);
     // the working files' hashes are part of the campaign: a changed script is another campaign (a campaign without
     // files hashes as it always did)
     let file_hashes: Vec<String> = spec

@@ -131,11 +131,15 @@ fn validate_stages(f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
     if let Some(a) = &f.augment {
         stage::augment::validate(a, f)?;
     }
-    if let Some(c) = &f.compress {
-        stage::compress::validate(c, f)?;
-    }
-    if let Some(t) = &f.train {
-        stage::train::validate(t, f)?;
+    if stage::recorded::applies(f) {
+        stage::recorded::validate(f)?;
+    } else {
+        if let Some(c) = &f.compress {
+            stage::compress::validate(c, f)?;
+        }
+        if let Some(t) = &f.train {
+            stage::train::validate(t, f)?;
+        }
     }
     if let Some(e) = &f.eval {
         stage::eval::validate(e, f)?;

@@ -23,4 +23,12 @@ pub struct ImportDemosParams {
     /// A LeRobot dataset: a local directory, `file:///abs/dir` or `s3://bucket/prefix`.
     pub source: String,
     pub keys: DemoKeys,
+    /// Every this-many-th episode of each task (in the dataset's order) is held out for the offline evaluation
+    /// (`heldout-*` artifacts); 0 holds none out.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub held_out_every: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }

@@ -13,6 +13,7 @@ mod exec;
 mod expert;
 mod import;
 mod probe;
+mod recorded;
 mod render;
 
 pub use bc::{Episodes, Estimate, Filter, Input, TrainBcParams};
@@ -24,6 +25,7 @@ pub use exec::{EXIT_PERMANENT, ExecCommand, ExecParams, FileRef};
 pub use expert::TrainExpertParams;
 pub use import::{DemoKeys, ImportDemosParams};
 pub use probe::ProbeParams;
+pub use recorded::{DEMO_PREFIX, EmbedDemosParams, EvalOfflineParams, HELD_OUT_PREFIX};
 pub use render::{ExpertView, LookChange, RenderParams};
 
 use serde::Serialize;
@@ -51,13 +53,17 @@ pub enum JobKind {
     Exec,
     /// Stage 1 from recorded data: a LeRobot dataset's episodes, checked, as stage-1 artifacts.
     ImportDemos,
+    /// Stage 3 on recorded data: one job's demo files through one frozen encoder.
+    EmbedDemos,
+    /// Stage 5 on recorded data: a policy's action error on the held-out recorded episodes.
+    EvalOffline,
     /// A synthetic job for exercising and measuring the scheduler.
     Bench(BenchWork),
 }
 
 impl JobKind {
     /// Every kind a worker runs.
-    pub const ALL: [JobKind; 12] = [
+    pub const ALL: [JobKind; 14] = [
         JobKind::TrainExpert,
         JobKind::Render,
         JobKind::TrainEncoder,
@@ -67,6 +73,8 @@ impl JobKind {
         JobKind::Probe,
         JobKind::Exec,
         JobKind::ImportDemos,
+        JobKind::EmbedDemos,
+        JobKind::EvalOffline,
         JobKind::Bench(BenchWork::Noop),
         JobKind::Bench(BenchWork::Sleep),
         JobKind::Bench(BenchWork::Busy),
@@ -83,6 +91,8 @@ impl JobKind {
             JobKind::Probe => "probe",
             JobKind::Exec => "exec",
             JobKind::ImportDemos => "import_demos",
+            JobKind::EmbedDemos => "embed_demos",
+            JobKind::EvalOffline => "eval_offline",
             JobKind::Bench(BenchWork::Noop) => "bench.noop",
             JobKind::Bench(BenchWork::Sleep) => "bench.sleep",
             JobKind::Bench(BenchWork::Busy) => "bench.busy",
@@ -124,6 +134,8 @@ pub enum Job {
     Probe(ProbeParams),
     Exec(ExecParams),
     ImportDemos(ImportDemosParams),
+    EmbedDemos(EmbedDemosParams),
+    EvalOffline(EvalOfflineParams),
     Bench(BenchWork, BenchParams),
 }
 
@@ -139,6 +151,8 @@ impl Job {
             Job::Probe(_) => JobKind::Probe,
             Job::Exec(_) => JobKind::Exec,
             Job::ImportDemos(_) => JobKind::ImportDemos,
+            Job::EmbedDemos(_) => JobKind::EmbedDemos,
+            Job::EvalOffline(_) => JobKind::EvalOffline,
             Job::Bench(w, _) => JobKind::Bench(*w),
         }
     }
@@ -156,6 +170,8 @@ impl Job {
             Job::Probe(p) => canonical(p),
             Job::Exec(p) => canonical(p),
             Job::ImportDemos(p) => canonical(p),
+            Job::EmbedDemos(p) => canonical(p),
+            Job::EvalOffline(p) => canonical(p),
             Job::Bench(_, p) => canonical(p),
         }
     }
@@ -179,6 +195,8 @@ impl Job {
             JobKind::Probe => Job::Probe(read(kind, params)?),
             JobKind::Exec => Job::Exec(read(kind, params)?),
             JobKind::ImportDemos => Job::ImportDemos(read(kind, params)?),
+            JobKind::EmbedDemos => Job::EmbedDemos(read(kind, params)?),
+            JobKind::EvalOffline => Job::EvalOffline(read(kind, params)?),
             JobKind::Bench(w) => Job::Bench(w, read(kind, params)?),
         })
     }
@@ -213,6 +231,8 @@ job_params!(
     ProbeParams => Probe,
     ExecParams => Exec,
     ImportDemosParams => ImportDemos,
+    EmbedDemosParams => EmbedDemos,
+    EvalOfflineParams => EvalOffline,
 );
 
 impl JobParams for BenchParams {

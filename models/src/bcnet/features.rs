@@ -49,6 +49,14 @@ pub enum Features {
         cameras: usize,
         dim: usize,
     },
+    /// Recorded demonstrations: every camera's embedding (none for the blind control), the episode's task as a
+    /// one-hot context and the robot's own state vector as the dataset records it (`proprio_dim` values).
+    Recorded {
+        cameras: usize,
+        dim: usize,
+        proprio_dim: usize,
+        context_dim: usize,
+    },
 }
 
 /// Where the objects' goal errors (goal - DoF, 15 values) are in the simulator's observation.
@@ -72,6 +80,12 @@ impl Features {
                 context_dim,
             } => cameras * dim + context_dim + PROPRIO_DIM,
             Features::Proprio { context_dim } => context_dim + PROPRIO_DIM,
+            Features::Recorded {
+                cameras,
+                dim,
+                proprio_dim,
+                context_dim,
+            } => cameras * dim + context_dim + proprio_dim,
             Features::VisibleState { context_dim } => {
                 cacti_sim::VISIBLE_STATE_DIM + (PROPRIO_DIM - 9) + context_dim
             }
@@ -131,6 +145,33 @@ impl Features {
                 out.extend_from_slice(e);
                 out.extend_from_slice(context);
                 out.extend_from_slice(&obs[..PROPRIO_DIM]);
+            }
+            Features::Recorded {
+                cameras,
+                dim,
+                proprio_dim,
+                context_dim,
+            } => {
+                let e = if cameras * dim == 0 {
+                    &[][..]
+                } else {
+                    emb.unwrap_or(&[])
+                };
+                if e.len() != cameras * dim
+                    || context.len() != context_dim
+                    || obs.len() != proprio_dim
+                {
+                    return Err(ModelError::Train(format!(
+                        "recorded row: {} embedding values (expected {cameras} x {dim}), context {} (expected \
+                         {context_dim}), state {} (expected {proprio_dim})",
+                        e.len(),
+                        context.len(),
+                        obs.len()
+                    )));
+                }
+                out.extend_from_slice(e);
+                out.extend_from_slice(context);
+                out.extend_from_slice(obs);
             }
             Features::Proprio { context_dim } => {
                 if context.len() != context_dim || obs.len() < PROPRIO_DIM {

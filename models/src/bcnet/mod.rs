@@ -92,6 +92,38 @@ mod tests {
         }
     }
 
+    #[test]
+    fn recorded_rows_are_the_embeddings_the_task_then_the_robot_state_and_the_blind_control_has_no_camera()
+     {
+        let f = Features::Recorded {
+            cameras: 1,
+            dim: 2,
+            proprio_dim: 3,
+            context_dim: 2,
+        };
+        let mut out = Vec::new();
+        f.push_row(Some(&[9.0, 8.0]), &[1.0, 2.0, 3.0], &[0.0, 1.0], &mut out)
+            .unwrap();
+        assert_eq!(out, [9.0, 8.0, 0.0, 1.0, 1.0, 2.0, 3.0]);
+        assert_eq!(f.in_dim(), 7);
+        assert!(
+            f.push_row(Some(&[9.0]), &[1.0, 2.0, 3.0], &[0.0, 1.0], &mut out)
+                .is_err()
+        );
+        let blind = Features::Recorded {
+            cameras: 0,
+            dim: 0,
+            proprio_dim: 3,
+            context_dim: 2,
+        };
+        out.clear();
+        blind
+            .push_row(None, &[1.0, 2.0, 3.0], &[1.0, 0.0], &mut out)
+            .unwrap();
+        assert_eq!(out, [1.0, 0.0, 1.0, 2.0, 3.0]);
+        assert_eq!(Features::from_meta(&blind.to_meta()).unwrap(), blind);
+    }
+
     /// A synthetic mapping y = tanh(A x) split over shards of whole episodes.
     struct Synthetic {
         shards: usize,

@@ -7,6 +7,7 @@ use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
 use cacti_core::formats::{self, EMBED_FORMAT, Tensors};
 use cacti_core::params::{Dtype as EmbedDtype, EmbedParams};
+use cacti_models::encoder::Encoder;
 use safetensors::tensor::{Dtype, TensorView};
 use std::collections::HashMap;
 use std::time::Instant;
@@ -15,6 +16,57 @@ use std::time::Instant;
 pub const CARRIED: [&str; 7] = [
     "states", "actions", "executed", "solved", "episode", "context", "seeds",
 ];
+
+/// `frames` frames of `h x w` (RGB, u8, one after another) through the encoder, `batch` per call, checking for
+/// cancellation between calls and reporting progress over `span` of the job. Non-finite embeddings are refused.
+pub(super) fn embed_frames(
+    (name, encoder): (&str, &Encoder),
+    images: &[u8],
+    frames: usize,
+    (h, w): (usize, usize),
+    batch: usize,
+    ctx: &JobCtx,
+    span: std::ops::Range<f64>,
+) -> Result<Vec<f32>, JobError> {
+    let dim = encoder.dim();
+    let frame_bytes = h * w * 3;
+    let mut emb = vec![0f32; frames * dim];
+    let batch = batch.max(1);
+    for (i, out) in emb.chunks_mut(batch * dim).enumerate() {
+        ctx.check()?;
+        let n = out.len() / dim;
+        let f0 = i * batch;
+        encoder
+            .embed(
+                &images[f0 * frame_bytes..(f0 + n) * frame_bytes],
+                n,
+                h,
+                w,
+                out,
+            )
+            .map_err(model_err("encoder"))?;
+        let done = (f0 + n) as f64 / frames.max(1) as f64;
+        ctx.report(
+            span.start + (span.end - span.start) * done,
+            "embedding",
+            &[],
+        );
+    }
+    if emb.iter().any(|v| !v.is_finite()) {
+        return Err(JobError::Fatal(format!(
+            "encoder `{name}` produced non-finite embeddings"
+        )));
+    }
+    Ok(emb)
+}
+
+/// Embeddings as stored: their safetensors dtype and bytes.
+pub(super) fn stored(emb: &[f32], dtype: EmbedDtype) -> (Dtype, Vec<u8>) {
+    match dtype {
+        EmbedDtype::F16 => (Dtype::F16, formats::f16_bytes(emb)),
+        EmbedDtype::F32 => (Dtype::F32, formats::f32_bytes(emb)),
+    }
+}
 
 pub fn run(p: &EmbedParams, input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     let pool = JobPool::new(input_, "embed")?;
@@ -28,45 +80,22 @@ pub fn run(p: &EmbedParams, input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput
             "shard tensor `images` has shape {shape:?}, expected [steps, cameras, height, width, 3]"
         )));
     };
-    let dim = encoder.dim();
     let frames = steps * cams;
-    let frame_bytes = h * w * 3;
-    let mut emb = vec![0f32; frames * dim];
-    let batch = p.batch.max(1);
     let started = Instant::now();
-    pool.install(|| -> Result<(), JobError> {
-        for (i, out) in emb.chunks_mut(batch * dim).enumerate() {
-            ctx.check()?;
-            let n = out.len() / dim;
-            let f0 = i * batch;
-            encoder
-                .embed(
-                    &images[f0 * frame_bytes..(f0 + n) * frame_bytes],
-                    n,
-                    h,
-                    w,
-                    out,
-                )
-                .map_err(model_err("encoder"))?;
-            ctx.report((f0 + n) as f64 / frames.max(1) as f64, "embedding", &[]);
-        }
-        Ok(())
+    let emb = pool.install(|| {
+        embed_frames(
+            (&p.encoder.name, &encoder),
+            images,
+            frames,
+            (h, w),
+            p.batch,
+            ctx,
+            0.0..1.0,
+        )
     })?;
     let seconds = started.elapsed().as_secs_f64();
-    if emb.iter().any(|v| !v.is_finite()) {
-        return Err(JobError::Fatal(format!(
-            "encoder `{}` produced non-finite embeddings",
-            p.encoder.name
-        )));
-    }
-    let emb_bytes = match p.dtype {
-        EmbedDtype::F16 => formats::f16_bytes(&emb),
-        EmbedDtype::F32 => formats::f32_bytes(&emb),
-    };
-    let emb_dtype = match p.dtype {
-        EmbedDtype::F16 => Dtype::F16,
-        EmbedDtype::F32 => Dtype::F32,
-    };
+    let dim = encoder.dim();
+    let (emb_dtype, emb_bytes) = stored(&emb, p.dtype);
     let ferr = |e: safetensors::SafeTensorError| JobError::Fatal(format!("embedding shard: {e}"));
     let mut views = vec![(
         "embeddings".to_string(),

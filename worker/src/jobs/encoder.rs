@@ -234,7 +234,14 @@ pub fn run(p: &TrainEncoderParams, input: &JobInput, ctx: &JobCtx) -> Result<Job
     let pool = JobPool::new(input, "moco")?.lend(input);
     let (frames, source) = match p.source {
         Source::Shards | Source::State => {
-            let files = inputs_named(input.inputs, "shard");
+            let mut files = inputs_named(input.inputs, "shard");
+            // recorded demonstrations: the training episodes and their augmented copies (never the held-out ones)
+            files.extend(
+                input
+                    .inputs
+                    .iter()
+                    .filter(|f| f.name.starts_with(cacti_core::params::DEMO_PREFIX)),
+            );
             let shards = files.len();
             let targets = (p.source == Source::State).then_some(p.moco.state_targets);
             let what = match targets {

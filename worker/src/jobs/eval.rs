@@ -61,6 +61,13 @@ pub fn run(p: &Params, input_: &JobInput, ctx: &JobCtx) -> Result<JobOutput, Job
     .map_err(model_err("policy"))?;
     let pool = JobPool::new(input_, "eval")?;
     let mut eyes = match (&features, &p.encoder) {
+        (Features::Recorded { .. }, _) => {
+            return Err(JobError::Fatal(format!(
+                "policy `{}` was trained on recorded demonstrations: it is evaluated offline (eval_offline, on the \
+                 held-out episodes), not in the simulator",
+                p.variant
+            )));
+        }
         (
             Features::State { .. }
             | Features::Proprio { .. }

@@ -4,8 +4,10 @@
 
 pub mod bench;
 pub mod embed;
+pub mod embed_demos;
 pub mod encoder;
 pub mod eval;
+pub mod eval_offline;
 pub mod exec;
 pub mod expert;
 pub mod import;
@@ -355,5 +357,7 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
         Job::Probe(p) => probe::run(p, input, ctx),
         Job::Exec(p) => exec::run(p, input, ctx),
         Job::ImportDemos(p) => import::run(p, input, ctx),
+        Job::EmbedDemos(p) => embed_demos::run(p, input, ctx),
+        Job::EvalOffline(p) => eval_offline::run(p, input, ctx),
     }
 }

@@ -45,7 +45,40 @@ fn probe(f: &InputFile, input: Input) -> Result<(Features, usize, Option<String>
             "shard shapes: actions {act:?}, states {obs:?}, context {ctx:?}"
         )));
     };
+    let recorded = t.metadata().contains_key("recorded");
     let feats = match input {
+        _ if recorded => {
+            let (cameras, dim) = match input {
+                Input::Embeddings => match t
+                    .shape("embeddings")
+                    .map_err(format_err("embedding shard"))?[..]
+                {
+                    [_, c, d] => (c, d),
+                    ref e => {
+                        return Err(JobError::Fatal(format!(
+                            "tensor `embeddings` has shape {e:?}"
+                        )));
+                    }
+                },
+                // the blind control: the shard's task and states, no camera
+                Input::Proprio => (0, 0),
+                other => {
+                    return Err(JobError::Fatal(format!(
+                        "input `{}` reads the simulator; recorded demonstrations have cameras, states and actions",
+                        serde_json::to_value(other)
+                            .ok()
+                            .and_then(|v| v.as_str().map(String::from))
+                            .unwrap_or_default()
+                    )));
+                }
+            };
+            Features::Recorded {
+                cameras,
+                dim,
+                proprio_dim: obs_dim,
+                context_dim,
+            }
+        }
         Input::State => Features::State {
             obs_dim,
             context_dim,
@@ -91,7 +124,9 @@ impl RowSource for ShardRows<'_> {
     }
     fn embedding_columns(&self) -> std::ops::Range<usize> {
         match self.features {
-            Features::Visual { cameras, dim, .. } => 0..cameras * dim,
+            Features::Visual { cameras, dim, .. } | Features::Recorded { cameras, dim, .. } => {
+                0..cameras * dim
+            }
             _ => 0..0,
         }
     }
@@ -129,7 +164,8 @@ impl RowSource for ShardRows<'_> {
             | Features::Proprio { context_dim }
             | Features::VisibleState { context_dim }
             | Features::VisibleGoals { context_dim }
-            | Features::EstimatedState { context_dim, .. } => context_dim,
+            | Features::EstimatedState { context_dim, .. }
+            | Features::Recorded { context_dim, .. } => context_dim,
         };
         let emb = match self.input {
             Input::Embeddings | Input::EstimatedState => {
@@ -200,7 +236,12 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
         Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => "shard",
         Input::Embeddings | Input::EstimatedState => "embeddings",
     };
-    let files = inputs_named(input.inputs, name);
+    let mut files = inputs_named(input.inputs, name);
+    if files.is_empty() && p.input == Input::Proprio {
+        // the blind control on recorded demonstrations reads the embedding shards for their task, states and
+        // actions (it has no episode shards)
+        files = inputs_named(input.inputs, "embeddings");
+    }
     let Some(first) = files.first() else {
         return Err(JobError::Fatal(format!(
             "train_bc `{}`: no `{name}` inputs (every shard of the variant was filtered out)",

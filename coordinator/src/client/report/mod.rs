@@ -213,6 +213,8 @@ pub struct Report {
     pub exec: Vec<stages::ExecStageRow>,
     /// Recorded demonstrations imported as stage 1.
     pub imports: Vec<stages::ImportRow>,
+    /// Policies on recorded demonstrations, evaluated offline on the held-out episodes.
+    pub offline: Vec<stages::OfflineRow>,
     pub compute: Vec<StageCompute>,
     pub compute_total: StageCompute,
     /// PNG file names written beside report.md.
@@ -474,7 +476,13 @@ pub fn build_report(input: ReportInput) -> Report {
     let (compute, compute_total) = stage_compute(&c, &jobs);
     let plot_data = plot_data(&jobs, &experts, &bc, &curves, episodes);
     let mut missing = missing_stages(&c, &jobs);
-    if table.is_empty() {
+    let offline = stages::offline_rows(&of_kind(&jobs, JobKind::EvalOffline));
+    let recorded = jobs.iter().any(|j| j.kind == JobKind::ImportDemos.name());
+    if recorded {
+        if offline.is_empty() && jobs.iter().any(|j| j.kind == JobKind::EvalOffline.name()) {
+            missing.push("no offline evaluation results yet: the offline table is empty".into());
+        }
+    } else if table.is_empty() {
         missing
             .push("no policy variants yet: the campaign has no `train_bc` or `eval` jobs".into());
     } else if evals.iter().all(|j| j.state != "succeeded") {
@@ -491,6 +499,7 @@ pub fn build_report(input: ReportInput) -> Report {
         probes: probes(&of_kind(&jobs, JobKind::Probe)),
         exec: stages::exec_rows(&of_kind(&jobs, JobKind::Exec)),
         imports: stages::import_rows(&of_kind(&jobs, JobKind::ImportDemos)),
+        offline,
         compute,
         compute_total,
         plots: Vec::new(),

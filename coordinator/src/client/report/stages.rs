@@ -27,8 +27,67 @@ pub struct ImportRow {
     pub imported: u64,
     pub frames: u64,
     pub refused: u64,
+    /// Accepted episodes held out of training, for the offline evaluation.
+    pub held_out: u64,
     /// The first refusals as the job listed them (episode, field, reason).
     pub first_refusals: Vec<String>,
+}
+
+/// One policy trained on recorded demonstrations, scored offline on the held-out episodes (`eval_offline`).
+#[derive(Clone, Debug, Serialize)]
+pub struct OfflineRow {
+    pub variant: String,
+    /// What the policy reads, in words.
+    pub method: String,
+    pub episodes: u64,
+    pub steps: u64,
+    /// Mean squared error per action value.
+    pub mse: f64,
+    /// 1 - SSE / SST, SST about each task's own mean action on the held-out steps.
+    pub r2: Option<f64>,
+    /// (task, held-out episodes, mse, r2)
+    pub per_task: Vec<(String, u64, f64, Option<f64>)>,
+}
+
+/// One row per finished offline evaluation, in variant order.
+pub fn offline_rows(jobs: &[&JobRecord]) -> Vec<OfflineRow> {
+    let mut rows: Vec<OfflineRow> = jobs
+        .iter()
+        .filter(|j| j.state == "succeeded")
+        .map(|j| {
+            let r = &j.result;
+            let encoder = r["encoder"].as_str().unwrap_or("");
+            let cameras = r["features"]["cameras"].as_u64().unwrap_or(0);
+            let method = if cameras == 0 {
+                "blind control: the task and the robot's state, no camera".to_string()
+            } else {
+                format!("{cameras} cameras through frozen encoder `{encoder}`, the task and the robot's state -> BC")
+            };
+            OfflineRow {
+                variant: r["variant"].as_str().unwrap_or("").to_string(),
+                method,
+                episodes: r["episodes"].as_u64().unwrap_or(0),
+                steps: r["steps"].as_u64().unwrap_or(0),
+                mse: r["mse"].as_f64().unwrap_or(f64::NAN),
+                r2: r["r2"].as_f64(),
+                per_task: r["per_task"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .map(|t| {
+                        (
+                            t["task"].as_str().unwrap_or("").to_string(),
+                            t["episodes"].as_u64().unwrap_or(0),
+                            t["mse"].as_f64().unwrap_or(f64::NAN),
+                            t["r2"].as_f64(),
+                        )
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    rows.sort_by(|a, b| a.variant.cmp(&b.variant));
+    rows
 }
 
 fn numbers(result: &Value) -> Vec<(String, f64)> {
@@ -93,6 +152,7 @@ pub fn import_rows(jobs: &[&JobRecord]) -> Vec<ImportRow> {
                 imported: r["imported"].as_u64().unwrap_or(0),
                 frames: r["frames"].as_u64().unwrap_or(0),
                 refused: r["refused_count"].as_u64().unwrap_or(0),
+                held_out: r["held_out"].as_u64().unwrap_or(0),
                 first_refusals: r["refused"]
                     .as_array()
                     .into_iter()

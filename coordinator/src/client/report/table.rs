@@ -181,6 +181,86 @@ fn short_pct(c: &Option<Cell>) -> String {
     }
 }
 
+fn r2_text(r2: Option<f64>) -> String {
+    r2.map_or(DASH.into(), |v| format!("{v:.3}"))
+}
+
+/// Policies on recorded demonstrations: no simulator to roll them out in, so their actions are scored against the
+/// operator's on the held-out episodes.
+fn offline_section(o: &mut String, r: &Report) {
+    let _ = writeln!(
+        o,
+        "## Offline evaluation (recorded demonstrations)
+"
+    );
+    let _ = writeln!(
+        o,
+        "**Offline**: no rollouts. Each policy's actions on the held-out recorded episodes (never trained on) against \
+         the operator's: mean squared error per action value, and r² = 1 - SSE/SST with SST about each task's own \
+         mean held-out action (0: no better than that mean; 1: exact). The blind control reads the task and the \
+         robot's state alone: the floor the cameras must beat. Not a success rate.\n"
+    );
+    let rows: Vec<Vec<String>> = r
+        .offline
+        .iter()
+        .map(|v| {
+            vec![
+                v.variant.clone(),
+                v.method.clone(),
+                v.episodes.to_string(),
+                v.steps.to_string(),
+                format!("{:.5}", v.mse),
+                r2_text(v.r2),
+            ]
+        })
+        .collect();
+    md_table(
+        o,
+        &[
+            "variant",
+            "reads",
+            "held-out episodes",
+            "steps",
+            "action mse",
+            "action r²",
+        ],
+        &rows,
+    );
+    let tasks: Vec<&str> = r.offline[0].per_task.iter().map(|t| t.0.as_str()).collect();
+    let mut head = vec!["task", "held-out episodes"];
+    let names: Vec<String> = r
+        .offline
+        .iter()
+        .map(|v| format!("{} mse / r²", v.variant))
+        .collect();
+    head.extend(names.iter().map(String::as_str));
+    let rows: Vec<Vec<String>> = tasks
+        .iter()
+        .map(|task| {
+            let mut cells = vec![task.to_string()];
+            let eps = r.offline[0]
+                .per_task
+                .iter()
+                .find(|t| t.0 == *task)
+                .map_or(0, |t| t.1);
+            cells.push(eps.to_string());
+            for v in &r.offline {
+                cells.push(match v.per_task.iter().find(|t| t.0 == *task) {
+                    Some(t) => format!("{:.5} / {}", t.2, r2_text(t.3)),
+                    None => DASH.into(),
+                });
+            }
+            cells
+        })
+        .collect();
+    let _ = writeln!(
+        o,
+        "Per task:
+"
+    );
+    md_table(o, &head, &rows);
+}
+
 /// The campaign's own stages and its imported demonstrations.
 fn stage_sections(o: &mut String, r: &Report) {
     if !r.imports.is_empty() {
@@ -197,6 +277,7 @@ fn stage_sections(o: &mut String, r: &Report) {
                 vec![
                     i.source.clone(),
                     i.imported.to_string(),
+                    i.held_out.to_string(),
                     i.frames.to_string(),
                     i.refused.to_string(),
                     if i.first_refusals.is_empty() {
@@ -209,9 +290,19 @@ fn stage_sections(o: &mut String, r: &Report) {
             .collect();
         md_table(
             o,
-            &["source", "imported", "frames", "refused", "first refusals"],
+            &[
+                "source",
+                "imported",
+                "held out",
+                "frames",
+                "refused",
+                "first refusals",
+            ],
             &rows,
         );
+    }
+    if !r.offline.is_empty() {
+        offline_section(o, r);
     }
     if !r.exec.is_empty() {
         let _ = writeln!(o, "## The campaign's own stages ([[exec]])\n");
@@ -270,6 +361,31 @@ fn bytes_text(b: u64) -> String {
     }
 }
 
+/// The policies' final BC losses (`what` the loss is).
+fn loss_table(o: &mut String, r: &Report, what: &str) {
+    let losses: Vec<Vec<String>> = r
+        .table
+        .iter()
+        .filter(|x| x.final_train_loss.is_some())
+        .map(|x| {
+            vec![
+                x.variant.clone(),
+                x.train_layouts.to_string(),
+                loss_text(x.final_train_loss),
+                loss_text(x.final_val_loss),
+            ]
+        })
+        .collect();
+    if !losses.is_empty() {
+        let _ = writeln!(o, "Final BC losses ({what}):\n");
+        md_table(
+            o,
+            &["variant", "train layouts", "train loss", "val loss"],
+            &losses,
+        );
+    }
+}
+
 pub fn markdown(r: &Report) -> String {
     let mut o = String::new();
     let c = &r.campaign;
@@ -304,68 +420,53 @@ pub fn markdown(r: &Report) -> String {
         o.push('\n');
     }
 
-    let _ = writeln!(o, "## Success (the shape of the paper's Table 1)\n");
-    let _ = writeln!(
-        o,
-        "One multi-task policy per variant and number of training layouts per task, rolled out on its training layouts \
-         and on held-out layouts (re-sampled colour, lighting and texture each episode). Success in % with the 95% Wilson \
-         interval; n = episodes. Paper: CACTI Table 1 (Sim 10 / 50 / 100), beside the rows whose method is the paper's (by the input and the encoder's weights, not the name); its other rows are not in it.\n"
-    );
-    if r.table.is_empty() {
-        let _ = writeln!(o, "No policy variants yet.\n");
-    } else {
-        md_table(&mut o, &main_head(r), &main_rows(r));
-        let losses: Vec<Vec<String>> = r
-            .table
-            .iter()
-            .filter(|x| x.final_train_loss.is_some())
-            .map(|x| {
-                vec![
-                    x.variant.clone(),
-                    x.train_layouts.to_string(),
-                    loss_text(x.final_train_loss),
-                    loss_text(x.final_val_loss),
-                ]
-            })
-            .collect();
-        if !losses.is_empty() {
-            let _ = writeln!(o, "Final BC losses (MSE on the expert's action):\n");
-            md_table(
-                &mut o,
-                &["variant", "train layouts", "train loss", "val loss"],
-                &losses,
-            );
-        }
-        let readings: Vec<Vec<String>> = r
-            .table
-            .iter()
-            .filter_map(|x| {
-                let r2 = x.dof_r2.as_ref()?;
-                let mut row = vec![x.variant.clone(), x.train_layouts.to_string()];
-                let smoothed = x.dof_r2_smoothed.as_ref();
-                row.extend((0..JOINT_NAMES.len()).map(|j| {
-                    match (r2.get(j), smoothed.and_then(|s| s.get(j))) {
-                        (Some(v), Some(s)) if v.is_finite() && s.is_finite() => {
-                            format!("{v:.2} → {s:.2}")
+    if r.imports.is_empty() {
+        let _ = writeln!(o, "## Success (the shape of the paper's Table 1)\n");
+        let _ = writeln!(
+            o,
+            "One multi-task policy per variant and number of training layouts per task, rolled out on its training layouts \
+             and on held-out layouts (re-sampled colour, lighting and texture each episode). Success in % with the 95% Wilson \
+             interval; n = episodes. Paper: CACTI Table 1 (Sim 10 / 50 / 100), beside the rows whose method is the paper's (by the input and the encoder's weights, not the name); its other rows are not in it.\n"
+        );
+        if r.table.is_empty() {
+            let _ = writeln!(o, "No policy variants yet.\n");
+        } else {
+            md_table(&mut o, &main_head(r), &main_rows(r));
+            loss_table(&mut o, r, "MSE on the expert's action");
+            let readings: Vec<Vec<String>> = r
+                .table
+                .iter()
+                .filter_map(|x| {
+                    let r2 = x.dof_r2.as_ref()?;
+                    let mut row = vec![x.variant.clone(), x.train_layouts.to_string()];
+                    let smoothed = x.dof_r2_smoothed.as_ref();
+                    row.extend((0..JOINT_NAMES.len()).map(|j| {
+                        match (r2.get(j), smoothed.and_then(|s| s.get(j))) {
+                            (Some(v), Some(s)) if v.is_finite() && s.is_finite() => {
+                                format!("{v:.2} → {s:.2}")
+                            }
+                            (Some(v), _) if v.is_finite() => format!("{v:.2}"),
+                            _ => DASH.into(),
                         }
-                        (Some(v), _) if v.is_finite() => format!("{v:.2}"),
-                        _ => DASH.into(),
-                    }
-                }));
-                Some(row)
-            })
-            .collect();
-        if !readings.is_empty() {
-            let _ = writeln!(
-                o,
-                "How well the cameras read each object joint (`estimated-state` policies: r^2 of the calibrated \
-                 estimate on the policy's training rows; `a → b`: b once filtered along the episode, \
-                 `filter = \"ema\"` or `\"contact\"`):\n"
-            );
-            let mut head = vec!["variant", "train layouts"];
-            head.extend_from_slice(JOINT_NAMES);
-            md_table(&mut o, &head, &readings);
+                    }));
+                    Some(row)
+                })
+                .collect();
+            if !readings.is_empty() {
+                let _ = writeln!(
+                    o,
+                    "How well the cameras read each object joint (`estimated-state` policies: r^2 of the calibrated \
+                     estimate on the policy's training rows; `a → b`: b once filtered along the episode, \
+                     `filter = \"ema\"` or `\"contact\"`):\n"
+                );
+                let mut head = vec!["variant", "train layouts"];
+                head.extend_from_slice(JOINT_NAMES);
+                md_table(&mut o, &head, &readings);
+            }
         }
+    } else {
+        // recorded demonstrations: no rollouts, so no success table (the offline section scores the policies)
+        loss_table(&mut o, r, "MSE on the recorded actions");
     }
     stage_sections(&mut o, r);
     if !r.probes.is_empty() {

@@ -35,6 +35,20 @@ pub struct CollectSection {
     pub demonstrations: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub keys: Option<cacti_core::params::DemoKeys>,
+    /// With `demonstrations`: every this-many-th episode of each task is held out of training, for the offline
+    /// evaluation (default 5, a fifth; 0 holds none out).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_out_every: Option<u32>,
+}
+
+/// `[collect] held_out_every` when the section leaves it out.
+pub const DEFAULT_HELD_OUT_EVERY: u32 = 5;
+
+impl CollectSection {
+    /// Every how-many-th recorded episode of each task is held out (0: none).
+    pub fn held_out_every(&self) -> u32 {
+        self.held_out_every.unwrap_or(DEFAULT_HELD_OUT_EVERY)
+    }
 }
 
 fn default_seeds() -> u32 {

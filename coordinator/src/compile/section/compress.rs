@@ -18,6 +18,11 @@ pub struct CompressSection {
     #[serde(default)]
     pub zstd_level: i32,
     pub encoders: Vec<EncoderSection>,
+    /// With `[collect] demonstrations`: `[[exec]]` stages (each `after = "collect"`) whose outputs are augmented
+    /// copies of the imported episodes (`cacti-demo-v1` files named `demo-*`), embedded beside the imported ones
+    /// for the policies.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub demos_from: Vec<String>,
     /// What each encoder training needs of its worker (a mixed fleet places them on the machines that have it);
     /// placement only: no job id changes with them.
     #[serde(default, skip_serializing_if = "Option::is_none")]

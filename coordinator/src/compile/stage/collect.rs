@@ -118,20 +118,31 @@ fn validate_demonstrations(
             return Err((keys(key), "names no feature".into()));
         }
     }
-    for (present, section) in [
-        (f.augment.is_some(), "augment"),
-        (f.compress.is_some(), "compress"),
-        (f.train.is_some(), "train"),
-        (f.eval.is_some(), "eval"),
+    if let Some(n) = c.held_out_every
+        && n > 1000
+    {
+        return Err((
+            at("held_out_every"),
+            "must be between 0 (none held out) and 1000".into(),
+        ));
+    }
+    for (present, section, why) in [
+        (
+            f.augment.is_some(),
+            "augment",
+            "renders simulated experts' episodes: recorded frames cannot be re-rendered (augment them with an \
+             [[exec]] stage after collect, such as deploy/campaigns/exec/augment_demos.py, and name it in \
+             [compress] demos_from)",
+        ),
+        (
+            f.eval.is_some(),
+            "eval",
+            "rolls policies out in the simulator: on recorded demonstrations every policy is evaluated offline, \
+             on the held-out episodes ([collect] held_out_every), without an [eval] section",
+        ),
     ] {
         if present {
-            return Err((
-                vec![Seg::Key(section.into())],
-                format!(
-                    "[{section}] works on simulated experts' episodes; on recorded demonstrations it is not built yet \
-                     (the dataset's episodes are imported and checked as stage 1; an [[exec]] stage can take them on)"
-                ),
-            ));
+            return Err((vec![Seg::Key(section.into())], format!("[{section}] {why}")));
         }
     }
     Ok(())
@@ -146,6 +157,13 @@ pub(crate) fn validate(c: &CollectSection, f: &CampaignFile) -> Result<(), (Vec<
         return Err((
             at("keys"),
             "names a dataset's features: it goes with `demonstrations`".into(),
+        ));
+    }
+    if c.held_out_every.is_some() {
+        return Err((
+            at("held_out_every"),
+            "holds recorded episodes out: it goes with `demonstrations` (simulated campaigns hold layouts out)"
+                .into(),
         ));
     }
     if let Err((i, m)) = collect_tasks(c) {
@@ -199,6 +217,7 @@ pub fn plan(c: &CollectSection, _f: &CampaignFile, ctx: &mut PlanCtx) {
         let job = Job::ImportDemos(ImportDemosParams {
             source: source.clone(),
             keys: keys.clone(),
+            held_out_every: c.held_out_every(),
         });
         let attempts = c.max_attempts.unwrap_or(ctx.default_attempts);
         ctx.add(stage, job, vec![], attempts, None);

@@ -334,13 +334,15 @@ fn validate_command(i: usize, c: &ExecCommand) -> Result<(), (Vec<Seg>, String)>
 }
 
 /// One stage per `[[exec]]` entry, in file order, after every built-in stage.
-pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) {
-    for e in &f.exec {
+/// Plans every `[[exec]]` stage in file order but those already planned (`planned`: the stages that augment
+/// recorded demonstrations, planned before compress).
+pub fn plan(f: &CampaignFile, files: &WorkingFiles, planned: &[String], ctx: &mut PlanCtx) {
+    for e in f.exec.iter().filter(|e| !planned.contains(&e.name)) {
         plan_one(e, files, ctx);
     }
 }
 
-fn plan_one(e: &ExecSection, files: &WorkingFiles, ctx: &mut PlanCtx) {
+pub(crate) fn plan_one(e: &ExecSection, files: &WorkingFiles, ctx: &mut PlanCtx) {
     let inputs: Vec<u32> = match &e.after {
         Some(after) => match ctx.stages.iter().position(|s| s == after) {
             Some(st) => (0..ctx.jobs.len() as u32)

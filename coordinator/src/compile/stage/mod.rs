@@ -15,4 +15,5 @@ pub mod collect;
 pub mod compress;
 pub mod eval;
 pub mod exec;
+pub mod recorded;
 pub mod train;

@@ -4,7 +4,8 @@
 //! episode is checked (its length against `meta/episodes`, every frame's image decoded to the feature's shape,
 //! state and action of the feature's length and finite). A bad episode is refused with its index, field and
 //! frame, the rest are written as `demo-NNNNNN` artifacts (`cacti-demo-v1`: images, states, actions) whose
-//! metadata name the source file and its sha256.
+//! metadata name the source file and its sha256, the task and the dataset's task list. Every `held_out_every`-th
+//! accepted episode of each task is written as `heldout-NNNNNN` instead: the offline evaluation's episodes.
 
 mod columns;
 mod source;
@@ -13,7 +14,7 @@ use crate::error::JobError;
 use crate::jobs::{JobCtx, JobInput, JobOutput};
 use arrow_array::RecordBatch;
 use cacti_core::formats;
-use cacti_core::params::ImportDemosParams;
+use cacti_core::params::{DEMO_PREFIX, HELD_OUT_PREFIX, ImportDemosParams};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use safetensors::tensor::{Dtype, TensorView};
 use serde_json::{Value, json};
@@ -176,7 +177,13 @@ fn read_frame(f: &Features, b: &RecordBatch, row: usize, ep: &mut Pending) {
 }
 
 /// An accepted episode as its artifact.
-fn write_demo(f: &Features, ep: &Pending, task: &str, fps: u64) -> Result<Vec<u8>, JobError> {
+fn write_demo(
+    f: &Features,
+    ep: &Pending,
+    (task, tasks_json): (&str, &str),
+    split: &str,
+    fps: u64,
+) -> Result<Vec<u8>, JobError> {
     let cams = f.cameras.len();
     let [h, w, _] = f.cameras[0].2;
     let ferr = |e: safetensors::SafeTensorError| fatal(format!("demo artifact: {e}"));
@@ -208,6 +215,9 @@ fn write_demo(f: &Features, ep: &Pending, task: &str, fps: u64) -> Result<Vec<u8
     let meta = [
         ("format", DEMO_FORMAT.to_string()),
         ("task", task.to_string()),
+        ("task_index", ep.task_index.to_string()),
+        ("tasks", tasks_json.to_string()),
+        ("split", split.to_string()),
         ("source_file", ep.file.clone()),
         ("source_sha256", ep.sha256.clone()),
         ("source_episode_index", ep.index.to_string()),
@@ -275,6 +285,18 @@ fn lengths(src: &Source) -> Result<BTreeMap<i64, i64>, JobError> {
     Ok(out)
 }
 
+/// What the episodes are read against: the keys' features, the dataset's episode lengths, tasks and fps, and
+/// which episodes are held out.
+struct Dataset {
+    f: Features,
+    lengths: BTreeMap<i64, i64>,
+    tasks: BTreeMap<i64, String>,
+    /// The task names by index, as JSON (each demo's metadata: the policies' one-hot task context).
+    tasks_json: String,
+    fps: u64,
+    held_out_every: u32,
+}
+
 struct Outcome {
     /// The artifacts not stored while the job ran (all of them where the runtime cannot store them early).
     artifacts: Vec<(String, Vec<u8>)>,
@@ -282,20 +304,16 @@ struct Outcome {
     refused: Vec<Value>,
     frames: usize,
     files: Vec<Value>,
+    /// Accepted episodes per task index so far, and how many of them were held out.
+    per_task: BTreeMap<i64, u32>,
+    held_out: usize,
 }
 
 /// The end of an episode: checked against its expected length, then accepted or refused.
-fn close(
-    ep: Pending,
-    f: &Features,
-    lengths: &BTreeMap<i64, i64>,
-    tasks: &BTreeMap<i64, String>,
-    fps: u64,
-    out: &mut Outcome,
-    ctx: &JobCtx,
-) -> Result<(), JobError> {
+/// An accepted episode is held out when it is the `held_out_every`-th (2x, ...) of its task.
+fn close(ep: Pending, d: &Dataset, out: &mut Outcome, ctx: &JobCtx) -> Result<(), JobError> {
     let mut ep = ep;
-    match lengths.get(&ep.index) {
+    match d.lengths.get(&ep.index) {
         Some(&l) if l as usize != ep.frames => ep.refuse(
             "length",
             format!(
@@ -312,11 +330,24 @@ fn close(
             .push(json!({"episode": ep.index, "field": field, "reason": why, "file": ep.file}));
         return Ok(());
     }
-    let task = tasks.get(&ep.task_index).cloned().unwrap_or_default();
-    let file = write_demo(f, &ep, &task, fps)?;
+    let task = d.tasks.get(&ep.task_index).cloned().unwrap_or_default();
+    let nth = out.per_task.entry(ep.task_index).or_default();
+    *nth += 1;
+    let held_out = d.held_out_every > 0 && *nth % d.held_out_every == 0;
+    let (split, prefix) = if held_out {
+        ("held_out", HELD_OUT_PREFIX)
+    } else {
+        ("train", DEMO_PREFIX)
+    };
+    let file = write_demo(&d.f, &ep, (&task, &d.tasks_json), split, d.fps)?;
     out.frames += ep.frames;
     out.imported += 1;
-    ctx.emit(&format!("demo-{:06}", ep.index), file, &mut out.artifacts)
+    out.held_out += usize::from(held_out);
+    ctx.emit(
+        &format!("{prefix}{:06}", ep.index),
+        file,
+        &mut out.artifacts,
+    )
 }
 
 pub fn run(p: &ImportDemosParams, _input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
@@ -336,10 +367,21 @@ pub fn run(p: &ImportDemosParams, _input: &JobInput, ctx: &JobCtx) -> Result<Job
              conversion script)"
         )));
     }
-    let fps = info["fps"].as_u64().unwrap_or(0);
-    let f = features(p, &info)?;
     let tasks = tasks(&src)?;
-    let lengths = lengths(&src)?;
+    let names: Vec<&str> = match tasks.keys().last() {
+        Some(&last) => (0..=last)
+            .map(|i| tasks.get(&i).map_or("", String::as_str))
+            .collect(),
+        None => Vec::new(),
+    };
+    let d = Dataset {
+        f: features(p, &info)?,
+        lengths: lengths(&src)?,
+        tasks_json: serde_json::to_string(&names).unwrap_or_default(),
+        tasks,
+        fps: info["fps"].as_u64().unwrap_or(0),
+        held_out_every: p.held_out_every,
+    };
     let files = src.parquet_files("data")?;
     if files.is_empty() {
         return Err(fatal(format!("{} holds no data files", src.name("data"))));
@@ -350,6 +392,8 @@ pub fn run(p: &ImportDemosParams, _input: &JobInput, ctx: &JobCtx) -> Result<Job
         refused: Vec::new(),
         frames: 0,
         files: Vec::new(),
+        per_task: BTreeMap::new(),
+        held_out: 0,
     };
     let mut seen = std::collections::BTreeSet::new();
     for (k, rel) in files.iter().enumerate() {
@@ -406,7 +450,7 @@ pub fn run(p: &ImportDemosParams, _input: &JobInput, ctx: &JobCtx) -> Result<Job
             for (row, &e) in eps.iter().enumerate() {
                 if pending.as_ref().is_none_or(|p| p.index != e) {
                     if let Some(done) = pending.take() {
-                        close(done, &f, &lengths, &tasks, fps, &mut out, ctx)?;
+                        close(done, &d, &mut out, ctx)?;
                     }
                     seen.insert(e);
                     pending = Some(Pending {
@@ -426,16 +470,16 @@ pub fn run(p: &ImportDemosParams, _input: &JobInput, ctx: &JobCtx) -> Result<Job
                 }
                 let ep = pending.as_mut().expect("an episode is open");
                 if ep.refused.is_none() {
-                    read_frame(&f, &b, row, ep);
+                    read_frame(&d.f, &b, row, ep);
                 }
                 ep.frames += 1;
             }
         }
         if let Some(done) = pending.take() {
-            close(done, &f, &lengths, &tasks, fps, &mut out, ctx)?;
+            close(done, &d, &mut out, ctx)?;
         }
     }
-    for (&e, _) in lengths.iter().filter(|(e, _)| !seen.contains(e)) {
+    for (&e, _) in d.lengths.iter().filter(|(e, _)| !seen.contains(e)) {
         out.refused.push(json!({"episode": e, "field": "file", "reason": "its rows are in no readable data file"}));
     }
     if out.imported == 0 {
@@ -454,11 +498,12 @@ pub fn run(p: &ImportDemosParams, _input: &JobInput, ctx: &JobCtx) -> Result<Job
     out.refused.truncate(MAX_LISTED);
     Ok(JobOutput {
         result: json!({
-            "source": p.source, "codebase_version": version, "fps": fps,
-            "imported": out.imported, "frames": out.frames,
+            "source": p.source, "codebase_version": version, "fps": d.fps,
+            "imported": out.imported, "held_out": out.held_out, "held_out_every": p.held_out_every, "frames": out.frames,
             "refused_count": refused_count, "refused": out.refused, "files": out.files,
-            "cameras": f.cameras.iter().map(|c| json!({"name": c.0, "key": c.1, "shape": c.2})).collect::<Vec<_>>(),
-            "state": {"key": f.state.0, "dim": f.state.1}, "action": {"key": f.action.0, "dim": f.action.1},
+            "tasks": d.tasks.len(),
+            "cameras": d.f.cameras.iter().map(|c| json!({"name": c.0, "key": c.1, "shape": c.2})).collect::<Vec<_>>(),
+            "state": {"key": d.f.state.0, "dim": d.f.state.1}, "action": {"key": d.f.action.0, "dim": d.f.action.1},
         }),
         artifacts: out.artifacts,
         metrics: vec![],
