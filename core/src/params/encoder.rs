@@ -109,4 +109,8 @@ pub struct TrainEncoderParams {
     pub resolution: usize,
     pub seed: u64,
     pub moco: MocoConfig,
+    /// Fine-tuning: MoCo starts from this encoder's weights (an earlier encoder of the campaign, whose checkpoint
+    /// is an input, or pretrained weights) instead of random ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<EncoderParams>,
 }

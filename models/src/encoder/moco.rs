@@ -346,7 +346,31 @@ pub fn train_moco_on(
     cores: &dyn Cores,
     progress: &mut dyn FnMut(&MocoProgress) -> bool,
 ) -> Result<MocoResult, ModelError> {
-    match train(arch, cfg, frames, seed, cores, progress) {
+    match train(arch, cfg, frames, (seed, None), cores, progress) {
+        Ok(r) => Ok(r),
+        Err(TrainErr::Model(e)) => Err(e),
+        Err(TrainErr::Candle(e)) => Err(ModelError::Train(format!("moco (candle): {e}"))),
+    }
+}
+
+/// [`train_moco_on`] starting from `start`'s backbone (its weights and batch-norm statistics) instead of random
+/// weights: fine-tuning, e.g. an out-of-domain encoder continued on in-domain frames. The head starts fresh.
+pub fn train_moco_from(
+    start: &Encoder,
+    cfg: &MocoConfig,
+    frames: &FrameSet,
+    seed: u64,
+    cores: &dyn Cores,
+    progress: &mut dyn FnMut(&MocoProgress) -> bool,
+) -> Result<MocoResult, ModelError> {
+    match train(
+        start.arch(),
+        cfg,
+        frames,
+        (seed, Some(start)),
+        cores,
+        progress,
+    ) {
         Ok(r) => Ok(r),
         Err(TrainErr::Model(e)) => Err(e),
         Err(TrainErr::Candle(e)) => Err(ModelError::Train(format!("moco (candle): {e}"))),
@@ -357,7 +381,7 @@ fn train(
     arch: Arch,
     cfg: &MocoConfig,
     frames: &FrameSet,
-    seed: u64,
+    (seed, start): (u64, Option<&Encoder>),
     cores: &dyn Cores,
     progress: &mut dyn FnMut(&MocoProgress) -> bool,
 ) -> Result<MocoResult, TrainErr> {
@@ -422,7 +446,10 @@ fn train(
     let target_w = Tensor::from_slice(&target_w, (1, target_w.len()), &dev)?;
     let w_sum = target_w.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
     // parameters: backbone (spec order; running statistics kept outside candle), then the head
-    let mut init = topo.random_params(mix(&[seed, 0x0a11]));
+    let mut init = match start {
+        Some(e) => e.backbone_params().to_vec(),
+        None => topo.random_params(mix(&[seed, 0x0a11])),
+    };
     let mut hrng = Rng::new(mix(&[seed, 0x4ead]));
     let mut uni = |n: usize, fan_in: usize| -> Vec<f32> {
         let b = 1.0 / (fan_in as f64).sqrt();

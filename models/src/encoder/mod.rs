@@ -19,7 +19,9 @@ mod photos;
 
 pub use arch::{Arch, SMALL_CHANNELS};
 pub use infer::{MEAN, STD};
-pub use moco::{FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco, train_moco_on};
+pub use moco::{
+    FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco, train_moco_from, train_moco_on,
+};
 pub use photos::{PHOTOS_SOURCE, photo_frames};
 
 use crate::error::ModelError;
@@ -74,6 +76,12 @@ impl Encoder {
         self.head = Some(Arc::new(head));
         self.hash = Arc::new(OnceLock::new());
         Ok(self)
+    }
+
+    /// The backbone's unfolded parameters and running statistics, in the topology's spec order (a fine-tuning's
+    /// start).
+    pub(crate) fn backbone_params(&self) -> &[Vec<f32>] {
+        &self.params
     }
 
     /// Frozen seeded random weights (Kaiming-normal convs, identity batch norm); deterministic per seed.

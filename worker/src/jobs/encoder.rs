@@ -9,7 +9,7 @@ use crate::error::JobError;
 use cacti_core::formats::{self, Tensors};
 use cacti_core::learn::StateTargets;
 use cacti_core::params::{Source, TrainEncoderParams};
-use cacti_models::encoder::{FrameSet, MocoProgress, photo_frames, train_moco_on};
+use cacti_models::encoder::{FrameSet, MocoProgress, photo_frames, train_moco_from, train_moco_on};
 
 /// An environment of a shard's layout (its metadata's `task` and `layout_seed`), for the layout's geometry.
 fn layout_env(t: &Tensors) -> Result<cacti_sim::Env, JobError> {
@@ -232,6 +232,23 @@ pub fn run(p: &TrainEncoderParams, input: &JobInput, ctx: &JobCtx) -> Result<Job
         .validate()
         .map_err(|(f, m)| JobError::Fatal(format!("moco `{f}`: {m}")))?;
     let pool = JobPool::new(input, "moco")?.lend(input);
+    // fine-tuning: the start's weights (its checkpoint is this job's `encoder` input, or a pretrained URL)
+    let start = match &p.init {
+        Some(init) => {
+            let e = super::support::load_encoder(init, input.inputs)?;
+            if e.arch() != p.arch {
+                return Err(JobError::Fatal(format!(
+                    "encoder `{}` ({}) cannot start from `{}`, a {}",
+                    p.name,
+                    p.arch.name(),
+                    init.name,
+                    e.arch().name()
+                )));
+            }
+            Some(e)
+        }
+        None => None,
+    };
     let (frames, source) = match p.source {
         Source::Shards | Source::State => {
             let mut files = inputs_named(input.inputs, "shard");
@@ -273,7 +290,10 @@ pub fn run(p: &TrainEncoderParams, input: &JobInput, ctx: &JobCtx) -> Result<Job
         !ctx.is_cancelled()
     };
     let r = pool
-        .install(|| train_moco_on(p.arch, &p.moco, &frames, p.seed, &pool, &mut progress))
+        .install(|| match &start {
+            Some(e) => train_moco_from(e, &p.moco, &frames, p.seed, &pool, &mut progress),
+            None => train_moco_on(p.arch, &p.moco, &frames, p.seed, &pool, &mut progress),
+        })
         .map_err(model_err("moco"))?;
     let metrics = r
         .epoch_losses
@@ -289,6 +309,8 @@ pub fn run(p: &TrainEncoderParams, input: &JobInput, ctx: &JobCtx) -> Result<Job
             "resolution": [frames.h, frames.w], "epochs": r.epoch_losses.len(), "steps": r.steps,
             "first_loss": r.epoch_losses.first(), "final_loss": r.epoch_losses.last(),
             "img_per_s": r.img_per_s, "weights_sha256": r.encoder.weights_hash(),
+            "init": p.init.as_ref().map(|i| &i.name),
+            "init_weights_sha256": start.as_ref().map(|e| e.weights_hash()),
             "core_seconds": pool.core_seconds(),
         }),
         artifacts: vec![("encoder".into(), r.checkpoint), ("curve".into(), curve)],

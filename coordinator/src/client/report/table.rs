@@ -362,27 +362,30 @@ fn bytes_text(b: u64) -> String {
 }
 
 /// The policies' final BC losses (`what` the loss is).
+/// The layouts column is left out for recorded demonstrations (they have none).
 fn loss_table(o: &mut String, r: &Report, what: &str) {
+    let layouts = r.imports.is_empty();
     let losses: Vec<Vec<String>> = r
         .table
         .iter()
         .filter(|x| x.final_train_loss.is_some())
         .map(|x| {
-            vec![
-                x.variant.clone(),
-                x.train_layouts.to_string(),
-                loss_text(x.final_train_loss),
-                loss_text(x.final_val_loss),
-            ]
+            let mut row = vec![x.variant.clone()];
+            if layouts {
+                row.push(x.train_layouts.to_string());
+            }
+            row.extend([loss_text(x.final_train_loss), loss_text(x.final_val_loss)]);
+            row
         })
         .collect();
     if !losses.is_empty() {
         let _ = writeln!(o, "Final BC losses ({what}):\n");
-        md_table(
-            o,
-            &["variant", "train layouts", "train loss", "val loss"],
-            &losses,
-        );
+        let head: &[&str] = if layouts {
+            &["variant", "train layouts", "train loss", "val loss"]
+        } else {
+            &["variant", "train loss", "val loss"]
+        };
+        md_table(o, head, &losses);
     }
 }
 

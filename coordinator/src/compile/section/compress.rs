@@ -88,6 +88,10 @@ pub struct EncoderSection {
     /// both use every shard.
     #[serde(default)]
     pub own_shards: Option<u32>,
+    /// Fine-tuning: MoCo starts from the weights of this earlier encoder of the list (trained by the campaign, or
+    /// pretrained) instead of random ones, e.g. an out-of-domain encoder continued on the campaign's frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<String>,
 }
 
 impl EncoderSection {

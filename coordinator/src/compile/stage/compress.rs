@@ -101,6 +101,7 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
         if c.encoders[..i].iter().any(|o| o.name == e.name) {
             return Err((p("name"), format!("`{}` names two encoders", e.name)));
         }
+        validate_init(c, i)?;
         let Some(min) = Arch::parse(&e.arch).map(|a| a.min_input() as u32) else {
             let known: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
             return Err((
@@ -205,6 +206,69 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
     Ok(())
 }
 
+/// `init`: an earlier encoder of the list, of the same architecture, with weights to start from.
+pub(crate) fn validate_init(c: &CompressSection, i: usize) -> Result<(), (Vec<Seg>, String)> {
+    let e = &c.encoders[i];
+    let Some(name) = &e.init else {
+        return Ok(());
+    };
+    let path = vec![
+        Seg::Key("compress".into()),
+        Seg::Key("encoders".into()),
+        Seg::Index(i),
+        Seg::Key("init".into()),
+    ];
+    if !matches!(e.weights, Weights::Moco | Weights::Photos | Weights::State) {
+        return Err((
+            path,
+            "fine-tunes an encoder the campaign trains (weights = \"moco\", \"photos\" or \"state\")".into(),
+        ));
+    }
+    match c.encoders[..i].iter().find(|o| &o.name == name) {
+        None => Err((
+            path,
+            format!(
+                "`{name}` is not an encoder listed before `{}`: a fine-tuning starts from an earlier one",
+                e.name
+            ),
+        )),
+        Some(o) if o.arch() != e.arch() => Err((
+            path,
+            format!(
+                "`{name}` is a {}, `{}` a {}: a fine-tuning keeps the architecture",
+                o.arch, e.name, e.arch
+            ),
+        )),
+        Some(o) if o.weights == Weights::Random => Err((
+            path,
+            format!("`{name}` has random weights, where MoCo starts anyway: leave `init` out"),
+        )),
+        Some(_) => Ok(()),
+    }
+}
+
+/// The encoder a fine-tuning starts from, as the job names it, and its training job (if the campaign trains it).
+pub(crate) fn init_of(
+    c: &CompressSection,
+    e: &EncoderSection,
+    trained: &[(String, u32)],
+) -> (Option<cacti_core::params::EncoderParams>, Option<u32>) {
+    let Some(name) = &e.init else {
+        return (None, None);
+    };
+    let start = c.encoders.iter().find(|o| &o.name == name);
+    let job = trained.iter().find(|(n, _)| n == name).map(|(_, j)| *j);
+    (start.map(EncoderSection::params), job)
+}
+
+/// Whether an encoder is needed: `wanted` itself, or the start of a needed encoder's fine-tuning.
+pub(crate) fn needed(c: &CompressSection, name: &str, wanted: &dyn Fn(&str) -> bool) -> bool {
+    wanted(name)
+        || c.encoders.iter().any(|o| {
+            o.init.as_deref() == Some(name) && o.name != name && needed(c, &o.name, wanted)
+        })
+}
+
 /// Which shard sets an encoder is needed on: (randomized, plain).
 fn uses(f: &CampaignFile, name: &str) -> (bool, bool) {
     match &f.train {
@@ -230,9 +294,14 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
         .and_then(|t| t.layouts(train_layouts_of(f)).into_iter().min())
         .or(f.collect.as_ref().map(|c| c.train_layouts))
         .unwrap_or(1);
+    let mut trained: Vec<(String, u32)> = Vec::new();
+    let used = |name: &str| {
+        let (a, p) = uses(f, name);
+        a || p
+    };
     for e in &c.encoders {
         let (on_aug, on_plain) = uses(f, &e.name);
-        if !on_aug && !on_plain {
+        if !needed(c, &e.name, &used) {
             continue;
         }
         let encoder_job = if e.trained() {
@@ -255,6 +324,9 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 }
                 _ => (Source::Photos, vec![]),
             };
+            let (init, init_job) = init_of(c, e, &trained);
+            let mut deps = deps;
+            deps.extend(init_job);
             let params = TrainEncoderParams {
                 name: e.name.clone(),
                 arch: e.arch(),
@@ -263,8 +335,10 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 resolution: e.resolution.unwrap_or(res) as usize,
                 seed: e.seed,
                 moco,
+                init,
             };
             let ix = ctx.add(stage, Job::TrainEncoder(params), deps, attempts, None);
+            trained.push((e.name.clone(), ix));
             // validated: the needs are in range
             let needs = super::exec::needs(c.cpus, c.memory_gb, c.gpus).unwrap_or_default();
             ctx.set_needs(ix, needs);

@@ -5,7 +5,7 @@
 //! augmented copies; and an `eval_offline` job scores it on the held-out episodes. A blind control (task and
 //! proprioception, no camera) is planned beside the camera variants, so the offline table has its floor.
 
-use super::compress::moco_config;
+use super::compress::{init_of, moco_config, needed};
 use super::exec::WorkingFiles;
 use super::train::{BLIND_CONTROL, bc_config};
 use crate::compile::checks::{valid_name, validate_store_url};
@@ -113,6 +113,7 @@ fn validate_encoder(c: &CompressSection, i: usize, e: &EncoderSection) -> Result
     if c.encoders[..i].iter().any(|o| o.name == e.name) {
         return Err((p("name"), format!("`{}` names two encoders", e.name)));
     }
+    super::compress::validate_init(c, i)?;
     if Arch::parse(&e.arch).is_none() {
         let known: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
         return Err((
@@ -330,7 +331,8 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
     let stage = ctx.begin_stage("compress");
     let attempts = ctx.default_attempts;
     let needs = super::exec::needs(c.cpus, c.memory_gb, c.gpus).unwrap_or_default();
-    let wanted = |name: &str| {
+    let mut trained: Vec<(String, u32)> = Vec::new();
+    let used = |name: &str| {
         f.train.as_ref().is_none_or(|t| {
             t.variants
                 .iter()
@@ -339,15 +341,17 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
     };
     // per encoder: (name, embed_demos jobs, whose held-out shards: the import's)
     let mut embedded: Vec<(String, Vec<u32>, Vec<u32>)> = Vec::new();
-    for e in c.encoders.iter().filter(|e| wanted(&e.name)) {
+    for e in c.encoders.iter().filter(|e| needed(c, &e.name, &used)) {
         let res = e.resolution;
         let encoder_job = match (e.weights, res.map(|r| moco_config(e, r))) {
             (Weights::Moco | Weights::Photos, Some(Ok(moco))) => {
-                let (source, deps) = if e.weights == Weights::Moco {
+                let (source, mut deps): (Source, Vec<u32>) = if e.weights == Weights::Moco {
                     (Source::Shards, sources.iter().map(|s| s.2).collect())
                 } else {
                     (Source::Photos, vec![])
                 };
+                let (init, init_job) = init_of(c, e, &trained);
+                deps.extend(init_job);
                 let params = TrainEncoderParams {
                     name: e.name.clone(),
                     arch: e.arch(),
@@ -356,13 +360,18 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
                     resolution: res.unwrap_or_default() as usize,
                     seed: e.seed,
                     moco,
+                    init,
                 };
                 let ix = ctx.add(stage, Job::TrainEncoder(params), deps, attempts, None);
                 ctx.set_needs(ix, needs);
+                trained.push((e.name.clone(), ix));
                 Some(ix)
             }
             _ => None,
         };
+        if !used(&e.name) {
+            continue; // only the start of another's fine-tuning
+        }
         let (mut all, mut held_out) = (Vec::new(), Vec::new());
         for (from, index, job) in &sources {
             let params = EmbedDemosParams {
@@ -650,5 +659,105 @@ encoder = "random"
         let t = "[campaign]\nname = \"s\"\n[collect]\ntrain_layouts = 1\nheld_out_every = 3\n";
         let e = CampaignSpec::parse("r.toml", t).unwrap_err();
         assert_eq!(e.key.as_deref(), Some("collect.held_out_every"), "{e}");
+    }
+}
+
+#[cfg(test)]
+mod fine_tuning {
+    use crate::compile::plan::plan_campaign;
+    use crate::compile::spec::CampaignSpec;
+
+    const TEXT: &str = r#"
+[campaign]
+name = "ft"
+[collect]
+demonstrations = "/data/demos"
+[collect.keys]
+cameras = { left = "observation.images.cam_high" }
+state = "observation.state"
+action = "action"
+[compress]
+[[compress.encoders]]
+name = "photos"
+arch = "small"
+weights = "photos"
+resolution = 64
+[[compress.encoders]]
+name = "tuned"
+arch = "small"
+weights = "moco"
+resolution = 64
+init = "photos"
+[train]
+[[train.variants]]
+name = "t"
+encoder = "tuned"
+"#;
+
+    #[test]
+    fn a_fine_tuning_starts_from_an_earlier_encoder_trained_even_when_no_variant_reads_it() {
+        let p = plan_campaign("ft.toml", TEXT).unwrap();
+        let kinds: Vec<&str> = p.jobs.iter().map(|j| j.kind.as_str()).collect();
+        assert_eq!(
+            kinds,
+            [
+                "import_demos",
+                "train_encoder",
+                "train_encoder",
+                "embed_demos",
+                "train_bc",
+                "train_bc",
+                "eval_offline",
+                "eval_offline"
+            ]
+        );
+        // the photos encoder: no inputs; the tuned one: the import's frames and the photos encoder's checkpoint
+        assert!(p.jobs[1].deps.is_empty());
+        assert_eq!(p.jobs[2].deps, vec![0, 1]);
+        assert!(
+            p.jobs[2]
+                .params_json
+                .contains("\"init\":{\"arch\":\"small\",\"name\":\"photos\""),
+            "{}",
+            p.jobs[2].params_json
+        );
+        assert!(!p.jobs[1].params_json.contains("init"));
+        assert_eq!(p.jobs[3].deps, vec![0, 2]);
+    }
+
+    #[test]
+    fn a_fine_tuning_names_an_earlier_trained_encoder_of_its_architecture() {
+        for (from, to, says) in [
+            (
+                "init = \"photos\"",
+                "init = \"nope\"",
+                "not an encoder listed before",
+            ),
+            (
+                "name = \"photos\"\narch = \"small\"\nweights = \"photos\"",
+                "name = \"photos\"\narch = \"small\"\nweights = \"random\"",
+                "random weights",
+            ),
+            (
+                "name = \"photos\"\narch = \"small\"",
+                "name = \"photos\"\narch = \"resnet18\"",
+                "keeps the architecture",
+            ),
+            (
+                "weights = \"moco\"\nresolution = 64\ninit",
+                "weights = \"random\"\ninit",
+                "fine-tunes an encoder the campaign trains",
+            ),
+        ] {
+            let t = TEXT.replacen(from, to, 1);
+            assert_ne!(t, TEXT, "{from}");
+            let e = CampaignSpec::parse("ft.toml", &t).unwrap_err();
+            assert_eq!(
+                e.key.as_deref(),
+                Some("compress.encoders[1].init"),
+                "{from}: {e}"
+            );
+            assert!(e.to_string().contains(says), "{says}: {e}");
+        }
     }
 }
