@@ -26,6 +26,9 @@ pub enum Method {
     /// The state input rebuilt from a supervised encoder's estimate (calibration, filters): state estimation from
     /// the cameras, not the paper's method.
     StateEstimation,
+    /// Frozen embeddings of an encoder whose MoCo training started from another encoder's weights (`init`): a
+    /// fine-tuning by MoCo, not the paper's fine-tuning through the BC loss, so no paper figure.
+    FineTunedMoco,
     /// A state estimation's control: the same filter, prior and grasp cues with the cameras ignored.
     CamerasIgnored,
     /// The part of the simulator state a frame shows (privileged): a ceiling for a perfect encoder.
@@ -45,6 +48,9 @@ impl Method {
             Method::FrozenOutOfDomain => "frozen out-of-domain (paper)",
             Method::NoAugmentation => "no augmentation (ablation)",
             Method::FrozenRandom => "frozen random encoder (ablation)",
+            Method::FineTunedMoco => {
+                "frozen MoCo fine-tuned from another encoder (not the paper's BC fine-tuning)"
+            }
             Method::Supervised => "supervised encoder, privileged labels (not the paper's)",
             Method::StateEstimation => "state estimation from cameras (not the paper's)",
             Method::CamerasIgnored => "state estimation with the cameras ignored (control)",
@@ -65,6 +71,9 @@ impl Method {
     }
 }
 
+/// What `source_of` answers for an encoder whose training started from another's weights.
+pub const FINE_TUNED_SOURCE: &str = "fine-tuned";
+
 /// The method of a `train_bc` job, from its parameters (`input`, `encoder`, `augmentation`) and, for an encoder
 /// trained in the campaign, what the `train_encoder` job of that name trained on (`source_of(name)`: `shards`,
 /// `photos` or `state`).
@@ -83,6 +92,7 @@ pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> 
                 Some("trained") => match p["encoder"]["name"].as_str().and_then(source_of) {
                     Some("shards") => Method::FrozenInDomain,
                     Some("photos") => Method::FrozenOutOfDomain,
+                    Some(FINE_TUNED_SOURCE) => Method::FineTunedMoco,
                     Some("state") => return Method::Supervised,
                     _ => return Method::Unknown,
                 },
@@ -108,6 +118,7 @@ mod tests {
             "moco" => Some("shards"),
             "ood" => Some("photos"),
             "sup" => Some("state"),
+            "tuned" => Some(FINE_TUNED_SOURCE),
             _ => None,
         }
     }
@@ -134,6 +145,9 @@ mod tests {
             m(json!({"input": "embeddings", "encoder": enc("sup", "trained")})),
             Method::Supervised
         );
+        let tuned = json!({"variant": "in-domain", "input": "embeddings", "encoder": enc("tuned", "trained")});
+        assert_eq!(m(tuned), Method::FineTunedMoco);
+        assert!(Method::FineTunedMoco.paper_row().is_none());
         // a variant named like the paper's row, whose method is not the paper's, gets no paper figure
         let named = json!({"variant": "in-domain", "input": "estimated-state", "encoder": enc("sup", "trained")});
         assert_eq!(m(named), Method::StateEstimation);

@@ -639,7 +639,10 @@ fn successes(bc: &[&JobRecord], evals: &[&JobRecord], encoders: &[&JobRecord]) -
                         encoders
                             .iter()
                             .find(|e| e.params["name"].as_str() == Some(name))
-                            .and_then(|e| e.params["source"].as_str())
+                            .and_then(|e| match e.params["init"].is_object() {
+                                true => Some(method::FINE_TUNED_SOURCE),
+                                false => e.params["source"].as_str(),
+                            })
                     })
                 })
                 .unwrap_or(Method::Unknown);
