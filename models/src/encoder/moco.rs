@@ -346,11 +346,15 @@ pub fn train_moco_on(
     cores: &dyn Cores,
     progress: &mut dyn FnMut(&MocoProgress) -> bool,
 ) -> Result<MocoResult, ModelError> {
-    match train(arch, cfg, frames, (seed, None), cores, progress) {
-        Ok(r) => Ok(r),
-        Err(TrainErr::Model(e)) => Err(e),
-        Err(TrainErr::Candle(e)) => Err(ModelError::Train(format!("moco (candle): {e}"))),
-    }
+    model_result(train(arch, cfg, frames, (seed, None), cores, progress))
+}
+
+/// A training's outcome as the crate's error type.
+fn model_result(r: Result<MocoResult, TrainErr>) -> Result<MocoResult, ModelError> {
+    r.map_err(|e| match e {
+        TrainErr::Model(e) => e,
+        TrainErr::Candle(e) => ModelError::Train(format!("moco (candle): {e}")),
+    })
 }
 
 /// [`train_moco_on`] starting from `start`'s backbone (its weights and batch-norm statistics) instead of random

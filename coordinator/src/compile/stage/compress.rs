@@ -56,14 +56,9 @@ pub fn moco_config(
     Ok(cfg)
 }
 
-pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
-    super::exec::needs(c.cpus, c.memory_gb, c.gpus).map_err(|(k, m)| (at(&["compress", k]), m))?;
-    if f.augment.is_none() {
-        return Err((
-            at(&["compress"]),
-            "embeds the shards of [augment]: add an [augment] section".into(),
-        ));
-    }
+/// The section's rules that do not depend on where the frames come from: the embedding jobs' batch, the shards'
+/// zstd level, at least one encoder.
+pub(crate) fn validate_storage(c: &CompressSection) -> Result<(), (Vec<Seg>, String)> {
     if c.batch == 0 || c.batch > 4096 {
         return Err((
             at(&["compress", "batch"]),
@@ -82,6 +77,77 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
             "lists no encoder: add a [[compress.encoders]] table".into(),
         ));
     }
+    Ok(())
+}
+
+/// An encoder's name (valid, unique), its `init`, its architecture (known: returns its smallest input) and its
+/// pretrained checkpoint (given exactly when the weights are pretrained, with a well-formed hash).
+pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (Vec<Seg>, String)> {
+    let e = &c.encoders[i];
+    let p = |key: &str| {
+        vec![
+            Seg::Key("compress".into()),
+            Seg::Key("encoders".into()),
+            Seg::Index(i),
+            Seg::Key(key.into()),
+        ]
+    };
+    if !valid_name(&e.name) {
+        return Err((
+            p("name"),
+            "must be 1 to 64 letters, digits, `-` or `_`".into(),
+        ));
+    }
+    if c.encoders[..i].iter().any(|o| o.name == e.name) {
+        return Err((p("name"), format!("`{}` names two encoders", e.name)));
+    }
+    validate_init(c, i)?;
+    let Some(min) = Arch::parse(&e.arch).map(|a| a.min_input() as u32) else {
+        let known: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
+        return Err((
+            p("arch"),
+            format!(
+                "unknown architecture `{}` (known: {})",
+                e.arch,
+                known.join(", ")
+            ),
+        ));
+    };
+    match (e.weights, &e.pretrained) {
+        (Weights::Pretrained, None) => {
+            return Err((
+                p("pretrained"),
+                "weights = \"pretrained\" needs the checkpoint's URL here".into(),
+            ));
+        }
+        (Weights::Pretrained, Some(url)) => {
+            crate::compile::checks::validate_store_url(url).map_err(|m| (p("pretrained"), m))?;
+        }
+        (_, Some(_)) => {
+            return Err((
+                p("pretrained"),
+                "is only read with weights = \"pretrained\"".into(),
+            ));
+        }
+        (_, None) => {}
+    }
+    if let Some(h) = &e.pretrained_sha256
+        && (h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()))
+    {
+        return Err((p("pretrained_sha256"), "must be 64 hex digits".into()));
+    }
+    Ok(min)
+}
+
+pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
+    super::exec::needs(c.cpus, c.memory_gb, c.gpus).map_err(|(k, m)| (at(&["compress", k]), m))?;
+    if f.augment.is_none() {
+        return Err((
+            at(&["compress"]),
+            "embeds the shards of [augment]: add an [augment] section".into(),
+        ));
+    }
+    validate_storage(c)?;
     let res = f.augment.as_ref().map(|a| a.resolution).unwrap_or(0);
     for (i, e) in c.encoders.iter().enumerate() {
         let p = |key: &str| {
@@ -92,27 +158,7 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
                 Seg::Key(key.into()),
             ]
         };
-        if !valid_name(&e.name) {
-            return Err((
-                p("name"),
-                "must be 1 to 64 letters, digits, `-` or `_`".into(),
-            ));
-        }
-        if c.encoders[..i].iter().any(|o| o.name == e.name) {
-            return Err((p("name"), format!("`{}` names two encoders", e.name)));
-        }
-        validate_init(c, i)?;
-        let Some(min) = Arch::parse(&e.arch).map(|a| a.min_input() as u32) else {
-            let known: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
-            return Err((
-                p("arch"),
-                format!(
-                    "unknown architecture `{}` (known: {})",
-                    e.arch,
-                    known.join(", ")
-                ),
-            ));
-        };
+        let min = validate_identity(c, i)?;
         if res < min {
             return Err((
                 p("arch"),
@@ -121,30 +167,6 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
                     e.arch
                 ),
             ));
-        }
-        match (e.weights, &e.pretrained) {
-            (Weights::Pretrained, None) => {
-                return Err((
-                    p("pretrained"),
-                    "weights = \"pretrained\" needs the checkpoint's URL here".into(),
-                ));
-            }
-            (Weights::Pretrained, Some(url)) => {
-                crate::compile::checks::validate_store_url(url)
-                    .map_err(|m| (p("pretrained"), m))?;
-            }
-            (_, Some(_)) => {
-                return Err((
-                    p("pretrained"),
-                    "is only read with weights = \"pretrained\"".into(),
-                ));
-            }
-            (_, None) => {}
-        }
-        if let Some(h) = &e.pretrained_sha256
-            && (h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()))
-        {
-            return Err((p("pretrained_sha256"), "must be 64 hex digits".into()));
         }
         if e.trained() {
             if e.frames == 0 || e.frames > 10_000_000 {

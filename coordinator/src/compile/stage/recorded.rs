@@ -8,15 +8,15 @@
 use super::compress::{init_of, moco_config, needed};
 use super::exec::WorkingFiles;
 use super::train::{BLIND_CONTROL, bc_config};
-use crate::compile::checks::{valid_name, validate_store_url};
+use crate::compile::checks::valid_name;
 use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{
     CampaignFile, CompressSection, EncoderSection, TrainSection, Weights,
 };
 use cacti_core::params::{
-    Arch, EmbedDemosParams, Episodes, Estimate, EvalOfflineParams, Filter, ImportDemosParams,
-    Input, Job, Source, TrainBcParams, TrainEncoderParams,
+    EmbedDemosParams, Episodes, Estimate, EvalOfflineParams, Filter, ImportDemosParams, Input, Job,
+    Source, TrainBcParams, TrainEncoderParams,
 };
 
 /// Whether the campaign's stage 1 is recorded demonstrations.
@@ -49,24 +49,7 @@ fn encoder_at(i: usize, key: &str) -> Vec<Seg> {
 
 fn validate_compress(c: &CompressSection, f: &CampaignFile) -> Result<(), Refusal> {
     super::exec::needs(c.cpus, c.memory_gb, c.gpus).map_err(|(k, m)| (at(&["compress", k]), m))?;
-    if c.batch == 0 || c.batch > 4096 {
-        return Err((
-            at(&["compress", "batch"]),
-            "must be between 1 and 4096".into(),
-        ));
-    }
-    if !(0..=19).contains(&c.zstd_level) {
-        return Err((
-            at(&["compress", "zstd_level"]),
-            "must be between 0 (plain) and 19".into(),
-        ));
-    }
-    if c.encoders.is_empty() {
-        return Err((
-            at(&["compress", "encoders"]),
-            "lists no encoder: add a [[compress.encoders]] table".into(),
-        ));
-    }
+    super::compress::validate_storage(c)?;
     for (i, e) in c.encoders.iter().enumerate() {
         validate_encoder(c, i, e)?;
     }
@@ -104,53 +87,15 @@ fn validate_compress(c: &CompressSection, f: &CampaignFile) -> Result<(), Refusa
 
 fn validate_encoder(c: &CompressSection, i: usize, e: &EncoderSection) -> Result<(), Refusal> {
     let p = |key: &str| encoder_at(i, key);
-    if !valid_name(&e.name) {
+    if e.weights == Weights::State {
         return Err((
-            p("name"),
-            "must be 1 to 64 letters, digits, `-` or `_`".into(),
+            p("weights"),
+            "\"state\" regresses the simulator's state, which recorded demonstrations do not have: use \
+             \"moco\" (in-domain, on the imported frames), \"photos\", \"pretrained\" or \"random\""
+                .into(),
         ));
     }
-    if c.encoders[..i].iter().any(|o| o.name == e.name) {
-        return Err((p("name"), format!("`{}` names two encoders", e.name)));
-    }
-    super::compress::validate_init(c, i)?;
-    if Arch::parse(&e.arch).is_none() {
-        let known: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
-        return Err((
-            p("arch"),
-            format!(
-                "unknown architecture `{}` (known: {})",
-                e.arch,
-                known.join(", ")
-            ),
-        ));
-    }
-    match (e.weights, &e.pretrained) {
-        (Weights::State, _) => {
-            return Err((
-                p("weights"),
-                "\"state\" regresses the simulator's state, which recorded demonstrations do not have: use \
-                 \"moco\" (in-domain, on the imported frames), \"photos\", \"pretrained\" or \"random\""
-                    .into(),
-            ));
-        }
-        (Weights::Pretrained, None) => {
-            return Err((
-                p("pretrained"),
-                "weights = \"pretrained\" needs the checkpoint's URL here".into(),
-            ));
-        }
-        (Weights::Pretrained, Some(url)) => {
-            validate_store_url(url).map_err(|m| (p("pretrained"), m))?
-        }
-        (_, Some(_)) => {
-            return Err((
-                p("pretrained"),
-                "is only read with weights = \"pretrained\"".into(),
-            ));
-        }
-        (_, None) => {}
-    }
+    super::compress::validate_identity(c, i)?;
     for (set, key) in [
         (e.layouts.is_some(), "layouts"),
         (e.own_shards.is_some(), "own_shards"),
