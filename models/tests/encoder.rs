@@ -692,6 +692,47 @@ fn moco_runs_each_step_on_the_cores_it_is_given() {
     assert_eq!(lent.encoder.weights_hash(), plain.encoder.weights_hash());
 }
 
+/// A fine-tuning starts from the given encoder's weights: from the very weights a training of that seed draws, it
+/// trains exactly what that training does; from other weights, something else.
+#[test]
+fn moco_from_an_encoder_starts_at_its_weights() {
+    let frames: FrameSet = photo_frames(32, 40, 7).unwrap();
+    let cfg = MocoConfig {
+        queue: 64,
+        batch: 16,
+        epochs: 1,
+        input: 32,
+        shuffle_bn_groups: 2,
+        ..MocoConfig::default()
+    };
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let run = |start: Option<Encoder>| {
+        one.install(|| match start {
+            Some(e) => cacti_models::encoder::train_moco_from(
+                &e,
+                &cfg,
+                &frames,
+                5,
+                &cacti_models::cores::InPlace,
+                &mut |_| true,
+            ),
+            None => train_moco(Arch::Small, &cfg, &frames, 5, &mut |_| true),
+        })
+        .unwrap()
+    };
+    let scratch = run(None);
+    let same = run(Some(Encoder::random(
+        Arch::Small,
+        cacti_models::rng::mix(&[5, 0x0a11]),
+    )));
+    assert_eq!(same.encoder.weights_hash(), scratch.encoder.weights_hash());
+    let other = run(Some(Encoder::random(Arch::Small, 99)));
+    assert_ne!(other.encoder.weights_hash(), scratch.encoder.weights_hash());
+}
+
 /// At the campaign's frame sizes and batch sizes (the embed job's groups of 64, the eval job's one frame per episode
 /// and camera), a frame's embedding does not depend on the frames embedded with it, in any rayon pool size.
 #[test]

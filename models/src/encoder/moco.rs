@@ -367,18 +367,14 @@ pub fn train_moco_from(
     cores: &dyn Cores,
     progress: &mut dyn FnMut(&MocoProgress) -> bool,
 ) -> Result<MocoResult, ModelError> {
-    match train(
+    model_result(train(
         start.arch(),
         cfg,
         frames,
         (seed, Some(start)),
         cores,
         progress,
-    ) {
-        Ok(r) => Ok(r),
-        Err(TrainErr::Model(e)) => Err(e),
-        Err(TrainErr::Candle(e)) => Err(ModelError::Train(format!("moco (candle): {e}"))),
-    }
+    ))
 }
 
 fn train(
