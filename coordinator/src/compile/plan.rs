@@ -12,11 +12,15 @@ use super::stage;
 pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
     let f = &spec.file;
     let mut ctx = PlanCtx::new(f.retry.max_attempts);
-    let planned = if stage::recorded::applies(f) {
+    let planned = if f.recorded() {
         if let Some(c) = &f.collect {
             stage::collect::plan(c, f, &mut ctx);
         }
-        stage::recorded::plan(f, &spec.files, &mut ctx)
+        let planned = stage::recorded::plan(f, &spec.files, &mut ctx);
+        if let Some(b) = &f.bench {
+            stage::bench::plan(b, f, &mut ctx);
+        }
+        planned
     } else {
         plan_stages(f, &mut ctx);
         Vec::new()

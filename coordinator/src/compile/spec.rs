@@ -131,7 +131,7 @@ fn validate_stages(f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
     if let Some(a) = &f.augment {
         stage::augment::validate(a, f)?;
     }
-    if stage::recorded::applies(f) {
+    if f.recorded() {
         stage::recorded::validate(f)?;
     } else {
         if let Some(c) = &f.compress {

@@ -46,6 +46,16 @@ pub struct CampaignFile {
     pub exec: Vec<ExecSection>,
 }
 
+impl CampaignFile {
+    /// Whether stage 1 is recorded demonstrations (`[collect] demonstrations`): stages 3 to 5 are then planned on
+    /// demo files (`stage::recorded`), not on rendered shards.
+    pub fn recorded(&self) -> bool {
+        self.collect
+            .as_ref()
+            .is_some_and(|c| c.demonstrations.is_some())
+    }
+}
+
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct CampaignSection {

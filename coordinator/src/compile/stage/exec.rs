@@ -60,13 +60,19 @@ fn stage_kinds(f: &CampaignFile, i: usize, name: &str) -> Option<Vec<JobKind>> {
             None => None,
         },
         "augment" => present(f.augment.is_some(), &[JobKind::Render]),
+        // recorded demonstrations: compress embeds demo files, and eval scores the policies offline
+        "compress" if f.recorded() => present(
+            f.compress.is_some(),
+            &[JobKind::TrainEncoder, JobKind::EmbedDemos],
+        ),
+        "eval" if f.recorded() => present(f.train.is_some(), &[JobKind::EvalOffline]),
         "compress" => present(
             f.compress.is_some(),
             &[JobKind::TrainEncoder, JobKind::Embed],
         ),
         "train" => present(f.train.is_some(), &[JobKind::TrainBc]),
         "eval" => present(f.eval.is_some(), &[JobKind::Eval]),
-        "probe" => present(f.compress.is_some(), &[JobKind::Probe]),
+        "probe" => present(f.compress.is_some() && !f.recorded(), &[JobKind::Probe]),
         _ => None,
     };
     if built_in.is_some() {

@@ -19,13 +19,6 @@ use cacti_core::params::{
     Source, TrainBcParams, TrainEncoderParams,
 };
 
-/// Whether the campaign's stage 1 is recorded demonstrations.
-pub fn applies(f: &CampaignFile) -> bool {
-    f.collect
-        .as_ref()
-        .is_some_and(|c| c.demonstrations.is_some())
-}
-
 type Refusal = (Vec<Seg>, String);
 
 pub(crate) fn validate(f: &CampaignFile) -> Result<(), Refusal> {
@@ -523,6 +516,19 @@ encoder = "random"
         assert_eq!(p.jobs[11].deps, vec![8, 5]);
         assert_eq!(p.jobs[12].deps, vec![9, 3]);
         assert!(p.jobs[0].params_json.contains("\"held_out_every\":5"));
+    }
+
+    #[test]
+    fn an_exec_stage_after_the_offline_evaluation_reads_its_jobs() {
+        let text = format!(
+            "{TEXT}[[exec]]\nname = \"post\"\nafter = \"eval\"\njobs = \"one\"\ncommand = \"true\"\n"
+        );
+        let p = plan_with_files("r.toml", &text, &Default::default()).unwrap();
+        let last = p.jobs.last().unwrap();
+        assert_eq!(last.kind, "exec");
+        assert_eq!(last.deps, vec![10, 11, 12]);
+        let bad = text.replace("after = \"eval\"", "after = \"probe\"");
+        assert!(CampaignSpec::parse("r.toml", &bad).is_err());
     }
 
     #[test]
