@@ -131,6 +131,25 @@ pub fn run(p: &EvalOfflineParams, input_: &JobInput, ctx: &JobCtx) -> Result<Job
             actions.len() / steps.max(1),
             context.len() / task.len().max(1),
         );
+        let consistent = steps > 0
+            && states.len() == steps * sd
+            && actions.len() == steps * ad
+            && context.len() == task.len() * cd
+            && (cameras * dim == 0 || emb.len() == steps * cameras * dim)
+            && episode.iter().all(|&e| (e as usize) < task.len())
+            && task.iter().all(|&t| (t as usize) < scores.len());
+        if !consistent {
+            return Err(JobError::Fatal(format!(
+                "held-out shard {}: {steps} steps, {} states, {} actions, {} embedding values, {} episodes' context \
+                 and tasks of a {}-task list do not fit together",
+                f.path.display(),
+                states.len(),
+                actions.len(),
+                emb.len(),
+                task.len(),
+                scores.len()
+            )));
+        }
         if ad != policy.act_dim() {
             return Err(JobError::Fatal(format!(
                 "held-out episodes have {ad} action values, policy `{}` gives {}",
