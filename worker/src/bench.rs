@@ -79,8 +79,9 @@ pub enum BenchCmd {
         /// The anchor script.
         #[arg(long, default_value = "../shared/anchors/ort_resnet18.py")]
         anchor_script: std::path::PathBuf,
-        /// Frames of the MoCo measurement (one epoch of the default small-data recipe on photo crops).
-        #[arg(long, default_value_t = 1024)]
+        /// Frames of the MoCo measurement (one epoch of the default small-data recipe on photo crops: 20 steps of
+        /// 128, the first 5 of them warm-up, as the PyTorch reference's).
+        #[arg(long, default_value_t = 2560)]
         moco_frames: usize,
         /// Python interpreter with torch and torchvision for the PyTorch MoCo reference; none: no reference.
         #[arg(long)]
@@ -167,14 +168,20 @@ fn ort_anchor(
 
 /// The PyTorch MoCo reference (`deploy/tools/anchors/torch_moco.py`), with its per-image augmentation and with the
 /// network alone, on this process's threads; its lines are printed as they come.
-fn torch_reference(python: &std::path::Path, script: &std::path::Path) -> Result<(), String> {
+/// Returns its images/s with augmentation and with the network alone, timed after the same warm-up steps as ours.
+fn torch_reference(
+    python: &std::path::Path,
+    script: &std::path::Path,
+) -> Result<(Option<f64>, Option<f64>), String> {
     let threads = rayon::current_num_threads();
+    let mut rates = (None, None);
     for mode in ["augmented", "network"] {
         let out = std::process::Command::new(python)
             .arg(script)
             .arg(threads.to_string())
-            .arg("8")
+            .arg("15")
             .arg(mode)
+            .arg(MOCO_WARMUP_STEPS.to_string())
             .output()
             .map_err(|e| format!("{}: {e}", python.display()))?;
         if !out.status.success() {
@@ -189,9 +196,49 @@ fn torch_reference(python: &std::path::Path, script: &std::path::Path) -> Result
         }
         for line in String::from_utf8_lossy(&out.stdout).lines() {
             println!("  pytorch: {line}");
+            for (key, slot) in [
+                ("torch_moco_img_per_s=", &mut rates.0),
+                ("torch_moco_network_img_per_s=", &mut rates.1),
+            ] {
+                if let Some(v) = line.strip_prefix(key).and_then(|v| v.trim().parse().ok()) {
+                    *slot = Some(v);
+                }
+            }
         }
     }
-    Ok(())
+    Ok(rates)
+}
+
+/// Steps of a MoCo measurement left out of its timing (allocation and thread-pool warm-up), ours and PyTorch's.
+const MOCO_WARMUP_STEPS: usize = 5;
+
+/// A MoCo training's images/s after its first [`MOCO_WARMUP_STEPS`] steps (progress comes every 5 steps), and
+/// over the whole run.
+fn moco_rate(
+    cfg: &cacti_models::encoder::MocoConfig,
+    frames: &cacti_models::encoder::FrameSet,
+) -> Result<(f64, cacti_models::encoder::MocoResult), String> {
+    let mut since: Option<(std::time::Instant, usize)> = None;
+    let res = cacti_models::encoder::train_moco(
+        cacti_models::encoder::Arch::Small,
+        cfg,
+        frames,
+        1,
+        &mut |p| {
+            if since.is_none() && p.step >= MOCO_WARMUP_STEPS {
+                since = Some((std::time::Instant::now(), p.step));
+            }
+            true
+        },
+    )
+    .map_err(|e| e.to_string())?;
+    let steady = match since {
+        Some((t, s)) if res.steps > s => {
+            (res.steps - s) as f64 * cfg.batch as f64 / t.elapsed().as_secs_f64()
+        }
+        _ => res.img_per_s,
+    };
+    Ok((steady, res))
 }
 
 fn bench_embed(
@@ -199,8 +246,8 @@ fn bench_embed(
     anchor_python: Option<&std::path::Path>,
     anchor_script: &std::path::Path,
     moco_frames: usize,
-) -> Result<(), String> {
-    use cacti_models::encoder::{Arch, Encoder, MocoConfig, photo_frames, train_moco};
+) -> Result<(f64, f64), String> {
+    use cacti_models::encoder::{Arch, Encoder, MocoConfig, photo_frames};
     let threads = rayon::current_num_threads();
     println!(
         "embed bench: batch 32, {threads} threads, random weights (speed does not depend on them)"
@@ -242,16 +289,16 @@ fn bench_embed(
         ..MocoConfig::default()
     };
     let frames = photo_frames(moco_frames.max(cfg.batch), 96, 1).map_err(|e| e.to_string())?;
-    let res =
-        train_moco(Arch::Small, &cfg, &frames, 1, &mut |_| true).map_err(|e| e.to_string())?;
+    let (moco, res) = moco_rate(&cfg, &frames)?;
     println!(
-        "moco small (input {}, batch {}, K {}): {} steps, {:.1} images/s (two views each) -> an epoch of 20,000 frames in {:.1} min; loss {:.3}",
+        "moco small (input {}, batch {}, K {}): {} steps, {moco:.1} images/s (two views each) after {MOCO_WARMUP_STEPS} \
+         warm-up steps ({:.1} over the whole run) -> an epoch of 20,000 frames in {:.1} min; loss {:.3}",
         cfg.input,
         cfg.batch,
         cfg.queue,
         res.steps,
         res.img_per_s,
-        20_000.0 / res.img_per_s / 60.0,
+        20_000.0 / moco / 60.0,
         res.epoch_losses.last().copied().unwrap_or(f64::NAN)
     );
     // the supervised encoder of the island campaigns: the same backbone and crops, one view per image, a head
@@ -262,25 +309,26 @@ fn bench_embed(
     sup.targets = (0..sup.n * sup.target_dim)
         .map(|_| rng.range(-1.0, 1.0) as f32)
         .collect();
-    let sres = train_moco(Arch::Small, &cfg, &sup, 1, &mut |_| true).map_err(|e| e.to_string())?;
+    let (supervised, sres) = moco_rate(&cfg, &sup)?;
     println!(
-        "supervised small (input {}, batch {}, {} targets): {} steps, {:.1} images/s -> an epoch of 20,000 frames in {:.1} min",
+        "supervised small (input {}, batch {}, {} targets): {} steps, {supervised:.1} images/s after {MOCO_WARMUP_STEPS} \
+         warm-up steps ({:.1} over the whole run) -> an epoch of 20,000 frames in {:.1} min",
         cfg.input,
         cfg.batch,
         sup.target_dim,
         sres.steps,
         sres.img_per_s,
-        20_000.0 / sres.img_per_s / 60.0,
+        20_000.0 / supervised / 60.0,
     );
     println!(
         "small_fps={:.0} resnet18_128_fps={:.1} resnet18_224_fps={:.1} moco_img_per_s={:.1} supervised_img_per_s={:.1}",
         fps[&(Arch::Small, 128)],
         fps[&(Arch::Resnet18, 128)],
         fps[&(Arch::Resnet18, 224)],
-        res.img_per_s,
-        sres.img_per_s
+        moco,
+        supervised
     );
-    Ok(())
+    Ok((moco, supervised))
 }
 
 /// Runs `f` on every renderer at once, a thread each; the results in renderer order.
@@ -544,14 +592,26 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             if !(seconds.is_finite() && seconds > 0.0) {
                 return Err("--seconds must be positive".into());
             }
-            bench_embed(
+            let (moco, _supervised) = bench_embed(
                 seconds,
                 anchor_python.as_deref(),
                 &anchor_script,
                 moco_frames,
             )?;
             if let Some(py) = torch_python {
-                torch_reference(&py, &torch_script)?;
+                let (augmented, network) = torch_reference(&py, &torch_script)?;
+                // the ratios, same machine, same run, both timed after the same warm-up
+                for (what, theirs) in [
+                    ("with its augmentation", augmented),
+                    ("network only", network),
+                ] {
+                    if let Some(t) = theirs {
+                        println!(
+                            "moco vs PyTorch {what}: {moco:.1} / {t:.1} = {:.2}x",
+                            moco / t
+                        );
+                    }
+                }
             }
             Ok(())
         }

@@ -1,6 +1,6 @@
 """PyTorch's CPU path for the small encoder's MoCo v2 training, the reference `worker bench embed` compares with.
 
-    python3 torch_moco.py [threads] [steps] [network]
+    python3 torch_moco.py [threads] [steps] [network|augmented] [warmup]
 
 With `network` the views are augmented once before the clock starts: the figure is then the network's forward,
 backward and update alone (what PyTorch costs without its per-image augmentation).
@@ -24,6 +24,7 @@ from torchvision.transforms import v2 as T
 
 threads = int(sys.argv[1]) if len(sys.argv) > 1 else 2
 steps = int(sys.argv[2]) if len(sys.argv) > 2 else 8
+warmup = int(sys.argv[4]) if len(sys.argv) > 4 else 2   # steps run before the timing starts
 network_only = len(sys.argv) > 3 and sys.argv[3] == "network"
 torch.set_num_threads(threads)
 torch.manual_seed(0)
@@ -91,7 +92,7 @@ def step(i):
     return loss.item()
 
 
-for i in range(2):
+for i in range(warmup):
     step(i)
 t = time.perf_counter()
 for i in range(steps):
