@@ -647,6 +647,25 @@ fn moco_steps_lower_the_loss() {
     );
 }
 
+/// A MoCo training small enough for a test (40 photo crops of 32 px, batch 16, queue 64) of `epochs` epochs, and a
+/// one-thread pool to run it in (deterministic).
+fn tiny_moco(epochs: usize) -> (FrameSet, MocoConfig, rayon::ThreadPool) {
+    let frames: FrameSet = photo_frames(32, 40, 7).unwrap();
+    let cfg = MocoConfig {
+        queue: 64,
+        batch: 16,
+        epochs,
+        input: 32,
+        shuffle_bn_groups: 2,
+        ..MocoConfig::default()
+    };
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    (frames, cfg, one)
+}
+
 /// Every step of a training goes through the `Cores` it is given, and a `Cores` that runs the steps where they
 /// are called trains exactly what `train_moco` does.
 #[test]
@@ -658,19 +677,7 @@ fn moco_runs_each_step_on_the_cores_it_is_given() {
             step()
         }
     }
-    let frames: FrameSet = photo_frames(32, 40, 7).unwrap();
-    let cfg = MocoConfig {
-        queue: 64,
-        batch: 16,
-        epochs: 2,
-        input: 32,
-        shuffle_bn_groups: 2,
-        ..MocoConfig::default()
-    };
-    let one = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
+    let (frames, cfg, one) = tiny_moco(2);
     let counting = Counting(Default::default());
     let lent = one
         .install(|| {
@@ -696,19 +703,7 @@ fn moco_runs_each_step_on_the_cores_it_is_given() {
 /// trains exactly what that training does; from other weights, something else.
 #[test]
 fn moco_from_an_encoder_starts_at_its_weights() {
-    let frames: FrameSet = photo_frames(32, 40, 7).unwrap();
-    let cfg = MocoConfig {
-        queue: 64,
-        batch: 16,
-        epochs: 1,
-        input: 32,
-        shuffle_bn_groups: 2,
-        ..MocoConfig::default()
-    };
-    let one = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
+    let (frames, cfg, one) = tiny_moco(1);
     let run = |start: Option<Encoder>| {
         one.install(|| match start {
             Some(e) => cacti_models::encoder::train_moco_from(

@@ -241,12 +241,14 @@ fn moco_rate(
     Ok((steady, res))
 }
 
+/// The frozen encoders' frames/s (and the ONNX Runtime anchor beside them), then MoCo and supervised training;
+/// returns MoCo's images/s, for the ratio to the PyTorch reference.
 fn bench_embed(
     seconds: f64,
     anchor_python: Option<&std::path::Path>,
     anchor_script: &std::path::Path,
     moco_frames: usize,
-) -> Result<(f64, f64), String> {
+) -> Result<f64, String> {
     use cacti_models::encoder::{Arch, Encoder, MocoConfig, photo_frames};
     let threads = rayon::current_num_threads();
     println!(
@@ -328,7 +330,7 @@ fn bench_embed(
         moco,
         supervised
     );
-    Ok((moco, supervised))
+    Ok(moco)
 }
 
 /// Runs `f` on every renderer at once, a thread each; the results in renderer order.
@@ -592,7 +594,7 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             if !(seconds.is_finite() && seconds > 0.0) {
                 return Err("--seconds must be positive".into());
             }
-            let (moco, _supervised) = bench_embed(
+            let moco = bench_embed(
                 seconds,
                 anchor_python.as_deref(),
                 &anchor_script,
