@@ -92,6 +92,12 @@ augmentation = false
 name = "blind"
 input = "proprio"
 [[train.variants]]
+name = "fine-tuned"
+input = "fine-tuned"        # BC through the in-domain encoder's last two units, on the frames
+encoder = "in-domain"
+[train.variants.fine_tune]
+last_units = 2
+[[train.variants]]
 name = "estimated"
 input = "estimated-state"
 encoder = "estimator"
@@ -113,8 +119,9 @@ held_out_episodes = 2
 pairs_per_job = 1
 "#;
 
-const VARIANTS: [&str; 8] = [
+const VARIANTS: [&str; 9] = [
     "state",
+    "fine-tuned",
     "in-domain",
     "out-of-domain",
     "random",
@@ -179,9 +186,9 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         Some(3 + 10 * accepted),
         "{v}"
     );
-    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 8, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][3]["succeeded"], 9, "{v}");
     // every variant on 2 training pairs and 2 held-out pairs, one pair per job
-    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 32, "{v}");
+    assert_eq!(v["campaigns"][0]["stages"][4]["succeeded"], 36, "{v}");
     let sheet = dir.path().join("sheet.png");
     let out = cli(
         port,
@@ -235,7 +242,7 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             assert_eq!(st.tensor("images").unwrap().shape(), &[50, 2, 32, 32, 3]);
             assert_eq!(st.tensor("states").unwrap().shape()[0], 50);
             assert_eq!(st.tensor("actions").unwrap().shape()[0], 50);
-            assert_eq!(st.tensor("context").unwrap().shape(), &[1, 43]);
+            assert_eq!(st.tensor("context").unwrap().shape(), &[1, 44]);
             assert_eq!(st.tensor("seeds").unwrap().shape(), &[1, 3]);
             let img = st.tensor("images").unwrap();
             let distinct: std::collections::HashSet<&[u8]> = img.data().chunks(3).collect();
@@ -269,8 +276,20 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             }
         }
         let bc_points: i64 = sqlx::query("SELECT COUNT(*) FROM metrics WHERE name = 'bc_train_loss'").fetch_one(&pool).await.unwrap().get(0);
-        // the 8 variants and the 2 controls, 2 epochs each
-        assert_eq!(bc_points, (8 + 2) * 2, "BC loss curves in the metrics table");
+        // the 9 variants and the 2 controls, 2 epochs each
+        assert_eq!(bc_points, (9 + 2) * 2, "BC loss curves in the metrics table");
+        // the fine-tuned variant's training wrote its own encoder, other than its start, and its evaluations read it
+        let tuned = sqlx::query("SELECT a.sha256 FROM job_artifacts a JOIN jobs j ON j.id = a.job_id WHERE j.kind = 'train_bc' AND a.name = 'encoder'")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+        assert_eq!(tuned.len(), 1, "one fine-tuned encoder");
+        let start = sqlx::query("SELECT a.sha256 FROM job_artifacts a JOIN jobs j ON j.id = a.job_id WHERE j.kind = 'train_encoder' AND a.name = 'encoder'")
+            .fetch_all(&pool)
+            .await
+            .unwrap();
+        let tuned_sha: String = tuned[0].get(0);
+        assert!(start.iter().all(|r| r.get::<String, _>(0) != tuned_sha));
     });
 
     let out_dir = dir.path().join("report");

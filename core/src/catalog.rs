@@ -32,8 +32,10 @@ pub const TRAIN_SEEDS: Range<u64> = 0..1_000_000;
 pub const HELD_OUT_SEEDS: Range<u64> = 1_000_000..2_000_000;
 /// Validation layouts: for choosing a recipe without looking at the held-out (test) layouts. Disjoint from both.
 pub const VALIDATION_SEEDS: Range<u64> = 2_000_000..3_000_000;
-/// Length of a task's context vector.
-pub const CONTEXT_DIM: usize = 43;
+/// Length of a task's context vector: the paper's 43 (the goal, the poses of the hinge cabinet, the microwave, the
+/// kettle and the slide cabinet) and the side of the island (+1 left, -1 right), where the knobs and the light
+/// switch are: every policy's one source of layout facts.
+pub const CONTEXT_DIM: usize = 44;
 /// Control steps per episode.
 pub const HORIZON: usize = 50;
 /// An episode is a success when more than this many of its steps are solved.

@@ -11,7 +11,7 @@ use std::collections::HashMap;
 /// The stage-2 shard layout, also written into each shard's metadata as `format`.
 pub const SHARD_FORMAT: &str = "cacti-shard-v1: images u8 [steps, cameras, height, width, 3]; states f32 [steps, obs]; \
 actions f32 [steps, act] (expert, clean); executed f32 [steps, act] (with noise); solved u8 [steps]; \
-episode u32 [steps]; context f32 [episodes, 43]; seeds u64 [episodes, 3] (episode, visual, semantic); \
+episode u32 [steps]; context f32 [episodes, 44]; seeds u64 [episodes, 3] (episode, visual, semantic); \
 optional (look pairs): images_alt u8 [pairs, cameras, height, width, 3], the steps alt_steps u32 [pairs] rendered again \
 under a second random look. With look_change = step, step t of an episode is seen under VisualParams::random(mix(visual_seed, t)) \
 instead of the episode's one look VisualParams::random(visual_seed)";
@@ -19,7 +19,7 @@ instead of the episode's one look VisualParams::random(visual_seed)";
 /// The stage-3 embedding shard layout: the episode shard with `images` replaced by `embeddings`.
 pub const EMBED_FORMAT: &str = "cacti-embed-v1: embeddings f32|f16 [steps, cameras, dim]; states f32 [steps, obs]; \
 actions f32 [steps, act]; executed f32 [steps, act]; solved u8 [steps]; episode u32 [steps]; \
-context f32 [episodes, 43]; seeds u64 [episodes, 3]";
+context f32 [episodes, 44]; seeds u64 [episodes, 3]";
 
 #[derive(Debug, thiserror::Error)]
 pub enum FormatError {

@@ -1,7 +1,7 @@
 //! The estimated-state policy's perception: a supervised encoder's per-camera estimate of the 15 object DoFs
 //! (its head output, standardized over its own frames) mapped to the simulator's units by a per-DoF linear
 //! calibration, then the whole state observation rebuilt from it, the robot's proprioception and the context by the
-//! simulator's geometry ([`cacti_sim::Env::observation_from`]). The calibration is the least-squares fit of each
+//! geometry that the context implies ([`cacti_sim::ContextGeometry`]: no layout fact beyond the context). The calibration is the least-squares fit of each
 //! true DoF on the cameras' mean estimate over the policy's training rows; on episodes the encoder never saw
 //! (cross-fitting) it also shrinks a noisy estimate towards the mean, by as much as the estimate is noisy. A
 //! calibration may carry a causal filter that smooths the estimate along each episode ([`crate::dof_filter`]).
@@ -9,7 +9,7 @@
 use crate::dof_filter::{DofFilter, DofTrack};
 use crate::error::ModelError;
 use cacti_sim::kitchen::JOINT_OBJECTS;
-use cacti_sim::{Env, OBJECT_DOF, OBS_DIM};
+use cacti_sim::{ContextGeometry, OBJECT_DOF, OBS_DIM};
 use serde::{Deserialize, Serialize};
 
 /// Where the estimate sits in an embedding row and how it maps to the simulator's DoFs.
@@ -38,7 +38,7 @@ pub struct DofCalibration {
 }
 
 /// The grasp cue of every object joint: the joint value nearest the hand and the hand's distance from the handle
-/// there ([`cacti_sim::Env::grasp_cues`]).
+/// there ([`cacti_sim::ContextGeometry::grasp_cues`]).
 pub type GraspCues = [(f64, f64); JOINT_OBJECTS];
 
 /// How near (metres) the hand must be to a handle for its grasp cue to count: the cue's weight is
@@ -328,13 +328,13 @@ impl DofCalibration {
         Ok(d)
     }
 
-    /// The state observation rebuilt in `env`'s layout and task: proprioception from `obs` (q and velocities,
+    /// The state observation rebuilt in `geometry` (the task and its context alone): proprioception from `obs` (q and velocities,
     /// its first 18 values; nothing else of it is read), the DoFs from the cameras (smoothed along the episode by
     /// `track` where the calibration holds a filter: one track per episode, reset at its first step), goals from
     /// `context`.
     pub fn rebuild(
         &self,
-        env: &Env,
+        geometry: &ContextGeometry,
         emb: &[f32],
         obs: &[f32],
         context: &[f32],
@@ -353,24 +353,24 @@ impl DofCalibration {
             qd[i] = obs[9 + i] as f64;
         }
         let hand = self.grasp || self.filter.as_ref().is_some_and(DofFilter::reads_hand);
-        let cues = hand.then(|| env.grasp_cues(&q));
+        let cues = hand.then(|| geometry.grasp_cues(&q));
         let mut dofs = self.dofs_cued(emb, cues.as_ref().filter(|_| self.grasp))?;
         for (g, &c) in goal.iter_mut().zip(context) {
             *g = c as f64;
         }
         if let Some(f) = &self.filter {
             let near = cues.as_ref().map(nearness).unwrap_or([0.0; OBJECT_DOF]);
-            f.step(track, env.task(), &near, &goal, &mut dofs);
+            f.step(track, geometry.task(), &near, &goal, &mut dofs);
         }
         if self.source == Estimate::Target {
-            let target = env.task().joint();
+            let target = geometry.task().joint();
             for (j, d) in dofs.iter_mut().enumerate() {
                 if j != target {
                     *d = goal[j];
                 }
             }
         }
-        Ok(env.observation_from(&q, &qd, &dofs, &goal))
+        Ok(geometry.observation_from(&q, &qd, &dofs, &goal))
     }
 
     pub fn to_meta(&self) -> String {
@@ -399,7 +399,7 @@ impl DofCalibration {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cacti_sim::{EnvConfig, Task};
+    use cacti_sim::{Env, EnvConfig, Task};
 
     #[test]
     fn the_calibration_undoes_a_standardization_and_the_rebuild_matches_the_observation() {
@@ -441,8 +441,9 @@ mod tests {
         assert!(r2.iter().all(|&r| r > 0.999), "{r2:?}");
         let (emb, obs) = (estimate(&real), &real);
         let ctx: Vec<f32> = env.context().iter().map(|&v| v as f32).collect();
+        let g = ContextGeometry::from_context_f32(env.task(), &ctx).unwrap();
         let r = cal
-            .rebuild(&env, &emb, obs, &ctx, &mut DofTrack::new())
+            .rebuild(&g, &emb, obs, &ctx, &mut DofTrack::new())
             .unwrap();
         for (i, (a, b)) in r.iter().zip(o.iter()).enumerate() {
             assert!((a - b).abs() < 1e-4, "value {i}: rebuilt {a}, observed {b}");
@@ -483,9 +484,9 @@ mod tests {
         }
         let (t, a) = (
             target
-                .rebuild(&env, &off, obs, &ctx, &mut DofTrack::new())
+                .rebuild(&g, &off, obs, &ctx, &mut DofTrack::new())
                 .unwrap(),
-            cal.rebuild(&env, &off, obs, &ctx, &mut DofTrack::new())
+            cal.rebuild(&g, &off, obs, &ctx, &mut DofTrack::new())
                 .unwrap(),
         );
         let j = env.task().joint();

@@ -81,6 +81,8 @@ pub enum SimError {
     BatchSize { expected: usize, got: usize },
     #[error("observation has {got} numbers, the observation space has {expected}")]
     ObservationDim { expected: usize, got: usize },
+    #[error("context: {0}")]
+    Context(String),
 }
 
 /// Per-step extra information.
@@ -258,7 +260,12 @@ impl Env {
         self.kitchen.set_object_dofs(&initial);
         let goal = self.task.goal(&initial);
         let kettle = self.kitchen.kettle_pose();
-        let context = task::context_vector(&goal, &self.kitchen.object_poses(), kettle);
+        let context = task::context_vector(
+            &goal,
+            &self.kitchen.object_poses(),
+            kettle,
+            self.kitchen.layout.island,
+        );
         self.ctl = Control {
             q_target: q,
             t: 0,
@@ -396,41 +403,6 @@ impl Env {
         o
     }
 
-    /// The observation this environment's layout and task would give for robot joints `q`, their velocities `qd`
-    /// and object DoFs `dofs`, with the objects' goals `goal` (the context's first 15 values): goal errors from
-    /// them, the TCP by forward kinematics, the target handle from the layout's geometry at its DoF. It reads no
-    /// simulator state, so a policy that estimates the DoFs from its cameras can rebuild the state input from
-    /// its estimate, its proprioception and its context; at the true values it is [`Env::observation`].
-    pub fn observation_from(
-        &self,
-        q: &[f64; ROBOT_DOF],
-        qd: &[f64; ROBOT_DOF],
-        dofs: &[f64; OBJECT_DOF],
-        goal: &[f64; OBJECT_DOF],
-    ) -> [f64; OBS_DIM] {
-        let mut o = [0.0; OBS_DIM];
-        o[..9].copy_from_slice(q);
-        o[9..18].copy_from_slice(qd);
-        o[18..33].copy_from_slice(dofs);
-        for i in 0..OBJECT_DOF {
-            o[33 + i] = goal[i] - dofs[i];
-        }
-        let tcp = robot::forward(q).tcp.transform_point3(DVec3::ZERO);
-        o[48..51].copy_from_slice(&tcp.to_array());
-        let j = self.task.joint();
-        let h = self.kitchen.handle_position_at(j, dofs[j]) - tcp;
-        o[51..54].copy_from_slice(&h.to_array());
-        o
-    }
-
-    /// For each of the nine object joints, the value (within its limits) that brings its handle nearest to the
-    /// TCP of robot joints `q`, and that distance in metres: where the hand holds a handle, the joint value its
-    /// proprioception implies.
-    pub fn grasp_cues(&self, q: &[f64; ROBOT_DOF]) -> [(f64, f64); JOINT_OBJECTS] {
-        let tcp = robot::forward(q).tcp.transform_point3(DVec3::ZERO);
-        std::array::from_fn(|j| self.kitchen.joint_value_nearest(j, tcp))
-    }
-
     /// The 15 object DoFs now.
     pub fn object_dofs(&self) -> [f64; OBJECT_DOF] {
         self.kitchen.object_dofs()
@@ -536,14 +508,15 @@ mod tests {
         let part = |r: std::ops::Range<usize>| -> [f64; 9] { o[r].try_into().unwrap() };
         let dofs: [f64; OBJECT_DOF] = o[18..33].try_into().unwrap();
         let goal: [f64; OBJECT_DOF] = env.context()[..OBJECT_DOF].try_into().unwrap();
-        let r = env.observation_from(&part(0..9), &part(9..18), &dofs, &goal);
+        let g = crate::ContextGeometry::from_context(env.task(), env.context()).unwrap();
+        let r = g.observation_from(&part(0..9), &part(9..18), &dofs, &goal);
         for (i, (a, b)) in r.iter().zip(o.iter()).enumerate() {
             assert!((a - b).abs() < 1e-6, "value {i}: rebuilt {a}, observed {b}");
         }
         // the target's DoF moves the handle's offset and the goal error; the robot's part stays
         let mut moved = dofs;
         moved[Task::MicrowaveOpen.joint()] += 0.3;
-        let r2 = env.observation_from(&part(0..9), &part(9..18), &moved, &goal);
+        let r2 = g.observation_from(&part(0..9), &part(9..18), &moved, &goal);
         assert!((r2[51..54].iter().zip(&r[51..54])).any(|(a, b)| (a - b).abs() > 1e-2));
         assert_eq!(r2[..18], r[..18]);
         assert!((r2[33 + 8] - (r[33 + 8] - 0.3)).abs() < 1e-12);

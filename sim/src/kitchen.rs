@@ -186,6 +186,24 @@ struct Builder {
 }
 
 impl Builder {
+    fn new() -> Builder {
+        let mut state = PhysicsState {
+            bodies: RigidBodySet::new(),
+            colliders: ColliderSet::new(),
+            impulse_joints: ImpulseJointSet::new(),
+            multibody_joints: MultibodyJointSet::new(),
+            islands: IslandManager::new(),
+            broad_phase: BroadPhaseBvh::new(),
+            narrow_phase: NarrowPhase::new(),
+        };
+        let ground = state.bodies.insert(RigidBodyBuilder::fixed());
+        Builder {
+            state,
+            visuals: Vec::new(),
+            ground,
+        }
+    }
+
     /// Add a part given its world pose at build time, attached to `body` (pose `body_pose`).
     #[allow(clippy::too_many_arguments)]
     fn part(
@@ -268,21 +286,7 @@ fn boxs(hx: f64, hy: f64, hz: f64) -> Shape {
 
 impl Kitchen {
     pub fn new(layout: Layout, config: PhysicsConfig) -> Kitchen {
-        let mut state = PhysicsState {
-            bodies: RigidBodySet::new(),
-            colliders: ColliderSet::new(),
-            impulse_joints: ImpulseJointSet::new(),
-            multibody_joints: MultibodyJointSet::new(),
-            islands: IslandManager::new(),
-            broad_phase: BroadPhaseBvh::new(),
-            narrow_phase: NarrowPhase::new(),
-        };
-        let ground = state.bodies.insert(RigidBodyBuilder::fixed());
-        let mut b = Builder {
-            state,
-            visuals: Vec::new(),
-            ground,
-        };
+        let mut b = Builder::new();
 
         build_furniture(&mut b, &layout);
         let mut objects = Vec::with_capacity(JOINT_OBJECTS);
@@ -520,42 +524,13 @@ impl Kitchen {
 
     /// World position of an object joint's handle if the joint were at `q` (the rest unchanged).
     pub fn handle_position_at(&self, joint: usize, q: f64) -> DVec3 {
-        let o = &self.objects[joint];
-        let local = o.rot0 * o.handle_local;
-        match o.kind {
-            JointKind::Revolute { pivot, axis } => {
-                pivot + DQuat::from_axis_angle(axis, q) * (o.pos0 + local - pivot)
-            }
-            JointKind::Prismatic { dir } => o.pos0 + dir * q + local,
-        }
+        handle_at(&self.objects[joint], q)
     }
 
     /// The value of object joint `joint`, within its limits, that brings its handle nearest to the point `p`, and
     /// that least distance: where the hand holds a handle, the joint value its position implies.
     pub fn joint_value_nearest(&self, joint: usize, p: DVec3) -> (f64, f64) {
-        let o = &self.objects[joint];
-        let (lo, hi) = JOINT_LIMITS[joint];
-        let rest = o.pos0 + o.rot0 * o.handle_local;
-        let free = match o.kind {
-            JointKind::Revolute { pivot, axis } => {
-                // the handle runs on a circle about the axis: the angle from its rest radius to p's
-                let r = rest - pivot;
-                let r_perp = r - axis * r.dot(axis);
-                let v = p - pivot;
-                let v_perp = v - axis * v.dot(axis);
-                axis.dot(r_perp.cross(v_perp)).atan2(r_perp.dot(v_perp))
-            }
-            JointKind::Prismatic { dir } => dir.dot(p - rest) / dir.length_squared().max(1e-12),
-        };
-        let dist = |q: f64| (self.handle_position_at(joint, q) - p).length();
-        let q = if (lo..=hi).contains(&free) {
-            free
-        } else if dist(lo) <= dist(hi) {
-            lo
-        } else {
-            hi
-        };
-        (q, dist(q))
+        value_nearest(&self.objects[joint], joint, p)
     }
 
     /// The pivot and axis of a revolute object joint, or the origin and direction of a sliding one.
@@ -573,17 +548,10 @@ impl Kitchen {
 
     /// Mount poses of the cabinets and microwave (fixed per layout).
     pub fn object_poses(&self) -> ObjectPoses {
-        let f = |s: Slot, m: Mounted| {
-            let mt = s.mount();
-            (
-                mt.point(0.0, m.size().1 / 2.0, 0.0),
-                DQuat::from_rotation_z(mt.yaw()),
-            )
-        };
         ObjectPoses {
-            hinge_cabinet: f(self.layout.hinge_cabinet, Mounted::HingeCabinet),
-            microwave: f(self.layout.microwave, Mounted::Microwave),
-            slide_cabinet: f(self.layout.slide_cabinet, Mounted::SlideCabinet),
+            hinge_cabinet: mount_pose(self.layout.hinge_cabinet, Mounted::HingeCabinet),
+            microwave: mount_pose(self.layout.microwave, Mounted::Microwave),
+            slide_cabinet: mount_pose(self.layout.slide_cabinet, Mounted::SlideCabinet),
         }
     }
 
@@ -772,6 +740,83 @@ fn add_prismatic(
 pub fn knob_center(layout: &Layout, k: usize) -> DVec3 {
     let s = layout.island.sign();
     DVec3::new(-0.38 + 0.10 * k as f64, s * 0.40, ISLAND_TOP)
+}
+
+/// The pose of a wall-mounted object in a slot: the centre of its back at the mount, and its yaw (the context's
+/// position and quaternion of it).
+pub fn mount_pose(s: Slot, m: Mounted) -> (DVec3, DQuat) {
+    let mt = s.mount();
+    (
+        mt.point(0.0, m.size().1 / 2.0, 0.0),
+        DQuat::from_rotation_z(mt.yaw()),
+    )
+}
+
+/// World position of an object joint's handle with the joint at `q`.
+fn handle_at(o: &ObjectJoint, q: f64) -> DVec3 {
+    let local = o.rot0 * o.handle_local;
+    match o.kind {
+        JointKind::Revolute { pivot, axis } => {
+            pivot + DQuat::from_axis_angle(axis, q) * (o.pos0 + local - pivot)
+        }
+        JointKind::Prismatic { dir } => o.pos0 + dir * q + local,
+    }
+}
+
+/// The value of object joint `joint` (`o`), within its limits, whose handle is nearest to `p`, and that distance.
+fn value_nearest(o: &ObjectJoint, joint: usize, p: DVec3) -> (f64, f64) {
+    let (lo, hi) = JOINT_LIMITS[joint];
+    let rest = o.pos0 + o.rot0 * o.handle_local;
+    let free = match o.kind {
+        JointKind::Revolute { pivot, axis } => {
+            // the handle runs on a circle about the axis: the angle from its rest radius to p's
+            let r = rest - pivot;
+            let r_perp = r - axis * r.dot(axis);
+            let v = p - pivot;
+            let v_perp = v - axis * v.dot(axis);
+            axis.dot(r_perp.cross(v_perp)).atan2(r_perp.dot(v_perp))
+        }
+        JointKind::Prismatic { dir } => dir.dot(p - rest) / dir.length_squared().max(1e-12),
+    };
+    let dist = |q: f64| (handle_at(o, q) - p).length();
+    let q = if (lo..=hi).contains(&free) {
+        free
+    } else if dist(lo) <= dist(hi) {
+        lo
+    } else {
+        hi
+    };
+    (q, dist(q))
+}
+
+/// The nine object joints of a layout without its physics: where each handle is at any joint value. Built by the
+/// same code as a [`Kitchen`]'s joints, from the layout facts the joints depend on (the island's side, the
+/// mounted objects' slots), so a frame set built from the context alone ([`crate::geometry`]) equals the
+/// kitchen's.
+pub struct JointFrames {
+    objects: [ObjectJoint; JOINT_OBJECTS],
+}
+
+impl JointFrames {
+    pub fn of(layout: &Layout) -> JointFrames {
+        let mut b = Builder::new();
+        let mut objects = Vec::with_capacity(JOINT_OBJECTS);
+        build_island_objects(&mut b, layout, &mut objects);
+        build_mounted_objects(&mut b, layout, &mut objects);
+        JointFrames {
+            objects: objects.try_into().expect("nine object joints"),
+        }
+    }
+
+    /// As [`Kitchen::handle_position_at`].
+    pub fn handle_position_at(&self, joint: usize, q: f64) -> DVec3 {
+        handle_at(&self.objects[joint], q)
+    }
+
+    /// As [`Kitchen::joint_value_nearest`].
+    pub fn joint_value_nearest(&self, joint: usize, p: DVec3) -> (f64, f64) {
+        value_nearest(&self.objects[joint], joint, p)
+    }
 }
 
 /// Pivot of the light switch lever.

@@ -1,6 +1,6 @@
 //! The CACTI simulated kitchen on rapier3d 0.36: a Franka-Panda-like arm, fixed furniture,
 //! nine articulated object joints and a kettle (15 object DoFs), randomized layouts, the 18
-//! tasks with their goals, solved rule, reward and 43-dim context, environments (single and a
+//! tasks with their goals, solved rule, reward and 44-dim context, environments (single and a
 //! rayon [`VecEnv`]), a renderer-neutral scene description, scripted expert controllers and
 //! the benchmarks `worker bench sim|scripted` print. Knows nothing of gRPC or SQLite.
 //!
@@ -10,6 +10,7 @@
 //! - [`layout`]: `Layout::from_seed`, the 18 wall slots, validity, seed ranges.
 //! - [`task`]: the 18 tasks, solved rule, success, dense reward, context vector.
 //! - [`env`](mod@env): action spaces, the 12.5 Hz control loop, observations, reset, snapshots.
+//! - [`geometry`]: what a policy may know of the layout, the handles' geometry from its context alone.
 //! - [`vec_env`], [`scene`], [`scripted`], [`bench`](mod@bench).
 //!
 //! # Physics choices (measured; see `sim/README.md` for the numbers and commands)
@@ -44,6 +45,7 @@
 
 pub mod bench;
 pub mod env;
+pub mod geometry;
 pub mod kitchen;
 pub mod layout;
 pub mod render;
@@ -58,6 +60,7 @@ pub use env::{
     ActionMode, Env, EnvConfig, HANDLE_OFFSETS_DIM, OBJECT_STATE, OBS_DIM, ResetOptions, SimError,
     Snapshot, Step, StepInfo, VISIBLE_STATE, VISIBLE_STATE_DIM,
 };
+pub use geometry::ContextGeometry;
 pub use kitchen::OBJECT_DOF;
 pub use layout::{HELD_OUT_SEEDS, Layout, TRAIN_SEEDS};
 pub use task::{CONTEXT_DIM, HORIZON, Task};

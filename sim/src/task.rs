@@ -1,7 +1,8 @@
 //! The 18 tasks as values: which object joint each one moves, its start and goal values, the
-//! solved rule over all 15 object DoFs, episode success, the dense reward and the 43-dim context.
+//! solved rule over all 15 object DoFs, episode success, the dense reward and the 44-dim context.
 
 use crate::kitchen::{DOF_RANGE, OBJECT_DOF, ObjectPoses};
+use crate::layout::Side;
 use rapier3d::glamx::{DQuat, DVec3};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -196,12 +197,14 @@ pub fn dense_reward(dofs: &[f64; OBJECT_DOF], goal: &[f64; OBJECT_DOF], tcp_to_h
     -goal_error(dofs, goal) + 0.5 * bonus - 0.5 * tcp_to_handle
 }
 
-/// The 43-dim context: goal, then position and quaternion (x, y, z, w) of the hinge cabinet,
-/// the microwave, the kettle (at reset) and the slide cabinet.
+/// The 44-dim context: goal, then position and quaternion (x, y, z, w) of the hinge cabinet,
+/// the microwave, the kettle (at reset) and the slide cabinet (the paper's 43), then the island's side
+/// ([`Side::sign`]: the knobs and the light switch are on it).
 pub fn context_vector(
     goal: &[f64; OBJECT_DOF],
     poses: &ObjectPoses,
     kettle: (DVec3, DQuat),
+    island: Side,
 ) -> [f64; CONTEXT_DIM] {
     let mut c = [0.0; CONTEXT_DIM];
     c[..OBJECT_DOF].copy_from_slice(goal);
@@ -216,7 +219,8 @@ pub fn context_vector(
         c[k + 3..k + 7].copy_from_slice(&q.to_array());
         k += 7;
     }
-    debug_assert_eq!(k, CONTEXT_DIM);
+    c[k] = island.sign();
+    debug_assert_eq!(k + 1, CONTEXT_DIM);
     c
 }
 

@@ -40,11 +40,11 @@ pub enum BenchCmd {
         seconds: f64,
     },
     /// Rows per second of BC training (`train_bc`) on synthetic rows of a policy's shape, on one thread and on
-    /// every core; the default is the state policy of the Sim-10 campaigns (54 + 43 inputs, MLP 512-512, batch
+    /// every core; the default is the state policy of the Sim-10 campaigns (54 + 44 inputs, MLP 512-512, batch
     /// 256). The last line is `rows_per_s_1=<f> rows_per_s_all=<f>`.
     Bc {
-        /// Input features per row (the estimated-state and state policies: 97; a 2-camera visual one: 573).
-        #[arg(long, default_value_t = 97)]
+        /// Input features per row (the estimated-state and state policies: 98; a 2-camera visual one: 574).
+        #[arg(long, default_value_t = 98)]
         in_dim: usize,
         /// Action dimensions (the robot's 9 joints).
         #[arg(long, default_value_t = 9)]

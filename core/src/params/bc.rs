@@ -34,6 +34,9 @@ pub struct TrainBcParams {
     /// `estimated-state`: the calibration also reads where the hand is from each joint's handle.
     #[serde(default, skip_serializing_if = "is_default")]
     pub grasp: bool,
+    /// `fine-tuned`: how the encoder trains through the BC loss.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fine_tune: Option<FineTuneParams>,
     /// `estimated-state`: false for the control that ignores the cameras (the calibration fitted on no camera
     /// reading, so the estimate is the prior, the filter and the grasp cues alone). Absent means true.
     #[serde(default = "super::yes", skip_serializing_if = "super::is_true")]
@@ -49,7 +52,7 @@ pub enum Input {
     Embeddings,
     /// The simulator state (the paper's state-based upper reference).
     State,
-    /// Nothing of the scene: the 43-dim context and the robot's proprioception alone (the blind ablation, the floor
+    /// Nothing of the scene: the 44-dim context and the robot's proprioception alone (the blind ablation, the floor
     /// a visual policy must beat).
     Proprio,
     /// The part of the simulator state a frame shows (robot q, object DoFs, TCP), the joint velocities and the
@@ -64,6 +67,38 @@ pub enum Input {
     /// and the context into the state policy's input. Not the paper's method.
     #[serde(rename = "estimated-state")]
     EstimatedState,
+    /// Every camera's frames through the variant's encoder, trained through the BC loss from its weights (the
+    /// paper's fine-tuned representation). The job also writes the fine-tuned encoder, which the evaluation applies.
+    #[serde(rename = "fine-tuned")]
+    FineTuned,
+}
+
+/// How a `fine-tuned` variant's encoder trains through the BC loss.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FineTuneParams {
+    /// The encoder's last units that train, the stem counting as the first (the small encoder has 4); absent:
+    /// all of them. The others keep the starting weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub last_units: Option<usize>,
+    /// The encoder's peak learning rate (the policy's is `[train.bc] lr`; both follow its schedule).
+    #[serde(default = "FineTuneParams::default_encoder_lr")]
+    pub encoder_lr: f64,
+}
+
+impl FineTuneParams {
+    fn default_encoder_lr() -> f64 {
+        1e-4
+    }
+}
+
+impl Default for FineTuneParams {
+    fn default() -> Self {
+        FineTuneParams {
+            last_units: None,
+            encoder_lr: FineTuneParams::default_encoder_lr(),
+        }
+    }
 }
 
 impl Input {
@@ -76,12 +111,18 @@ impl Input {
             Input::VisibleState => "visible-state",
             Input::VisibleGoals => "visible-goals",
             Input::EstimatedState => "estimated-state",
+            Input::FineTuned => "fine-tuned",
         }
     }
 
     /// Whether the policy reads embedding shards (and so names an encoder) rather than the episode shards.
     pub fn reads_embeddings(self) -> bool {
         matches!(self, Input::Embeddings | Input::EstimatedState)
+    }
+
+    /// Whether the policy names an encoder: it reads embedding shards, or trains the encoder on the frames.
+    pub fn names_encoder(self) -> bool {
+        self.reads_embeddings() || self == Input::FineTuned
     }
 }
 

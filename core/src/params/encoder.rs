@@ -43,6 +43,16 @@ impl Arch {
         Arch::ALL.into_iter().find(|a| a.name() == s)
     }
 
+    /// Units a fine-tuning can train, counting from the stem: the stem, then each stage (small: 3; keypoints: 4)
+    /// or residual block (resnet18: 8). `cacti_models` tests that its layers have this many.
+    pub fn units(self) -> usize {
+        match self {
+            Arch::Small => 4,
+            Arch::Resnet18 => 9,
+            Arch::Keypoints => 5,
+        }
+    }
+
     /// Smallest input height and width.
     pub fn min_input(self) -> usize {
         match self {

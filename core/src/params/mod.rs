@@ -16,7 +16,7 @@ mod probe;
 mod recorded;
 mod render;
 
-pub use bc::{Episodes, Estimate, Filter, Input, TrainBcParams};
+pub use bc::{Episodes, Estimate, Filter, FineTuneParams, Input, TrainBcParams};
 pub use bench::{BenchParams, BenchWork};
 pub use embed::{Dtype, EmbedParams};
 pub use encoder::{Arch, EncoderParams, Source, TrainEncoderParams, WeightsParams};

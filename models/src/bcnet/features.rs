@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 pub const PROPRIO_DIM: usize = 18;
 
 /// What a policy reads: the simulator state (the state-based reference), every camera's embedding, or nothing
-/// of the scene at all (the blind ablation: how far the context and proprioception alone go). All add the 43-dim
+/// of the scene at all (the blind ablation: how far the context and proprioception alone go). All add the 44-dim
 /// context; the visual and blind rows add the robot's proprioception.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]

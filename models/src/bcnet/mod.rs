@@ -1,6 +1,6 @@
 //! Stage 4 (Train): the one multi-task, multi-scene behaviour-cloning policy, on candle.
 //!
-//! An MLP maps a feature row (the embeddings of every camera, the 43-dim context and the robot's
+//! An MLP maps a feature row (the embeddings of every camera, the 44-dim context and the robot's
 //! proprioception; or, for the state-based reference, the simulator state and the context) to the mean
 //! of a Gaussian over actions, plus a learnable state-independent log sigma. The mean is fitted with
 //! the paper's MSE on the clean expert action; log sigma by the Gaussian likelihood of the residual
@@ -10,8 +10,10 @@
 //! Data comes as shards ([`RowSource`]); rows are kept in memory up to `buffer_mb` and streamed in
 //! shuffled windows of shards beyond that, so memory stays bounded whatever the campaign's size.
 //! Feature normalisation (per-dimension mean and std of the training rows) is part of the policy.
+//! [`fine_tune_bc`] trains the policy through the encoder instead, on the frames (the paper's fine-tuned row).
 
 mod features;
+mod fine_tune;
 mod optim;
 mod policy;
 mod rows;
@@ -19,6 +21,7 @@ mod train;
 
 pub use cacti_core::learn::BcConfig;
 pub use features::{Features, PROPRIO_DIM};
+pub use fine_tune::{FineTune, FineTuneResult, FrameRows, fine_tune_bc};
 pub use policy::BcPolicy;
 pub use rows::{RowSource, Rows, is_validation};
 pub use train::{BcProgress, BcResult, train_bc, train_bc_on};
@@ -440,7 +443,7 @@ mod speed {
         }
     }
 
-    /// Rows per second of BC training at the Sim-10 visual shape (2 x 256 + 43 + 18 inputs) per width and batch
+    /// Rows per second of BC training at the Sim-10 visual shape (2 x 256 + 44 + 18 inputs) per width and batch
     /// size, in as many threads as rayon is given (a lone `train_bc` job borrows the idle slots' cores):
     /// `RAYON_NUM_THREADS=1 cargo test --release -p cacti-models --lib bcnet::speed -- --ignored --nocapture`
     #[test]

@@ -61,6 +61,10 @@ impl BcPolicy {
     pub fn meta(&self) -> &BTreeMap<String, String> {
         &self.meta
     }
+    /// Sets one metadata entry (written into the checkpoint).
+    pub fn set_meta(&mut self, key: &str, value: &str) {
+        self.meta.insert(key.to_string(), value.to_string());
+    }
 
     /// The Gaussian's mean for `n` feature rows, clamped to the action range [-1, 1].
     pub fn act(&self, x: &[f32], n: usize) -> Result<Vec<f32>, ModelError> {

@@ -164,41 +164,10 @@ pub fn train_bc_on(
     .into_iter()
     .filter(|(r, sd)| *sd > 0.0 && !r.is_empty())
     .collect();
-    let mut sizes = vec![in_dim];
-    sizes.extend(&cfg.hidden);
-    sizes.push(act_dim);
-    // the parameters, flat per tensor: (weight [in, out], bias [out]) per layer, then log sigma
-    let mut params: Vec<Vec<f32>> = Vec::new();
-    let mut shapes: Vec<Vec<usize>> = Vec::new();
-    for l in 0..sizes.len() - 1 {
-        let (i, o) = (sizes[l], sizes[l + 1]);
-        let k = 1.0 / (i as f64).sqrt();
-        let scale = if l + 2 == sizes.len() { 0.1 } else { 1.0 };
-        params.push(
-            (0..i * o)
-                .map(|_| (rng.range(-k, k) * scale) as f32)
-                .collect(),
-        );
-        shapes.push(vec![i, o]);
-        params.push((0..o).map(|_| (rng.range(-k, k) * scale) as f32).collect());
-        shapes.push(vec![o]);
-    }
-    params.push(vec![cfg.log_sigma_init as f32; act_dim]);
-    shapes.push(vec![act_dim]);
+    let (mut params, shapes) = init_mlp(cfg, in_dim, act_dim, &mut rng);
     let mut opt = FusedAdamW::new(&params, cfg.weight_decay);
-    let n_layers = sizes.len() - 1;
-    let layers_t = |params: &[Vec<f32>]| -> Result<Vec<(Tensor, Tensor)>, ModelError> {
-        (0..n_layers)
-            .map(|l| {
-                Ok((
-                    Tensor::from_slice(&params[2 * l], shapes[2 * l].as_slice(), &dev)
-                        .map_err(terr)?,
-                    Tensor::from_slice(&params[2 * l + 1], shapes[2 * l + 1].as_slice(), &dev)
-                        .map_err(terr)?,
-                ))
-            })
-            .collect()
-    };
+    let n_layers = cfg.hidden.len() + 1;
+    let layers_t = |params: &[Vec<f32>]| layers_of(params, &shapes);
 
     let steps_per_epoch = train_rows.div_ceil(cfg.batch);
     let total_steps = steps_per_epoch * cfg.epochs;
@@ -360,23 +329,10 @@ pub(super) fn batch_grads(
     n: usize,
 ) -> candle_core::Result<(f32, Vec<Vec<f32>>)> {
     let dev = Device::Cpu;
-    let n_layers = (vars.len() - 1) / 2;
     let xt = Tensor::from_slice(x, (n, x.len() / n), &dev)?;
     let yt = Tensor::from_slice(y, (n, y.len() / n), &dev)?;
-    let lt: Vec<(Tensor, Tensor)> = vars[..2 * n_layers]
-        .chunks(2)
-        .map(|wb| (wb[0].as_tensor().clone(), wb[1].as_tensor().clone()))
-        .collect();
-    let ones = Tensor::ones((n, 1), DType::F32, &dev)?;
-    let mean = forward_train(&lt, &xt, &ones)?;
-    let err = (&mean - &yt)?;
-    let mse = err.sqr()?.mean_all()?;
-    // sigma's likelihood of the (detached) residual: 0.5 r^2 e^{-2 ls} + ls
-    let r2 = err.detach().sqr()?;
-    let ls = vars[2 * n_layers].as_tensor();
-    let inv = ls.affine(-2.0, 0.0)?.exp()?;
-    let nll = (r2.broadcast_mul(&inv)?.affine(0.5, 0.0)?.broadcast_add(ls))?.mean_all()?;
-    let store = (&mse + nll)?.backward()?;
+    let (mse, loss) = step_loss(vars, &xt, &yt)?;
+    let store = loss.backward()?;
     let grads = vars
         .iter()
         .map(|v| match store.get(v) {
@@ -385,6 +341,79 @@ pub(super) fn batch_grads(
         })
         .collect::<candle_core::Result<_>>()?;
     Ok((mse.to_scalar::<f32>()?, grads))
+}
+
+/// The MLP's parameters, flat per tensor, initialised as torch's Linear (uniform +-1/sqrt(fan_in); the last layer
+/// scaled by 0.1): (weight [in, out], bias [out]) per layer, then log sigma; and their shapes.
+pub(super) fn init_mlp(
+    cfg: &BcConfig,
+    in_dim: usize,
+    act_dim: usize,
+    rng: &mut Rng,
+) -> (Vec<Vec<f32>>, Vec<Vec<usize>>) {
+    let mut sizes = vec![in_dim];
+    sizes.extend(&cfg.hidden);
+    sizes.push(act_dim);
+    let mut params: Vec<Vec<f32>> = Vec::new();
+    let mut shapes: Vec<Vec<usize>> = Vec::new();
+    for l in 0..sizes.len() - 1 {
+        let (i, o) = (sizes[l], sizes[l + 1]);
+        let k = 1.0 / (i as f64).sqrt();
+        let scale = if l + 2 == sizes.len() { 0.1 } else { 1.0 };
+        params.push(
+            (0..i * o)
+                .map(|_| (rng.range(-k, k) * scale) as f32)
+                .collect(),
+        );
+        shapes.push(vec![i, o]);
+        params.push((0..o).map(|_| (rng.range(-k, k) * scale) as f32).collect());
+        shapes.push(vec![o]);
+    }
+    params.push(vec![cfg.log_sigma_init as f32; act_dim]);
+    shapes.push(vec![act_dim]);
+    (params, shapes)
+}
+
+/// The layers' (weight, bias) tensors of flat MLP parameters ([`init_mlp`]'s layout; log sigma, last, left out).
+pub(super) fn layers_of(
+    params: &[Vec<f32>],
+    shapes: &[Vec<usize>],
+) -> Result<Vec<(Tensor, Tensor)>, ModelError> {
+    let dev = Device::Cpu;
+    (0..(params.len() - 1) / 2)
+        .map(|l| {
+            Ok((
+                Tensor::from_slice(&params[2 * l], shapes[2 * l].as_slice(), &dev).map_err(terr)?,
+                Tensor::from_slice(&params[2 * l + 1], shapes[2 * l + 1].as_slice(), &dev)
+                    .map_err(terr)?,
+            ))
+        })
+        .collect()
+}
+
+/// A step's loss on normalised rows `xt` and clean actions `yt`, for the MLP `vars` ([`init_mlp`]'s layout): (the
+/// MSE, the MSE plus log sigma's likelihood of the detached residual), both means over the rows.
+pub(super) fn step_loss(
+    vars: &[Var],
+    xt: &Tensor,
+    yt: &Tensor,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let n_layers = (vars.len() - 1) / 2;
+    let lt: Vec<(Tensor, Tensor)> = vars[..2 * n_layers]
+        .chunks(2)
+        .map(|wb| (wb[0].as_tensor().clone(), wb[1].as_tensor().clone()))
+        .collect();
+    let ones = Tensor::ones((xt.dim(0)?, 1), DType::F32, xt.device())?;
+    let mean = forward_train(&lt, xt, &ones)?;
+    let err = (&mean - yt)?;
+    let mse = err.sqr()?.mean_all()?;
+    // sigma's likelihood of the (detached) residual: 0.5 r^2 e^{-2 ls} + ls
+    let r2 = err.detach().sqr()?;
+    let ls = vars[2 * n_layers].as_tensor();
+    let inv = ls.affine(-2.0, 0.0)?.exp()?;
+    let nll = (r2.broadcast_mul(&inv)?.affine(0.5, 0.0)?.broadcast_add(ls))?.mean_all()?;
+    let loss = (&mse + nll)?;
+    Ok((mse, loss))
 }
 
 pub(super) fn validation_loss(

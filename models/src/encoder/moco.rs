@@ -202,7 +202,7 @@ fn conv_bn(
 
 /// 3x3 stride-2 max pool with padding 1 on non-negative input (after ReLU, so zero padding never wins),
 /// separable, from narrow/reshape/maximum so that it has a backward pass.
-fn maxpool3s2(x: &Tensor) -> candle_core::Result<Tensor> {
+pub(super) fn maxpool3s2(x: &Tensor) -> candle_core::Result<Tensor> {
     let pool = |x: &Tensor, dim: usize| -> candle_core::Result<Tensor> {
         let len = x.dim(dim)?;
         let out = (len - 1) / 2 + 1;
@@ -256,7 +256,7 @@ fn backbone(
 
 /// `[b, c, h, w]` -> `[b, 2c]`: per channel the expected pixel centre (x, then y, in [-1, 1]) under the softmax
 /// over positions, all x first (as the inference engine's).
-fn spatial_softmax(x: &Tensor) -> candle_core::Result<Tensor> {
+pub(super) fn spatial_softmax(x: &Tensor) -> candle_core::Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
     let sm = candle_nn::ops::softmax(&x.reshape((b, c, h * w))?, 2)?;
     let grid = |n: usize, along_x: bool| -> Vec<f32> {

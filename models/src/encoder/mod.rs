@@ -7,6 +7,7 @@
 //!   campaign's frames or out-of-domain on the bundled photographs ([`photo_frames`], [`PHOTOS_SOURCE`]).
 //! - [`Encoder::embed`]: u8 RGB frames `[n, h, w, 3]` -> `[n, dim]` f32, ImageNet normalisation of 0-255 input,
 //!   on our own CPU kernels (batch norm folded, NHWC, im2col + `gemm`, fused bias/residual/ReLU).
+//! - [`TunableEncoder`]: a trainable copy (batch norm in eval mode) for fine-tuning through a policy's loss.
 //!
 //! Training runs on candle with our own trainable batch norm and max pool (candle's ResNet keeps batch norm
 //! in eval mode and its max pool has no backward pass).
@@ -16,6 +17,7 @@ mod augment;
 mod infer;
 mod moco;
 mod photos;
+mod tune;
 
 pub use arch::{Arch, SMALL_CHANNELS};
 pub use infer::{MEAN, STD};
@@ -23,6 +25,7 @@ pub use moco::{
     FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco, train_moco_from, train_moco_on,
 };
 pub use photos::{PHOTOS_SOURCE, photo_frames};
+pub use tune::{TunableEncoder, frames_tensor};
 
 use crate::error::ModelError;
 use arch::{BN_SUFFIXES, Layers, Topology};

@@ -10,13 +10,13 @@ use super::{JobCtx, JobInput, JobOutput};
 use crate::error::JobError;
 use cacti_core::formats;
 use cacti_core::params::EvalParams as Params;
-use cacti_models::bcnet::{BcPolicy, Features};
+use cacti_models::bcnet::{BcPolicy, Features, PROPRIO_DIM};
 use cacti_models::dof_filter::DofTrack;
 use cacti_models::encoder::Encoder;
 use cacti_models::estimate::DofCalibration;
 use cacti_models::rng::mix;
 use cacti_sim::render::{self, FrameRequest, RenderConfig, Renderer, VisualParams};
-use cacti_sim::{Env, EnvConfig, Layout, ResetOptions};
+use cacti_sim::{ContextGeometry, Env, EnvConfig, Layout, ResetOptions};
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, TensorView};
 use std::collections::HashMap;
@@ -253,6 +253,15 @@ fn rollouts(
             VisualParams::canonical()
         });
     }
+    // estimated-state: each episode's geometry from its context alone (no other layout fact reaches a policy)
+    let geometries = match calibration {
+        Some(_) => envs
+            .iter()
+            .map(|env| ContextGeometry::from_context(task, env.context()))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| JobError::Fatal(e.to_string()))?,
+        None => Vec::new(),
+    };
     // per episode: still running, and whether it ended in a simulator error
     let mut active: Vec<bool> = vec![true; p.episodes];
     // estimated-state: each episode's smoothing of the cameras' estimate (where the policy's calibration has a filter)
@@ -306,13 +315,14 @@ fn rollouts(
                 .embed(&eyes.frames, n, h, w, &mut eyes.emb)
                 .map_err(model_err("encoder"))?;
             for (i, &e) in live.iter().enumerate() {
-                let o: Vec<f32> = obs[e].iter().map(|&v| v as f32).collect();
+                // a camera policy reads the robot's proprioception of the state, nothing else of it
+                let o: Vec<f32> = obs[e][..PROPRIO_DIM].iter().map(|&v| v as f32).collect();
                 let c: Vec<f32> = envs[e].context().iter().map(|&v| v as f32).collect();
                 let em = &eyes.emb[i * p.cameras * dim..(i + 1) * p.cameras * dim];
                 let o = match calibration {
                     // the state rebuilt from the cameras' estimate, the proprioception and the context
                     Some(cal) => cal
-                        .rebuild(&envs[e], em, &o, &c, &mut tracks[e])
+                        .rebuild(&geometries[e], em, &o, &c, &mut tracks[e])
                         .map_err(model_err("estimated state"))?
                         .iter()
                         .map(|&v| v as f32)

@@ -10,6 +10,7 @@ pub mod eval;
 pub mod eval_offline;
 pub mod exec;
 pub mod expert;
+pub mod fine_tune;
 pub mod import;
 pub mod probe;
 pub mod render;

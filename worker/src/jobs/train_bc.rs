@@ -15,6 +15,7 @@ use cacti_models::bcnet::{BcProgress, Features, RowSource, Rows, train_bc_on};
 use cacti_models::contact_filter::{ContactFilter, ContactPrior, FitRow};
 use cacti_models::dof_filter::{DofFilter, DofTrack, EmaFilter, FilterFit, FilterGain};
 use cacti_models::estimate::{CalibrationFit, DofCalibration, GraspCues, nearness};
+use cacti_sim::ContextGeometry;
 use std::collections::BTreeMap;
 
 /// Shards on local disk, decoded into feature rows on demand.
@@ -86,6 +87,12 @@ fn probe(f: &InputFile, input: Input) -> Result<(Features, usize, Option<String>
         Input::Proprio => Features::Proprio { context_dim },
         Input::VisibleState => Features::VisibleState { context_dim },
         Input::VisibleGoals => Features::VisibleGoals { context_dim },
+        Input::FineTuned => {
+            return Err(JobError::Fatal(
+                "a fine-tuned variant reads frames (train_bc's fine-tuning path), not feature rows"
+                    .into(),
+            ));
+        }
         Input::Embeddings | Input::EstimatedState => {
             let e = t
                 .shape("embeddings")
@@ -172,10 +179,15 @@ impl RowSource for ShardRows<'_> {
                 Some(t.f32("embeddings").map_err(train_err)?.1)
             }
             Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => None,
+            Input::FineTuned => {
+                return Err(train_err(
+                    "a fine-tuned variant reads frames, not feature rows",
+                ));
+            }
         };
-        // estimated-state: the shard's own layout and task, whose geometry rebuilds the state
+        // estimated-state: the shard's task and context, whose geometry rebuilds the state
         let rebuild = match &self.calibration {
-            Some(cal) => Some((cal, shard_env(&t).map_err(train_err)?)),
+            Some(cal) => Some((cal, shard_geometry(&t).map_err(train_err)?)),
             None => None,
         };
         let mut rebuilt: Vec<f32> = Vec::new();
@@ -229,12 +241,48 @@ impl RowSource for ShardRows<'_> {
     }
 }
 
+/// Each epoch's losses as the job's progress and metrics; false once the job is cancelled.
+pub(super) fn bc_progress(ctx: &JobCtx) -> impl FnMut(&BcProgress) -> bool + '_ {
+    move |b: &BcProgress| {
+        let msg = format!(
+            "epoch {}/{} train {:.5} val {:.5} ({:.0} rows/s)",
+            b.epoch, b.epochs, b.train_loss, b.val_loss, b.rows_per_s
+        );
+        let step = b.epoch as i64;
+        ctx.report(
+            b.epoch as f64 / b.epochs as f64,
+            &msg,
+            &[
+                ("bc_train_loss", step, b.train_loss),
+                ("bc_val_loss", step, b.val_loss),
+            ],
+        );
+        !ctx.is_cancelled()
+    }
+}
+
+/// The loss curves as the job's metrics (per epoch; validation where there is one) and its `curve` artifact.
+pub(super) type Metrics = Vec<(String, i64, f64)>;
+pub(super) fn curve_outputs(train: &[f64], val: &[f64]) -> Result<(Metrics, Vec<u8>), JobError> {
+    let mut metrics = Vec::new();
+    for (e, (t, v)) in train.iter().zip(val).enumerate() {
+        metrics.push(("bc_train_loss".to_string(), e as i64 + 1, *t));
+        if v.is_finite() {
+            metrics.push(("bc_val_loss".to_string(), e as i64 + 1, *v));
+        }
+    }
+    let curve = serde_json::to_vec(&serde_json::json!({"train": train, "val": val}))
+        .map_err(|e| JobError::Fatal(e.to_string()))?;
+    Ok((metrics, curve))
+}
+
 pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     p.bc.validate()
         .map_err(|(f, m)| JobError::Fatal(format!("bc `{f}`: {m}")))?;
     let name = match p.input {
         Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => "shard",
         Input::Embeddings | Input::EstimatedState => "embeddings",
+        Input::FineTuned => return super::fine_tune::run(p, input, ctx),
     };
     let mut files = inputs_named(input.inputs, name);
     if files.is_empty() && p.input == Input::Proprio {
@@ -299,22 +347,7 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
         meta.insert("encoder_weights_sha256".into(), h.clone());
     }
     let pool = JobPool::new(input, "bc")?.lend(input);
-    let mut progress = |b: &BcProgress| {
-        let msg = format!(
-            "epoch {}/{} train {:.5} val {:.5} ({:.0} rows/s)",
-            b.epoch, b.epochs, b.train_loss, b.val_loss, b.rows_per_s
-        );
-        let step = b.epoch as i64;
-        ctx.report(
-            b.epoch as f64 / b.epochs as f64,
-            &msg,
-            &[
-                ("bc_train_loss", step, b.train_loss),
-                ("bc_val_loss", step, b.val_loss),
-            ],
-        );
-        !ctx.is_cancelled()
-    };
+    let mut progress = bc_progress(ctx);
     let r = pool
         .install(|| {
             train_bc_on(
@@ -330,16 +363,7 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
         })
         .map_err(model_err("train_bc"))?;
     let weights = r.policy.to_safetensors().map_err(model_err("policy"))?;
-    let mut metrics = Vec::new();
-    for (e, (t, v)) in r.train_curve.iter().zip(&r.val_curve).enumerate() {
-        metrics.push(("bc_train_loss".to_string(), e as i64 + 1, *t));
-        if v.is_finite() {
-            metrics.push(("bc_val_loss".to_string(), e as i64 + 1, *v));
-        }
-    }
-    let curve =
-        serde_json::to_vec(&serde_json::json!({"train": r.train_curve, "val": r.val_curve}))
-            .map_err(|e| JobError::Fatal(e.to_string()))?;
+    let (metrics, curve) = curve_outputs(&r.train_curve, &r.val_curve)?;
     Ok(JobOutput {
         result: serde_json::json!({
             "variant": p.variant, "train_layouts": p.train_layouts, "augmentation": p.augmentation, "features": features, "shards": files.len(),
@@ -354,33 +378,29 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
     })
 }
 
-/// The environment of a shard's (task, layout), from its metadata: the geometry a rebuilt state is computed in.
-fn shard_env(t: &Tensors) -> Result<cacti_sim::Env, String> {
+/// The geometry a shard's rebuilt states are computed in: its task (from its metadata) and its first episode's
+/// context, as at evaluation (the layout facts of a shard's episodes are its layout's, the same in every context).
+fn shard_geometry(t: &Tensors) -> Result<ContextGeometry, String> {
     let meta = t.metadata();
     let task = meta
         .get("task")
         .ok_or("embedding shard metadata names no `task`")?;
     let task = super::expert::parse_task(task).map_err(|e| e.to_string())?;
-    let layout: u64 = meta
-        .get("layout_seed")
-        .and_then(|v| v.parse().ok())
-        .ok_or("embedding shard metadata has no numeric `layout_seed`")?;
-    Ok(cacti_sim::Env::new(
-        task,
-        layout,
-        0,
-        cacti_sim::EnvConfig::default(),
-    ))
+    let (_, context) = t.f32("context").map_err(|e| e.to_string())?;
+    let first = context
+        .get(..cacti_sim::CONTEXT_DIM)
+        .ok_or("embedding shard holds no whole context")?;
+    ContextGeometry::from_context_f32(task, first).map_err(|e| format!("embedding shard {e}"))
 }
 
-/// Every row of every embedding shard, in order: the shard's environment (its layout's geometry, its task),
+/// Every row of every embedding shard, in order: the shard's geometry (its task, its context's layout facts),
 /// whether the row starts an episode, its embeddings (`cameras x dim`), its true observation and its episode's
 /// goals (the context's first values).
 fn each_row(
     files: &[&InputFile],
     cameras: usize,
     dim: usize,
-    mut f: impl FnMut(&cacti_sim::Env, bool, &[f32], &[f32], &[f32]) -> Result<(), JobError>,
+    mut f: impl FnMut(&ContextGeometry, bool, &[f32], &[f32], &[f32]) -> Result<(), JobError>,
 ) -> Result<(), JobError> {
     for file in files {
         let plain = embedding_shard_bytes(file)?;
@@ -412,7 +432,7 @@ fn each_row(
                 context.len()
             )));
         }
-        let env = shard_env(&t).map_err(JobError::Fatal)?;
+        let env = shard_geometry(&t).map_err(JobError::Fatal)?;
         for i in 0..steps {
             let starts = i == 0 || episode[i] != episode[i - 1];
             let e = episode[i] as usize;
@@ -429,7 +449,7 @@ fn each_row(
 }
 
 /// A row's grasp cues, from its robot joints (the observation's first 9 values).
-fn cues(env: &cacti_sim::Env, obs: &[f32]) -> GraspCues {
+fn cues(env: &ContextGeometry, obs: &[f32]) -> GraspCues {
     let q: [f64; 9] = std::array::from_fn(|i| obs[i] as f64);
     env.grasp_cues(&q)
 }

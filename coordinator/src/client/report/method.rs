@@ -29,6 +29,11 @@ pub enum Method {
     /// Frozen embeddings of an encoder whose MoCo training started from another encoder's weights (`init`): a
     /// fine-tuning by MoCo, not the paper's fine-tuning through the BC loss, so no paper figure.
     FineTunedMoco,
+    /// The encoder trained through the BC loss from in-domain MoCo weights: the paper's fine-tuned representation
+    /// (its figures are the real robot's only, so no Sim figure).
+    FineTunedInDomain,
+    /// The same from weights that never saw kitchen frames (photographs, pretrained) or from random weights.
+    FineTunedOutOfDomain,
     /// A state estimation's control: the same filter, prior and grasp cues with the cameras ignored.
     CamerasIgnored,
     /// The part of the simulator state a frame shows (privileged): a ceiling for a perfect encoder.
@@ -50,6 +55,12 @@ impl Method {
             Method::FrozenRandom => "frozen random encoder (ablation)",
             Method::FineTunedMoco => {
                 "frozen MoCo fine-tuned from another encoder (not the paper's BC fine-tuning)"
+            }
+            Method::FineTunedInDomain => {
+                "in-domain MoCo fine-tuned through the BC loss (paper's fine-tuned)"
+            }
+            Method::FineTunedOutOfDomain => {
+                "out-of-domain or random weights fine-tuned through the BC loss (paper's fine-tuned)"
             }
             Method::Supervised => "supervised encoder, privileged labels (not the paper's)",
             Method::StateEstimation => "state estimation from cameras (not the paper's)",
@@ -85,6 +96,15 @@ pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> 
         "visible-state" | "visible-goals" => Method::VisibleState,
         "estimated-state" if p["cameras"] == false => Method::CamerasIgnored,
         "estimated-state" => Method::StateEstimation,
+        "fine-tuned" => match p["encoder"]["weights"]["kind"].as_str() {
+            Some("trained") => match p["encoder"]["name"].as_str().and_then(source_of) {
+                Some("shards") => Method::FineTunedInDomain,
+                Some("photos" | FINE_TUNED_SOURCE) => Method::FineTunedOutOfDomain,
+                _ => Method::Unknown,
+            },
+            Some("random" | "pretrained") => Method::FineTunedOutOfDomain,
+            _ => Method::Unknown,
+        },
         "embeddings" => {
             let frozen = match p["encoder"]["weights"]["kind"].as_str() {
                 Some("random") => return Method::FrozenRandom,
@@ -148,6 +168,14 @@ mod tests {
         let tuned = json!({"variant": "in-domain", "input": "embeddings", "encoder": enc("tuned", "trained")});
         assert_eq!(m(tuned), Method::FineTunedMoco);
         assert!(Method::FineTunedMoco.paper_row().is_none());
+        // fine-tuned through the BC loss: by where its start's weights come from, no Sim figure
+        let bc =
+            |name: &str, kind: &str| json!({"input": "fine-tuned", "encoder": enc(name, kind)});
+        assert_eq!(m(bc("moco", "trained")), Method::FineTunedInDomain);
+        assert_eq!(m(bc("ood", "trained")), Method::FineTunedOutOfDomain);
+        assert_eq!(m(bc("r", "random")), Method::FineTunedOutOfDomain);
+        assert_eq!(m(bc("sup", "trained")), Method::Unknown);
+        assert!(Method::FineTunedInDomain.paper_row().is_none());
         // a variant named like the paper's row, whose method is not the paper's, gets no paper figure
         let named = json!({"variant": "in-domain", "input": "estimated-state", "encoder": enc("sup", "trained")});
         assert_eq!(m(named), Method::StateEstimation);

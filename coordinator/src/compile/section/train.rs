@@ -1,6 +1,6 @@
 //! `[train]`: the behaviour-cloning policies (the variants, what each reads, the BC recipe, the scaling sweep).
 
-pub use cacti_core::params::{Episodes, Estimate, Filter, Input};
+pub use cacti_core::params::{Episodes, Estimate, Filter, FineTuneParams, Input};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -35,9 +35,13 @@ pub struct VariantSection {
     pub name: String,
     #[serde(default)]
     pub input: Input,
-    /// A `[[compress.encoders]]` name (embedding variants).
+    /// A `[[compress.encoders]]` name (embedding variants; for `fine-tuned`, the encoder it starts from).
     #[serde(default)]
     pub encoder: Option<String>,
+    /// `fine-tuned` only: `last_units` (the encoder's last units that train; absent: all) and `encoder_lr` (the
+    /// encoder's peak learning rate, default 1e-4). Absent: those defaults.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fine_tune: Option<FineTuneParams>,
     /// Train on the randomized shards (true) or on shards rendered without visual and semantic randomization.
     #[serde(default = "yes")]
     pub augmentation: bool,

@@ -8,7 +8,7 @@ use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{CampaignFile, CompressSection, EncoderSection, Weights};
 use cacti_core::catalog::TRAIN_SEEDS;
 use cacti_core::params::{
-    Arch, EmbedParams, Job, ProbeParams, RenderParams, Source, TrainEncoderParams,
+    Arch, EmbedParams, Input, Job, ProbeParams, RenderParams, Source, TrainEncoderParams,
 };
 
 /// MoCo hyperparameters: the defaults (small-data variant, or the supervised encoder's for `weights = "state"`)
@@ -291,19 +291,31 @@ pub(crate) fn needed(c: &CompressSection, name: &str, wanted: &dyn Fn(&str) -> b
         })
 }
 
-/// Which shard sets an encoder is needed on: (randomized, plain).
+/// Which shard sets an encoder's embeddings are needed on: (randomized, plain). A `fine-tuned` variant reads
+/// frames, not its start's embeddings.
 fn uses(f: &CampaignFile, name: &str) -> (bool, bool) {
     match &f.train {
         None => (true, false),
-        Some(t) => (
-            t.variants
-                .iter()
-                .any(|v| v.encoder.as_deref() == Some(name) && v.augmentation),
-            t.variants
-                .iter()
-                .any(|v| v.encoder.as_deref() == Some(name) && !v.augmentation),
-        ),
+        Some(t) => {
+            let reads = |augmented: bool| {
+                t.variants.iter().any(|v| {
+                    v.encoder.as_deref() == Some(name)
+                        && v.input.reads_embeddings()
+                        && v.augmentation == augmented
+                })
+            };
+            (reads(true), reads(false))
+        }
     }
+}
+
+/// Whether a `fine-tuned` variant starts from encoder `name` (so its training is needed, its embeddings not).
+fn tuned_from(f: &CampaignFile, name: &str) -> bool {
+    f.train.as_ref().is_some_and(|t| {
+        t.variants
+            .iter()
+            .any(|v| v.input == Input::FineTuned && v.encoder.as_deref() == Some(name))
+    })
 }
 
 pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
@@ -319,7 +331,7 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     let mut trained: Vec<(String, u32)> = Vec::new();
     let used = |name: &str| {
         let (a, p) = uses(f, name);
-        a || p
+        a || p || tuned_from(f, name)
     };
     for e in &c.encoders {
         let (on_aug, on_plain) = uses(f, &e.name);

@@ -203,6 +203,14 @@ fn validate_train(t: &TrainSection, f: &CampaignFile) -> Result<(), Refusal> {
                     "names no encoder: a camera variant reads one encoder's embeddings".into(),
                 ));
             }
+            (Input::FineTuned, _) => {
+                return Err((
+                    p("input"),
+                    "`fine-tuned` (BC through the encoder) is built for the simulated campaigns' episode shards, not \
+                     yet for recorded demonstrations: fine-tune the encoder by MoCo (`init`) and read its embeddings"
+                        .into(),
+                ));
+            }
             (other, _) => {
                 return Err((
                     p("input"),
@@ -223,6 +231,7 @@ fn validate_train(t: &TrainSection, f: &CampaignFile) -> Result<(), Refusal> {
             (v.estimate != Estimate::All, "estimate"),
             (v.filter != Filter::None, "filter"),
             (v.grasp, "grasp"),
+            (v.fine_tune.is_some(), "fine_tune"),
         ] {
             if set {
                 return Err((
@@ -414,6 +423,7 @@ fn recorded_bc(
         estimate: Estimate::All,
         filter: Filter::None,
         grasp: false,
+        fine_tune: None,
         cameras: true,
     }
 }

@@ -125,6 +125,15 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                 ));
             }
         }
+        if v.fine_tune.is_some() && v.input != Input::FineTuned {
+            return Err((
+                p("fine_tune"),
+                "applies to `input = \"fine-tuned\"` alone (how the encoder trains through the BC loss)".into(),
+            ));
+        }
+        if v.input == Input::FineTuned {
+            validate_fine_tune(v, sections).map_err(|(k, m)| (p(k), m))?;
+        }
         if let Some(a) = &f.augment {
             let shards = a.episodes.div_ceil(a.episodes_per_shard.max(1));
             if v.skip_shards >= shards {
@@ -155,13 +164,13 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
                     ),
                 ));
             }
-            (Input::Embeddings | Input::EstimatedState, None) => {
+            (Input::Embeddings | Input::EstimatedState | Input::FineTuned, None) => {
                 return Err((
                     p("encoder"),
                     "names no encoder: one of [[compress.encoders]] (or input = \"state\")".into(),
                 ));
             }
-            (Input::Embeddings | Input::EstimatedState, Some(e))
+            (Input::Embeddings | Input::EstimatedState | Input::FineTuned, Some(e))
                 if !encoders.contains(&e.as_str()) =>
             {
                 let known = if encoders.is_empty() {
@@ -225,7 +234,19 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     for n in t.layouts(train_layouts_of(f)) {
         for v in &t.variants {
             let Ok(bc) = bc_config(t, v) else { continue };
-            let (encoder, mut deps, dofs_at) = if v.input.reads_embeddings() {
+            let (encoder, mut deps, dofs_at) = if v.input == Input::FineTuned {
+                let Some(e) = v
+                    .encoder
+                    .as_ref()
+                    .and_then(|name| encoders.iter().find(|e| &e.name == name))
+                else {
+                    continue;
+                };
+                // the episode shards' frames, and the start's checkpoint where the campaign trains it
+                let mut deps = renders(ctx, f, v.augmentation, n as u64);
+                deps.extend(encoder_jobs(ctx, &e.name));
+                (Some(e.params()), deps, None)
+            } else if v.input.reads_embeddings() {
                 let Some(e) = v
                     .encoder
                     .as_ref()
@@ -262,6 +283,8 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 estimate: if estimated { v.estimate } else { Estimate::All },
                 filter: if estimated { v.filter } else { Filter::None },
                 grasp: estimated && v.grasp,
+                fine_tune: (v.input == Input::FineTuned)
+                    .then(|| v.fine_tune.clone().unwrap_or_default()),
                 cameras: true,
             };
             let ix = ctx.add(stage, Job::TrainBc(params), deps, attempts, None);
@@ -318,6 +341,7 @@ pub fn plan_controls(
                 variant: BLIND_CONTROL.into(),
                 input: Input::Proprio,
                 encoder: None,
+                fine_tune: None,
                 dofs_at: None,
                 estimate: Estimate::All,
                 filter: Filter::None,
@@ -338,6 +362,66 @@ pub fn plan_controls(
     if let Some(e) = e {
         super::eval::plan_policies(e, f, ctx, stage, &controls);
     }
+}
+
+/// A `fine-tuned` variant's settings: its start is an encoder of the backbone's features (not a state estimate
+/// through its head), and its trained units and learning rate are in range. Returns the key at fault.
+fn validate_fine_tune(
+    v: &VariantSection,
+    sections: &[EncoderSection],
+) -> Result<(), (&'static str, String)> {
+    if let Some(e) = sections
+        .iter()
+        .find(|e| Some(&e.name) == v.encoder.as_ref())
+        && e.weights == Weights::State
+    {
+        return Err((
+            "encoder",
+            format!(
+                "encoder `{}` is supervised on the simulator's state (privileged labels): fine-tuning starts from \
+                 an encoder of the paper's kinds (moco, photos, pretrained or random)",
+                e.name
+            ),
+        ));
+    }
+    let Some(ft) = &v.fine_tune else {
+        return Ok(());
+    };
+    if !(ft.encoder_lr.is_finite() && ft.encoder_lr >= 0.0) {
+        return Err((
+            "fine_tune",
+            format!(
+                "encoder_lr = {}: must be a finite number >= 0",
+                ft.encoder_lr
+            ),
+        ));
+    }
+    let units = sections
+        .iter()
+        .find(|e| Some(&e.name) == v.encoder.as_ref())
+        .and_then(|e| cacti_core::params::Arch::parse(&e.arch))
+        .map_or(cacti_core::params::Arch::Small.units(), |a| a.units());
+    if let Some(n) = ft.last_units
+        && (n == 0 || n > units)
+    {
+        return Err((
+            "fine_tune",
+            format!(
+                "last_units = {n}: the encoder has {units} units (the stem and {} more); leave it out to train \
+                 all of them",
+                units - 1
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The jobs that train encoder `name` (none for random or pretrained weights).
+fn encoder_jobs(ctx: &PlanCtx, name: &str) -> Vec<u32> {
+    ctx.jobs_of::<cacti_core::params::TrainEncoderParams>()
+        .filter(|(_, j)| j.name == name)
+        .map(|(i, _)| i)
+        .collect()
 }
 
 /// The side of the shards' frames (`[augment] resolution`).
@@ -434,5 +518,116 @@ held_out_episodes = 2
         let bad = TEXT.replace("name = \"est\"", "name = \"x-no-cameras\"");
         let e = CampaignSpec::parse("c.toml", &bad).unwrap_err();
         assert_eq!(e.key.as_deref(), Some("train.variants[1].name"), "{e}");
+    }
+
+    const TUNED: &str = r#"
+[campaign]
+name = "t"
+[collect]
+tasks = ["sdoor_open"]
+train_layouts = 1
+heldout_layouts = 1
+[augment]
+resolution = 64
+[compress]
+[[compress.encoders]]
+name = "moco"
+arch = "small"
+weights = "moco"
+frames = 100
+[[compress.encoders]]
+name = "sup"
+arch = "small"
+weights = "state"
+frames = 100
+[train]
+[[train.variants]]
+name = "tuned"
+input = "fine-tuned"
+encoder = "moco"
+[train.variants.fine_tune]
+last_units = 2
+[eval]
+episodes = 2
+held_out_episodes = 2
+"#;
+
+    #[test]
+    fn a_fine_tuned_variant_trains_on_the_frames_from_its_start_and_is_evaluated_with_its_own_encoder()
+     {
+        let s = CampaignSpec::parse("t.toml", TUNED).unwrap();
+        let p = crate::compile::plan::plan(&s, TUNED);
+        let of = |kind: &str| -> Vec<(usize, serde_json::Value)> {
+            p.jobs
+                .iter()
+                .enumerate()
+                .filter(|(_, j)| j.kind == kind)
+                .map(|(i, j)| (i, serde_json::from_str(&j.params_json).unwrap()))
+                .collect()
+        };
+        let bc = of("train_bc");
+        assert_eq!(bc.len(), 1);
+        let (ix, params) = &bc[0];
+        assert_eq!(params["input"], "fine-tuned");
+        assert_eq!(params["fine_tune"]["last_units"], 2);
+        assert_eq!(params["encoder"]["name"], "moco");
+        // its inputs: the episode shards and the start's training, no embedding shard
+        let deps: Vec<&str> = p.jobs[*ix]
+            .deps
+            .iter()
+            .map(|&d| p.jobs[d as usize].kind.as_str())
+            .collect();
+        assert!(
+            deps.contains(&"render") && deps.contains(&"train_encoder"),
+            "{deps:?}"
+        );
+        assert!(!deps.contains(&"embed"), "{deps:?}");
+        // the start is trained, but no variant reads its embeddings (nor the unused supervised encoder's)
+        assert_eq!(of("train_encoder").len(), 1);
+        assert!(of("embed").is_empty());
+        // every evaluation reads the policy's own (fine-tuned) encoder, from the training job alone
+        let evals = of("eval");
+        assert!(!evals.is_empty());
+        for (e, ep) in &evals {
+            assert_eq!(p.jobs[*e].deps, vec![*ix as u32]);
+            assert_eq!(ep["encoder"]["weights"]["kind"], "trained");
+            assert_ne!(ep["encoder"]["name"], "moco");
+        }
+    }
+
+    #[test]
+    fn fine_tuning_settings_are_refused_where_they_do_not_apply() {
+        let cases = [
+            // fine_tune on a frozen variant
+            (
+                TUNED.replace("input = \"fine-tuned\"\n", ""),
+                "train.variants[0].fine_tune",
+                "applies to",
+            ),
+            // a supervised start
+            (
+                TUNED.replace(
+                    "encoder = \"moco\"\n[train.variants.fine_tune]",
+                    "encoder = \"sup\"\n[train.variants.fine_tune]",
+                ),
+                "train.variants[0].encoder",
+                "supervised",
+            ),
+            (
+                TUNED.replace("last_units = 2", "last_units = 5"),
+                "train.variants[0].fine_tune",
+                "4 units",
+            ),
+            (
+                TUNED.replace("last_units = 2", "encoder_lr = -1.0"),
+                "train.variants[0].fine_tune",
+                "encoder_lr",
+            ),
+        ];
+        for (text, key, says) in cases {
+            let e = CampaignSpec::parse("t.toml", &text).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{e}");
+            assert!(e.to_string().contains(says), "{e}");
+        }
     }
 }
