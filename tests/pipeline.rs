@@ -175,9 +175,14 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         2 + 2 * 4,
         "{v}"
     );
-    // one probe of the object DoFs per encoder (two MoCo, the random one, the supervised estimator), each r^2
-    // per DoF across and within episodes
-    assert_eq!(v["campaigns"][0]["stages"][6]["succeeded"], 4, "{v}");
+    // one probe of the object DoFs per encoder (two MoCo, the random one, the supervised estimator, and the
+    // fine-tuned policy's own encoder, after embedding its training shards), each r^2 per DoF across and within
+    // episodes
+    assert_eq!(
+        v["campaigns"][0]["stages"][6]["succeeded"].as_u64(),
+        Some(5 + 2 * accepted),
+        "{v}"
+    );
     let compress = &v["campaigns"][0]["stages"][2];
     // two MoCo encoders and the supervised estimator; embeddings: in-domain of both shard sets, out-of-domain,
     // random and the estimator of the randomized ones
@@ -255,7 +260,7 @@ fn every_stage_runs_and_the_report_has_every_variant() {
             .fetch_all(&pool)
             .await
             .unwrap();
-        assert_eq!(embeds.len() as u64, 10 * accepted);
+        assert_eq!(embeds.len() as u64, 12 * accepted);
         let cas = |sha: &str| std::fs::read(dir.path().join("artifacts/cas").join(&sha[..2]).join(sha)).unwrap();
         let plain = |file: Vec<u8>| if file.starts_with(&zstd::zstd_safe::MAGICNUMBER.to_le_bytes()) { zstd::decode_all(&file[..]).unwrap() } else { file };
         for r in embeds {
@@ -307,7 +312,7 @@ fn every_stage_runs_and_the_report_has_every_variant() {
         "report.md lacks the probes:\n{md}"
     );
     let probes = json["probes"].as_array().unwrap();
-    assert_eq!(probes.len(), 4, "{json}");
+    assert_eq!(probes.len(), 5, "{json}");
     assert!(
         probes
             .iter()

@@ -114,16 +114,7 @@ pub fn run_bc_bench(
     for threads in sizes {
         let pool = Fixed::new(threads)
             .map_err(|e| ModelError::Train(format!("bc bench: thread pool: {e}")))?;
-        let r = train_bc_on(
-            &cfg,
-            in_dim,
-            act_dim,
-            &src,
-            7,
-            BTreeMap::new(),
-            &pool,
-            &mut |_| true,
-        )?;
+        let r = train_synthetic(&cfg, &src, &pool)?;
         runs.push(BcRun {
             threads,
             rows_per_s: r.rows_per_s,
@@ -140,6 +131,43 @@ pub fn run_bc_bench(
         epochs,
         runs,
     })
+}
+
+fn train_synthetic(
+    cfg: &BcConfig,
+    src: &Synthetic,
+    cores: &dyn crate::cores::Cores,
+) -> Result<crate::bcnet::BcResult, ModelError> {
+    train_bc_on(
+        cfg,
+        src.in_dim,
+        src.act_dim,
+        src,
+        7,
+        BTreeMap::new(),
+        cores,
+        &mut |_| true,
+    )
+}
+
+/// Rows per second of BC training on `cores` over `rows` synthetic rows of `in_dim -> act_dim` (another bench's
+/// reference run).
+pub(crate) fn run_bc_bench_on(
+    in_dim: usize,
+    act_dim: usize,
+    hidden: &[usize],
+    batch: usize,
+    rows: usize,
+    epochs: usize,
+    cores: &dyn crate::cores::Cores,
+) -> Result<f64, ModelError> {
+    let cfg = BcConfig {
+        hidden: hidden.to_vec(),
+        epochs,
+        batch,
+        ..BcConfig::default()
+    };
+    Ok(train_synthetic(&cfg, &Synthetic::new(in_dim, act_dim, rows), cores)?.rows_per_s)
 }
 
 impl fmt::Display for BcBenchReport {

@@ -46,6 +46,7 @@ pub mod policy;
 pub mod probe;
 pub mod rng;
 pub mod rollout;
+pub mod tune_bench;
 pub mod weights;
 
 pub use cacti_core::ActionMode;

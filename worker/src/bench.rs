@@ -60,6 +60,26 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 2)]
         epochs: usize,
     },
+    /// Rows per second of BC through the encoder (a `fine-tuned` variant's training) on synthetic frames, beside
+    /// the frozen path's cost per row (one embedding pass and one BC epoch) in the same command. The last line is
+    /// `tune_rows_per_s=<f> frozen_rows_per_s=<f>`.
+    Tune {
+        #[arg(long, default_value_t = 3)]
+        cameras: usize,
+        /// Frame side in pixels.
+        #[arg(long, default_value_t = 64)]
+        resolution: usize,
+        #[arg(long, default_value_t = 1024)]
+        rows: usize,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        /// Hidden layer widths, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "256,256")]
+        hidden: Vec<usize>,
+        /// Train the encoder's last N units only (default: all of them).
+        #[arg(long)]
+        last_units: Option<usize>,
+    },
     /// Scripted controllers over 18 tasks x N layouts: the success table.
     Scripted {
         #[arg(long, default_value_t = 20)]
@@ -615,6 +635,22 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
                     }
                 }
             }
+            Ok(())
+        }
+        BenchCmd::Tune {
+            cameras,
+            resolution,
+            rows,
+            batch,
+            hidden,
+            last_units,
+        } => {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let report = cacti_models::tune_bench::run_tune_bench(
+                cameras, resolution, rows, batch, &hidden, last_units, cores,
+            )
+            .map_err(|e| e.to_string())?;
+            println!("{report}");
             Ok(())
         }
         BenchCmd::Bc {

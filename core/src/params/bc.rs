@@ -84,6 +84,10 @@ pub struct FineTuneParams {
     /// The encoder's peak learning rate (the policy's is `[train.bc] lr`; both follow its schedule).
     #[serde(default = "FineTuneParams::default_encoder_lr")]
     pub encoder_lr: f64,
+    /// Each training frame shifted by up to this many pixels in x and y, edges repeated (DrQ's and robomimic's
+    /// random shift); 0 (the default): the frames as rendered.
+    #[serde(default, skip_serializing_if = "super::is_default")]
+    pub shift: usize,
 }
 
 impl FineTuneParams {
@@ -97,6 +101,7 @@ impl Default for FineTuneParams {
         FineTuneParams {
             last_units: None,
             encoder_lr: FineTuneParams::default_encoder_lr(),
+            shift: 0,
         }
     }
 }

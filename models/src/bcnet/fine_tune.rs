@@ -86,6 +86,9 @@ pub struct FineTune {
     pub last_units: Option<usize>,
     /// The encoder's peak learning rate (the policy's is `BcConfig::lr`; both follow its schedule).
     pub encoder_lr: f64,
+    /// Each training frame shifted by up to this many pixels in x and y (edges repeated; DrQ's and robomimic's
+    /// random-shift augmentation), drawn per frame and step; 0: the frames as rendered.
+    pub shift: usize,
 }
 
 pub struct FineTuneResult {
@@ -124,6 +127,12 @@ pub fn fine_tune_bc(
         )));
     }
     rows.check()?;
+    if 2 * ft.shift >= rows.h.min(rows.w) {
+        return Err(ModelError::Train(format!(
+            "shift = {}: frames of {}x{} allow less than half their side",
+            ft.shift, rows.h, rows.w
+        )));
+    }
     let mut enc = TunableEncoder::new(start, ft.last_units)?;
     let (cams, dim) = (rows.cameras, enc.dim());
     let in_dim = cams * dim + rows.rest_dim;
@@ -172,10 +181,14 @@ pub fn fine_tune_bc(
             } else {
                 0.0
             };
+            let shifts = Shifts {
+                max: ft.shift,
+                seed: mix(&[seed, 0x5f1f7, step as u64]),
+            };
             let mut one = || -> Result<f32, ModelError> {
                 let vars = to_vars(&params, &shapes)?;
                 let evars = to_vars(&enc_params, &enc_shapes)?;
-                let (x, y) = batch(rows, chunk, &enc, &evars, (&mean_t, &inv_t))?;
+                let (x, y) = batch(rows, chunk, &enc, &evars, (&mean_t, &inv_t), shifts)?;
                 let (mse, loss) = step_loss(&vars, &x, &y).map_err(terr)?;
                 let store = loss.backward().map_err(terr)?;
                 let grads_of = |vs: &[Var]| -> Result<Vec<Vec<f32>>, ModelError> {
@@ -250,14 +263,50 @@ fn to_vars(params: &[Vec<f32>], shapes: &[Vec<usize>]) -> Result<Vec<Var>, Model
         .map_err(terr)
 }
 
+/// A step's random shifts of its frames: up to `max` pixels each way, drawn from `seed` per frame.
+#[derive(Clone, Copy, Debug)]
+struct Shifts {
+    max: usize,
+    seed: u64,
+}
+
+impl Shifts {
+    const NONE: Shifts = Shifts { max: 0, seed: 0 };
+
+    /// Shifts each of the `n` frames `[n, h, w, 3]` in place, repeating the edge pixels.
+    fn apply(self, frames: &mut [u8], n: usize, h: usize, w: usize) {
+        if self.max == 0 {
+            return;
+        }
+        let fb = h * w * 3;
+        let span = 2 * self.max as u64 + 1;
+        let mut src = vec![0u8; fb];
+        for (k, img) in frames.chunks_exact_mut(fb).take(n).enumerate() {
+            let r = mix(&[self.seed, k as u64]);
+            let dx = (r % span) as isize - self.max as isize;
+            let dy = ((r >> 20) % span) as isize - self.max as isize;
+            src.copy_from_slice(img);
+            for y in 0..h {
+                let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+                for x in 0..w {
+                    let sx = (x as isize + dx).clamp(0, w as isize - 1) as usize;
+                    let (o, i) = ((y * w + x) * 3, (sy * w + sx) * 3);
+                    img[o..o + 3].copy_from_slice(&src[i..i + 3]);
+                }
+            }
+        }
+    }
+}
+
 /// The normalised input `[n, in_dim]` (every camera's features, then the rest) and the actions of rows `idx`,
-/// through the encoder with `evars` as its trained tensors (empty: constants).
+/// through the encoder with `evars` as its trained tensors (empty: constants), its frames shifted by `shifts`.
 fn batch(
     rows: &FrameRows,
     idx: &[usize],
     enc: &TunableEncoder,
     evars: &[Var],
     (mean, inv_std): (&Tensor, &Tensor),
+    shifts: Shifts,
 ) -> Result<(Tensor, Tensor), ModelError> {
     let n = idx.len();
     let fb = rows.frame_bytes();
@@ -269,6 +318,7 @@ fn batch(
         rest.extend_from_slice(&rows.rest[i * rows.rest_dim..(i + 1) * rows.rest_dim]);
         y.extend_from_slice(&rows.y[i * rows.act_dim..(i + 1) * rows.act_dim]);
     }
+    shifts.apply(&mut frames, n * rows.cameras, rows.h, rows.w);
     let dev = Device::Cpu;
     let images = frames_tensor(&frames, n * rows.cameras, rows.h, rows.w)?;
     let x = (|| -> candle_core::Result<(Tensor, Tensor)> {
@@ -334,7 +384,7 @@ fn validation_loss(
 ) -> Result<f64, ModelError> {
     let mut sum = 0f64;
     for chunk in val.chunks(CHUNK) {
-        let (x, y) = batch(rows, chunk, enc, &[], norm)?;
+        let (x, y) = batch(rows, chunk, enc, &[], norm, Shifts::NONE)?;
         let se = (|| -> candle_core::Result<f32> {
             let m = super::policy::forward(layers, &x)?;
             (m - y)?
@@ -402,6 +452,7 @@ mod tests {
         let ft = FineTune {
             last_units: Some(2),
             encoder_lr: 1e-3,
+            shift: 2,
         };
         let mut epochs = 0;
         let out = fine_tune_bc(
@@ -431,7 +482,7 @@ mod tests {
         let inv: Vec<f32> = out.policy.x_std.iter().map(|s| 1.0 / s).collect();
         let inv = Tensor::from_slice(&inv, (1, dim + 2), &Device::Cpu).unwrap();
         let idx: Vec<usize> = (0..8).collect();
-        let (x, _) = batch(&data, &idx, &enc, &[], (&mean, &inv)).unwrap();
+        let (x, _) = batch(&data, &idx, &enc, &[], (&mean, &inv), Shifts::NONE).unwrap();
         let want: Vec<f32> = super::super::policy::forward(&out.policy.layers, &x)
             .unwrap()
             .clamp(-1f32, 1f32)
@@ -456,6 +507,37 @@ mod tests {
     }
 
     #[test]
+    fn a_shift_moves_the_frame_and_repeats_its_edge() {
+        let (h, w) = (4, 5);
+        let img: Vec<u8> = (0..h * w * 3).map(|i| (i / 3) as u8).collect();
+        let mut moved = img.clone();
+        // find a seed whose first frame moves
+        let s = (0..64)
+            .map(|seed| Shifts { max: 1, seed })
+            .find(|s| {
+                let mut m = img.clone();
+                s.apply(&mut m, 1, h, w);
+                m != img
+            })
+            .unwrap();
+        s.apply(&mut moved, 1, h, w);
+        // every pixel of the moved frame is a pixel of the frame one step away at most, clamped at the edges
+        for y in 0..h {
+            for x in 0..w {
+                let v = moved[(y * w + x) * 3] as usize;
+                let (sy, sx) = (v / w, v % w);
+                assert!(
+                    sy.abs_diff(y) <= 1 && sx.abs_diff(x) <= 1,
+                    "({y},{x}) <- ({sy},{sx})"
+                );
+            }
+        }
+        let mut same = img.clone();
+        Shifts::NONE.apply(&mut same, 1, h, w);
+        assert_eq!(same, img);
+    }
+
+    #[test]
     fn bad_rows_and_settings_are_refused_by_name() {
         let start = Encoder::random(Arch::Small, 5);
         let cfg = BcConfig {
@@ -466,6 +548,7 @@ mod tests {
         let ft = FineTune {
             last_units: None,
             encoder_lr: f64::NAN,
+            shift: 0,
         };
         let run = |ft: &FineTune, data: &FrameRows| {
             fine_tune_bc(

@@ -52,6 +52,7 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
     let ft = FineTune {
         last_units: tune.last_units,
         encoder_lr: tune.encoder_lr,
+        shift: tune.shift,
     };
     // the fine-tuned encoder's hash is known only after training: the policy's metadata gets it below
     let r = pool
@@ -82,7 +83,7 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
             "final_train_loss": r.train_curve.last(), "final_val_loss": r.val_curve.last().filter(|v| v.is_finite()),
             "rows_per_s": r.rows_per_s, "epochs": r.train_curve.len(),
             "encoder_weights_sha256": tuned_sha, "fine_tuned_from": start.weights_hash(),
-            "last_units": tune.last_units, "encoder_lr": tune.encoder_lr,
+            "last_units": tune.last_units, "encoder_lr": tune.encoder_lr, "shift": tune.shift,
             "core_seconds": pool.core_seconds(),
         }),
         artifacts: vec![

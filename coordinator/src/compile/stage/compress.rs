@@ -8,7 +8,8 @@ use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{CampaignFile, CompressSection, EncoderSection, Weights};
 use cacti_core::catalog::TRAIN_SEEDS;
 use cacti_core::params::{
-    Arch, EmbedParams, Input, Job, ProbeParams, RenderParams, Source, TrainEncoderParams,
+    Arch, EmbedParams, Input, Job, ProbeParams, RenderParams, Source, TrainBcParams,
+    TrainEncoderParams,
 };
 
 /// MoCo hyperparameters: the defaults (small-data variant, or the supervised encoder's for `weights = "state"`)
@@ -413,7 +414,8 @@ const PROBE_LAYOUTS: u64 = 2;
 
 /// The `probe` stage, planned after every other: one ridge probe of the object DoFs per encoder, on the embeddings
 /// of the first training layouts' shards (of the randomized set where some variant reads it), the shards an
-/// encoder trained on (`own_shards`) left out. Its own stage at the end, so that adding it moved no other job.
+/// encoder trained on (`own_shards`) left out; and of each fine-tuned policy's own encoder, on those layouts' shards
+/// embedded by it (shards its BC training read). Its own stage at the end, so that adding it moved no other job.
 pub fn plan_probes(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     let wanted: Vec<(&EncoderSection, bool)> = c
         .encoders
@@ -424,10 +426,60 @@ pub fn plan_probes(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             _ => None,
         })
         .collect();
-    if wanted.is_empty() {
+    // each fine-tuned policy's own encoder (the largest of its sweep), on the shards it was trained on
+    let mut tuned: Vec<(u32, TrainBcParams)> = Vec::new();
+    for (ix, p) in ctx.jobs_of::<TrainBcParams>() {
+        if p.input != Input::FineTuned {
+            continue;
+        }
+        match tuned.iter_mut().find(|(_, q)| q.variant == p.variant) {
+            Some(t) if t.1.train_layouts < p.train_layouts => *t = (ix, p.clone()),
+            Some(_) => {}
+            None => tuned.push((ix, p.clone())),
+        }
+    }
+    if wanted.is_empty() && tuned.is_empty() {
         return;
     }
     let stage = ctx.begin_stage("probe");
+    for (bc, p) in tuned {
+        let Some(encoder) = super::train::tuned_encoder(&p) else {
+            continue;
+        };
+        let mut deps = Vec::new();
+        for r in renders(ctx, f, p.augmentation, PROBE_LAYOUTS) {
+            let Some(rp) = ctx.params::<RenderParams>(r) else {
+                continue;
+            };
+            let params = EmbedParams {
+                encoder: encoder.clone(),
+                task: rp.task.clone(),
+                layout_seed: rp.layout_seed,
+                shard: rp.shard,
+                augmented: p.augmentation,
+                dtype: c.dtype,
+                batch: c.batch as usize,
+                zstd_level: c.zstd_level,
+            };
+            deps.push(ctx.add(
+                stage,
+                Job::Embed(params),
+                vec![r, bc],
+                ctx.default_attempts,
+                None,
+            ));
+        }
+        if deps.is_empty() {
+            continue;
+        }
+        let params = ProbeParams {
+            encoder: encoder.name.clone(),
+            augmented: p.augmentation,
+            max_rows: PROBE_ROWS,
+            test_every: 5,
+        };
+        ctx.add(stage, Job::Probe(params), deps, ctx.default_attempts, None);
+    }
     for (e, augmented) in wanted {
         let mut deps = embeds(ctx, &e.name, augmented, PROBE_LAYOUTS);
         if let Some(own) = e.own_shards {

@@ -9,12 +9,8 @@ use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{CampaignFile, EvalSection, TrainLooks};
 use cacti_core::catalog::{TRAIN_SEEDS, VALIDATION_SEEDS};
 use cacti_core::params::{
-    EncoderParams, EvalParams, Input, Job, Pair, Split, TrainBcParams, TrainEncoderParams,
-    WeightsParams,
+    EvalParams, Input, Job, Pair, Split, TrainBcParams, TrainEncoderParams, WeightsParams,
 };
-
-/// The name an evaluation gives a fine-tuned policy's own encoder: `<variant>` and this.
-pub const FINE_TUNED_SUFFIX: &str = " (fine-tuned by BC)";
 
 pub(crate) fn validate(e: &EvalSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
     if f.train.is_none() {
@@ -124,14 +120,7 @@ pub fn plan_policies(
         let n = p.train_layouts as u64;
         let mut deps = vec![*policy];
         // a fine-tuned policy's encoder is its own training's `encoder` output, the start's no longer
-        let encoder = match (&p.input, &p.encoder) {
-            (Input::FineTuned, Some(e)) => Some(EncoderParams {
-                name: format!("{}{FINE_TUNED_SUFFIX}", p.variant),
-                arch: e.arch,
-                weights: WeightsParams::Trained,
-            }),
-            _ => p.encoder.clone(),
-        };
+        let encoder = super::train::tuned_encoder(p).or_else(|| p.encoder.clone());
         if let Some(enc) = p
             .encoder
             .as_ref()

@@ -9,7 +9,9 @@ use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{
     CampaignFile, EncoderSection, EvalSection, TrainSection, VariantSection, Weights,
 };
-use cacti_core::params::{Estimate, Filter, Input, Job, TrainBcParams};
+use cacti_core::params::{
+    EncoderParams, Estimate, Filter, Input, Job, TrainBcParams, WeightsParams,
+};
 
 /// The BC hyperparameters of a variant: defaults, the section's overrides, the variant's.
 pub fn bc_config(
@@ -132,7 +134,7 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
             ));
         }
         if v.input == Input::FineTuned {
-            validate_fine_tune(v, sections).map_err(|(k, m)| (p(k), m))?;
+            validate_fine_tune(v, sections, frames_of(f)).map_err(|(k, m)| (p(k), m))?;
         }
         if let Some(a) = &f.augment {
             let shards = a.episodes.div_ceil(a.episodes_per_shard.max(1));
@@ -369,6 +371,7 @@ pub fn plan_controls(
 fn validate_fine_tune(
     v: &VariantSection,
     sections: &[EncoderSection],
+    res: u32,
 ) -> Result<(), (&'static str, String)> {
     if let Some(e) = sections
         .iter()
@@ -396,6 +399,15 @@ fn validate_fine_tune(
             ),
         ));
     }
+    if 2 * ft.shift as u64 >= res as u64 {
+        return Err((
+            "fine_tune",
+            format!(
+                "shift = {}: the frames are {res} px ([augment] resolution); a shift must stay under half of it",
+                ft.shift
+            ),
+        ));
+    }
     let units = sections
         .iter()
         .find(|e| Some(&e.name) == v.encoder.as_ref())
@@ -414,6 +426,22 @@ fn validate_fine_tune(
         ));
     }
     Ok(())
+}
+
+/// The name the jobs that apply a fine-tuned policy's own encoder give it: `<variant>` and this.
+pub const FINE_TUNED_SUFFIX: &str = " (fine-tuned by BC)";
+
+/// The encoder a `fine-tuned` policy's training writes (its `encoder` output), as the jobs that apply it name it;
+/// `None` for every other input.
+pub fn tuned_encoder(p: &TrainBcParams) -> Option<EncoderParams> {
+    match (p.input, &p.encoder) {
+        (Input::FineTuned, Some(e)) => Some(EncoderParams {
+            name: format!("{}{FINE_TUNED_SUFFIX}", p.variant),
+            arch: e.arch,
+            weights: WeightsParams::Trained,
+        }),
+        _ => None,
+    }
 }
 
 /// The jobs that train encoder `name` (none for random or pretrained weights).
@@ -582,9 +610,18 @@ held_out_episodes = 2
             "{deps:?}"
         );
         assert!(!deps.contains(&"embed"), "{deps:?}");
-        // the start is trained, but no variant reads its embeddings (nor the unused supervised encoder's)
+        // the start is trained, but no variant reads its embeddings (nor the unused supervised encoder's); the
+        // probe stage embeds with the fine-tuned encoder alone, after the policy's training, and probes it
         assert_eq!(of("train_encoder").len(), 1);
-        assert!(of("embed").is_empty());
+        let embeds = of("embed");
+        assert!(!embeds.is_empty());
+        for (e, ep) in &embeds {
+            assert_eq!(ep["encoder"]["name"], "tuned (fine-tuned by BC)");
+            assert!(p.jobs[*e].deps.contains(&(*ix as u32)));
+        }
+        let probes = of("probe");
+        assert_eq!(probes.len(), 1);
+        assert_eq!(probes[0].1["encoder"], "tuned (fine-tuned by BC)");
         // every evaluation reads the policy's own (fine-tuned) encoder, from the training job alone
         let evals = of("eval");
         assert!(!evals.is_empty());
@@ -622,6 +659,11 @@ held_out_episodes = 2
                 TUNED.replace("last_units = 2", "encoder_lr = -1.0"),
                 "train.variants[0].fine_tune",
                 "encoder_lr",
+            ),
+            (
+                TUNED.replace("last_units = 2", "shift = 32"),
+                "train.variants[0].fine_tune",
+                "64 px",
             ),
         ];
         for (text, key, says) in cases {
