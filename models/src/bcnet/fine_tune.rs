@@ -11,13 +11,13 @@
 use super::optim::FusedAdamW;
 use super::policy::BcPolicy;
 use super::rows::is_validation;
-use super::train::{BcProgress, init_mlp, layers_of, step_loss};
+use super::train::{BcProgress, init_mlp, layers_of, squared_error, step_loss};
 use super::{BcConfig, terr};
 use crate::cores::Cores;
 use crate::encoder::{Encoder, TunableEncoder, frames_tensor};
 use crate::error::ModelError;
 use crate::rng::{Rng, mix};
-use candle_core::{D, DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor, Var};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -385,16 +385,7 @@ fn validation_loss(
     let mut sum = 0f64;
     for chunk in val.chunks(CHUNK) {
         let (x, y) = batch(rows, chunk, enc, &[], norm, Shifts::NONE)?;
-        let se = (|| -> candle_core::Result<f32> {
-            let m = super::policy::forward(layers, &x)?;
-            (m - y)?
-                .sqr()?
-                .sum(D::Minus1)?
-                .sum_all()?
-                .to_dtype(DType::F32)?
-                .to_scalar()
-        })()
-        .map_err(terr)?;
+        let se = squared_error(layers, &x, &y).map_err(terr)?;
         sum += se as f64;
     }
     Ok(sum / (val.len() * rows.act_dim) as f64)

@@ -416,6 +416,20 @@ pub(super) fn step_loss(
     Ok((mse, loss))
 }
 
+/// The summed squared error of the MLP `layers`' mean on normalised rows `xt` against the actions `yt`.
+pub(super) fn squared_error(
+    layers: &[(Tensor, Tensor)],
+    xt: &Tensor,
+    yt: &Tensor,
+) -> candle_core::Result<f32> {
+    (forward(layers, xt)? - yt)?
+        .sqr()?
+        .sum(D::Minus1)?
+        .sum_all()?
+        .to_dtype(DType::F32)?
+        .to_scalar()
+}
+
 pub(super) fn validation_loss(
     loader: &mut Loader,
     layers: &[(Tensor, Tensor)],
@@ -454,13 +468,7 @@ pub(super) fn validation_loss(
         let se = (|| -> candle_core::Result<f32> {
             let xt = Tensor::from_slice(&bx, (rows, in_dim), &Device::Cpu)?;
             let yt = Tensor::from_slice(&by, (rows, act_dim), &Device::Cpu)?;
-            let m = forward(layers, &xt)?;
-            (m - yt)?
-                .sqr()?
-                .sum(D::Minus1)?
-                .sum_all()?
-                .to_dtype(DType::F32)?
-                .to_scalar()
+            squared_error(layers, &xt, &yt)
         })()
         .map_err(terr)?;
         sum += se as f64;

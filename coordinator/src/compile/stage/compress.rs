@@ -390,21 +390,31 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 let Some(rp) = ctx.params::<RenderParams>(r) else {
                     continue;
                 };
-                let params = EmbedParams {
-                    encoder: encoder.clone(),
-                    task: rp.task.clone(),
-                    layout_seed: rp.layout_seed,
-                    shard: rp.shard,
-                    augmented,
-                    dtype: c.dtype,
-                    batch: c.batch as usize,
-                    zstd_level: c.zstd_level,
-                };
+                let params = embed_params(c, &encoder, rp, augmented);
                 let mut deps = vec![r];
                 deps.extend(encoder_job);
                 ctx.add(stage, Job::Embed(params), deps, attempts, None);
             }
         }
+    }
+}
+
+/// The `embed` job of one rendered shard by `encoder`, at the section's storage settings.
+fn embed_params(
+    c: &CompressSection,
+    encoder: &cacti_core::params::EncoderParams,
+    rp: &RenderParams,
+    augmented: bool,
+) -> EmbedParams {
+    EmbedParams {
+        encoder: encoder.clone(),
+        task: rp.task.clone(),
+        layout_seed: rp.layout_seed,
+        shard: rp.shard,
+        augmented,
+        dtype: c.dtype,
+        batch: c.batch as usize,
+        zstd_level: c.zstd_level,
     }
 }
 
@@ -451,16 +461,7 @@ pub fn plan_probes(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
             let Some(rp) = ctx.params::<RenderParams>(r) else {
                 continue;
             };
-            let params = EmbedParams {
-                encoder: encoder.clone(),
-                task: rp.task.clone(),
-                layout_seed: rp.layout_seed,
-                shard: rp.shard,
-                augmented: p.augmentation,
-                dtype: c.dtype,
-                batch: c.batch as usize,
-                zstd_level: c.zstd_level,
-            };
+            let params = embed_params(c, &encoder, rp, p.augmentation);
             deps.push(ctx.add(
                 stage,
                 Job::Embed(params),

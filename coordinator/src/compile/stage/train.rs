@@ -236,26 +236,18 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     for n in t.layouts(train_layouts_of(f)) {
         for v in &t.variants {
             let Ok(bc) = bc_config(t, v) else { continue };
+            let section = v
+                .encoder
+                .as_ref()
+                .and_then(|name| encoders.iter().find(|e| &e.name == name));
             let (encoder, mut deps, dofs_at) = if v.input == Input::FineTuned {
-                let Some(e) = v
-                    .encoder
-                    .as_ref()
-                    .and_then(|name| encoders.iter().find(|e| &e.name == name))
-                else {
-                    continue;
-                };
+                let Some(e) = section else { continue };
                 // the episode shards' frames, and the start's checkpoint where the campaign trains it
                 let mut deps = renders(ctx, f, v.augmentation, n as u64);
                 deps.extend(encoder_jobs(ctx, &e.name));
                 (Some(e.params()), deps, None)
             } else if v.input.reads_embeddings() {
-                let Some(e) = v
-                    .encoder
-                    .as_ref()
-                    .and_then(|name| encoders.iter().find(|e| &e.name == name))
-                else {
-                    continue;
-                };
+                let Some(e) = section else { continue };
                 let mut deps = embeds(ctx, &e.name, v.augmentation, n as u64);
                 if let Some(own) = e.own_shards {
                     deps.retain(|&j| shard_of(ctx, j) >= own as u64);
