@@ -43,6 +43,24 @@ pub struct TrainBcParams {
     pub cameras: bool,
 }
 
+/// The name the jobs that apply a fine-tuned policy's own encoder give it: `<variant>` and this.
+pub const FINE_TUNED_SUFFIX: &str = " (fine-tuned by BC)";
+
+impl TrainBcParams {
+    /// The encoder a `fine-tuned` policy's training writes (its `encoder` output), as the jobs that apply it
+    /// (its evaluations, its probe's embeddings) name it; `None` for every other input.
+    pub fn tuned_encoder(&self) -> Option<EncoderParams> {
+        match (self.input, &self.encoder) {
+            (Input::FineTuned, Some(e)) => Some(EncoderParams {
+                name: format!("{}{FINE_TUNED_SUFFIX}", self.variant),
+                arch: e.arch,
+                weights: super::encoder::WeightsParams::Trained,
+            }),
+            _ => None,
+        }
+    }
+}
+
 /// What a policy reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -3,8 +3,8 @@
 //! frames are held in memory, within `[train.bc] buffer_mb`. Writes the policy (of the frozen visual policy's form)
 //! and the fine-tuned encoder (`encoder`), which the variant's evaluation applies.
 
+use super::bc_outputs::{bc_progress, curve_outputs};
 use super::support::{JobPool, format_err, inputs_named, load_encoder, model_err, read};
-use super::train_bc::{bc_progress, curve_outputs};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::artifacts::InputFile;
 use crate::error::JobError;

@@ -2,6 +2,7 @@
 //! (result, output artifacts), reporting progress through its context and checking it for cancellation; the
 //! runtime does all talking to the coordinator.
 
+pub mod bc_outputs;
 pub mod bench;
 pub mod embed;
 pub mod embed_demos;
@@ -353,6 +354,9 @@ pub fn run(kind: &str, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobE
         Job::Render(p) => render::run(p, input, ctx),
         Job::TrainEncoder(p) => encoder::run(p, input, ctx),
         Job::Embed(p) => embed::run(p, input, ctx),
+        Job::TrainBc(p) if p.input == cacti_core::params::Input::FineTuned => {
+            fine_tune::run(p, input, ctx)
+        }
         Job::TrainBc(p) => train_bc::run(p, input, ctx),
         Job::Eval(p) => eval::run(p, input, ctx),
         Job::Probe(p) => probe::run(p, input, ctx),

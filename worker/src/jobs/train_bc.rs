@@ -4,6 +4,7 @@
 //! to the metrics table and the heartbeats; the policy is written as safetensors with metadata naming the
 //! variant, the features, the encoder and its weights' hash.
 
+use super::bc_outputs::{bc_progress, curve_outputs};
 use super::support::{JobPool, format_err, inputs_named, model_err, read};
 use super::{JobCtx, JobInput, JobOutput};
 use crate::artifacts::InputFile;
@@ -11,7 +12,7 @@ use crate::error::JobError;
 use cacti_core::formats::{self, Tensors};
 use cacti_core::params::{Episodes, Filter, Input, TrainBcParams};
 use cacti_models::ModelError;
-use cacti_models::bcnet::{BcProgress, Features, RowSource, Rows, train_bc_on};
+use cacti_models::bcnet::{Features, RowSource, Rows, train_bc_on};
 use cacti_models::contact_filter::{ContactFilter, ContactPrior, FitRow};
 use cacti_models::dof_filter::{DofFilter, DofTrack, EmaFilter, FilterFit, FilterGain};
 use cacti_models::estimate::{CalibrationFit, DofCalibration, GraspCues, nearness};
@@ -241,48 +242,17 @@ impl RowSource for ShardRows<'_> {
     }
 }
 
-/// Each epoch's losses as the job's progress and metrics; false once the job is cancelled.
-pub(super) fn bc_progress(ctx: &JobCtx) -> impl FnMut(&BcProgress) -> bool + '_ {
-    move |b: &BcProgress| {
-        let msg = format!(
-            "epoch {}/{} train {:.5} val {:.5} ({:.0} rows/s)",
-            b.epoch, b.epochs, b.train_loss, b.val_loss, b.rows_per_s
-        );
-        let step = b.epoch as i64;
-        ctx.report(
-            b.epoch as f64 / b.epochs as f64,
-            &msg,
-            &[
-                ("bc_train_loss", step, b.train_loss),
-                ("bc_val_loss", step, b.val_loss),
-            ],
-        );
-        !ctx.is_cancelled()
-    }
-}
-
-/// The loss curves as the job's metrics (per epoch; validation where there is one) and its `curve` artifact.
-pub(super) type Metrics = Vec<(String, i64, f64)>;
-pub(super) fn curve_outputs(train: &[f64], val: &[f64]) -> Result<(Metrics, Vec<u8>), JobError> {
-    let mut metrics = Vec::new();
-    for (e, (t, v)) in train.iter().zip(val).enumerate() {
-        metrics.push(("bc_train_loss".to_string(), e as i64 + 1, *t));
-        if v.is_finite() {
-            metrics.push(("bc_val_loss".to_string(), e as i64 + 1, *v));
-        }
-    }
-    let curve = serde_json::to_vec(&serde_json::json!({"train": train, "val": val}))
-        .map_err(|e| JobError::Fatal(e.to_string()))?;
-    Ok((metrics, curve))
-}
-
 pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutput, JobError> {
     p.bc.validate()
         .map_err(|(f, m)| JobError::Fatal(format!("bc `{f}`: {m}")))?;
     let name = match p.input {
         Input::State | Input::Proprio | Input::VisibleState | Input::VisibleGoals => "shard",
         Input::Embeddings | Input::EstimatedState => "embeddings",
-        Input::FineTuned => return super::fine_tune::run(p, input, ctx),
+        Input::FineTuned => {
+            return Err(JobError::Fatal(
+                "a fine-tuned variant's training is fine_tune::run's".into(),
+            ));
+        }
     };
     let mut files = inputs_named(input.inputs, name);
     if files.is_empty() && p.input == Input::Proprio {

@@ -453,7 +453,7 @@ pub fn plan_probes(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
     }
     let stage = ctx.begin_stage("probe");
     for (bc, p) in tuned {
-        let Some(encoder) = super::train::tuned_encoder(&p) else {
+        let Some(encoder) = p.tuned_encoder() else {
             continue;
         };
         let mut deps = Vec::new();

@@ -120,7 +120,7 @@ pub fn plan_policies(
         let n = p.train_layouts as u64;
         let mut deps = vec![*policy];
         // a fine-tuned policy's encoder is its own training's `encoder` output, the start's no longer
-        let encoder = super::train::tuned_encoder(p).or_else(|| p.encoder.clone());
+        let encoder = p.tuned_encoder().or_else(|| p.encoder.clone());
         if let Some(enc) = p
             .encoder
             .as_ref()

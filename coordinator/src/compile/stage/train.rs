@@ -9,9 +9,7 @@ use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{
     CampaignFile, EncoderSection, EvalSection, TrainSection, VariantSection, Weights,
 };
-use cacti_core::params::{
-    EncoderParams, Estimate, Filter, Input, Job, TrainBcParams, WeightsParams,
-};
+use cacti_core::params::{Estimate, Filter, Input, Job, TrainBcParams};
 
 /// The BC hyperparameters of a variant: defaults, the section's overrides, the variant's.
 pub fn bc_config(
@@ -418,22 +416,6 @@ fn validate_fine_tune(
         ));
     }
     Ok(())
-}
-
-/// The name the jobs that apply a fine-tuned policy's own encoder give it: `<variant>` and this.
-pub const FINE_TUNED_SUFFIX: &str = " (fine-tuned by BC)";
-
-/// The encoder a `fine-tuned` policy's training writes (its `encoder` output), as the jobs that apply it name it;
-/// `None` for every other input.
-pub fn tuned_encoder(p: &TrainBcParams) -> Option<EncoderParams> {
-    match (p.input, &p.encoder) {
-        (Input::FineTuned, Some(e)) => Some(EncoderParams {
-            name: format!("{}{FINE_TUNED_SUFFIX}", p.variant),
-            arch: e.arch,
-            weights: WeightsParams::Trained,
-        }),
-        _ => None,
-    }
 }
 
 /// The jobs that train encoder `name` (none for random or pretrained weights).
