@@ -35,7 +35,7 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
         dim: start.dim(),
         context_dim: rows.rest_dim - PROPRIO_DIM,
     };
-    let mut meta = BTreeMap::from([
+    let meta = BTreeMap::from([
         ("variant".to_string(), p.variant.clone()),
         ("features".to_string(), features.to_meta()),
         ("shards".to_string(), files.len().to_string()),
@@ -63,7 +63,7 @@ pub fn run(p: &TrainBcParams, input: &JobInput, ctx: &JobCtx) -> Result<JobOutpu
                 &start,
                 &rows,
                 p.seed,
-                std::mem::take(&mut meta),
+                meta,
                 &pool,
                 &mut progress,
             )

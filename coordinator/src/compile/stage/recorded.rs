@@ -7,7 +7,7 @@
 
 use super::compress::{init_of, moco_config, needed};
 use super::exec::WorkingFiles;
-use super::train::{BLIND_CONTROL, bc_config};
+use super::train::{BLIND_CONTROL, bc_config, variant_key};
 use crate::compile::checks::valid_name;
 use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
@@ -167,14 +167,7 @@ fn validate_train(t: &TrainSection, f: &CampaignFile) -> Result<(), Refusal> {
         .map(|c| c.encoders.iter().map(|e| e.name.as_str()).collect())
         .unwrap_or_default();
     for (i, v) in t.variants.iter().enumerate() {
-        let p = |key: &str| {
-            vec![
-                Seg::Key("train".into()),
-                Seg::Key("variants".into()),
-                Seg::Index(i),
-                Seg::Key(key.into()),
-            ]
-        };
+        let p = |key: &str| variant_key(i, key);
         if !valid_name(&v.name) || v.name == BLIND_CONTROL {
             return Err((
                 p("name"),

@@ -33,6 +33,16 @@ pub fn bc_config(
     Ok(cfg)
 }
 
+/// The key path of a field of the `i`-th `[[train.variants]]` table.
+pub(crate) fn variant_key(i: usize, key: &str) -> Vec<Seg> {
+    vec![
+        Seg::Key("train".into()),
+        Seg::Key("variants".into()),
+        Seg::Index(i),
+        Seg::Key(key.into()),
+    ]
+}
+
 pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
     super::exec::needs(t.cpus, t.memory_gb, t.gpus).map_err(|(k, m)| (at(&["train", k]), m))?;
     let Some(c) = &f.collect else {
@@ -81,14 +91,7 @@ pub(crate) fn validate(t: &TrainSection, f: &CampaignFile) -> Result<(), (Vec<Se
         .unwrap_or_default();
     let encoders: Vec<&str> = sections.iter().map(|e| e.name.as_str()).collect();
     for (i, v) in t.variants.iter().enumerate() {
-        let p = |key: &str| {
-            vec![
-                Seg::Key("train".into()),
-                Seg::Key("variants".into()),
-                Seg::Index(i),
-                Seg::Key(key.into()),
-            ]
-        };
+        let p = |key: &str| variant_key(i, key);
         if !valid_name(&v.name) {
             return Err((
                 p("name"),
