@@ -366,7 +366,7 @@ fn shapes_and_determinism() {
         assert_eq!(a.weights_hash(), b.weights_hash());
         assert_ne!(a.weights_hash(), c.weights_hash());
         assert_eq!(a.weights_hash().len(), 64);
-        let (n, h, w) = (5, 64, 80);
+        let (n, h, w) = (5, 64, 96);
         let f = frames(n, h, w, 1);
         let mut ea = vec![0.0; n * a.dim()];
         let mut eb = vec![0.0; n * a.dim()];

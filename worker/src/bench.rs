@@ -109,6 +109,14 @@ pub enum BenchCmd {
         /// The PyTorch reference script.
         #[arg(long, default_value = "deploy/tools/anchors/torch_moco.py")]
         torch_script: std::path::PathBuf,
+        /// The EfficientNet-Lite0 reference (PyTorch eager and ONNX Runtime on the same weights), run with
+        /// `--torch-python` (which then needs onnx, onnxruntime and efficientnet-lite-pytorch too).
+        #[arg(long, default_value = "deploy/tools/anchors/lite0_reference.py")]
+        lite0_script: std::path::PathBuf,
+        /// The wheel's Lite0 checkpoint (`.pth`) for the reference; none: the reference's random weights (speed
+        /// does not depend on them). Ours loads `weights:efficientnet-lite0` when the weights directory has it.
+        #[arg(long)]
+        lite0_pth: Option<std::path::PathBuf>,
     },
 }
 
@@ -229,6 +237,78 @@ fn torch_reference(
     Ok(rates)
 }
 
+/// The Lite0 reference's images/s at 128 and 224: (PyTorch eager, ONNX Runtime) per size, its lines printed.
+fn lite0_reference(
+    python: &std::path::Path,
+    script: &std::path::Path,
+    pth: Option<&std::path::Path>,
+) -> Result<std::collections::HashMap<String, f64>, String> {
+    let threads = rayon::current_num_threads();
+    let mut cmd = std::process::Command::new(python);
+    cmd.arg(script)
+        .arg("speed")
+        .args(["--threads", &threads.to_string()])
+        .args(["--batch", &LITE0_BATCH.to_string(), "--sizes", "128,224"]);
+    if let Some(p) = pth {
+        cmd.arg("--weights").arg(p);
+    }
+    let out = cmd
+        .output()
+        .map_err(|e| format!("{}: {e}", python.display()))?;
+    if !out.status.success() {
+        return Err(format!(
+            "the Lite0 reference exited with {}: {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ));
+    }
+    let mut rates = std::collections::HashMap::new();
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        println!("  lite0 reference: {line}");
+        if let Some((k, v)) = line.split_once('=')
+            && let Ok(v) = v.trim().parse::<f64>()
+        {
+            rates.insert(k.trim().to_string(), v);
+        }
+    }
+    Ok(rates)
+}
+
+/// The Lite0 bench's batch (the reference's, as the issue measured it).
+const LITE0_BATCH: usize = 32;
+
+/// Our Lite0 (features of the last block, as the reference exports) at 128 and 224: the weights directory's
+/// ImageNet checkpoint when it is there, random weights otherwise.
+fn lite0_fps(seconds: f64) -> Result<(f64, f64), String> {
+    use cacti_models::encoder::{Arch, Encoder, Pool};
+    let arch = Arch::EfficientnetLite0;
+    let dir = std::env::var_os(cacti_core::params::WEIGHTS_DIR_ENV)
+        .map(std::path::PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache/cacti/weights"))
+        });
+    let file = dir.map(|d| d.join("efficientnet-lite0.safetensors"));
+    let (enc, what) = match file.as_ref().and_then(|f| std::fs::read(f).ok()) {
+        Some(b) => (
+            Encoder::from_safetensors(arch, &b).map_err(|e| e.to_string())?,
+            "ImageNet weights",
+        ),
+        None => (Encoder::random(arch, 0), "random weights"),
+    };
+    let enc = enc
+        .with_readout(arch.units() - 1, Pool::Average)
+        .map_err(|e| e.to_string())?;
+    let mut r = [0.0; 2];
+    for (slot, res) in r.iter_mut().zip([128usize, 224]) {
+        *slot = embed_fps(&enc, res, seconds)?;
+        println!("efficientnet_lite0 ({what}, last block, batch {LITE0_BATCH}) {res}x{res}: {slot:8.1} frames/s");
+    }
+    Ok((r[0], r[1]))
+}
+
 /// Steps of a MoCo measurement left out of its timing (allocation and thread-pool warm-up), ours and PyTorch's.
 const MOCO_WARMUP_STEPS: usize = 5;
 
@@ -275,7 +355,7 @@ fn bench_embed(
         "embed bench: batch 32, {threads} threads, random weights (speed does not depend on them)"
     );
     let mut fps = std::collections::HashMap::new();
-    for arch in Arch::ALL {
+    for arch in Arch::ALL.into_iter().filter(|a| a.trainable()) {
         let enc = Encoder::random(arch, 0);
         for res in [128usize, 224] {
             let f = embed_fps(&enc, res, seconds)?;
@@ -610,6 +690,8 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             moco_frames,
             torch_python,
             torch_script,
+            lite0_script,
+            lite0_pth,
         } => {
             if !(seconds.is_finite() && seconds > 0.0) {
                 return Err("--seconds must be positive".into());
@@ -620,6 +702,42 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
                 &anchor_script,
                 moco_frames,
             )?;
+            let (l128, l224) = lite0_fps(seconds)?;
+            let lite0_ref = match torch_python.as_deref() {
+                Some(py) => match lite0_reference(py, &lite0_script, lite0_pth.as_deref()) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        println!("Lite0 reference not run: {e}");
+                        Default::default()
+                    }
+                },
+                None => {
+                    println!("Lite0 reference not run (no --torch-python)");
+                    Default::default()
+                }
+            };
+            let ratio = |ours: f64, key: &str| {
+                lite0_ref
+                    .get(key)
+                    .map_or("n/a".to_string(), |t| format!("{:.2}", ours / t))
+            };
+            for (res, ours) in [(128, l128), (224, l224)] {
+                for (who, key) in [("ONNX Runtime", "ort"), ("PyTorch eager", "torch")] {
+                    if let Some(t) = lite0_ref.get(&format!("{key}_lite0_{res}_img_per_s")) {
+                        println!(
+                            "lite0 {res}x{res} vs {who} (same machine, same run): {ours:.1} / {t:.1} = {:.2}x",
+                            ours / t
+                        );
+                    }
+                }
+            }
+            let summary = format!(
+                "lite0_128_fps={l128:.1} lite0_224_fps={l224:.1} lite0_vs_ort={} lite0_vs_torch={} \
+                 lite0_224_vs_ort={}",
+                ratio(l128, "ort_lite0_128_img_per_s"),
+                ratio(l128, "torch_lite0_128_img_per_s"),
+                ratio(l224, "ort_lite0_224_img_per_s"),
+            );
             if let Some(py) = torch_python {
                 let (augmented, network) = torch_reference(&py, &torch_script)?;
                 // the ratios, same machine, same run, both timed after the same warm-up
@@ -635,6 +753,7 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
                     }
                 }
             }
+            println!("{summary}");
             Ok(())
         }
         BenchCmd::Tune {

@@ -53,8 +53,8 @@ impl TrainBcParams {
         match (self.input, &self.encoder) {
             (Input::FineTuned, Some(e)) => Some(EncoderParams {
                 name: format!("{}{FINE_TUNED_SUFFIX}", self.variant),
-                arch: e.arch,
                 weights: super::encoder::WeightsParams::Trained,
+                ..e.clone()
             }),
             _ => None,
         }

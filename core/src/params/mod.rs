@@ -19,7 +19,10 @@ mod render;
 pub use bc::{Episodes, Estimate, Filter, FineTuneParams, Input, TrainBcParams};
 pub use bench::{BenchParams, BenchWork};
 pub use embed::{Dtype, EmbedParams};
-pub use encoder::{Arch, EncoderParams, Source, TrainEncoderParams, WeightsParams};
+pub use encoder::{
+    Arch, EncoderParams, NAMED_WEIGHTS, NAMED_WEIGHTS_SCHEME, Pool, Source, TrainEncoderParams, WEIGHTS_DIR_ENV,
+    WeightsParams, named_weights,
+};
 pub use eval::{EvalParams, Pair, Split};
 pub use exec::{EXIT_PERMANENT, ExecCommand, ExecParams, FileRef};
 pub use expert::TrainExpertParams;

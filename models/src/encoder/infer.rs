@@ -2,19 +2,22 @@
 //! stride-1 convs by Winograd (F(4x4, 3x3) where a group has enough tiles, else F(2x2, 3x3)), the others by chunked im2col + `gemm`, bias, residual and ReLU fused
 //! around the products; one group per rayon task with per-thread scratch buffers that only grow.
 
-use super::arch::{BN_EPS, ConvDesc, Pool, Topology, Unit};
+use super::arch::{Act, ConvDesc, ConvKind, Pool, Topology, Unit};
 use std::cell::RefCell;
 
 /// ImageNet normalisation of 0-1 RGB.
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-/// A conv with its batch norm folded in: `w` is `[k, k, cin] x cout` row-major (the im2col order), `b` the bias.
+/// A conv with its batch norm folded in: `w` is `[k, k, cin] x cout` row-major (the im2col order), or for a
+/// depthwise conv `[k, k] x c`; `b` the bias.
 #[derive(Clone, Debug)]
 pub(crate) struct FConv {
+    pub kind: ConvKind,
     pub k: usize,
     pub stride: usize,
     pub pad: usize,
+    pub pad_end: usize,
     pub cin: usize,
     pub cout: usize,
     pub w: Vec<f32>,
@@ -36,6 +39,12 @@ pub(crate) enum FUnit {
         c2: FConv,
         down: Option<FConv>,
     },
+    MbConv {
+        expand: Option<FConv>,
+        depthwise: FConv,
+        project: FConv,
+        skip: bool,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -45,7 +54,9 @@ pub(crate) struct FNet {
     /// normalisation folded in, applied to the u8 pixels directly
     pub patch_stem: Option<FConv>,
     pub maxpool: bool,
+    /// the units up to the one read out
     pub units: Vec<FUnit>,
+    pub act: Act,
     pub pool: Pool,
     pub dim: usize,
 }
@@ -75,7 +86,7 @@ fn winograd_mode() -> u8 {
     )
 }
 
-fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
+fn fold(c: &ConvDesc, params: &[Vec<f32>], eps: f32) -> FConv {
     let w = &params[c.first];
     let (gamma, beta, mean, var) = (
         &params[c.first + 1],
@@ -84,25 +95,36 @@ fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
         &params[c.first + 4],
     );
     let kk = c.k * c.k;
-    let rows = kk * c.cin;
-    let mut fw = vec![0.0f32; rows * c.cout];
+    let per_out = match c.kind {
+        ConvKind::Dense => c.cin,
+        ConvKind::Depthwise => 1,
+    };
+    let mut fw = vec![0.0f32; kk * per_out * c.cout];
     let mut fb = vec![0.0f32; c.cout];
     for co in 0..c.cout {
-        let scale = gamma[co] as f64 / (var[co] as f64 + BN_EPS as f64).sqrt();
+        let scale = gamma[co] as f64 / (var[co] as f64 + eps as f64).sqrt();
         fb[co] = (beta[co] as f64 - mean[co] as f64 * scale) as f32;
-        for ci in 0..c.cin {
+        for ci in 0..per_out {
             for t in 0..kk {
-                // torch [co, ci, ky, kx] -> ours [(ky, kx, ci), co]
-                let src = w[(co * c.cin + ci) * kk + t] as f64;
-                fw[(t * c.cin + ci) * c.cout + co] = (src * scale) as f32;
+                // torch [co, ci, ky, kx] -> ours [(ky, kx, ci), co] (depthwise: [(ky, kx), c])
+                let src = w[(co * per_out + ci) * kk + t] as f64;
+                fw[(t * per_out + ci) * c.cout + co] = (src * scale) as f32;
             }
         }
     }
-    let wino = c.k == 3 && c.stride == 1 && c.pad == 1 && c.cin % LANES == 0 && c.cout % LANES == 0;
+    let wino = c.kind == ConvKind::Dense
+        && c.k == 3
+        && c.stride == 1
+        && c.pad == 1
+        && c.pad_end == 1
+        && c.cin % LANES == 0
+        && c.cout % LANES == 0;
     FConv {
+        kind: c.kind,
         k: c.k,
         stride: c.stride,
         pad: c.pad,
+        pad_end: c.pad_end,
         cin: c.cin,
         cout: c.cout,
         w: fw,
@@ -114,29 +136,44 @@ fn fold(c: &ConvDesc, params: &[Vec<f32>]) -> FConv {
 }
 
 impl FNet {
-    pub fn build(topo: &Topology, params: &[Vec<f32>], dim: usize) -> FNet {
+    /// The network up to unit `layer` (1: the stem alone), read out with `pool` into `dim` values.
+    pub fn build(topo: &Topology, params: &[Vec<f32>], layer: usize, pool: Pool, dim: usize) -> FNet {
+        let eps = topo.bn_eps;
+        let f = |c: &ConvDesc| fold(c, params, eps);
         let units = topo
             .units
             .iter()
+            .take(layer.saturating_sub(1))
             .map(|u| match u {
-                Unit::Plain(c) => FUnit::Plain(fold(c, params)),
-                Unit::Linear(c) => FUnit::Linear(fold(c, params)),
+                Unit::Plain(c) => FUnit::Plain(f(c)),
+                Unit::Linear(c) => FUnit::Linear(f(c)),
                 Unit::Residual { c1, c2, down } => FUnit::Residual {
-                    c1: fold(c1, params),
-                    c2: fold(c2, params),
-                    down: down.as_ref().map(|d| fold(d, params)),
+                    c1: f(c1),
+                    c2: f(c2),
+                    down: down.as_ref().map(f),
+                },
+                Unit::MbConv {
+                    expand,
+                    depthwise,
+                    project,
+                    skip,
+                } => FUnit::MbConv {
+                    expand: expand.as_ref().map(f),
+                    depthwise: f(depthwise),
+                    project: f(project),
+                    skip: *skip,
                 },
             })
             .collect();
+        let st = &topo.stem;
         FNet {
-            stem: fold(&topo.stem, params),
-            patch_stem: (topo.stem.k == topo.stem.stride
-                && topo.stem.pad == 0
-                && topo.stem.cin == 3)
-                .then(|| fold_normalisation(fold(&topo.stem, params))),
+            stem: f(st),
+            patch_stem: (st.k == st.stride && st.pad == 0 && st.pad_end == 0 && st.cin == 3)
+                .then(|| fold_normalisation(f(st))),
             maxpool: topo.maxpool,
             units,
-            pool: topo.pool,
+            act: topo.act,
+            pool,
             dim,
         }
     }
@@ -167,7 +204,7 @@ impl FNet {
                     o[c] = px[c] as f32 * (1.0 / (255.0 * STD[c])) - MEAN[c] / STD[c];
                 }
             }
-            let sh = conv(&self.stem, &x, shape, &mut y, None, true, s, par);
+            let sh = conv(&self.stem, &x, shape, &mut y, None, Some(self.act), s, par);
             std::mem::swap(&mut x, &mut y);
             sh
         };
@@ -179,46 +216,58 @@ impl FNet {
         for unit in &self.units {
             match unit {
                 FUnit::Plain(cv) | FUnit::Linear(cv) => {
-                    let relu = matches!(unit, FUnit::Plain(_));
-                    sh = conv(cv, &x, sh, &mut y, None, relu, s, par);
+                    let act = matches!(unit, FUnit::Plain(_)).then_some(self.act);
+                    sh = conv(cv, &x, sh, &mut y, None, act, s, par);
                     std::mem::swap(&mut x, &mut y);
                     c = cv.cout;
                 }
                 FUnit::Residual { c1, c2, down } => {
-                    let osh = conv(c1, &x, sh, &mut y, None, true, s, par);
+                    let relu = Some(Act::Relu);
+                    let osh = conv(c1, &x, sh, &mut y, None, relu, s, par);
                     let sc: &[f32] = match down {
                         Some(d) => {
-                            conv(d, &x, sh, &mut t, None, false, s, par);
+                            conv(d, &x, sh, &mut t, None, None, s, par);
                             &t
                         }
                         None => &x,
                     };
-                    conv(c2, &y, osh, &mut u, Some(sc), true, s, par);
+                    conv(c2, &y, osh, &mut u, Some(sc), relu, s, par);
                     std::mem::swap(&mut x, &mut u);
                     sh = osh;
                     c = c2.cout;
                 }
+                FUnit::MbConv {
+                    expand,
+                    depthwise,
+                    project,
+                    skip,
+                } => {
+                    let act = Some(self.act);
+                    let mid: &[f32] = match expand {
+                        Some(e) => {
+                            conv(e, &x, sh, &mut y, None, act, s, par);
+                            &y
+                        }
+                        None => &x,
+                    };
+                    let osh = depthwise_conv(depthwise, mid, sh, &mut t, self.act);
+                    let res = skip.then_some(&x[..]);
+                    conv(project, &t, osh, &mut u, res, None, s, par);
+                    std::mem::swap(&mut x, &mut u);
+                    sh = osh;
+                    c = project.cout;
+                }
             }
         }
         let hw = sh.h * sh.w;
-        match self.pool {
-            Pool::Average => {
-                debug_assert_eq!(c, self.dim);
-                let inv = 1.0 / hw as f32;
-                for (i, o) in out.chunks_exact_mut(c).enumerate().take(g) {
-                    o.fill(0.0);
-                    for px in x[i * hw * c..(i + 1) * hw * c].chunks_exact(c) {
-                        for (ov, v) in o.iter_mut().zip(px) {
-                            *ov += v;
-                        }
-                    }
-                    for ov in o.iter_mut() {
-                        *ov *= inv;
-                    }
+        debug_assert_eq!(c * self.pool.values_per_channel(), self.dim);
+        match self.pool.grid() {
+            Some(cells) => {
+                for (i, o) in out.chunks_exact_mut(self.dim).enumerate().take(g) {
+                    grid_pool(&x[i * hw * c..(i + 1) * hw * c], sh.h, sh.w, c, cells, o);
                 }
             }
-            Pool::SpatialSoftmax => {
-                debug_assert_eq!(2 * c, self.dim);
+            None => {
                 resize(&mut t, 2 * c);
                 for (i, o) in out.chunks_exact_mut(2 * c).enumerate().take(g) {
                     spatial_softmax(&x[i * hw * c..(i + 1) * hw * c], sh.h, sh.w, c, o, &mut t);
@@ -226,6 +275,93 @@ impl FNet {
             }
         }
         s.bufs = [x, y, t, u];
+    }
+}
+
+/// One image's NHWC map `[h, w, c]` -> the channel means over each of `cells x cells` cells (torch's adaptive
+/// average pooling: cell `i` of `n` spans rows `floor(i h / n)` to `ceil((i + 1) h / n)`), cell-major: `out` is
+/// `[cells, cells, c]`.
+fn grid_pool(x: &[f32], h: usize, w: usize, c: usize, cells: usize, out: &mut [f32]) {
+    let span = |i: usize, n: usize| (i * n / cells, ((i + 1) * n).div_ceil(cells));
+    for cy in 0..cells {
+        let (y0, y1) = span(cy, h);
+        for cx in 0..cells {
+            let (x0, x1) = span(cx, w);
+            let o = &mut out[(cy * cells + cx) * c..(cy * cells + cx + 1) * c];
+            o.fill(0.0);
+            for yy in y0..y1 {
+                for px in x[(yy * w + x0) * c..(yy * w + x1) * c].chunks_exact(c) {
+                    for (ov, v) in o.iter_mut().zip(px) {
+                        *ov += v;
+                    }
+                }
+            }
+            let inv = 1.0 / ((y1 - y0) * (x1 - x0)) as f32;
+            for ov in o.iter_mut() {
+                *ov *= inv;
+            }
+        }
+    }
+}
+
+/// A depthwise conv (each channel alone, batch norm folded), NHWC over the group, with `act` after it: per output
+/// pixel, the taps' rows of `c` channels multiplied into an accumulator row (vectorised across channels).
+pub(crate) fn depthwise_conv(c: &FConv, x: &[f32], sh: Shape, out: &mut Vec<f32>, act: Act) -> Shape {
+    let ch = c.cout;
+    let (oh, ow) = (c.out_side(sh.h), c.out_side(sh.w));
+    resize(out, sh.g * oh * ow * ch);
+    let (h, w) = (sh.h as isize, sh.w as isize);
+    for img in 0..sh.g {
+        let xi = &x[img * sh.h * sh.w * ch..(img + 1) * sh.h * sh.w * ch];
+        let oi = &mut out[img * oh * ow * ch..(img + 1) * oh * ow * ch];
+        for oy in 0..oh {
+            let iy0 = (oy * c.stride) as isize - c.pad as isize;
+            for ox in 0..ow {
+                let ix0 = (ox * c.stride) as isize - c.pad as isize;
+                let o = &mut oi[(oy * ow + ox) * ch..(oy * ow + ox + 1) * ch];
+                o.copy_from_slice(&c.b);
+                for ky in 0..c.k {
+                    let iy = iy0 + ky as isize;
+                    if iy < 0 || iy >= h {
+                        continue;
+                    }
+                    for kx in 0..c.k {
+                        let ix = ix0 + kx as isize;
+                        if ix < 0 || ix >= w {
+                            continue;
+                        }
+                        let src = (iy as usize * sh.w + ix as usize) * ch;
+                        let wt = &c.w[(ky * c.k + kx) * ch..(ky * c.k + kx + 1) * ch];
+                        for ((ov, xv), wv) in o.iter_mut().zip(&xi[src..src + ch]).zip(wt) {
+                            *ov += xv * wv;
+                        }
+                    }
+                }
+                apply_act(o, act);
+            }
+        }
+    }
+    Shape {
+        g: sh.g,
+        h: oh,
+        w: ow,
+    }
+}
+
+impl FConv {
+    fn out_side(&self, n: usize) -> usize {
+        (n + self.pad + self.pad_end - self.k) / self.stride + 1
+    }
+}
+
+fn apply_act(v: &mut [f32], act: Act) {
+    match act {
+        Act::Relu => relu_inplace(v),
+        Act::Relu6 => {
+            for x in v.iter_mut() {
+                *x = x.clamp(0.0, 6.0);
+            }
+        }
     }
 }
 
@@ -356,10 +492,13 @@ fn conv(
     sh: Shape,
     out: &mut Vec<f32>,
     residual: Option<&[f32]>,
-    relu: bool,
+    act: Option<Act>,
     s: &mut Scratch,
     par: gemm::Parallelism,
 ) -> Shape {
+    debug_assert_eq!(c.kind, ConvKind::Dense);
+    let relu = act.is_some();
+    debug_assert!(!c.wino || act != Some(Act::Relu6));
     let mode = if c.wino { winograd_mode() } else { 0 };
     if mode == 4 && sh.g * sh.h.div_ceil(4) * sh.w.div_ceil(4) >= f4_min_tiles() {
         let u = c
@@ -373,11 +512,10 @@ fn conv(
             .get_or_init(|| winograd_weights(&c.w, c.cin, c.cout, &G2));
         return conv_winograd::<4, 16, 2, 4>(c, u, x, sh, out, residual, relu, s, par, it2, ot2);
     }
-    let oh = (sh.h + 2 * c.pad - c.k) / c.stride + 1;
-    let ow = (sh.w + 2 * c.pad - c.k) / c.stride + 1;
+    let (oh, ow) = (c.out_side(sh.h), c.out_side(sh.w));
     let rows = sh.g * oh * ow;
     let kdim = c.k * c.k * c.cin;
-    let direct = c.k == 1 && c.stride == 1 && c.pad == 0;
+    let direct = c.k == 1 && c.stride == 1 && c.pad == 0 && c.pad_end == 0;
     let mc = if direct {
         rows
     } else {
@@ -400,8 +538,8 @@ fn conv(
             &s.col[..m * kdim]
         };
         matmul(dst, lhs, &c.w, m, kdim, c.cout, true, par);
-        if relu {
-            relu_inplace(dst);
+        if let Some(a) = act {
+            apply_act(dst, a);
         }
         r0 = r1;
     }
@@ -865,6 +1003,90 @@ fn ot4(m: &[Blk; 36]) -> [Blk; 16] {
 mod tests {
     use super::*;
 
+    /// The depthwise kernel against candle's grouped conv (`groups = c`, one conv per channel), 3x3 and 5x5,
+    /// strides 1 and 2, TensorFlow's asymmetric "same" padding (candle's padding is symmetric: the input is
+    /// padded first), square and non-square maps, with the bias and ReLU6 after it.
+    #[test]
+    fn depthwise_matches_candles_grouped_conv() {
+        use candle_core::{Device, Tensor};
+        let mut st = 0x9e37_79b9u64;
+        let mut rnd = || {
+            st = st
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((st >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let ch = 24;
+        for (k, stride, (pad, pad_end), (h, w)) in [
+            (3, 1, (1, 1), (9, 9)),
+            (3, 2, (0, 1), (8, 12)),
+            (5, 2, (1, 2), (16, 10)),
+            (5, 1, (2, 2), (7, 11)),
+        ] {
+            let g = 2;
+            let wt: Vec<f32> = (0..ch * k * k).map(|_| rnd() * 0.5).collect();
+            let b: Vec<f32> = (0..ch).map(|_| rnd()).collect();
+            let x: Vec<f32> = (0..g * h * w * ch).map(|_| rnd() * 3.0).collect();
+            // ours: weights [(ky, kx), c]
+            let mut fw = vec![0.0; k * k * ch];
+            for c in 0..ch {
+                for t in 0..k * k {
+                    fw[t * ch + c] = wt[c * k * k + t];
+                }
+            }
+            let conv = FConv {
+                kind: ConvKind::Depthwise,
+                k,
+                stride,
+                pad,
+                pad_end,
+                cin: ch,
+                cout: ch,
+                w: fw,
+                b: b.clone(),
+                wino: false,
+                wino2: std::sync::OnceLock::new(),
+                wino4: std::sync::OnceLock::new(),
+            };
+            let mut out = Vec::new();
+            let sh = depthwise_conv(&conv, &x, Shape { g, h, w }, &mut out, Act::Relu6);
+            // candle: NCHW, padded input, groups = ch
+            let dev = Device::Cpu;
+            let xt = Tensor::from_slice(&x, (g, h, w, ch), &dev)
+                .unwrap()
+                .permute((0, 3, 1, 2))
+                .unwrap()
+                .pad_with_zeros(2, pad, pad_end)
+                .unwrap()
+                .pad_with_zeros(3, pad, pad_end)
+                .unwrap()
+                .contiguous()
+                .unwrap();
+            let kt = Tensor::from_slice(&wt, (ch, 1, k, k), &dev).unwrap();
+            let bt = Tensor::from_slice(&b, (1, ch, 1, 1), &dev).unwrap();
+            let want = xt
+                .conv2d(&kt, 0, stride, 1, ch)
+                .unwrap()
+                .broadcast_add(&bt)
+                .unwrap()
+                .clamp(0f32, 6f32)
+                .unwrap()
+                .permute((0, 2, 3, 1))
+                .unwrap()
+                .contiguous()
+                .unwrap();
+            let (_, oh, ow, _) = want.dims4().unwrap();
+            assert_eq!((sh.h, sh.w), (oh, ow), "k {k} stride {stride} {h}x{w}");
+            let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+            let err = want
+                .iter()
+                .zip(&out[..want.len()])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(err <= 1e-4, "k {k} stride {stride} {h}x{w}: max error {err}");
+        }
+    }
+
     /// Both Winograd variants agree with im2col + gemm on a conv with ragged edges and a residual.
     #[test]
     fn winograd_variants_match_im2col() {
@@ -879,9 +1101,11 @@ mod tests {
         let w: Vec<f32> = (0..9 * cin * cout).map(|_| rnd() * 0.2).collect();
         let b: Vec<f32> = (0..cout).map(|_| rnd()).collect();
         let mut c = FConv {
+            kind: ConvKind::Dense,
             k: 3,
             stride: 1,
             pad: 1,
+            pad_end: 1,
             cin,
             cout,
             w,
@@ -896,7 +1120,7 @@ mod tests {
         let mut s = Scratch::default();
         let par = gemm::Parallelism::None;
         let mut want = Vec::new();
-        conv(&c, &x, sh, &mut want, Some(&res), true, &mut s, par);
+        conv(&c, &x, sh, &mut want, Some(&res), Some(Act::Relu), &mut s, par);
         c.wino = true;
         let u2 = winograd_weights(&c.w, cin, cout, &G2);
         let u4 = winograd_weights(&c.w, cin, cout, &G4);

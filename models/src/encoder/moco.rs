@@ -246,11 +246,18 @@ fn backbone(
                 };
                 (y + sc)?.relu()?
             }
+            Unit::MbConv { .. } => candle_core::bail!("MBConv blocks have no training path"),
         };
     }
-    match topo.pool {
+    pool_trainable(&x, topo.pool)
+}
+
+/// The trainable architectures' pools on `[b, c, h, w]` (the grid pools are the frozen encoders' readouts only).
+pub(super) fn pool_trainable(x: &Tensor, pool: Pool) -> candle_core::Result<Tensor> {
+    match pool {
         Pool::Average => x.mean((2, 3)),
-        Pool::SpatialSoftmax => spatial_softmax(&x),
+        Pool::SpatialSoftmax => spatial_softmax(x),
+        Pool::Grid2 | Pool::Grid4 => candle_core::bail!("{pool} has no training path"),
     }
 }
 
@@ -426,6 +433,11 @@ fn train(
             frames.n,
             frames.h,
             frames.w
+        ))));
+    }
+    if !arch.trainable() {
+        return Err(TrainErr::Model(ModelError::EncoderInput(format!(
+            "{arch} embeds frozen here and has no training path (MoCo, supervised)"
         ))));
     }
     let dev = Device::Cpu;
@@ -732,11 +744,13 @@ mod tests {
         let beta = Var::from_vec(rand(ch), ch, &dev).unwrap();
         let weight = Tensor::from_vec(rand(n * ch * h * w), (n, ch, h, w), &dev).unwrap();
         let c = ConvDesc {
+            kind: super::super::arch::ConvKind::Dense,
             cin: ch,
             cout: ch,
             k: 1,
             stride: 1,
             pad: 0,
+            pad_end: 0,
             first: 0,
         };
         let p = [

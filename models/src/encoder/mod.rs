@@ -1,7 +1,11 @@
 //! Stage 3's visual encoders: each a name, a fixed output size and a pure function frames -> vectors.
 //!
 //! - [`Arch::Resnet18`]: torchvision's ResNet-18 (its parameter names, so published weights load by name), 512
-//!   dims, no final layer; [`Arch::Small`]: our small fast conv encoder (256 dims).
+//!   dims, no final layer; [`Arch::Small`]: our small fast conv encoder (256 dims); [`Arch::EfficientnetLite0`]:
+//!   the ImageNet EfficientNet-Lite0 in `efficientnet-lite-pytorch`'s names (frozen only; depthwise convs on
+//!   their own kernel).
+//! - [`Encoder::with_readout`]: which unit's map is embedded and how it is pooled (average, 2x2 or 4x4 grid,
+//!   spatial softmax).
 //! - [`Encoder::random`]: frozen seeded random weights (the `random:<arch>` baseline);
 //!   [`Encoder::from_safetensors`]: pretrained weights by name; [`train_moco`]: MoCo v2, in-domain on the
 //!   campaign's frames or out-of-domain on the bundled photographs ([`photo_frames`], [`PHOTOS_SOURCE`]).
@@ -19,12 +23,12 @@ mod moco;
 mod photos;
 mod tune;
 
-pub use arch::{Arch, SMALL_CHANNELS};
+pub use arch::{Arch, Pool, SMALL_CHANNELS};
 pub use infer::{MEAN, STD};
 pub use moco::{
     FrameSet, MocoConfig, MocoProgress, MocoResult, train_moco, train_moco_from, train_moco_on,
 };
-pub use photos::{PHOTOS_SOURCE, photo_frames};
+pub use photos::{PHOTOS_SOURCE, photo_frames, photo_thumbnails};
 pub use tune::{TunableEncoder, frames_tensor};
 
 use crate::error::ModelError;
@@ -41,6 +45,9 @@ pub const CHECKPOINT_META_KEY: &str = "cacti_encoder";
 #[derive(Clone)]
 pub struct Encoder {
     arch: Arch,
+    /// the unit read out (1: the stem) and its pool
+    layer: usize,
+    pool: Pool,
     /// The supervised encoder's head (`d -> d -> k`, ReLU between) applied after pooling: then the encoder
     /// outputs its state estimate (k dims) instead of the pooled features.
     head: Option<Arc<Head>>,
@@ -62,15 +69,53 @@ impl std::fmt::Debug for Encoder {
 
 impl Encoder {
     pub(crate) fn from_params(arch: Arch, topo: Topology, params: Vec<Vec<f32>>) -> Encoder {
-        let net = FNet::build(&topo, &params, arch.dim());
+        let (layer, pool) = (arch.units(), arch.default_pool());
+        let net = FNet::build(&topo, &params, layer, pool, arch.dim());
         Encoder {
             arch,
+            layer,
+            pool,
             head: None,
             topo: Arc::new(topo),
             params: Arc::new(params),
             net: Arc::new(net),
             hash: Arc::new(OnceLock::new()),
         }
+    }
+
+    /// The same weights read out at unit `layer` (1: the stem, [`Arch::units`]: the last) with `pool`. An encoder
+    /// with a head (which reads the default readout) keeps only that one.
+    pub fn with_readout(mut self, layer: usize, pool: Pool) -> Result<Encoder, ModelError> {
+        let Some(dim) = self.arch.readout_dim(layer, pool) else {
+            return Err(ModelError::EncoderInput(format!(
+                "layer {layer}: {} has units 1 (the stem) to {}",
+                self.arch,
+                self.arch.units()
+            )));
+        };
+        if (layer, pool) == (self.layer, self.pool) {
+            return Ok(self);
+        }
+        if self.head.is_some() {
+            return Err(ModelError::EncoderInput(
+                "this encoder outputs its head's state estimate, read off its last unit with its own pool: it \
+                 takes no other layer or pool"
+                    .into(),
+            ));
+        }
+        self.net = Arc::new(FNet::build(&self.topo, &self.params, layer, pool, dim));
+        (self.layer, self.pool) = (layer, pool);
+        Ok(self)
+    }
+
+    /// The unit read out and its pool.
+    pub fn readout(&self) -> (usize, Pool) {
+        (self.layer, self.pool)
+    }
+
+    /// Whether it reads out its architecture's last unit with its own pool.
+    pub fn default_readout(&self) -> bool {
+        (self.layer, self.pool) == (self.arch.units(), self.arch.default_pool())
     }
 
     /// The same encoder with `head` applied after pooling (its output becomes the head's).
@@ -237,9 +282,9 @@ impl Encoder {
         self.arch
     }
 
-    /// Output size: the architecture's, or the head's where the encoder has one.
+    /// Output size: its readout's, or the head's where the encoder has one.
     pub fn dim(&self) -> usize {
-        self.head.as_ref().map_or(self.arch.dim(), |h| h.k)
+        self.head.as_ref().map_or(self.net.dim, |h| h.k)
     }
 
     /// Whether the encoder outputs its head's state estimate (a supervised encoder trained with `head_output`).
@@ -287,6 +332,13 @@ impl Encoder {
                 h, w, self.arch
             )));
         }
+        let m = self.arch.side_multiple();
+        if h % m != 0 || w % m != 0 {
+            return Err(ModelError::EncoderInput(format!(
+                "{h}x{w} frames: {} needs sides that are multiples of {m}",
+                self.arch
+            )));
+        }
         let fb = h * w * 3;
         if frames.len() != n * fb {
             return Err(ModelError::EncoderInput(format!(
@@ -305,7 +357,7 @@ impl Encoder {
         }
         if let Some(head) = &self.head {
             // the pooled features first, then the head, frame by frame
-            let d = self.arch.dim();
+            let d = self.net.dim;
             let mut feats = vec![0.0f32; n * d];
             self.embed_features(frames, n, h, w, &mut feats);
             out.par_chunks_mut(head.k)
@@ -320,10 +372,10 @@ impl Encoder {
         Ok(())
     }
 
-    /// The backbone's pooled features of checked input into `out` (`[n, arch.dim()]`).
+    /// The backbone's pooled features of checked input into `out` (`[n, readout dim]`).
     fn embed_features(&self, frames: &[u8], n: usize, h: usize, w: usize, out: &mut [f32]) {
         let fb = h * w * 3;
-        let dim = self.arch.dim();
+        let dim = self.net.dim;
         let threads = rayon::current_num_threads();
         let net = &*self.net;
         if n == 0 {
@@ -422,7 +474,11 @@ fn allowed_extra(arch: Arch, name: &str, index: &std::collections::HashMap<&str,
     if let Some(prefix) = name.strip_suffix(".num_batches_tracked") {
         return index.contains_key(format!("{prefix}.{}", BN_SUFFIXES[2]).as_str());
     }
-    arch == Arch::Resnet18 && (name == "fc.weight" || name == "fc.bias")
+    match arch {
+        Arch::Resnet18 => name == "fc.weight" || name == "fc.bias",
+        Arch::EfficientnetLite0 => name == "_fc.weight" || name == "_fc.bias",
+        Arch::Small | Arch::Keypoints => false,
+    }
 }
 
 fn to_f32(dtype: Dtype, data: &[u8]) -> Result<Vec<f32>, String> {

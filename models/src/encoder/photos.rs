@@ -180,6 +180,20 @@ pub fn photo_frames(n: usize, res: usize, seed: u64) -> Result<FrameSet, ModelEr
     })
 }
 
+/// Every bundled photograph once, its centre square resized to `res x res` (RGB u8 `[14, res, res, 3]`), with
+/// the photographs' names: the frames of a classifier's parity check.
+pub fn photo_thumbnails(res: usize) -> Result<(Vec<&'static str>, Vec<u8>), ModelError> {
+    let ph = photos()?;
+    let fb = res * res * 3;
+    let mut images = vec![0u8; ph.len() * fb];
+    for (p, out) in ph.iter().zip(images.chunks_exact_mut(fb)) {
+        let side = p.h.min(p.w) as f64;
+        let rect = ((p.w as f64 - side) / 2.0, (p.h as f64 - side) / 2.0, side, side);
+        crop_resize_u8(&p.rgb, p.h, p.w, rect, res, false, out);
+    }
+    Ok((PHOTOS.iter().map(|(n, _)| *n).collect(), images))
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

@@ -3,7 +3,7 @@
 //! applies them, so the fine-tuned encoder embeds exactly as it trained), the whole backbone or its last units
 //! trainable, the rest fixed at the start's weights.
 
-use super::arch::{BN_EPS, ConvDesc, Pool, Topology, Unit};
+use super::arch::{BN_EPS, ConvDesc, Topology, Unit};
 use super::infer::{MEAN, STD};
 use super::{Arch, Encoder};
 use crate::error::ModelError;
@@ -51,6 +51,19 @@ impl TunableEncoder {
             return Err(ModelError::EncoderInput(
                 "this encoder outputs its head's state estimate; fine-tuning trains the backbone's features: \
                  use an encoder without head_output"
+                    .into(),
+            ));
+        }
+        if !start.arch.trainable() {
+            return Err(ModelError::EncoderInput(format!(
+                "{} embeds frozen here and has no training path: fine-tune a small, keypoints or resnet18 encoder",
+                start.arch
+            )));
+        }
+        if !start.default_readout() {
+            return Err(ModelError::EncoderInput(
+                "this encoder reads out another layer or pool than its architecture's own; fine-tuning trains \
+                 through the architecture's readout: start from an encoder without `layer` and `pool`"
                     .into(),
             ));
         }
@@ -170,12 +183,10 @@ impl TunableEncoder {
                     };
                     (y + sc)?.relu()?
                 }
+                Unit::MbConv { .. } => candle_core::bail!("MBConv blocks have no training path"),
             };
         }
-        match self.topo.pool {
-            Pool::Average => x.mean((2, 3)),
-            Pool::SpatialSoftmax => super::moco::spatial_softmax(&x),
-        }
+        super::moco::pool_trainable(&x, self.topo.pool)
     }
 
     /// The frozen, inference-ready encoder of the current weights.
@@ -193,6 +204,16 @@ fn unit_convs(topo: &Topology) -> Vec<Vec<&ConvDesc>> {
             Unit::Residual { c1, c2, down } => {
                 let mut v = vec![c1, c2];
                 v.extend(down.as_ref());
+                v
+            }
+            Unit::MbConv {
+                expand,
+                depthwise,
+                project,
+                ..
+            } => {
+                let mut v: Vec<&ConvDesc> = expand.iter().collect();
+                v.extend([depthwise, project]);
                 v
             }
         });

@@ -104,6 +104,36 @@ impl Cores for JobPool<'_> {
 
 /// Builds the frozen encoder a job names from its weights.
 pub fn load_encoder(enc: &EncoderParams, inputs: &[InputFile]) -> Result<Encoder, JobError> {
+    load_weights(enc, inputs)?
+        .with_readout(enc.layer(), enc.pool())
+        .map_err(|e| JobError::Fatal(format!("encoder `{}`: {e}", enc.name)))
+}
+
+/// The bytes of a `weights:<name>` checkpoint from the worker's weights directory.
+fn named_weights_bytes(uri: &str, file: &str) -> Result<Vec<u8>, JobError> {
+    use cacti_core::params::WEIGHTS_DIR_ENV;
+    let dir = match std::env::var_os(WEIGHTS_DIR_ENV) {
+        Some(d) => std::path::PathBuf::from(d),
+        None => std::env::var_os("HOME")
+            .map(|h| std::path::PathBuf::from(h).join(".cache/cacti/weights"))
+            .ok_or_else(|| {
+                JobError::Fatal(format!("{uri}: neither {WEIGHTS_DIR_ENV} nor HOME is set"))
+            })?,
+    };
+    let path = dir.join(file);
+    std::fs::read(&path).map_err(|e| {
+        JobError::Fatal(format!(
+            "{uri}: {}: {e}; fetch it on this worker with `bash deploy/tools/fetch-weights.sh {} {}` \
+             ({WEIGHTS_DIR_ENV} names the directory)",
+            path.display(),
+            uri.trim_start_matches(cacti_core::params::NAMED_WEIGHTS_SCHEME),
+            dir.display()
+        ))
+    })
+}
+
+/// The encoder's weights, read out its architecture's own way.
+fn load_weights(enc: &EncoderParams, inputs: &[InputFile]) -> Result<Encoder, JobError> {
     {
         match &enc.weights {
             WeightsParams::Random { seed } => Ok(Encoder::random(enc.arch, *seed)),
@@ -114,7 +144,11 @@ pub fn load_encoder(enc: &EncoderParams, inputs: &[InputFile]) -> Result<Encoder
                     .map_err(|e| JobError::Fatal(format!("encoder `{}`: {e}", enc.name)))
             }
             WeightsParams::Pretrained { uri, sha256 } => {
-                let bytes = fetch_url(uri)?;
+                let bytes = match cacti_core::params::named_weights(uri) {
+                    Some(Ok((file, _))) => named_weights_bytes(uri, file)?,
+                    Some(Err(e)) => return Err(JobError::Fatal(e)),
+                    None => fetch_url(uri)?,
+                };
                 if let Some(want) = sha256 {
                     let got = crate::artifacts::sha256_hex(&bytes);
                     if &got != want {

@@ -2,7 +2,7 @@
 //! are stored.
 
 pub use cacti_core::params::Dtype;
-use cacti_core::params::{Arch, EncoderParams, WeightsParams};
+use cacti_core::params::{Arch, EncoderParams, Pool, WeightsParams};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -92,6 +92,14 @@ pub struct EncoderSection {
     /// pretrained) instead of random ones, e.g. an out-of-domain encoder continued on the campaign's frames.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<String>,
+    /// The unit whose output is embedded, counting the stem as 1 (default: the last; efficientnet_lite0: 17 is
+    /// the last MBConv block, 18 the head).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layer: Option<u32>,
+    /// How that unit's map becomes the vector: `average`, `grid2`, `grid4` or `spatial_softmax` (default: the
+    /// architecture's own: spatial softmax for keypoints, the average otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pool: Option<Pool>,
 }
 
 impl EncoderSection {
@@ -116,6 +124,8 @@ impl EncoderSection {
             name: self.name.clone(),
             arch: self.arch(),
             weights,
+            layer: self.layer.map(|l| l as usize),
+            pool: self.pool,
         }
     }
 

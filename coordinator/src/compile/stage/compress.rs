@@ -103,7 +103,7 @@ pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (V
         return Err((p("name"), format!("`{}` names two encoders", e.name)));
     }
     validate_init(c, i)?;
-    let Some(min) = Arch::parse(&e.arch).map(|a| a.min_input() as u32) else {
+    let Some(arch) = Arch::parse(&e.arch) else {
         let known: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
         return Err((
             p("arch"),
@@ -114,6 +114,8 @@ pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (V
             ),
         ));
     };
+    let min = arch.min_input() as u32;
+    validate_readout(e, arch).map_err(|(k, m)| (p(k), m))?;
     match (e.weights, &e.pretrained) {
         (Weights::Pretrained, None) => {
             return Err((
@@ -121,9 +123,19 @@ pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (V
                 "weights = \"pretrained\" needs the checkpoint's URL here".into(),
             ));
         }
-        (Weights::Pretrained, Some(url)) => {
-            crate::compile::checks::validate_store_url(url).map_err(|m| (p("pretrained"), m))?;
-        }
+        (Weights::Pretrained, Some(url)) => match cacti_core::params::named_weights(url) {
+            Some(Err(m)) => return Err((p("pretrained"), m)),
+            Some(Ok((_, a))) if a != arch => {
+                return Err((
+                    p("pretrained"),
+                    format!("`{url}` holds {a} weights; this encoder's arch is {arch}"),
+                ));
+            }
+            Some(Ok(_)) => {}
+            None => {
+                crate::compile::checks::validate_store_url(url).map_err(|m| (p("pretrained"), m))?;
+            }
+        },
         (_, Some(_)) => {
             return Err((
                 p("pretrained"),
@@ -138,6 +150,43 @@ pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (V
         return Err((p("pretrained_sha256"), "must be 64 hex digits".into()));
     }
     Ok(min)
+}
+
+/// The encoder's `layer` (a unit of its architecture) and whether its architecture can be trained as asked:
+/// EfficientNet-Lite0 only embeds; a supervised encoder's head reads the default readout.
+fn validate_readout(e: &EncoderSection, arch: Arch) -> Result<(), (&'static str, String)> {
+    if let Some(l) = e.layer
+        && (l == 0 || l as usize > arch.units())
+    {
+        return Err((
+            "layer",
+            format!(
+                "{} has units 1 (the stem) to {}; {l} is none of them",
+                arch,
+                arch.units()
+            ),
+        ));
+    }
+    if e.trained() && !arch.trainable() {
+        return Err((
+            "weights",
+            format!(
+                "{arch} is frozen here (inference only, no training path): use weights = \"pretrained\" (its \
+                 ImageNet checkpoint: `bash deploy/tools/fetch-weights.sh efficientnet-lite0 DIR`) or \"random\""
+            ),
+        ));
+    }
+    let default = e.layer.is_none_or(|l| l as usize == arch.units())
+        && e.pool.is_none_or(|p| p == arch.default_pool());
+    if e.weights == Weights::State && !default {
+        return Err((
+            if e.layer.is_some() { "layer" } else { "pool" },
+            "a supervised encoder (weights = \"state\") embeds its head's estimate of the state, read off the \
+             last unit with the architecture's pool: remove `layer` and `pool`"
+                .into(),
+        ));
+    }
+    Ok(())
 }
 
 pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
@@ -165,6 +214,16 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
                 p("arch"),
                 format!(
                     "{} needs frames of at least {min} pixels; [augment] resolution is {res}",
+                    e.arch
+                ),
+            ));
+        }
+        let multiple = e.arch().side_multiple() as u32;
+        if res % multiple != 0 {
+            return Err((
+                p("arch"),
+                format!(
+                    "{} needs frames whose side is a multiple of {multiple}; [augment] resolution is {res}",
                     e.arch
                 ),
             ));

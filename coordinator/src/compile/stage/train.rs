@@ -380,6 +380,34 @@ fn validate_fine_tune(
             ),
         ));
     }
+    if let Some(e) = sections
+        .iter()
+        .find(|e| Some(&e.name) == v.encoder.as_ref())
+    {
+        let arch = e.arch();
+        if !arch.trainable() {
+            return Err((
+                "encoder",
+                format!(
+                    "encoder `{}` is an {arch}, which embeds frozen and has no training path here: fine-tune a \
+                     small, keypoints or resnet18 encoder",
+                    e.name
+                ),
+            ));
+        }
+        if e.layer.is_some_and(|l| l as usize != arch.units())
+            || e.pool.is_some_and(|p| p != arch.default_pool())
+        {
+            return Err((
+                "encoder",
+                format!(
+                    "encoder `{}` sets `layer` or `pool`: fine-tuning trains through the architecture's own \
+                     readout (the last unit, its pool); start from an encoder without them",
+                    e.name
+                ),
+            ));
+        }
+    }
     let Some(ft) = &v.fine_tune else {
         return Ok(());
     };
