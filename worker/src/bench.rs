@@ -113,10 +113,11 @@ pub enum BenchCmd {
         /// `--torch-python` (which then needs onnx, onnxruntime and efficientnet-lite-pytorch too).
         #[arg(long, default_value = "deploy/tools/anchors/lite0_reference.py")]
         lite0_script: std::path::PathBuf,
-        /// The wheel's Lite0 checkpoint (`.pth`) for the reference; none: the reference's random weights (speed
-        /// does not depend on them). Ours loads `weights:efficientnet-lite0` when the weights directory has it.
+        /// The Lite0 checkpoint both sides load (default: `efficientnet-lite0.safetensors` in the weights
+        /// directory, `CACTI_WEIGHTS_DIR` or `~/.cache/cacti/weights`); absent: ours on random weights (speed does
+        /// not depend on them) and no reference.
         #[arg(long)]
-        lite0_pth: Option<std::path::PathBuf>,
+        lite0_weights: Option<std::path::PathBuf>,
     },
 }
 
@@ -241,7 +242,7 @@ fn torch_reference(
 fn lite0_reference(
     python: &std::path::Path,
     script: &std::path::Path,
-    pth: Option<&std::path::Path>,
+    weights: &std::path::Path,
 ) -> Result<std::collections::HashMap<String, f64>, String> {
     let threads = rayon::current_num_threads();
     let mut cmd = std::process::Command::new(python);
@@ -249,9 +250,7 @@ fn lite0_reference(
         .arg("speed")
         .args(["--threads", &threads.to_string()])
         .args(["--batch", &LITE0_BATCH.to_string(), "--sizes", "128,224"]);
-    if let Some(p) = pth {
-        cmd.arg("--weights").arg(p);
-    }
+    cmd.arg("--weights").arg(weights);
     let out = cmd
         .output()
         .map_err(|e| format!("{}: {e}", python.display()))?;
@@ -280,23 +279,30 @@ fn lite0_reference(
 /// The Lite0 bench's batch (the reference's, as the issue measured it).
 const LITE0_BATCH: usize = 32;
 
-/// Our Lite0 (features of the last block, as the reference exports) at 128 and 224: the weights directory's
-/// ImageNet checkpoint when it is there, random weights otherwise.
-fn lite0_fps(seconds: f64) -> Result<(f64, f64), String> {
+/// Our Lite0 (features of the last block, as the reference exports) at 128 and 224 on the checkpoint at
+/// `weights` when it is there (its path returned), random weights otherwise.
+fn lite0_fps(
+    seconds: f64,
+    weights: Option<std::path::PathBuf>,
+) -> Result<(f64, f64, Option<std::path::PathBuf>), String> {
     use cacti_models::encoder::{Arch, Encoder, Pool};
     let arch = Arch::EfficientnetLite0;
-    let dir = std::env::var_os(cacti_core::params::WEIGHTS_DIR_ENV)
-        .map(std::path::PathBuf::from)
-        .or_else(|| {
-            std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache/cacti/weights"))
-        });
-    let file = dir.map(|d| d.join("efficientnet-lite0.safetensors"));
-    let (enc, what) = match file.as_ref().and_then(|f| std::fs::read(f).ok()) {
+    let file = weights.or_else(|| {
+        std::env::var_os(cacti_core::params::WEIGHTS_DIR_ENV)
+            .map(std::path::PathBuf::from)
+            .or_else(|| {
+                std::env::var_os("HOME")
+                    .map(|h| std::path::PathBuf::from(h).join(".cache/cacti/weights"))
+            })
+            .map(|d| d.join("efficientnet-lite0.safetensors"))
+    });
+    let (enc, what, used) = match file.as_ref().and_then(|f| std::fs::read(f).ok()) {
         Some(b) => (
             Encoder::from_safetensors(arch, &b).map_err(|e| e.to_string())?,
             "ImageNet weights",
+            file,
         ),
-        None => (Encoder::random(arch, 0), "random weights"),
+        None => (Encoder::random(arch, 0), "random weights", None),
     };
     let enc = enc
         .with_readout(arch.units() - 1, Pool::Average)
@@ -306,7 +312,7 @@ fn lite0_fps(seconds: f64) -> Result<(f64, f64), String> {
         *slot = embed_fps(&enc, res, seconds)?;
         println!("efficientnet_lite0 ({what}, last block, batch {LITE0_BATCH}) {res}x{res}: {slot:8.1} frames/s");
     }
-    Ok((r[0], r[1]))
+    Ok((r[0], r[1], used))
 }
 
 /// Steps of a MoCo measurement left out of its timing (allocation and thread-pool warm-up), ours and PyTorch's.
@@ -691,7 +697,7 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
             torch_python,
             torch_script,
             lite0_script,
-            lite0_pth,
+            lite0_weights,
         } => {
             if !(seconds.is_finite() && seconds > 0.0) {
                 return Err("--seconds must be positive".into());
@@ -702,17 +708,24 @@ pub fn run(cmd: BenchCmd) -> Result<(), String> {
                 &anchor_script,
                 moco_frames,
             )?;
-            let (l128, l224) = lite0_fps(seconds)?;
-            let lite0_ref = match torch_python.as_deref() {
-                Some(py) => match lite0_reference(py, &lite0_script, lite0_pth.as_deref()) {
+            let (l128, l224, used) = lite0_fps(seconds, lite0_weights)?;
+            let lite0_ref = match (torch_python.as_deref(), used) {
+                (Some(py), Some(w)) => match lite0_reference(py, &lite0_script, &w) {
                     Ok(r) => r,
                     Err(e) => {
                         println!("Lite0 reference not run: {e}");
                         Default::default()
                     }
                 },
-                None => {
+                (None, _) => {
                     println!("Lite0 reference not run (no --torch-python)");
+                    Default::default()
+                }
+                (Some(_), None) => {
+                    println!(
+                        "Lite0 reference not run (no checkpoint: bash deploy/tools/fetch-weights.sh \
+                         efficientnet-lite0 DIR, then --lite0-weights or CACTI_WEIGHTS_DIR)"
+                    );
                     Default::default()
                 }
             };

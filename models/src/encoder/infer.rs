@@ -3,6 +3,7 @@
 //! around the products; one group per rayon task with per-thread scratch buffers that only grow.
 
 use super::arch::{Act, ConvDesc, ConvKind, Pool, Topology, Unit};
+use super::depthwise::depthwise_conv;
 use std::cell::RefCell;
 
 /// ImageNet normalisation of 0-1 RGB.
@@ -304,66 +305,12 @@ fn grid_pool(x: &[f32], h: usize, w: usize, c: usize, cells: usize, out: &mut [f
     }
 }
 
-/// A depthwise conv (each channel alone, batch norm folded), NHWC over the group, with `act` after it: per output
-/// pixel, the taps' rows of `c` channels multiplied into an accumulator row (vectorised across channels).
-pub(crate) fn depthwise_conv(c: &FConv, x: &[f32], sh: Shape, out: &mut Vec<f32>, act: Act) -> Shape {
-    let ch = c.cout;
-    let (oh, ow) = (c.out_side(sh.h), c.out_side(sh.w));
-    resize(out, sh.g * oh * ow * ch);
-    let (h, w) = (sh.h as isize, sh.w as isize);
-    for img in 0..sh.g {
-        let xi = &x[img * sh.h * sh.w * ch..(img + 1) * sh.h * sh.w * ch];
-        let oi = &mut out[img * oh * ow * ch..(img + 1) * oh * ow * ch];
-        for oy in 0..oh {
-            let iy0 = (oy * c.stride) as isize - c.pad as isize;
-            for ox in 0..ow {
-                let ix0 = (ox * c.stride) as isize - c.pad as isize;
-                let o = &mut oi[(oy * ow + ox) * ch..(oy * ow + ox + 1) * ch];
-                o.copy_from_slice(&c.b);
-                for ky in 0..c.k {
-                    let iy = iy0 + ky as isize;
-                    if iy < 0 || iy >= h {
-                        continue;
-                    }
-                    for kx in 0..c.k {
-                        let ix = ix0 + kx as isize;
-                        if ix < 0 || ix >= w {
-                            continue;
-                        }
-                        let src = (iy as usize * sh.w + ix as usize) * ch;
-                        let wt = &c.w[(ky * c.k + kx) * ch..(ky * c.k + kx + 1) * ch];
-                        for ((ov, xv), wv) in o.iter_mut().zip(&xi[src..src + ch]).zip(wt) {
-                            *ov += xv * wv;
-                        }
-                    }
-                }
-                apply_act(o, act);
-            }
-        }
-    }
-    Shape {
-        g: sh.g,
-        h: oh,
-        w: ow,
-    }
-}
-
 impl FConv {
-    fn out_side(&self, n: usize) -> usize {
+    pub(crate) fn out_side(&self, n: usize) -> usize {
         (n + self.pad + self.pad_end - self.k) / self.stride + 1
     }
 }
 
-fn apply_act(v: &mut [f32], act: Act) {
-    match act {
-        Act::Relu => relu_inplace(v),
-        Act::Relu6 => {
-            for x in v.iter_mut() {
-                *x = x.clamp(0.0, 6.0);
-            }
-        }
-    }
-}
 
 /// One image's NHWC map `[h, w, c]` -> per channel the expected pixel centre under the softmax over positions,
 /// x in `out[..c]` and y in `out[c..]`, both in [-1, 1]; `acc` (2c floats) holds each channel's max, then its sum.
@@ -530,23 +477,47 @@ fn conv(
         let r1 = (r0 + mc).min(rows);
         let m = r1 - r0;
         let dst = &mut out[r0 * c.cout..r1 * c.cout];
-        prefill(dst, &c.b, residual.map(|r| &r[r0 * c.cout..r1 * c.cout]));
         let lhs: &[f32] = if direct {
             &x[r0 * kdim..r1 * kdim]
         } else {
             im2col(c, x, sh, oh, ow, r0, r1, &mut s.col[..m * kdim]);
             &s.col[..m * kdim]
         };
-        matmul(dst, lhs, &c.w, m, kdim, c.cout, true, par);
-        if let Some(a) = act {
-            apply_act(dst, a);
-        }
+        matmul(dst, lhs, &c.w, m, kdim, c.cout, false, par);
+        finish(dst, &c.b, residual.map(|r| &r[r0 * c.cout..r1 * c.cout]), act);
         r0 = r1;
     }
     Shape {
         g: sh.g,
         h: oh,
         w: ow,
+    }
+}
+
+/// One pass over a product's rows: `act(v + b (+ residual))`.
+fn finish(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>, act: Option<Act>) {
+    let n = b.len();
+    let hi = match act {
+        None => f32::INFINITY,
+        Some(Act::Relu) => f32::INFINITY,
+        Some(Act::Relu6) => 6.0,
+    };
+    let lo = if act.is_some() { 0.0 } else { f32::NEG_INFINITY };
+    match residual {
+        Some(r) => {
+            for (row, rr) in dst.chunks_exact_mut(n).zip(r.chunks_exact(n)) {
+                for ((d, bv), rv) in row.iter_mut().zip(b).zip(rr) {
+                    *d = (*d + bv + rv).max(lo).min(hi);
+                }
+            }
+        }
+        None => {
+            for row in dst.chunks_exact_mut(n) {
+                for (d, bv) in row.iter_mut().zip(b) {
+                    *d = (*d + bv).max(lo).min(hi);
+                }
+            }
+        }
     }
 }
 
@@ -1002,90 +973,6 @@ fn ot4(m: &[Blk; 36]) -> [Blk; 16] {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The depthwise kernel against candle's grouped conv (`groups = c`, one conv per channel), 3x3 and 5x5,
-    /// strides 1 and 2, TensorFlow's asymmetric "same" padding (candle's padding is symmetric: the input is
-    /// padded first), square and non-square maps, with the bias and ReLU6 after it.
-    #[test]
-    fn depthwise_matches_candles_grouped_conv() {
-        use candle_core::{Device, Tensor};
-        let mut st = 0x9e37_79b9u64;
-        let mut rnd = || {
-            st = st
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((st >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        };
-        let ch = 24;
-        for (k, stride, (pad, pad_end), (h, w)) in [
-            (3, 1, (1, 1), (9, 9)),
-            (3, 2, (0, 1), (8, 12)),
-            (5, 2, (1, 2), (16, 10)),
-            (5, 1, (2, 2), (7, 11)),
-        ] {
-            let g = 2;
-            let wt: Vec<f32> = (0..ch * k * k).map(|_| rnd() * 0.5).collect();
-            let b: Vec<f32> = (0..ch).map(|_| rnd()).collect();
-            let x: Vec<f32> = (0..g * h * w * ch).map(|_| rnd() * 3.0).collect();
-            // ours: weights [(ky, kx), c]
-            let mut fw = vec![0.0; k * k * ch];
-            for c in 0..ch {
-                for t in 0..k * k {
-                    fw[t * ch + c] = wt[c * k * k + t];
-                }
-            }
-            let conv = FConv {
-                kind: ConvKind::Depthwise,
-                k,
-                stride,
-                pad,
-                pad_end,
-                cin: ch,
-                cout: ch,
-                w: fw,
-                b: b.clone(),
-                wino: false,
-                wino2: std::sync::OnceLock::new(),
-                wino4: std::sync::OnceLock::new(),
-            };
-            let mut out = Vec::new();
-            let sh = depthwise_conv(&conv, &x, Shape { g, h, w }, &mut out, Act::Relu6);
-            // candle: NCHW, padded input, groups = ch
-            let dev = Device::Cpu;
-            let xt = Tensor::from_slice(&x, (g, h, w, ch), &dev)
-                .unwrap()
-                .permute((0, 3, 1, 2))
-                .unwrap()
-                .pad_with_zeros(2, pad, pad_end)
-                .unwrap()
-                .pad_with_zeros(3, pad, pad_end)
-                .unwrap()
-                .contiguous()
-                .unwrap();
-            let kt = Tensor::from_slice(&wt, (ch, 1, k, k), &dev).unwrap();
-            let bt = Tensor::from_slice(&b, (1, ch, 1, 1), &dev).unwrap();
-            let want = xt
-                .conv2d(&kt, 0, stride, 1, ch)
-                .unwrap()
-                .broadcast_add(&bt)
-                .unwrap()
-                .clamp(0f32, 6f32)
-                .unwrap()
-                .permute((0, 2, 3, 1))
-                .unwrap()
-                .contiguous()
-                .unwrap();
-            let (_, oh, ow, _) = want.dims4().unwrap();
-            assert_eq!((sh.h, sh.w), (oh, ow), "k {k} stride {stride} {h}x{w}");
-            let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
-            let err = want
-                .iter()
-                .zip(&out[..want.len()])
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
-            assert!(err <= 1e-4, "k {k} stride {stride} {h}x{w}: max error {err}");
-        }
-    }
 
     /// Both Winograd variants agree with im2col + gemm on a conv with ragged edges and a residual.
     #[test]

@@ -18,6 +18,7 @@
 
 mod arch;
 mod augment;
+mod depthwise;
 mod infer;
 mod moco;
 mod photos;
@@ -385,7 +386,7 @@ impl Encoder {
             // groups of consecutive frames, one rayon task each, single-threaded inside: large enough that the
             // last layers' products have ~256 rows, small enough that the first layers stay near the caches
             let last = (h / 32).max(1) * (w / 32).max(1);
-            let g = 256usize.div_ceil(last).clamp(1, n.div_ceil(threads));
+            let g = group_rows(self.arch).div_ceil(last).clamp(1, n.div_ceil(threads));
             frames
                 .par_chunks(g * fb)
                 .zip(out.par_chunks_mut(g * dim))
@@ -411,6 +412,23 @@ impl Encoder {
             SCRATCH.with(|s| net.run_group(frames, n, h, w, out, par, &mut s.borrow_mut()));
         }
     }
+}
+
+/// Rows the last layer's products should have in a group of frames: ~256 for the plain and residual encoders;
+/// EfficientNet-Lite0's 6x-expanded maps are large, so its groups stay small enough for them to stay in cache
+/// (`CACTI_ENCODER_GROUP_ROWS` overrides both for measurements).
+fn group_rows(arch: Arch) -> usize {
+    static V: OnceLock<Option<usize>> = OnceLock::new();
+    let over = *V.get_or_init(|| {
+        std::env::var("CACTI_ENCODER_GROUP_ROWS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|&v| v > 0)
+    });
+    over.unwrap_or(match arch {
+        Arch::EfficientnetLite0 => 32,
+        _ => 256,
+    })
 }
 
 /// Checkpoint names of the head's tensors (torch's `nn.Sequential(Linear, ReLU, Linear)` layout).
