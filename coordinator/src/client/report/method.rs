@@ -32,8 +32,10 @@ pub enum Method {
     /// The encoder trained through the BC loss from in-domain MoCo weights: the paper's fine-tuned representation
     /// (its figures are the real robot's only, so no Sim figure).
     FineTunedInDomain,
-    /// The same from weights that never saw kitchen frames (photographs, pretrained) or from random weights.
+    /// The same from weights that never saw kitchen frames (photographs, pretrained).
     FineTunedOutOfDomain,
+    /// The same from random weights: not the paper's (it fine-tunes a trained encoder), and of no domain.
+    FineTunedRandom,
     /// A state estimation's control: the same filter, prior and grasp cues with the cameras ignored.
     CamerasIgnored,
     /// The part of the simulator state a frame shows (privileged): a ceiling for a perfect encoder.
@@ -60,8 +62,9 @@ impl Method {
                 "in-domain MoCo fine-tuned through the BC loss (paper's fine-tuned)"
             }
             Method::FineTunedOutOfDomain => {
-                "out-of-domain or random weights fine-tuned through the BC loss (paper's fine-tuned)"
+                "out-of-domain weights fine-tuned through the BC loss (paper's fine-tuned)"
             }
+            Method::FineTunedRandom => "random weights fine-tuned through the BC loss (ablation)",
             Method::Supervised => "supervised encoder, privileged labels (not the paper's)",
             Method::StateEstimation => "state estimation from cameras (not the paper's)",
             Method::CamerasIgnored => "state estimation with the cameras ignored (control)",
@@ -102,7 +105,8 @@ pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> 
                 Some("photos" | FINE_TUNED_SOURCE) => Method::FineTunedOutOfDomain,
                 _ => Method::Unknown,
             },
-            Some("random" | "pretrained") => Method::FineTunedOutOfDomain,
+            Some("pretrained") => Method::FineTunedOutOfDomain,
+            Some("random") => Method::FineTunedRandom,
             _ => Method::Unknown,
         },
         "embeddings" => {
@@ -173,7 +177,9 @@ mod tests {
             |name: &str, kind: &str| json!({"input": "fine-tuned", "encoder": enc(name, kind)});
         assert_eq!(m(bc("moco", "trained")), Method::FineTunedInDomain);
         assert_eq!(m(bc("ood", "trained")), Method::FineTunedOutOfDomain);
-        assert_eq!(m(bc("r", "random")), Method::FineTunedOutOfDomain);
+        assert_eq!(m(bc("given", "pretrained")), Method::FineTunedOutOfDomain);
+        assert_eq!(m(bc("r", "random")), Method::FineTunedRandom);
+        assert!(Method::FineTunedRandom.paper_row().is_none());
         assert_eq!(m(bc("sup", "trained")), Method::Unknown);
         assert!(Method::FineTunedInDomain.paper_row().is_none());
         // a variant named like the paper's row, whose method is not the paper's, gets no paper figure
