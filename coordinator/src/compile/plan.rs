@@ -22,8 +22,7 @@ pub fn plan(spec: &CampaignSpec, spec_text_normalized: &str) -> Plan {
         }
         planned
     } else {
-        plan_stages(f, &mut ctx);
-        Vec::new()
+        plan_stages(f, &spec.files, &mut ctx)
     };
     stage::exec::plan(f, &spec.files, &planned, &mut ctx);
     // the working files' hashes are part of the campaign: a changed script is another campaign (a campaign without
@@ -60,15 +59,17 @@ pub fn plan_with_files(file: &str, text: &str, files: &WorkingFiles) -> Result<P
     Ok(plan(&spec, &normalized))
 }
 
-/// The built-in stages' planning, in stage order (the `[[exec]]` stages come after them). The file has been
+/// The built-in stages' planning, in stage order (the `[[exec]]` stages come after them, but those that write an
+/// encoder's weights, planned before compress). Returns the names of the exec stages it planned. The file has been
 /// validated, so every reference resolves.
-fn plan_stages(f: &CampaignFile, ctx: &mut PlanCtx) {
+fn plan_stages(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<String> {
     if let Some(c) = &f.collect {
         stage::collect::plan(c, f, ctx);
     }
     if let Some(a) = &f.augment {
         stage::augment::plan(a, f, ctx);
     }
+    let planned = stage::compress::plan_weight_stages(f, files, Vec::new(), ctx);
     if let Some(c) = &f.compress {
         stage::compress::plan(c, f, ctx);
     }
@@ -87,6 +88,7 @@ fn plan_stages(f: &CampaignFile, ctx: &mut PlanCtx) {
     if let Some(c) = &f.compress {
         stage::compress::plan_probes(c, f, ctx);
     }
+    planned
 }
 
 #[cfg(test)]

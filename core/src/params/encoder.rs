@@ -136,7 +136,12 @@ pub enum Pool {
 }
 
 impl Pool {
-    pub const ALL: [Pool; 4] = [Pool::Average, Pool::Grid2, Pool::Grid4, Pool::SpatialSoftmax];
+    pub const ALL: [Pool; 4] = [
+        Pool::Average,
+        Pool::Grid2,
+        Pool::Grid4,
+        Pool::SpatialSoftmax,
+    ];
 
     pub fn values_per_channel(self) -> usize {
         match self {
@@ -209,9 +214,31 @@ pub fn named_weights(uri: &str) -> Option<Result<(&'static str, Arch), String>> 
             .map(|(_, f, a)| (*f, *a))
             .ok_or_else(|| {
                 let known: Vec<&str> = NAMED_WEIGHTS.iter().map(|(n, _, _)| *n).collect();
-                format!("unknown named weights `{name}` (known: {})", known.join(", "))
+                format!(
+                    "unknown named weights `{name}` (known: {})",
+                    known.join(", ")
+                )
             }),
     )
+}
+
+/// The scheme of a `pretrained` checkpoint that an `[[exec]]` stage of the campaign writes: `exec:<stage>/<file>`
+/// reads the output artifact `<file>` (its path under the job's `CACTI_OUTPUTS`) of that stage's one job, which
+/// every job applying the encoder depends on.
+pub const EXEC_WEIGHTS_SCHEME: &str = "exec:";
+
+/// The (stage, file) an `exec:<stage>/<file>` URL names, `None` for other URLs; an `exec:` URL without a stage or
+/// a file is an error saying the form. The file may have `/` in it (a path under `CACTI_OUTPUTS`); the campaign's
+/// validation checks that both parts are plain.
+pub fn exec_weights(uri: &str) -> Option<Result<(&str, &str), String>> {
+    let rest = uri.strip_prefix(EXEC_WEIGHTS_SCHEME)?;
+    Some(match rest.split_once('/') {
+        Some((stage, file)) if !stage.is_empty() && !file.is_empty() => Ok((stage, file)),
+        _ => Err(format!(
+            "`{uri}` names no file of a stage: the form is `exec:<stage>/<file>`, <file> the checkpoint's path \
+             under that [[exec]] stage's CACTI_OUTPUTS (e.g. `exec:moco/encoder.safetensors`)"
+        )),
+    })
 }
 
 /// Where an encoder's weights come from.
@@ -222,7 +249,8 @@ pub enum WeightsParams {
     Random { seed: u64 },
     /// Trained in the campaign: the job's `encoder` input artifact.
     Trained,
-    /// A safetensors checkpoint at an object-store URL (checked against `sha256` when given).
+    /// A safetensors checkpoint at an object-store URL, a named checkpoint (`weights:<name>`) or an output of an
+    /// `[[exec]]` stage's job (`exec:<stage>/<file>`, an input of the job), checked against `sha256` when given.
     Pretrained {
         uri: String,
         #[serde(default)]
@@ -256,6 +284,15 @@ impl EncoderParams {
             weights,
             layer: None,
             pool: None,
+        }
+    }
+
+    /// The (stage, file) of a checkpoint an `[[exec]]` stage writes (`pretrained = "exec:<stage>/<file>"`), `None`
+    /// for other weights or a malformed `exec:` URL (refused by the campaign's validation).
+    pub fn exec_weights(&self) -> Option<(&str, &str)> {
+        match &self.weights {
+            WeightsParams::Pretrained { uri, .. } => exec_weights(uri)?.ok(),
+            _ => None,
         }
     }
 

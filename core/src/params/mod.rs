@@ -20,8 +20,8 @@ pub use bc::{Episodes, Estimate, Filter, FineTuneParams, Input, TrainBcParams};
 pub use bench::{BenchParams, BenchWork};
 pub use embed::{Dtype, EmbedParams};
 pub use encoder::{
-    Arch, EncoderParams, NAMED_WEIGHTS, NAMED_WEIGHTS_SCHEME, Pool, Source, TrainEncoderParams, WEIGHTS_DIR_ENV,
-    WeightsParams, named_weights,
+    Arch, EXEC_WEIGHTS_SCHEME, EncoderParams, NAMED_WEIGHTS, NAMED_WEIGHTS_SCHEME, Pool, Source,
+    TrainEncoderParams, WEIGHTS_DIR_ENV, WeightsParams, exec_weights, named_weights,
 };
 pub use eval::{EvalParams, Pair, Split};
 pub use exec::{EXIT_PERMANENT, ExecCommand, ExecParams, FileRef};

@@ -132,6 +132,43 @@ fn named_weights_bytes(uri: &str, file: &str) -> Result<Vec<u8>, JobError> {
     })
 }
 
+/// The bytes of an `exec:<stage>/<file>` checkpoint: the input artifact named `<file>`, an output of the one job
+/// of that `[[exec]]` stage (a dependency of every job that applies the encoder). None, or two of that name from
+/// different jobs, is an error listing the inputs.
+fn exec_weights_bytes(
+    uri: &str,
+    stage: &str,
+    file: &str,
+    inputs: &[InputFile],
+) -> Result<Vec<u8>, JobError> {
+    let listed = || {
+        let v: Vec<String> = inputs
+            .iter()
+            .map(|f| match f.producer.as_str() {
+                "" => f.name.clone(),
+                p => format!("{} (job {p})", f.name),
+            })
+            .collect();
+        v.join(", ")
+    };
+    let found: Vec<&InputFile> = inputs.iter().filter(|f| f.name == file).collect();
+    match found[..] {
+        [f] => read(f),
+        [] => Err(JobError::Fatal(format!(
+            "{uri}: the job's inputs have no `{file}`: [[exec]] stage `{stage}`'s job must write it under \
+             $CACTI_OUTPUTS (its inputs: {})",
+            listed()
+        ))),
+        [f, ..] if found.iter().all(|g| g.sha256 == f.sha256) => read(f),
+        _ => Err(JobError::Fatal(format!(
+            "{uri}: {} inputs are named `{file}` with different contents (its inputs: {}); the checkpoint's name \
+             must be unique among the job's inputs",
+            found.len(),
+            listed()
+        ))),
+    }
+}
+
 /// The encoder's weights, read out its architecture's own way.
 fn load_weights(enc: &EncoderParams, inputs: &[InputFile]) -> Result<Encoder, JobError> {
     {
@@ -144,10 +181,14 @@ fn load_weights(enc: &EncoderParams, inputs: &[InputFile]) -> Result<Encoder, Jo
                     .map_err(|e| JobError::Fatal(format!("encoder `{}`: {e}", enc.name)))
             }
             WeightsParams::Pretrained { uri, sha256 } => {
-                let bytes = match cacti_core::params::named_weights(uri) {
-                    Some(Ok((file, _))) => named_weights_bytes(uri, file)?,
-                    Some(Err(e)) => return Err(JobError::Fatal(e)),
-                    None => fetch_url(uri)?,
+                let bytes = match (
+                    cacti_core::params::exec_weights(uri),
+                    cacti_core::params::named_weights(uri),
+                ) {
+                    (Some(Ok((stage, file))), _) => exec_weights_bytes(uri, stage, file, inputs)?,
+                    (Some(Err(e)), _) | (_, Some(Err(e))) => return Err(JobError::Fatal(e)),
+                    (_, Some(Ok((file, _)))) => named_weights_bytes(uri, file)?,
+                    (None, None) => fetch_url(uri)?,
                 };
                 if let Some(want) = sha256 {
                     let got = crate::artifacts::sha256_hex(&bytes);
@@ -296,5 +337,217 @@ mod lend_tests {
             2,
             "at least a thread per share"
         );
+    }
+}
+
+#[cfg(test)]
+mod exec_weights_tests {
+    use super::*;
+    use cacti_core::params::Arch;
+
+    fn file(dir: &std::path::Path, name: &str, bytes: &[u8], producer: &str) -> InputFile {
+        let path = dir.join(format!("{producer}-{}", name.replace('/', "_")));
+        std::fs::write(&path, bytes).unwrap();
+        InputFile {
+            name: name.into(),
+            sha256: crate::artifacts::sha256_hex(bytes),
+            path,
+            producer: producer.into(),
+        }
+    }
+
+    fn exec_encoder(uri: &str, sha256: Option<String>) -> EncoderParams {
+        EncoderParams::new(
+            "mine".into(),
+            Arch::Small,
+            WeightsParams::Pretrained {
+                uri: uri.into(),
+                sha256,
+            },
+        )
+    }
+
+    /// `exec:<stage>/<file>` reads the input artifact `<file>` (the exec job's output) beside the job's other
+    /// inputs, checks its hash when the campaign pins one, and loads it by the architecture's tensor names.
+    #[test]
+    fn an_exec_checkpoint_is_the_input_of_its_name_checked_by_hash_and_tensor_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let want = Encoder::random(Arch::Small, 7);
+        let bytes = want.to_safetensors().unwrap();
+        let inputs = vec![
+            file(dir.path(), "shard", b"not read here", "render-job"),
+            file(dir.path(), "out/encoder.safetensors", &bytes, "exec-job"),
+            file(dir.path(), "log.txt", b"training log", "exec-job"),
+        ];
+        let uri = "exec:moco/out/encoder.safetensors";
+        let got = load_encoder(&exec_encoder(uri, None), &inputs).unwrap();
+        assert_eq!(got.weights_hash(), want.weights_hash());
+        let pinned = crate::artifacts::sha256_hex(&bytes);
+        assert!(load_encoder(&exec_encoder(uri, Some(pinned)), &inputs).is_ok());
+        let Err(JobError::Fatal(m)) =
+            load_encoder(&exec_encoder(uri, Some("0".repeat(64))), &inputs)
+        else {
+            panic!("a mismatching sha256 is refused")
+        };
+        assert!(m.contains("the campaign expects"), "{m}");
+
+        // no such output: the inputs are listed, with their producers
+        let Err(JobError::Fatal(m)) =
+            load_encoder(&exec_encoder("exec:moco/encoder.pt", None), &inputs)
+        else {
+            panic!("a missing checkpoint is refused")
+        };
+        assert!(
+            m.contains("no `encoder.pt`")
+                && m.contains("stage `moco`")
+                && m.contains("out/encoder.safetensors (job exec-job)")
+                && m.contains("shard (job render-job)"),
+            "{m}"
+        );
+
+        // weights of another architecture: refused naming the tensor that does not fit
+        let other = Encoder::random(Arch::Keypoints, 1)
+            .to_safetensors()
+            .unwrap();
+        let wrong = vec![file(dir.path(), "encoder.safetensors", &other, "exec-job")];
+        let Err(JobError::Fatal(m)) =
+            load_encoder(&exec_encoder("exec:moco/encoder.safetensors", None), &wrong)
+        else {
+            panic!("a checkpoint of another layout is refused")
+        };
+        assert!(
+            m.contains("exec:moco/encoder.safetensors") && m.contains("keypoints."),
+            "{m}"
+        );
+
+        // two different files of that name among the inputs: ambiguous
+        let other_small = Encoder::random(Arch::Small, 8).to_safetensors().unwrap();
+        let two = vec![
+            file(dir.path(), "encoder.safetensors", &bytes, "a"),
+            file(dir.path(), "encoder.safetensors", &other_small, "b"),
+        ];
+        let Err(JobError::Fatal(m)) =
+            load_encoder(&exec_encoder("exec:moco/encoder.safetensors", None), &two)
+        else {
+            panic!("an ambiguous checkpoint is refused")
+        };
+        assert!(m.contains("different contents"), "{m}");
+
+        // a malformed exec: URL (the campaign's validation refuses it first)
+        let Err(JobError::Fatal(m)) = load_encoder(&exec_encoder("exec:moco", None), &inputs)
+        else {
+            panic!("a malformed exec: URL is refused")
+        };
+        assert!(m.contains("exec:<stage>/<file>"), "{m}");
+    }
+
+    /// PyTorch's MoCo (`deploy/tools/anchors/torch_moco.py --train`) run as an exec stage's command would run it:
+    /// on two zstd-compressed episode shards laid out as `$CACTI_INPUTS` (64 px frames, 2 cameras), its checkpoint
+    /// loads through `exec:<stage>/<file>` by the small encoder's tensor names and embeds its `--check` frames as
+    /// PyTorch does (eval mode). Needs a Python with torch, torchvision, numpy and zstandard:
+    /// `CACTI_TORCH_PYTHON=/path/to/python cargo test --release -p cacti-worker --lib torch_moco -- --ignored`.
+    #[test]
+    #[ignore = "runs PyTorch (CACTI_TORCH_PYTHON: a Python with torch, torchvision, numpy and zstandard)"]
+    fn a_torch_moco_checkpoint_loads_by_the_small_encoders_names_and_embeds_as_pytorch_does() {
+        use crate::jobs::render::Shard;
+        let python = std::env::var("CACTI_TORCH_PYTHON").unwrap_or_else(|_| "python3".into());
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/tools/anchors/torch_moco.py");
+        let dir = tempfile::tempdir().unwrap();
+        let (steps, cams, side) = (8usize, 2usize, 64usize);
+        for k in 0..2u8 {
+            // frames with structure (gradients that move with the step and the camera), not noise
+            let images: Vec<u8> = (0..steps * cams)
+                .flat_map(|f| {
+                    (0..side * side * 3).map(move |i| {
+                        let (y, x, c) = (i / (side * 3), (i / 3) % side, i % 3);
+                        ((x * 3 + y * (c + 1) + f * 11 + k as usize * 40 + c * 60) % 256) as u8
+                    })
+                })
+                .collect();
+            let shard = Shard {
+                steps,
+                cameras: cams,
+                width: side as u32,
+                height: side as u32,
+                act_dim: 1,
+                images,
+                states: vec![0.0; steps * cacti_sim::OBS_DIM],
+                actions: vec![0.0; steps],
+                executed: vec![0.0; steps],
+                solved: vec![0; steps],
+                episode: vec![0; steps],
+                context: vec![0.0; cacti_sim::CONTEXT_DIM],
+                seeds: vec![1, 2, 3],
+                successes: 0,
+                images_alt: vec![],
+                alt_steps: vec![],
+            };
+            let meta = std::collections::HashMap::from([(
+                "format".to_string(),
+                cacti_core::formats::SHARD_FORMAT.to_string(),
+            )]);
+            let bytes = cacti_core::formats::compress(shard.serialize(meta).unwrap(), 3).unwrap();
+            let at = dir.path().join(format!("inputs/render-{k}"));
+            std::fs::create_dir_all(&at).unwrap();
+            std::fs::write(at.join("shard"), bytes).unwrap();
+        }
+        let (save, check) = (
+            dir.path().join("out/encoder.safetensors"),
+            dir.path().join("check"),
+        );
+        let out = std::process::Command::new(&python)
+            .arg(&script)
+            .args([
+                "--train",
+                "3",
+                "--batch",
+                "16",
+                "--threads",
+                "2",
+                "--device",
+                "cpu",
+            ])
+            .arg("--frames-from")
+            .arg(dir.path().join("inputs"))
+            .arg("--save")
+            .arg(&save)
+            .arg("--check")
+            .arg(&check)
+            .output()
+            .expect("runs the PyTorch script");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(stdout.contains("32 frames of 2 episode shards"), "{stdout}");
+        let bytes = std::fs::read(&save).unwrap();
+        let inputs = vec![file(dir.path(), "encoder.safetensors", &bytes, "exec-job")];
+        let enc = load_encoder(
+            &exec_encoder("exec:moco/encoder.safetensors", None),
+            &inputs,
+        )
+        .unwrap();
+        let check = std::fs::read(&check).unwrap();
+        let t = cacti_core::formats::Tensors::parse(&check).unwrap();
+        let (shape, frames) = t.u8("frames").unwrap();
+        let (_, want) = t.f32("features").unwrap();
+        assert_eq!(shape, [8, side, side, 3]);
+        let mut got = vec![0f32; 8 * enc.dim()];
+        enc.embed(frames, 8, side, side, &mut got).unwrap();
+        assert_eq!(got.len(), want.len());
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let scale = want.iter().map(|v| v.abs()).fold(0f32, f32::max);
+        println!(
+            "torch_moco parity: max |ours - PyTorch| = {worst:.2e} over 8 x 256 features (max |feature| {scale:.3})"
+        );
+        assert!(scale > 1e-3, "the features are not all zero");
+        assert!(worst <= 1e-4 * scale.max(1.0), "max abs difference {worst}");
     }
 }

@@ -42,6 +42,11 @@ pub enum Method {
     VisibleState,
     /// The context and proprioception alone: the floor a visual policy must beat.
     Blind,
+    /// Frozen embeddings of an encoder whose weights an `[[exec]]` stage wrote (`pretrained = "exec:..."`): the
+    /// campaign's own training code, on whatever data it chose, so neither of the paper's rows and no figure.
+    FrozenExec,
+    /// The same encoder trained through the BC loss from those weights.
+    FineTunedExec,
     /// Not enough in the job's parameters to tell.
     Unknown,
 }
@@ -70,6 +75,10 @@ impl Method {
             Method::CamerasIgnored => "state estimation with the cameras ignored (control)",
             Method::VisibleState => "privileged visible state (ceiling)",
             Method::Blind => "context + proprioception (floor)",
+            Method::FrozenExec => "frozen encoder trained by the campaign's own code (exec)",
+            Method::FineTunedExec => {
+                "encoder trained by the campaign's own code (exec), fine-tuned through the BC loss"
+            }
             Method::Unknown => "unknown",
         }
     }
@@ -92,6 +101,9 @@ pub const FINE_TUNED_SOURCE: &str = "fine-tuned";
 /// trained in the campaign, what the `train_encoder` job of that name trained on (`source_of(name)`: `shards`,
 /// `photos` or `state`).
 pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> Method {
+    if let Some(m) = exec_method(p) {
+        return m;
+    }
     let augmented = p["augmentation"].as_bool().unwrap_or(true);
     match p["input"].as_str().unwrap_or("embeddings") {
         "state" => Method::State,
@@ -129,6 +141,18 @@ pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> 
             }
         }
         _ => Method::Unknown,
+    }
+}
+
+/// A policy on an encoder whose weights an `[[exec]]` stage wrote (`exec:<stage>/<file>`): labelled for that,
+/// whatever the stage trained on (the report's encoder lineage names the stage, the file and the job).
+fn exec_method(p: &Value) -> Option<Method> {
+    let uri = p["encoder"]["weights"]["uri"].as_str()?;
+    cacti_core::params::exec_weights(uri)?.ok()?;
+    match p["input"].as_str().unwrap_or("embeddings") {
+        "embeddings" => Some(Method::FrozenExec),
+        "fine-tuned" => Some(Method::FineTunedExec),
+        _ => None,
     }
 }
 
@@ -192,5 +216,27 @@ mod tests {
             json!({"input": "estimated-state", "encoder": enc("sup", "trained"), "cameras": false});
         assert_eq!(m(ignored), Method::CamerasIgnored);
         assert_eq!(m(json!({"input": "visible-goals"})), Method::VisibleState);
+    }
+
+    #[test]
+    fn a_policy_on_exec_weights_is_the_campaigns_own_training_without_a_paper_figure() {
+        let exec = json!({"name": "mine", "arch": "small",
+            "weights": {"kind": "pretrained", "uri": "exec:moco/encoder.safetensors"}});
+        let m = |p: Value| method_of(&p, sources);
+        let frozen = json!({"input": "embeddings", "encoder": exec});
+        assert_eq!(m(frozen), Method::FrozenExec);
+        let plain = json!({"input": "embeddings", "encoder": exec, "augmentation": false});
+        assert_eq!(m(plain), Method::FrozenExec);
+        let tuned = json!({"input": "fine-tuned", "encoder": exec});
+        assert_eq!(m(tuned), Method::FineTunedExec);
+        for method in [Method::FrozenExec, Method::FineTunedExec] {
+            assert!(method.paper_row().is_none());
+            assert!(method.label().contains("campaign's own code (exec)"));
+        }
+        // a checkpoint at a URL stays what it was
+        let url = json!({"name": "given", "arch": "small",
+            "weights": {"kind": "pretrained", "uri": "file:///w.safetensors"}});
+        let given = json!({"input": "embeddings", "encoder": url});
+        assert_ne!(m(given), Method::FrozenExec);
     }
 }

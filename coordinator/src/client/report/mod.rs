@@ -9,6 +9,7 @@
 
 use cacti_core::params::JobKind;
 pub mod charts;
+pub mod encoders;
 pub mod fetch;
 pub mod method;
 pub mod plot;
@@ -207,6 +208,8 @@ pub struct Report {
     pub table: Vec<Row>,
     pub per_task: Vec<TaskRow>,
     pub experts: ExpertSummary,
+    /// Every encoder the jobs applied: architecture, readout, embedding size and where its weights came from.
+    pub encoders: Vec<encoders::EncoderRow>,
     /// Each encoder's linear probe of the object DoFs (the `probe` jobs).
     pub probes: Vec<ProbeRow>,
     /// The campaign's own `[[exec]]` stages.
@@ -496,6 +499,7 @@ pub fn build_report(input: ReportInput) -> Report {
         table,
         per_task,
         experts: expert_summary(&experts),
+        encoders: encoders::encoder_rows(&jobs),
         probes: probes(&of_kind(&jobs, JobKind::Probe)),
         exec: stages::exec_rows(&of_kind(&jobs, JobKind::Exec)),
         imports: stages::import_rows(&of_kind(&jobs, JobKind::ImportDemos)),

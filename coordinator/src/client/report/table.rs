@@ -472,6 +472,45 @@ pub fn markdown(r: &Report) -> String {
         loss_table(&mut o, r, "MSE on the recorded actions");
     }
     stage_sections(&mut o, r);
+    if !r.encoders.is_empty() {
+        let _ = writeln!(o, "## Encoders\n");
+        let _ = writeln!(
+            o,
+            "Every encoder the campaign's jobs applied, and where its weights came from (an `exec` stage's: the \
+             campaign's own training code, its output file and job). Dim: values per camera; weights sha256: of \
+             the weights the embedding jobs loaded.\n"
+        );
+        let rows: Vec<Vec<String>> = r
+            .encoders
+            .iter()
+            .map(|e| {
+                vec![
+                    e.name.clone(),
+                    e.arch.clone(),
+                    e.readout.clone(),
+                    e.dim.map_or_else(|| DASH.into(), |d| d.to_string()),
+                    e.weights.clone(),
+                    if e.weights_sha256.is_empty() {
+                        DASH.into()
+                    } else {
+                        e.weights_sha256.join(", ")
+                    },
+                ]
+            })
+            .collect();
+        md_table(
+            &mut o,
+            &[
+                "encoder",
+                "arch",
+                "readout",
+                "dim",
+                "weights",
+                "weights sha256",
+            ],
+            &rows,
+        );
+    }
     if !r.probes.is_empty() {
         let _ = writeln!(
             o,

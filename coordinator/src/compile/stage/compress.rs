@@ -5,11 +5,13 @@
 use crate::compile::checks::{valid_name, with_overrides};
 use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
-use crate::compile::section::{CampaignFile, CompressSection, EncoderSection, Weights};
+use crate::compile::section::{
+    CampaignFile, CompressSection, EncoderSection, ExecSection, JobsMode, JobsSection, Weights,
+};
 use cacti_core::catalog::TRAIN_SEEDS;
 use cacti_core::params::{
-    Arch, EmbedParams, Input, Job, ProbeParams, RenderParams, Source, TrainBcParams,
-    TrainEncoderParams,
+    Arch, EmbedParams, EncoderParams, ExecParams, Input, Job, ProbeParams, RenderParams, Source,
+    TrainBcParams, TrainEncoderParams, WeightsParams,
 };
 
 /// MoCo hyperparameters: the defaults (small-data variant, or the supervised encoder's for `weights = "state"`)
@@ -82,8 +84,13 @@ pub(crate) fn validate_storage(c: &CompressSection) -> Result<(), (Vec<Seg>, Str
 }
 
 /// An encoder's name (valid, unique), its `init`, its architecture (known: returns its smallest input) and its
-/// pretrained checkpoint (given exactly when the weights are pretrained, with a well-formed hash).
-pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (Vec<Seg>, String)> {
+/// pretrained checkpoint (given exactly when the weights are pretrained, with a well-formed hash; an `exec:` one
+/// names a stage of `f` that can write it: [`validate_exec_weights`]).
+pub(crate) fn validate_identity(
+    f: &CampaignFile,
+    c: &CompressSection,
+    i: usize,
+) -> Result<u32, (Vec<Seg>, String)> {
     let e = &c.encoders[i];
     let p = |key: &str| {
         vec![
@@ -123,6 +130,11 @@ pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (V
                 "weights = \"pretrained\" needs the checkpoint's URL here".into(),
             ));
         }
+        (Weights::Pretrained, Some(url))
+            if url.starts_with(cacti_core::params::EXEC_WEIGHTS_SCHEME) =>
+        {
+            validate_exec_weights(f, &e.name, url).map_err(|m| (p("pretrained"), m))?;
+        }
         (Weights::Pretrained, Some(url)) => match cacti_core::params::named_weights(url) {
             Some(Err(m)) => return Err((p("pretrained"), m)),
             Some(Ok((_, a))) if a != arch => {
@@ -133,7 +145,8 @@ pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (V
             }
             Some(Ok(_)) => {}
             None => {
-                crate::compile::checks::validate_store_url(url).map_err(|m| (p("pretrained"), m))?;
+                crate::compile::checks::validate_store_url(url)
+                    .map_err(|m| (p("pretrained"), m))?;
             }
         },
         (_, Some(_)) => {
@@ -150,6 +163,147 @@ pub(crate) fn validate_identity(c: &CompressSection, i: usize) -> Result<u32, (V
         return Err((p("pretrained_sha256"), "must be 64 hex digits".into()));
     }
     Ok(min)
+}
+
+/// An `exec:<stage>/<file>` checkpoint: `<stage>` is an `[[exec]]` stage of the file with exactly one job, planned
+/// before compress (its `after` is none, `collect`, `augment` or another stage planned before compress), and
+/// `<file>` a plain relative path (the artifact's name: its path under the job's `CACTI_OUTPUTS`).
+fn validate_exec_weights(f: &CampaignFile, encoder: &str, url: &str) -> Result<(), String> {
+    let (stage, file) = cacti_core::params::exec_weights(url).unwrap_or(Err(String::new()))?;
+    let Some(e) = f.exec.iter().find(|e| e.name == stage) else {
+        let known: Vec<&str> = f.exec.iter().map(|e| e.name.as_str()).collect();
+        return Err(format!(
+            "`{stage}` is not an [[exec]] stage of this file (its stages: {}): add one named `{stage}` whose \
+             command writes `{file}` under $CACTI_OUTPUTS",
+            if known.is_empty() {
+                "none".to_string()
+            } else {
+                known.join(", ")
+            }
+        ));
+    };
+    let plain = file.len() <= 255
+        && !file.contains('\\')
+        && file
+            .split('/')
+            .all(|c| !c.is_empty() && c != "." && c != ".." && !c.chars().any(char::is_control));
+    if !plain {
+        return Err(format!(
+            "`{file}` must be the checkpoint's path relative to the stage's $CACTI_OUTPUTS (the name of its \
+             artifact): `/` between its parts, none of them empty, `.` or `..`, at most 255 characters"
+        ));
+    }
+    if RESERVED_INPUTS.contains(&file)
+        || file.starts_with(cacti_core::params::DEMO_PREFIX)
+        || file.starts_with(cacti_core::params::HELD_OUT_PREFIX)
+    {
+        return Err(format!(
+            "`{file}` is the name of an artifact the jobs applying encoder `{encoder}` read from their other \
+             inputs: name the checkpoint otherwise (e.g. `encoder.safetensors`)"
+        ));
+    }
+    let one = match (e.jobs, e.after.is_some()) {
+        (Some(JobsSection::Mode(JobsMode::One)) | Some(JobsSection::Count(1)), _) => None,
+        (None, false) => None,
+        (None, true) | (Some(JobsSection::Mode(JobsMode::Each)), _) => {
+            Some("one job per input job (`each`, the default with `after`)".to_string())
+        }
+        (Some(JobsSection::Count(n)), _) => Some(format!("{n} jobs")),
+    };
+    if let Some(plans) = one {
+        return Err(format!(
+            "[[exec]] `{stage}` plans {plans}; encoder `{encoder}`'s weights come from one job: set `jobs = \"one\"` \
+             (or 1) on that stage"
+        ));
+    }
+    let early = weight_stages_before_compress(f);
+    match e.after.as_deref() {
+        None | Some("collect" | "augment") => Ok(()),
+        Some(after) if after != stage && early.iter().any(|x| x == after) => Ok(()),
+        Some(after) => Err(format!(
+            "[[exec]] `{stage}` runs after `{after}`, but the stage that writes encoder `{encoder}`'s weights is \
+             planned before compress (the encoder's embeddings, probes, fine-tunings and evaluations depend on it): \
+             its `after` must be none, \"collect\", \"augment\" or another [[exec]] stage planned before compress"
+        )),
+    }
+}
+
+/// Artifact names that the jobs applying an encoder read by name from their inputs (beside the `demo-*` and
+/// `heldout-*` files of recorded demonstrations): an `exec:` checkpoint, one of those inputs, may not take one.
+const RESERVED_INPUTS: [&str; 4] = ["shard", "policy", "encoder", "embeddings"];
+
+/// The `[[exec]]` stages whose output is an encoder's checkpoint (`pretrained = "exec:<stage>/<file>"`), once
+/// each, in the order of the file's stages.
+pub(crate) fn weight_stages(f: &CampaignFile) -> Vec<String> {
+    let named: Vec<&str> = f
+        .compress
+        .iter()
+        .flat_map(|c| c.encoders.iter())
+        .filter(|e| e.weights == Weights::Pretrained)
+        .filter_map(|e| e.pretrained.as_deref())
+        .filter_map(|u| cacti_core::params::exec_weights(u)?.ok())
+        .map(|(stage, _)| stage)
+        .collect();
+    f.exec
+        .iter()
+        .filter(|e| named.contains(&e.name.as_str()))
+        .map(|e| e.name.clone())
+        .collect()
+}
+
+/// Every `[[exec]]` stage planned before compress: those `[compress] demos_from` names (recorded demonstrations)
+/// and those that write an encoder's weights.
+pub(crate) fn weight_stages_before_compress(f: &CampaignFile) -> Vec<String> {
+    let mut v: Vec<String> = match &f.compress {
+        Some(c) if f.recorded() => c.demos_from.clone(),
+        _ => Vec::new(),
+    };
+    for s in weight_stages(f) {
+        if !v.contains(&s) {
+            v.push(s);
+        }
+    }
+    v
+}
+
+/// Plans, in file order, the stages of `names` not yet in `planned` (the stages that write encoders' weights,
+/// before compress); returns `planned` with them.
+pub(crate) fn plan_weight_stages(
+    f: &CampaignFile,
+    files: &super::exec::WorkingFiles,
+    mut planned: Vec<String>,
+    ctx: &mut PlanCtx,
+) -> Vec<String> {
+    let names = weight_stages(f);
+    let stages: Vec<&ExecSection> = f
+        .exec
+        .iter()
+        .filter(|e| names.contains(&e.name) && !planned.contains(&e.name))
+        .collect();
+    for e in stages {
+        super::exec::plan_one(e, files, ctx);
+        planned.push(e.name.clone());
+    }
+    planned
+}
+
+/// The jobs that produce the weights of the encoder a job applies, each of which that job depends on: the
+/// `train_encoder` job of its name (weights the campaign trains), or the one job of the `[[exec]]` stage whose
+/// output its `exec:<stage>/<file>` checkpoint is; none for random weights or a checkpoint at a URL.
+pub fn weights_jobs(ctx: &PlanCtx, enc: &EncoderParams) -> Vec<u32> {
+    match (&enc.weights, enc.exec_weights()) {
+        (WeightsParams::Trained, _) => ctx
+            .jobs_of::<TrainEncoderParams>()
+            .filter(|(_, j)| j.name == enc.name)
+            .map(|(i, _)| i)
+            .collect(),
+        (WeightsParams::Pretrained { .. }, Some((stage, _))) => ctx
+            .jobs_of::<ExecParams>()
+            .filter(|(_, j)| j.stage == stage)
+            .map(|(i, _)| i)
+            .collect(),
+        _ => Vec::new(),
+    }
 }
 
 /// The encoder's `layer` (a unit of its architecture) and whether its architecture can be trained as asked:
@@ -208,7 +362,7 @@ pub(crate) fn validate(c: &CompressSection, f: &CampaignFile) -> Result<(), (Vec
                 Seg::Key(key.into()),
             ]
         };
-        let min = validate_identity(c, i)?;
+        let min = validate_identity(f, c, i)?;
         if res < min {
             return Err((
                 p("arch"),
@@ -329,18 +483,23 @@ pub(crate) fn validate_init(c: &CompressSection, i: usize) -> Result<(), (Vec<Se
     }
 }
 
-/// The encoder a fine-tuning starts from, as the job names it, and its training job (if the campaign trains it).
+/// The encoder a fine-tuning starts from, as the job names it, and the jobs that produce its weights (its training
+/// if the campaign trains it, the `[[exec]]` job that writes it: [`weights_jobs`]).
 pub(crate) fn init_of(
     c: &CompressSection,
     e: &EncoderSection,
-    trained: &[(String, u32)],
-) -> (Option<cacti_core::params::EncoderParams>, Option<u32>) {
-    let Some(name) = &e.init else {
-        return (None, None);
+    ctx: &PlanCtx,
+) -> (Option<EncoderParams>, Vec<u32>) {
+    let Some(start) = e
+        .init
+        .as_ref()
+        .and_then(|name| c.encoders.iter().find(|o| &o.name == name))
+    else {
+        return (None, Vec::new());
     };
-    let start = c.encoders.iter().find(|o| &o.name == name);
-    let job = trained.iter().find(|(n, _)| n == name).map(|(_, j)| *j);
-    (start.map(EncoderSection::params), job)
+    let start = start.params();
+    let jobs = weights_jobs(ctx, &start);
+    (Some(start), jobs)
 }
 
 /// Whether an encoder is needed: `wanted` itself, or the start of a needed encoder's fine-tuning.
@@ -388,7 +547,6 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
         .and_then(|t| t.layouts(train_layouts_of(f)).into_iter().min())
         .or(f.collect.as_ref().map(|c| c.train_layouts))
         .unwrap_or(1);
-    let mut trained: Vec<(String, u32)> = Vec::new();
     let used = |name: &str| {
         let (a, p) = uses(f, name);
         a || p || tuned_from(f, name)
@@ -398,7 +556,7 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
         if !needed(c, &e.name, &used) {
             continue;
         }
-        let encoder_job = if e.trained() {
+        if e.trained() {
             let Ok(moco) = moco_config(e, res) else {
                 continue;
             };
@@ -418,9 +576,9 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 }
                 _ => (Source::Photos, vec![]),
             };
-            let (init, init_job) = init_of(c, e, &trained);
+            let (init, init_jobs) = init_of(c, e, ctx);
             let mut deps = deps;
-            deps.extend(init_job);
+            deps.extend(init_jobs);
             let params = TrainEncoderParams {
                 name: e.name.clone(),
                 arch: e.arch(),
@@ -432,15 +590,13 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 init,
             };
             let ix = ctx.add(stage, Job::TrainEncoder(params), deps, attempts, None);
-            trained.push((e.name.clone(), ix));
             // validated: the needs are in range
             let needs = super::exec::needs(c.cpus, c.memory_gb, c.gpus).unwrap_or_default();
             ctx.set_needs(ix, needs);
-            Some(ix)
-        } else {
-            None
-        };
+        }
         let encoder = e.params();
+        // its training job, or the exec job that writes its checkpoint
+        let producers = weights_jobs(ctx, &encoder);
         for (augmented, wanted) in [(true, on_aug), (false, on_plain)] {
             if !wanted {
                 continue;
@@ -451,7 +607,7 @@ pub fn plan(c: &CompressSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 };
                 let params = embed_params(c, &encoder, rp, augmented);
                 let mut deps = vec![r];
-                deps.extend(encoder_job);
+                deps.extend(&producers);
                 ctx.add(stage, Job::Embed(params), deps, attempts, None);
             }
         }
@@ -663,5 +819,396 @@ encoder = "in-domain"
             "frames = 100\n[compress.encoders.moco]\ninput = 96",
         );
         assert!(CampaignSpec::parse("g.toml", &same).is_ok());
+    }
+}
+
+/// Encoders whose checkpoint an `[[exec]]` stage of the campaign writes (`pretrained = "exec:<stage>/<file>"`).
+#[cfg(test)]
+mod exec_weights {
+    use crate::compile::plan::{Plan, plan_campaign};
+    use crate::compile::spec::CampaignSpec;
+
+    const TEXT: &str = r#"
+[campaign]
+name = "xw"
+[collect]
+tasks = ["sdoor_open"]
+train_layouts = 1
+heldout_layouts = 1
+preset = "fast"
+[augment]
+episodes = 2
+episodes_per_shard = 1
+resolution = 64
+[[exec]]
+name = "moco"
+after = "augment"
+kind = "render"
+jobs = "one"
+command = "python3 torch_moco.py --train 10 --frames-from $CACTI_INPUTS --save $CACTI_OUTPUTS/encoder.safetensors"
+gpus = 1
+[compress]
+[[compress.encoders]]
+name = "mine"
+arch = "small"
+weights = "pretrained"
+pretrained = "exec:moco/encoder.safetensors"
+[[compress.encoders]]
+name = "tuned"
+arch = "small"
+weights = "moco"
+frames = 100
+init = "mine"
+[train]
+[[train.variants]]
+name = "mine"
+encoder = "mine"
+[[train.variants]]
+name = "mine-bc"
+input = "fine-tuned"
+encoder = "mine"
+[[train.variants]]
+name = "tuned"
+encoder = "tuned"
+[eval]
+episodes = 1
+held_out_episodes = 1
+[[exec]]
+name = "after-all"
+after = "compress"
+kind = "embed"
+jobs = "one"
+command = "true"
+"#;
+
+    fn plan(text: &str) -> Plan {
+        plan_campaign("xw.toml", text).unwrap()
+    }
+
+    fn params(p: &Plan, i: usize) -> serde_json::Value {
+        serde_json::from_str(&p.jobs[i].params_json).unwrap()
+    }
+
+    /// Whether job `i` depends on job `on`, directly or through its dependencies.
+    fn reaches(p: &Plan, i: usize, on: usize) -> bool {
+        p.jobs[i]
+            .deps
+            .iter()
+            .any(|&d| d as usize == on || reaches(p, d as usize, on))
+    }
+
+    #[test]
+    fn the_exec_stage_that_writes_an_encoder_runs_before_compress_and_every_job_applying_it_depends_on_it()
+     {
+        let p = plan(TEXT);
+        assert_eq!(
+            p.stages,
+            [
+                "collect",
+                "augment",
+                "moco",
+                "compress",
+                "train",
+                "eval",
+                "probe",
+                "after-all"
+            ]
+        );
+        let of = |kind: &str| -> Vec<usize> {
+            (0..p.jobs.len())
+                .filter(|&i| p.jobs[i].kind == kind)
+                .collect()
+        };
+        let exec = of("exec");
+        assert_eq!(exec.len(), 2);
+        let (producer, after_all) = (exec[0], exec[1]);
+        assert_eq!(p.stages[p.jobs[producer].stage as usize], "moco");
+        // its inputs: every randomized render (`kind = "render"`), one job; its needs are its own
+        let renders = of("render");
+        assert_eq!(p.jobs[producer].deps.len(), renders.len());
+        assert!(
+            p.jobs[producer]
+                .deps
+                .iter()
+                .all(|d| renders.contains(&(*d as usize)))
+        );
+        assert_eq!(p.jobs[producer].needs.gpus, 1);
+        // the embeddings by the exec encoder: its shard and the exec job; the URL is in their parameters
+        let mine: Vec<usize> = of("embed")
+            .into_iter()
+            .filter(|&i| params(&p, i)["encoder"]["name"] == "mine")
+            .collect();
+        assert!(!mine.is_empty());
+        for &e in &mine {
+            let v = params(&p, e);
+            assert_eq!(v["encoder"]["weights"]["kind"], "pretrained");
+            assert_eq!(
+                v["encoder"]["weights"]["uri"],
+                "exec:moco/encoder.safetensors"
+            );
+            assert_eq!(p.jobs[e].deps.len(), 2);
+            assert_eq!(p.jobs[e].deps[1] as usize, producer);
+            assert_eq!(p.jobs[p.jobs[e].deps[0] as usize].kind, "render");
+        }
+        // the MoCo fine-tuning that starts from its weights: the shards and the exec job
+        let tune = of("train_encoder");
+        assert_eq!(tune.len(), 1);
+        assert_eq!(
+            params(&p, tune[0])["init"]["weights"]["uri"],
+            "exec:moco/encoder.safetensors"
+        );
+        assert!(p.jobs[tune[0]].deps.contains(&(producer as u32)));
+        // BC fine-tuning through it: the frames and the exec job (no embedding shard)
+        let bc: Vec<(usize, serde_json::Value)> = of("train_bc")
+            .into_iter()
+            .map(|i| (i, params(&p, i)))
+            .collect();
+        let (tuned_bc, _) = bc.iter().find(|(_, v)| v["variant"] == "mine-bc").unwrap();
+        let kinds: Vec<&str> = p.jobs[*tuned_bc]
+            .deps
+            .iter()
+            .map(|&d| p.jobs[d as usize].kind.as_str())
+            .collect();
+        assert!(
+            kinds.contains(&"exec") && kinds.contains(&"render"),
+            "{kinds:?}"
+        );
+        assert!(!kinds.contains(&"embed"), "{kinds:?}");
+        // the frozen policy on it: its embeddings; its evaluations embed frames online, so they read the exec job
+        let (frozen_bc, _) = bc.iter().find(|(_, v)| v["variant"] == "mine").unwrap();
+        assert!(
+            p.jobs[*frozen_bc]
+                .deps
+                .iter()
+                .all(|d| mine.contains(&(*d as usize)))
+        );
+        let evals: Vec<usize> = of("eval")
+            .into_iter()
+            .filter(|&i| params(&p, i)["variant"] == "mine")
+            .collect();
+        assert!(!evals.is_empty());
+        for &e in &evals {
+            assert_eq!(
+                p.jobs[e].deps,
+                vec![*frozen_bc as u32, producer as u32],
+                "the policy, then the exec job"
+            );
+        }
+        // the fine-tuned policy's evaluations read its own encoder (the policy's output), not the start's
+        for e in of("eval")
+            .into_iter()
+            .filter(|&i| params(&p, i)["variant"] == "mine-bc")
+        {
+            assert_eq!(p.jobs[e].deps, vec![*tuned_bc as u32]);
+        }
+        // the probe of the exec encoder reads its embeddings, which depend on the exec job
+        let probe = of("probe")
+            .into_iter()
+            .find(|&i| params(&p, i)["encoder"] == "mine")
+            .unwrap();
+        assert!(
+            p.jobs[probe]
+                .deps
+                .iter()
+                .all(|d| mine.contains(&(*d as usize)))
+        );
+        assert!(reaches(&p, probe, producer));
+        // an exec stage after compress still comes after every built-in stage
+        assert!(
+            p.jobs[after_all]
+                .deps
+                .iter()
+                .all(|&d| p.jobs[d as usize].kind == "embed")
+        );
+        // the exec job's command is in the embeddings' ids: another script is another encoder
+        let q = plan(&TEXT.replace("--train 10", "--train 20"));
+        assert_ne!(q.jobs[mine[0]].id, p.jobs[mine[0]].id);
+        assert_eq!(q.jobs[renders[0]].id, p.jobs[renders[0]].id);
+    }
+
+    #[test]
+    fn an_exec_checkpoint_names_a_one_job_stage_planned_before_compress_and_a_plain_file() {
+        let at = "compress.encoders[0].pretrained";
+        for (from, to, says) in [
+            (
+                "exec:moco/encoder.safetensors",
+                "exec:nope/encoder.safetensors",
+                "`nope` is not an [[exec]] stage of this file (its stages: moco, after-all)",
+            ),
+            (
+                "exec:moco/encoder.safetensors",
+                "exec:moco",
+                "the form is `exec:<stage>/<file>`",
+            ),
+            (
+                "exec:moco/encoder.safetensors",
+                "exec:moco/",
+                "the form is `exec:<stage>/<file>`",
+            ),
+            (
+                "exec:moco/encoder.safetensors",
+                "exec:moco/../encoder.safetensors",
+                "`..`",
+            ),
+            (
+                "exec:moco/encoder.safetensors",
+                "exec:moco//encoder.safetensors",
+                "empty",
+            ),
+            (
+                "exec:moco/encoder.safetensors",
+                "exec:moco/shard",
+                "name the checkpoint otherwise",
+            ),
+            (
+                "exec:moco/encoder.safetensors",
+                "exec:moco/demo-0",
+                "name the checkpoint otherwise",
+            ),
+            (
+                "kind = \"render\"\njobs = \"one\"",
+                "kind = \"render\"",
+                "plans one job per input job (`each`, the default with `after`)",
+            ),
+            (
+                "kind = \"render\"\njobs = \"one\"",
+                "kind = \"render\"\njobs = 2",
+                "plans 2 jobs; encoder `mine`'s weights come from one job: set `jobs = \"one\"`",
+            ),
+            (
+                "after = \"augment\"\nkind = \"render\"",
+                "after = \"compress\"\nkind = \"embed\"",
+                "runs after `compress`, but the stage that writes encoder `mine`'s weights is planned before compress",
+            ),
+            (
+                "after = \"augment\"\nkind = \"render\"",
+                "after = \"train\"",
+                "its `after` must be none, \"collect\", \"augment\"",
+            ),
+        ] {
+            let t = TEXT.replacen(from, to, 1);
+            assert_ne!(t, TEXT, "{from}");
+            let e = CampaignSpec::parse("xw.toml", &t).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(at), "{to}: {e}");
+            assert!(e.message.contains(says), "{says}: {e}");
+        }
+        // `pretrained_sha256` still applies
+        let t = TEXT.replace(
+            "pretrained = \"exec:moco/encoder.safetensors\"",
+            "pretrained = \"exec:moco/encoder.safetensors\"\npretrained_sha256 = \"abc\"",
+        );
+        let e = CampaignSpec::parse("xw.toml", &t).unwrap_err();
+        assert_eq!(
+            e.key.as_deref(),
+            Some("compress.encoders[0].pretrained_sha256"),
+            "{e}"
+        );
+        let pinned = t.replace("\"abc\"", &format!("\"{}\"", "ab".repeat(32)));
+        let p = plan(&pinned);
+        assert!(
+            p.jobs
+                .iter()
+                .any(|j| j.params_json.contains(&"ab".repeat(32)))
+        );
+        // one job by count, without inputs, or after collect (the experts' outputs) or another early exec stage
+        for (from, to) in [
+            ("jobs = \"one\"", "jobs = 1"),
+            (
+                "after = \"augment\"\nkind = \"render\"\njobs = \"one\"\n",
+                "",
+            ),
+            (
+                "after = \"augment\"\nkind = \"render\"",
+                "after = \"collect\"",
+            ),
+        ] {
+            let t = TEXT.replacen(from, to, 1);
+            assert_ne!(t, TEXT, "{from}");
+            let p = plan(&t);
+            assert_eq!(p.stages[2], "moco", "{to}");
+        }
+        let chained = TEXT.replacen(
+            "[[exec]]\nname = \"moco\"",
+            "[[exec]]\nname = \"frames\"\nafter = \"augment\"\njobs = \"one\"\ncommand = \"true\"\n[[exec]]\nname = \"moco\"",
+            1,
+        );
+        // a stage the producer follows must itself be planned before compress: `frames` is not
+        let t = chained.replacen(
+            "after = \"augment\"\nkind = \"render\"",
+            "after = \"frames\"",
+            1,
+        );
+        let e = CampaignSpec::parse("xw.toml", &t).unwrap_err();
+        assert_eq!(e.key.as_deref(), Some(at), "{e}");
+        assert!(e.message.contains("runs after `frames`"), "{e}");
+        // ... and is, when it writes an encoder's weights too
+        let both = t.replacen(
+            "[train]",
+            "[[compress.encoders]]\nname = \"frames-enc\"\narch = \"small\"\nweights = \"pretrained\"\n\
+             pretrained = \"exec:frames/e.safetensors\"\n[train]",
+            1,
+        );
+        let p = plan(&both);
+        assert_eq!(&p.stages[2..5], ["frames", "moco", "compress"]);
+    }
+
+    /// On recorded demonstrations the exec stage that writes an encoder is planned before compress too (beside
+    /// those `demos_from` names), and every `embed_demos` job of the encoder depends on it.
+    #[test]
+    fn recorded_demonstrations_embed_with_an_exec_checkpoint() {
+        let text = r#"
+[campaign]
+name = "rx"
+[collect]
+demonstrations = "/data/demos"
+[collect.keys]
+cameras = { left = "observation.images.cam_high" }
+state = "observation.state"
+action = "action"
+[[exec]]
+name = "aug"
+after = "collect"
+command = "true"
+[[exec]]
+name = "moco"
+after = "collect"
+jobs = "one"
+command = "true"
+[compress]
+demos_from = ["aug"]
+[[compress.encoders]]
+name = "mine"
+arch = "small"
+weights = "pretrained"
+pretrained = "exec:moco/encoder.safetensors"
+[train]
+[[train.variants]]
+name = "m"
+encoder = "mine"
+"#;
+        let p = plan_campaign("rx.toml", text).unwrap();
+        assert_eq!(
+            p.stages,
+            ["collect", "aug", "moco", "compress", "train", "eval"]
+        );
+        let producer = p
+            .jobs
+            .iter()
+            .position(|j| p.stages[j.stage as usize] == "moco")
+            .unwrap() as u32;
+        let embeds: Vec<_> = p.jobs.iter().filter(|j| j.kind == "embed_demos").collect();
+        assert_eq!(embeds.len(), 2, "the import and its copy");
+        assert!(
+            embeds
+                .iter()
+                .all(|j| j.deps.len() == 2 && j.deps[1] == producer)
+        );
+        let bad = text.replace("jobs = \"one\"\n", "");
+        let e = CampaignSpec::parse("rx.toml", &bad).unwrap_err();
+        assert_eq!(
+            e.key.as_deref(),
+            Some("compress.encoders[0].pretrained"),
+            "{e}"
+        );
     }
 }

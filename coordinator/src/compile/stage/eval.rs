@@ -8,9 +8,7 @@ use crate::compile::dag::PlanCtx;
 use crate::compile::locate::{Seg, key_path as at};
 use crate::compile::section::{CampaignFile, EvalSection, TrainLooks};
 use cacti_core::catalog::{TRAIN_SEEDS, VALIDATION_SEEDS};
-use cacti_core::params::{
-    EvalParams, Input, Job, Pair, Split, TrainBcParams, TrainEncoderParams, WeightsParams,
-};
+use cacti_core::params::{EvalParams, Input, Job, Pair, Split, TrainBcParams};
 
 pub(crate) fn validate(e: &EvalSection, f: &CampaignFile) -> Result<(), (Vec<Seg>, String)> {
     if f.train.is_none() {
@@ -121,16 +119,10 @@ pub fn plan_policies(
         let mut deps = vec![*policy];
         // a fine-tuned policy's encoder is its own training's `encoder` output, the start's no longer
         let encoder = p.tuned_encoder().or_else(|| p.encoder.clone());
-        if let Some(enc) = p
-            .encoder
-            .as_ref()
-            .filter(|x| x.weights == WeightsParams::Trained && p.input != Input::FineTuned)
-        {
-            deps.extend(
-                ctx.jobs_of::<TrainEncoderParams>()
-                    .filter(|(_, j)| j.name == enc.name)
-                    .map(|(i, _)| i),
-            );
+        // the policy embeds the frames online: the jobs that produce its encoder's weights (its training, or the
+        // exec job that writes its checkpoint)
+        if let Some(enc) = p.encoder.as_ref().filter(|_| p.input != Input::FineTuned) {
+            deps.extend(super::compress::weights_jobs(ctx, enc));
         }
         let splits = [
             (

@@ -1,7 +1,8 @@
 //! `[[exec]]` stages: a researcher's own command over the output artifacts of an earlier stage. Validation checks
 //! every field (the stage it follows and the kinds that stage plans, the command, the environment, the working
 //! files against those sent with the campaign, the limits and the resources); planning adds one `exec` job per
-//! input job, one fan-in job, or `jobs = N` jobs over contiguous slices of the inputs, after every built-in stage.
+//! input job, one fan-in job, or `jobs = N` jobs over contiguous slices of the inputs, after every built-in stage
+//! (but those that augment recorded demonstrations or write an encoder's weights: planned before compress).
 
 use crate::compile::checks::valid_name;
 use crate::compile::dag::{Gate, PlanCtx};
@@ -340,6 +341,7 @@ fn validate_command(i: usize, c: &ExecCommand) -> Result<(), (Vec<Seg>, String)>
 }
 
 /// One stage per `[[exec]]` entry, in file order, after every built-in stage.
+///
 /// Plans every `[[exec]]` stage in file order but those already planned (`planned`: the stages that augment
 /// recorded demonstrations, planned before compress).
 pub fn plan(f: &CampaignFile, files: &WorkingFiles, planned: &[String], ctx: &mut PlanCtx) {

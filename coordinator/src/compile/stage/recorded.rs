@@ -5,7 +5,7 @@
 //! augmented copies; and an `eval_offline` job scores it on the held-out episodes. A blind control (task and
 //! proprioception, no camera) is planned beside the camera variants, so the offline table has its floor.
 
-use super::compress::{init_of, moco_config, needed};
+use super::compress::{init_of, moco_config, needed, weights_jobs};
 use super::exec::WorkingFiles;
 use super::train::{BLIND_CONTROL, bc_config, variant_key};
 use crate::compile::checks::valid_name;
@@ -44,7 +44,7 @@ fn validate_compress(c: &CompressSection, f: &CampaignFile) -> Result<(), Refusa
     super::exec::needs(c.cpus, c.memory_gb, c.gpus).map_err(|(k, m)| (at(&["compress", k]), m))?;
     super::compress::validate_storage(c)?;
     for (i, e) in c.encoders.iter().enumerate() {
-        validate_encoder(c, i, e)?;
+        validate_encoder(f, c, i, e)?;
     }
     for (i, name) in c.demos_from.iter().enumerate() {
         let mut p = at(&["compress", "demos_from"]);
@@ -78,7 +78,12 @@ fn validate_compress(c: &CompressSection, f: &CampaignFile) -> Result<(), Refusa
     Ok(())
 }
 
-fn validate_encoder(c: &CompressSection, i: usize, e: &EncoderSection) -> Result<(), Refusal> {
+fn validate_encoder(
+    f: &CampaignFile,
+    c: &CompressSection,
+    i: usize,
+    e: &EncoderSection,
+) -> Result<(), Refusal> {
     let p = |key: &str| encoder_at(i, key);
     if e.weights == Weights::State {
         return Err((
@@ -88,7 +93,7 @@ fn validate_encoder(c: &CompressSection, i: usize, e: &EncoderSection) -> Result
                 .into(),
         ));
     }
-    super::compress::validate_identity(c, i)?;
+    super::compress::validate_identity(f, c, i)?;
     for (set, key) in [
         (e.layouts.is_some(), "layouts"),
         (e.own_shards.is_some(), "own_shards"),
@@ -244,7 +249,8 @@ fn validate_train(t: &TrainSection, f: &CampaignFile) -> Result<(), Refusal> {
 }
 
 /// Plans stages 3 to 5 on recorded data, and first the `[[exec]]` stages `[compress] demos_from` names (their
-/// copies are embedded). Returns those stages' names: the caller plans the other exec stages after.
+/// copies are embedded) and those that write an encoder's weights (`exec:` checkpoints). Returns those stages'
+/// names: the caller plans the other exec stages after.
 pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<String> {
     let Some(c) = &f.compress else {
         return Vec::new();
@@ -268,10 +274,10 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
             );
         }
     }
+    let planned = super::compress::plan_weight_stages(f, files, c.demos_from.clone(), ctx);
     let stage = ctx.begin_stage("compress");
     let attempts = ctx.default_attempts;
     let needs = super::exec::needs(c.cpus, c.memory_gb, c.gpus).unwrap_or_default();
-    let mut trained: Vec<(String, u32)> = Vec::new();
     let used = |name: &str| {
         f.train.as_ref().is_none_or(|t| {
             t.variants
@@ -290,8 +296,8 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
                 } else {
                     (Source::Photos, vec![])
                 };
-                let (init, init_job) = init_of(c, e, &trained);
-                deps.extend(init_job);
+                let (init, init_jobs) = init_of(c, e, ctx);
+                deps.extend(init_jobs);
                 let params = TrainEncoderParams {
                     name: e.name.clone(),
                     arch: e.arch(),
@@ -304,10 +310,14 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
                 };
                 let ix = ctx.add(stage, Job::TrainEncoder(params), deps, attempts, None);
                 ctx.set_needs(ix, needs);
-                trained.push((e.name.clone(), ix));
                 Some(ix)
             }
             _ => None,
+        };
+        // its training job, or the exec job that writes its checkpoint
+        let producers = match encoder_job {
+            Some(ix) => vec![ix],
+            None => weights_jobs(ctx, &e.params()),
         };
         if !used(&e.name) {
             continue; // only the start of another's fine-tuning
@@ -328,7 +338,7 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
                 zstd_level: c.zstd_level,
             };
             let mut deps = vec![*job];
-            deps.extend(encoder_job);
+            deps.extend(&producers);
             let ix = ctx.add(stage, Job::EmbedDemos(params), deps, attempts, None);
             all.push(ix);
             if from == "collect" {
@@ -340,7 +350,7 @@ pub fn plan(f: &CampaignFile, files: &WorkingFiles, ctx: &mut PlanCtx) -> Vec<St
     if let Some(t) = &f.train {
         plan_train(t, c, &embedded, ctx);
     }
-    c.demos_from.clone()
+    planned
 }
 
 /// One policy per variant and the blind control, each over its encoder's embedding shards; then one offline

@@ -245,8 +245,9 @@ pub fn plan(t: &TrainSection, f: &CampaignFile, ctx: &mut PlanCtx) {
                 let Some(e) = section else { continue };
                 // the episode shards' frames, and the start's checkpoint where the campaign trains it
                 let mut deps = renders(ctx, f, v.augmentation, n as u64);
-                deps.extend(encoder_jobs(ctx, &e.name));
-                (Some(e.params()), deps, None)
+                let start = e.params();
+                deps.extend(super::compress::weights_jobs(ctx, &start));
+                (Some(start), deps, None)
             } else if v.input.reads_embeddings() {
                 let Some(e) = section else { continue };
                 let mut deps = embeds(ctx, &e.name, v.augmentation, n as u64);
@@ -447,14 +448,6 @@ fn validate_fine_tune(
         ));
     }
     Ok(())
-}
-
-/// The jobs that train encoder `name` (none for random or pretrained weights).
-fn encoder_jobs(ctx: &PlanCtx, name: &str) -> Vec<u32> {
-    ctx.jobs_of::<cacti_core::params::TrainEncoderParams>()
-        .filter(|(_, j)| j.name == name)
-        .map(|(i, _)| i)
-        .collect()
 }
 
 /// The side of the shards' frames (`[augment] resolution`).

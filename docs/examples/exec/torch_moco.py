@@ -1,0 +1,1 @@
+../../../deploy/tools/anchors/torch_moco.py
