@@ -16,6 +16,12 @@ pub enum Method {
     /// Frozen embeddings of an encoder that never saw kitchen frames (MoCo on photographs, or user-supplied
     /// pretrained weights): the paper's out-of-domain row.
     FrozenOutOfDomain,
+    /// Frozen embeddings of the ImageNet-pretrained EfficientNet-Lite0 (`weights:efficientnet-lite0`): the paper's
+    /// out-of-domain row with an internet-pretrained network, as its R3M is.
+    FrozenImageNet,
+    /// Frozen embeddings of MoCo trained on the 14 bundled photographs: out-of-domain, but no internet-scale
+    /// pretraining (the out-of-domain row until 2026-12-24), so an ablation without the paper's figure.
+    FrozenPhotos,
     /// One of the two above trained on shards rendered without randomization: the paper's no-augmentation ablation,
     /// which has no figure in its Table 1.
     NoAugmentation,
@@ -58,6 +64,10 @@ impl Method {
             Method::State => "state (paper)",
             Method::FrozenInDomain => "frozen in-domain MoCo (paper)",
             Method::FrozenOutOfDomain => "frozen out-of-domain (paper)",
+            Method::FrozenImageNet => {
+                "out-of-domain: ImageNet-pretrained EfficientNet-Lite0, frozen (paper's R3M row)"
+            }
+            Method::FrozenPhotos => "frozen MoCo on 14 bundled photographs (out-of-domain ablation)",
             Method::NoAugmentation => "no augmentation (ablation)",
             Method::FrozenRandom => "frozen random encoder (ablation)",
             Method::FineTunedMoco => {
@@ -87,12 +97,17 @@ impl Method {
     pub fn paper_row(self) -> Option<[(f64, f64); 3]> {
         match self {
             Method::State => Some([(81.2, 14.1), (83.3, 31.6), (91.3, 47.2)]),
-            Method::FrozenOutOfDomain => Some([(51.3, 9.5), (64.7, 30.4), (62.0, 33.1)]),
+            Method::FrozenOutOfDomain | Method::FrozenImageNet => {
+                Some([(51.3, 9.5), (64.7, 30.4), (62.0, 33.1)])
+            }
             Method::FrozenInDomain => Some([(88.7, 18.8), (72.1, 30.2), (75.9, 38.4)]),
             _ => None,
         }
     }
 }
+
+/// The `pretrained` of the ImageNet EfficientNet-Lite0 the workers fetch from PyPI.
+const IMAGENET_LITE0: &str = "weights:efficientnet-lite0";
 
 /// What `source_of` answers for an encoder whose training started from another's weights.
 pub const FINE_TUNED_SOURCE: &str = "fine-tuned";
@@ -124,10 +139,13 @@ pub fn method_of<'a>(p: &Value, source_of: impl Fn(&str) -> Option<&'a str>) -> 
         "embeddings" => {
             let frozen = match p["encoder"]["weights"]["kind"].as_str() {
                 Some("random") => return Method::FrozenRandom,
-                Some("pretrained") => Method::FrozenOutOfDomain,
+                Some("pretrained") => match p["encoder"]["weights"]["uri"].as_str() {
+                    Some(IMAGENET_LITE0) => Method::FrozenImageNet,
+                    _ => Method::FrozenOutOfDomain,
+                },
                 Some("trained") => match p["encoder"]["name"].as_str().and_then(source_of) {
                     Some("shards") => Method::FrozenInDomain,
-                    Some("photos") => Method::FrozenOutOfDomain,
+                    Some("photos") => Method::FrozenPhotos,
                     Some(FINE_TUNED_SOURCE) => Method::FineTunedMoco,
                     Some("state") => return Method::Supervised,
                     _ => return Method::Unknown,
@@ -180,7 +198,12 @@ mod tests {
             json!({"variant": "x", "input": "embeddings", "encoder": enc("moco", "trained")});
         assert_eq!(m(moco), Method::FrozenInDomain);
         let ood = json!({"input": "embeddings", "encoder": enc("ood", "trained")});
-        assert_eq!(m(ood), Method::FrozenOutOfDomain);
+        assert_eq!(m(ood), Method::FrozenPhotos);
+        assert!(Method::FrozenPhotos.paper_row().is_none());
+        let lite0 = json!({"input": "embeddings", "encoder": {"name": "ood", "arch": "efficientnet_lite0",
+            "weights": {"kind": "pretrained", "uri": "weights:efficientnet-lite0"}}});
+        assert_eq!(m(lite0), Method::FrozenImageNet);
+        assert_eq!(Method::FrozenImageNet.paper_row(), Method::FrozenOutOfDomain.paper_row());
         let given = json!({"input": "embeddings", "encoder": enc("given", "pretrained")});
         assert_eq!(m(given), Method::FrozenOutOfDomain);
         let plain = json!({"input": "embeddings", "encoder": enc("moco", "trained"), "augmentation": false});

@@ -49,7 +49,12 @@ fn bc_params(v: &str, l: u64) -> Value {
         |name: &str, kind: &str| json!({"name": name, "arch": "small", "weights": {"kind": kind}});
     let (input, encoder, augmentation) = match v {
         "state" => ("state", Value::Null, true),
-        "out-of-domain" => ("embeddings", enc("ood", "trained"), true),
+        "out-of-domain" => (
+            "embeddings",
+            json!({"name": "ood", "arch": "efficientnet_lite0",
+                   "weights": {"kind": "pretrained", "uri": "weights:efficientnet-lite0"}}),
+            true,
+        ),
         "in-domain" => ("embeddings", enc("moco", "trained"), true),
         "random" => ("embeddings", enc("random", "random"), true),
         _ => ("embeddings", enc("moco", "trained"), false),
@@ -268,7 +273,7 @@ fn table_has_every_variant_with_the_papers_figures() {
         [
             Method::State,
             Method::State,
-            Method::FrozenOutOfDomain,
+            Method::FrozenImageNet,
             Method::FrozenInDomain,
             Method::FrozenRandom,
             Method::NoAugmentation
