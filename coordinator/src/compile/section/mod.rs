@@ -13,6 +13,9 @@ pub mod eval;
 pub mod exec;
 pub mod train;
 
+#[cfg(test)]
+mod doc_keys;
+
 pub use augment::AugmentSection;
 pub use bench::{BenchSection, BenchStage, BenchWork, DepPattern};
 pub use collect::{CollectSection, Preset};
