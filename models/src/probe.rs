@@ -170,13 +170,28 @@ struct Ridge {
 }
 
 impl Ridge {
-    /// The standardised normal equations of `rows`, once: every penalty tried on them changes only the diagonal.
+    /// The standardised problem of `rows`, once: every penalty tried on it changes only a diagonal. With fewer
+    /// features than rows, the normal equations `Z^T Z` (features x features); otherwise the kernel `Z Z^T` (rows x
+    /// rows, the dual form: `w = Z^T (Z Z^T + a I)^-1 y`, the same solution), so a 15,000-value embedding costs
+    /// what its few thousand rows do. The products are `gemm`'s.
     fn normal_equations(
         x: &[f64],
         y: &[f64],
         dim: usize,
         targets: usize,
         rows: &[usize],
+    ) -> Normal {
+        Ridge::normal_equations_in(x, y, dim, targets, rows, dim > rows.len())
+    }
+
+    /// The same in the form asked for (`dual`: the kernel of the rows).
+    fn normal_equations_in(
+        x: &[f64],
+        y: &[f64],
+        dim: usize,
+        targets: usize,
+        rows: &[usize],
+        dual: bool,
     ) -> Normal {
         let n = rows.len() as f64;
         let mut x_mean = vec![0.0; dim];
@@ -202,47 +217,38 @@ impl Ridge {
             .iter()
             .map(|v| if *v > 1e-12 { v.sqrt() } else { 1.0 })
             .collect();
-        let mut g = vec![0.0; dim * dim];
-        let mut b = vec![0.0; dim * targets];
-        let mut z = vec![0.0; dim];
-        for &i in rows {
+        let m = rows.len();
+        let mut z = vec![0.0; m * dim];
+        let mut yc = vec![0.0; m * targets];
+        for (r, &i) in rows.iter().enumerate() {
             for j in 0..dim {
-                z[j] = (x[i * dim + j] - x_mean[j]) / x_scale[j];
+                z[r * dim + j] = (x[i * dim + j] - x_mean[j]) / x_scale[j];
             }
-            let yi = &y[i * targets..(i + 1) * targets];
-            for j in 0..dim {
-                let zj = z[j];
-                if zj == 0.0 {
-                    continue;
-                }
-                let row = &mut g[j * dim..(j + 1) * dim];
-                // the upper triangle; mirrored below
-                for (gk, zk) in row[j..].iter_mut().zip(&z[j..]) {
-                    *gk += zj * zk;
-                }
-                for (t, bt) in b[j * targets..(j + 1) * targets].iter_mut().enumerate() {
-                    *bt += zj * (yi[t] - y_mean[t]);
-                }
+            for t in 0..targets {
+                yc[r * targets + t] = y[i * targets + t] - y_mean[t];
             }
         }
-        for j in 0..dim {
-            for k in 0..j {
-                g[j * dim + k] = g[k * dim + j];
-            }
-        }
-        Normal {
-            n,
-            g,
-            b,
-            ridge: Ridge {
-                dim,
-                targets,
-                x_mean,
-                x_scale,
-                y_mean,
-                w: Vec::new(),
-            },
-        }
+        let ridge = Ridge {
+            dim,
+            targets,
+            x_mean,
+            x_scale,
+            y_mean,
+            w: Vec::new(),
+        };
+        let form = if !dual {
+            // G = Z^T Z, B = Z^T y
+            let mut g = vec![0.0; dim * dim];
+            let mut b = vec![0.0; dim * targets];
+            product(&mut g, (dim, dim, m), Mat::t(&z, dim), Mat::n(&z, dim));
+            product(&mut b, (dim, targets, m), Mat::t(&z, dim), Mat::n(&yc, targets));
+            Form::Primal { g, b }
+        } else {
+            let mut k = vec![0.0; m * m];
+            product(&mut k, (m, m, dim), Mat::n(&z, dim), Mat::t(&z, dim));
+            Form::Dual { k, z, yc }
+        };
+        Normal { n, form, ridge }
     }
 
     /// r^2 per target over `rows` (NaN where the target does not vary there).
@@ -281,23 +287,49 @@ impl Ridge {
     }
 }
 
-/// A row set's standardised Gram matrix `G` and `B = Z^T (y - mean)`, with the standardisation they were made with.
+/// A row set's standardised problem, with the standardisation it was made with.
 struct Normal {
     n: f64,
-    g: Vec<f64>,
-    b: Vec<f64>,
+    form: Form,
     ridge: Ridge,
+}
+
+/// The two ways to one ridge solution.
+enum Form {
+    /// `G = Z^T Z` (features x features) and `B = Z^T (y - mean)`.
+    Primal { g: Vec<f64>, b: Vec<f64> },
+    /// `K = Z Z^T` (rows x rows), the standardised rows `Z` and centred targets.
+    Dual {
+        k: Vec<f64>,
+        z: Vec<f64>,
+        yc: Vec<f64>,
+    },
 }
 
 impl Normal {
     /// The ridge regression with penalty `alpha` (a multiple of the rows).
     fn solve(&self, alpha: f64) -> Result<Ridge, ModelError> {
-        let d = self.ridge.dim;
-        let mut g = self.g.clone();
-        for j in 0..d {
-            g[j * d + j] += alpha * self.n;
-        }
-        let w = cholesky_solve(&mut g, d, &self.b, self.ridge.targets)?;
+        let (d, t) = (self.ridge.dim, self.ridge.targets);
+        let w = match &self.form {
+            Form::Primal { g, b } => {
+                let mut g = g.clone();
+                for j in 0..d {
+                    g[j * d + j] += alpha * self.n;
+                }
+                cholesky_solve(&mut g, d, b, t)?
+            }
+            Form::Dual { k, z, yc } => {
+                let m = yc.len() / t.max(1);
+                let mut k = k.clone();
+                for j in 0..m {
+                    k[j * m + j] += alpha * self.n;
+                }
+                let c = cholesky_solve(&mut k, m, yc, t)?;
+                let mut w = vec![0.0; d * t];
+                product(&mut w, (d, t, m), Mat::t(z, d), Mat::n(&c, t));
+                w
+            }
+        };
         Ok(Ridge {
             w,
             x_mean: self.ridge.x_mean.clone(),
@@ -308,28 +340,144 @@ impl Normal {
     }
 }
 
-/// Solves `G W = B` for a symmetric positive definite `G` (`n x n`, overwritten by its Cholesky factor) and `B`
-/// (`n x m`).
+/// A row-major matrix of `cols` columns read as it is (`n`) or transposed (`t`).
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    v: &'a [f64],
+    /// (column stride, row stride) of the matrix as read
+    strides: (isize, isize),
+}
+
+impl<'a> Mat<'a> {
+    fn n(v: &'a [f64], cols: usize) -> Mat<'a> {
+        Mat { v, strides: (1, cols as isize) }
+    }
+    fn t(v: &'a [f64], cols: usize) -> Mat<'a> {
+        Mat { v, strides: (cols as isize, 1) }
+    }
+}
+
+/// `dst (rows x cols, row-major) = a (rows x inner) * b (inner x cols)`, on the current rayon pool's threads.
+fn product(dst: &mut [f64], (rows, cols, inner): (usize, usize, usize), a: Mat, b: Mat) {
+    assert!(dst.len() >= rows * cols);
+    let span = |m: Mat, r: usize, c: usize| {
+        if r == 0 || c == 0 {
+            0
+        } else {
+            (r - 1) * m.strides.1 as usize + (c - 1) * m.strides.0 as usize + 1
+        }
+    };
+    assert!(a.v.len() >= span(a, rows, inner) && b.v.len() >= span(b, inner, cols));
+    let threads = rayon::current_num_threads();
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the three buffers hold the matrices of the sizes and strides checked just above.
+    unsafe {
+        gemm::gemm(
+            rows,
+            cols,
+            inner,
+            dst.as_mut_ptr(),
+            1,
+            cols as isize,
+            false,
+            a.v.as_ptr(),
+            a.strides.0,
+            a.strides.1,
+            b.v.as_ptr(),
+            b.strides.0,
+            b.strides.1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+/// Columns per block of the Cholesky factorisation (the trailing updates are `gemm` products).
+const BLOCK: usize = 96;
+
+/// Solves `G W = B` for a symmetric positive definite `G` (`n x n`, overwritten by its lower Cholesky factor,
+/// blocked: each block column factored, then the trailing matrix updated by one product) and `B` (`n x m`).
 fn cholesky_solve(g: &mut [f64], n: usize, b: &[f64], m: usize) -> Result<Vec<f64>, ModelError> {
-    for j in 0..n {
-        let mut d = g[j * n + j];
-        for k in 0..j {
-            d -= g[j * n + k] * g[j * n + k];
-        }
-        if d <= 0.0 || !d.is_finite() {
-            return Err(ModelError::Train(format!(
-                "the probe's normal equations are not positive definite (pivot {j}: {d})"
-            )));
-        }
-        let d = d.sqrt();
-        g[j * n + j] = d;
-        for i in j + 1..n {
-            let mut s = g[i * n + j];
-            for k in 0..j {
-                s -= g[i * n + k] * g[j * n + k];
+    assert!(g.len() >= n * n && b.len() >= n * m);
+    let mut j0 = 0;
+    while j0 < n {
+        let j1 = (j0 + BLOCK).min(n);
+        // the diagonal block
+        for j in j0..j1 {
+            let mut d = g[j * n + j];
+            for k in j0..j {
+                d -= g[j * n + k] * g[j * n + k];
             }
-            g[i * n + j] = s / d;
+            if d <= 0.0 || !d.is_finite() {
+                return Err(ModelError::Train(format!(
+                    "the probe's normal equations are not positive definite (pivot {j}: {d})"
+                )));
+            }
+            let d = d.sqrt();
+            g[j * n + j] = d;
+            for i in j + 1..j1 {
+                let mut s = g[i * n + j];
+                for k in j0..j {
+                    s -= g[i * n + k] * g[j * n + k];
+                }
+                g[i * n + j] = s / d;
+            }
         }
+        // the panel below it: L21 = A21 L11^-T
+        for i in j1..n {
+            for j in j0..j1 {
+                let mut s = g[i * n + j];
+                for k in j0..j {
+                    s -= g[i * n + k] * g[j * n + k];
+                }
+                g[i * n + j] = s / g[j * n + j];
+            }
+        }
+        // the trailing matrix: A22 -= L21 L21^T
+        if j1 < n {
+            let (rest, kb) = (n - j1, j1 - j0);
+            let threads = rayon::current_num_threads();
+            let par = if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            };
+            let base = g.as_mut_ptr();
+            // SAFETY: dst is the block rows j1.. x columns j1.., the operands rows j1.. x columns j0..j1 of the same
+            // n x n buffer: disjoint regions, each inside it.
+            unsafe {
+                gemm::gemm(
+                    rest,
+                    rest,
+                    kb,
+                    base.add(j1 * n + j1),
+                    1,
+                    n as isize,
+                    true,
+                    base.add(j1 * n + j0),
+                    1,
+                    n as isize,
+                    base.add(j1 * n + j0),
+                    n as isize,
+                    1,
+                    1.0,
+                    -1.0,
+                    false,
+                    false,
+                    false,
+                    par,
+                );
+            }
+        }
+        j0 = j1;
     }
     let mut w = b.to_vec();
     for c in 0..m {
@@ -377,6 +525,34 @@ mod tests {
             }
         }
         (x, y, ep, test)
+    }
+
+    /// The dual (kernel) form gives the primal's weights, and the blocked Cholesky (three blocks here) solves as
+    /// the definition says.
+    #[test]
+    fn the_kernel_form_and_the_blocked_factorisation_give_the_normal_equations_solution() {
+        let mut rng = Rng::new(3);
+        let (rows_n, dim, t) = (230, 250, 3);
+        let x: Vec<f64> = (0..rows_n * dim).map(|_| rng.normal()).collect();
+        let y: Vec<f64> = (0..rows_n * t).map(|_| rng.normal()).collect();
+        let rows: Vec<usize> = (0..rows_n).collect();
+        let p = Ridge::normal_equations_in(&x, &y, dim, t, &rows, false);
+        let d = Ridge::normal_equations_in(&x, &y, dim, t, &rows, true);
+        for a in [1e-3, 1e-1] {
+            let (wp, wd) = (p.solve(a).unwrap().w, d.solve(a).unwrap().w);
+            let scale = wp.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let err = wp.iter().zip(&wd).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            assert!(err <= 1e-8 * scale, "alpha {a}: max difference {err} (scale {scale})");
+            // G w = B with the penalty, checked against the unfactored matrix
+            let Form::Primal { g, b } = &p.form else { unreachable!() };
+            for i in 0..dim {
+                for c in 0..t {
+                    let lhs: f64 = (0..dim).map(|k| g[i * dim + k] * wp[k * t + c]).sum::<f64>()
+                        + a * rows_n as f64 * wp[i * t + c];
+                    assert!((lhs - b[i * t + c]).abs() <= 1e-7 * (1.0 + b[i * t + c].abs()), "row {i}");
+                }
+            }
+        }
     }
 
     #[test]
