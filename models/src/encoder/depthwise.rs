@@ -4,7 +4,7 @@
 //! where the CPU has it.
 
 use super::arch::Act;
-use super::infer::{FConv, Shape};
+use super::folded::{FConv, Shape};
 
 /// `out = act(depthwise(x) + b)` over the group; returns the output's shape. `out` grows to fit.
 pub(crate) fn depthwise_conv(c: &FConv, x: &[f32], sh: Shape, out: &mut Vec<f32>, act: Act) -> Shape {

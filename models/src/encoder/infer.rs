@@ -4,31 +4,12 @@
 
 use super::arch::{Act, ConvDesc, ConvKind, Pool, Topology, Unit};
 use super::depthwise::depthwise_conv;
+pub(crate) use super::folded::{FConv, Shape};
 use std::cell::RefCell;
 
 /// ImageNet normalisation of 0-1 RGB.
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
-
-/// A conv with its batch norm folded in: `w` is `[k, k, cin] x cout` row-major (the im2col order), or for a
-/// depthwise conv `[k, k] x c`; `b` the bias.
-#[derive(Clone, Debug)]
-pub(crate) struct FConv {
-    pub kind: ConvKind,
-    pub k: usize,
-    pub stride: usize,
-    pub pad: usize,
-    pub pad_end: usize,
-    pub cin: usize,
-    pub cout: usize,
-    pub w: Vec<f32>,
-    pub b: Vec<f32>,
-    /// a 3x3 stride-1 conv with channels in blocks of 16: Winograd applies
-    pub wino: bool,
-    /// its F(2x2, 3x3) and F(4x4, 3x3) weights, made on first use
-    pub wino2: std::sync::OnceLock<Vec<f32>>,
-    pub wino4: std::sync::OnceLock<Vec<f32>>,
-}
 
 #[derive(Clone, Debug)]
 pub(crate) enum FUnit {
@@ -305,11 +286,6 @@ fn grid_pool(x: &[f32], h: usize, w: usize, c: usize, cells: usize, out: &mut [f
     }
 }
 
-impl FConv {
-    pub(crate) fn out_side(&self, n: usize) -> usize {
-        (n + self.pad + self.pad_end - self.k) / self.stride + 1
-    }
-}
 
 
 /// One image's NHWC map `[h, w, c]` -> per channel the expected pixel centre under the softmax over positions,
@@ -399,14 +375,6 @@ fn patchify_u8(
         h: oh,
         w: ow,
     }
-}
-
-/// A group of `g` NHWC images of `h x w`.
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct Shape {
-    pub g: usize,
-    pub h: usize,
-    pub w: usize,
 }
 
 /// Per-thread buffers of the forward pass; they grow to the largest size seen and stay.

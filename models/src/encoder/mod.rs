@@ -19,6 +19,7 @@
 mod arch;
 mod augment;
 mod depthwise;
+mod folded;
 mod infer;
 mod moco;
 mod photos;
