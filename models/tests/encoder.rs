@@ -9,28 +9,8 @@ use std::collections::HashMap;
 /// terms per output, through up to 18 layers).
 const TOL: f64 = 1e-4;
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
-    }
-    fn sym(&mut self) -> f64 {
-        2.0 * self.next() - 1.0
-    }
-}
-
-fn frames(n: usize, h: usize, w: usize, seed: u64) -> Vec<u8> {
-    let mut r = Rng(seed);
-    (0..n * h * w * 3)
-        .map(|_| (r.next() * 256.0) as u8)
-        .collect()
-}
-
-type Tensors = Vec<(String, Vec<usize>, Vec<f32>)>;
+mod common;
+use common::{Rng, Tensors, frames};
 
 /// A torchvision-layout ResNet-18 state dict with non-trivial batch-norm statistics, plus `fc.*`.
 fn torchvision_resnet18(seed: u64) -> Tensors {

@@ -7,19 +7,8 @@ use cacti_models::encoder::{Arch, Encoder, Pool, photo_thumbnails};
 use safetensors::{Dtype, tensor::TensorView};
 use std::collections::HashMap;
 
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
-    }
-    fn sym(&mut self) -> f64 {
-        2.0 * self.next() - 1.0
-    }
-}
+mod common;
+use common::{Rng, Tensors, frames};
 
 /// (repeats, kernel, first stride, expansion, output channels) after the 32-channel stem.
 const STAGES: [(usize, usize, usize, usize, usize); 7] = [
@@ -31,8 +20,6 @@ const STAGES: [(usize, usize, usize, usize, usize); 7] = [
     (4, 5, 2, 6, 192),
     (1, 3, 1, 6, 320),
 ];
-
-type Tensors = Vec<(String, Vec<usize>, Vec<f32>)>;
 
 /// A state dict in the wheel's names with seeded values (batch-norm statistics away from the identity), `_fc`.
 fn lite0_checkpoint(seed: u64) -> Tensors {
@@ -89,10 +76,6 @@ fn write(t: &Tensors) -> Vec<u8> {
     safetensors::serialize(views, None).unwrap()
 }
 
-fn frames(n: usize, h: usize, w: usize, seed: u64) -> Vec<u8> {
-    let mut r = Rng(seed);
-    (0..n * h * w * 3).map(|_| (r.next() * 256.0) as u8).collect()
-}
 
 // ---- naive reference: NCHW, f64, batch norm unfolded, padding as the PyTorch package's ----
 

@@ -365,9 +365,8 @@ fn patchify_u8(
             }
         }
         let dst = &mut out[r0 * c.cout..r1 * c.cout];
-        prefill(dst, &c.b, None);
-        matmul(dst, col, &c.w, m, kdim, c.cout, true, par);
-        relu_inplace(dst);
+        matmul(dst, col, &c.w, m, kdim, c.cout, false, par);
+        finish(dst, &c.b, None, Some(Act::Relu));
         r0 = r1;
     }
     Shape {
@@ -489,29 +488,7 @@ fn finish(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>, act: Option<Act>
     }
 }
 
-fn prefill(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>) {
-    let n = b.len();
-    match residual {
-        Some(r) => {
-            for (row, rr) in dst.chunks_exact_mut(n).zip(r.chunks_exact(n)) {
-                for ((d, bv), rv) in row.iter_mut().zip(b).zip(rr) {
-                    *d = bv + rv;
-                }
-            }
-        }
-        None => {
-            for row in dst.chunks_exact_mut(n) {
-                row.copy_from_slice(b);
-            }
-        }
-    }
-}
 
-fn relu_inplace(v: &mut [f32]) {
-    for x in v.iter_mut() {
-        *x = x.max(0.0);
-    }
-}
 
 /// `dst (m x n) (+)= lhs (m x k) * rhs (k x n)`, all row-major.
 #[allow(clippy::too_many_arguments)]
