@@ -461,8 +461,24 @@ fn conv(
     }
 }
 
-/// One pass over a product's rows: `act(v + b (+ residual))`.
+/// One pass over a product's rows: `act(v + b (+ residual))`, compiled for AVX-512 where the CPU has it.
 fn finish(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>, act: Option<Act>) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        return unsafe { finish_avx512(dst, b, residual, act) };
+    }
+    finish_rows(dst, b, residual, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn finish_avx512(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>, act: Option<Act>) {
+    finish_rows(dst, b, residual, act)
+}
+
+#[inline(always)]
+fn finish_rows(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>, act: Option<Act>) {
     let n = b.len();
     let hi = match act {
         None => f32::INFINITY,
