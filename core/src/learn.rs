@@ -34,6 +34,11 @@ pub struct BcConfig {
     /// default) adds none.
     #[serde(skip_serializing_if = "is_zero")]
     pub state_noise: f64,
+    /// The probability that a training row's embedding inputs are all set to their training mean (their
+    /// standardized zero), visual variants only: modality dropout, so the policy keeps what the context and the
+    /// proprioception alone give it and leans on the cameras only where they add to it. 0 (the default) drops none.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub camera_dropout: f64,
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -54,6 +59,7 @@ impl Default for BcConfig {
             buffer_mb: 2048,
             log_sigma_init: -1.0,
             embedding_noise: 0.0,
+            camera_dropout: 0.0,
             state_noise: 0.0,
         }
     }
@@ -101,6 +107,9 @@ impl BcConfig {
         }
         if !(0.0..=10.0).contains(&self.state_noise) {
             return bad("state_noise", "must be in [0, 10]");
+        }
+        if !(0.0..1.0).contains(&self.camera_dropout) {
+            return bad("camera_dropout", "must be in [0, 1): the probability a row's embeddings are dropped");
         }
         Ok(())
     }

@@ -302,6 +302,31 @@ mod tests {
         assert!(bad.validate().unwrap_err().0 == "state_noise");
     }
 
+    /// Camera dropout touches only the embedding columns: with none marked it changes nothing; with every input
+    /// marked and dropped half the time, the fit is worse than without; a probability of 1 or more is refused.
+    #[test]
+    fn camera_dropout_drops_only_the_embeddings() {
+        let quick = BcConfig { epochs: 8, ..cfg() };
+        let dropping = BcConfig {
+            camera_dropout: 0.5,
+            ..quick.clone()
+        };
+        let fit = |c: &BcConfig, src: &Embedded| {
+            train_bc(c, IN, ACT, src, 1, BTreeMap::new(), &mut |_| true).unwrap()
+        };
+        let plain = fit(&quick, &Embedded(synthetic(), 0, 0));
+        let same = fit(&dropping, &Embedded(synthetic(), 0, IN));
+        assert_eq!(same.val_curve, plain.val_curve);
+        let p = *plain.val_curve.last().unwrap();
+        let d = *fit(&dropping, &Embedded(synthetic(), IN, 0)).val_curve.last().unwrap();
+        assert!(d > 1.2 * p, "validation MSE {d} with dropout against {p} without");
+        let bad = BcConfig {
+            camera_dropout: 1.0,
+            ..quick
+        };
+        assert!(bad.validate().unwrap_err().0 == "camera_dropout");
+    }
+
     #[test]
     fn streaming_beyond_the_budget_matches_in_memory_quality() {
         // 1 MiB holds 16,384 rows of 16 floats: 24,000 rows do not fit and are streamed in windows

@@ -164,6 +164,12 @@ pub fn train_bc_on(
     .into_iter()
     .filter(|(r, sd)| *sd > 0.0 && !r.is_empty())
     .collect();
+    // the columns a row's camera dropout zeroes (standardized: their training mean)
+    let dropped = if cfg.camera_dropout > 0.0 {
+        clip(src.embedding_columns())
+    } else {
+        0..0
+    };
     let (mut params, shapes) = init_mlp(cfg, in_dim, act_dim, &mut rng);
     let mut opt = FusedAdamW::new(&params, cfg.weight_decay);
     let n_layers = cfg.hidden.len() + 1;
@@ -226,6 +232,9 @@ pub fn train_bc_on(
                         for v in &mut bx[row + cols.start..row + cols.end] {
                             *v += (sd * noise_rng.normal()) as f32;
                         }
+                    }
+                    if !dropped.is_empty() && noise_rng.uniform() < cfg.camera_dropout {
+                        bx[row + dropped.start..row + dropped.end].fill(0.0);
                     }
                 }
                 let n = chunk.len();
