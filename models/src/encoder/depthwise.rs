@@ -165,7 +165,7 @@ mod tests {
     use super::*;
     use crate::encoder::arch::ConvKind;
 
-    /// The depthwise kernel against candle's grouped conv (`groups = c`, one conv per channel), 3x3 and 5x5,
+    /// The depthwise kernel (the path this CPU takes, and the portable one) against candle's grouped conv (`groups = c`, one conv per channel), 3x3 and 5x5,
     /// strides 1 and 2, TensorFlow's asymmetric "same" padding (candle's padding is symmetric: the input is
     /// padded first), square and non-square maps, with the bias and ReLU6 after it.
     #[test]
@@ -246,6 +246,15 @@ mod tests {
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0f32, f32::max);
             assert!(err <= 1e-4, "k {k} stride {stride} {h}x{w}: max error {err}");
+            // the portable path (what a CPU without AVX-512 runs) agrees too
+            let mut plain = vec![0.0; want.len()];
+            per_pixel(&conv, &x, Shape { g, h, w }, (oh, ow), &mut plain, 6.0);
+            let err = want
+                .iter()
+                .zip(&plain)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(err <= 1e-4, "per-pixel path, k {k} stride {stride} {h}x{w}: max error {err}");
         }
     }
 }
