@@ -109,7 +109,10 @@ impl BcConfig {
             return bad("state_noise", "must be in [0, 10]");
         }
         if !(0.0..1.0).contains(&self.camera_dropout) {
-            return bad("camera_dropout", "must be in [0, 1): the probability a row's embeddings are dropped");
+            return bad(
+                "camera_dropout",
+                "must be in [0, 1): the probability a row's embeddings are dropped",
+            );
         }
         Ok(())
     }

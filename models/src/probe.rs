@@ -241,7 +241,12 @@ impl Ridge {
             let mut g = vec![0.0; dim * dim];
             let mut b = vec![0.0; dim * targets];
             product(&mut g, (dim, dim, m), Mat::t(&z, dim), Mat::n(&z, dim));
-            product(&mut b, (dim, targets, m), Mat::t(&z, dim), Mat::n(&yc, targets));
+            product(
+                &mut b,
+                (dim, targets, m),
+                Mat::t(&z, dim),
+                Mat::n(&yc, targets),
+            );
             Form::Primal { g, b }
         } else {
             let mut k = vec![0.0; m * m];
@@ -350,10 +355,16 @@ struct Mat<'a> {
 
 impl<'a> Mat<'a> {
     fn n(v: &'a [f64], cols: usize) -> Mat<'a> {
-        Mat { v, strides: (1, cols as isize) }
+        Mat {
+            v,
+            strides: (1, cols as isize),
+        }
     }
     fn t(v: &'a [f64], cols: usize) -> Mat<'a> {
-        Mat { v, strides: (cols as isize, 1) }
+        Mat {
+            v,
+            strides: (cols as isize, 1),
+        }
     }
 }
 
@@ -541,15 +552,29 @@ mod tests {
         for a in [1e-3, 1e-1] {
             let (wp, wd) = (p.solve(a).unwrap().w, d.solve(a).unwrap().w);
             let scale = wp.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            let err = wp.iter().zip(&wd).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-            assert!(err <= 1e-8 * scale, "alpha {a}: max difference {err} (scale {scale})");
+            let err = wp
+                .iter()
+                .zip(&wd)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                err <= 1e-8 * scale,
+                "alpha {a}: max difference {err} (scale {scale})"
+            );
             // G w = B with the penalty, checked against the unfactored matrix
-            let Form::Primal { g, b } = &p.form else { unreachable!() };
+            let Form::Primal { g, b } = &p.form else {
+                unreachable!()
+            };
             for i in 0..dim {
                 for c in 0..t {
-                    let lhs: f64 = (0..dim).map(|k| g[i * dim + k] * wp[k * t + c]).sum::<f64>()
+                    let lhs: f64 = (0..dim)
+                        .map(|k| g[i * dim + k] * wp[k * t + c])
+                        .sum::<f64>()
                         + a * rows_n as f64 * wp[i * t + c];
-                    assert!((lhs - b[i * t + c]).abs() <= 1e-7 * (1.0 + b[i * t + c].abs()), "row {i}");
+                    assert!(
+                        (lhs - b[i * t + c]).abs() <= 1e-7 * (1.0 + b[i * t + c].abs()),
+                        "row {i}"
+                    );
                 }
             }
         }

@@ -310,7 +310,9 @@ fn lite0_fps(
     let mut r = [0.0; 2];
     for (slot, res) in r.iter_mut().zip([128usize, 224]) {
         *slot = embed_fps(&enc, res, seconds)?;
-        println!("efficientnet_lite0 ({what}, last block, batch {LITE0_BATCH}) {res}x{res}: {slot:8.1} frames/s");
+        println!(
+            "efficientnet_lite0 ({what}, last block, batch {LITE0_BATCH}) {res}x{res}: {slot:8.1} frames/s"
+        );
     }
     Ok((r[0], r[1], used))
 }

@@ -318,8 +318,14 @@ mod tests {
         let same = fit(&dropping, &Embedded(synthetic(), 0, IN));
         assert_eq!(same.val_curve, plain.val_curve);
         let p = *plain.val_curve.last().unwrap();
-        let d = *fit(&dropping, &Embedded(synthetic(), IN, 0)).val_curve.last().unwrap();
-        assert!(d > 1.2 * p, "validation MSE {d} with dropout against {p} without");
+        let d = *fit(&dropping, &Embedded(synthetic(), IN, 0))
+            .val_curve
+            .last()
+            .unwrap();
+        assert!(
+            d > 1.2 * p,
+            "validation MSE {d} with dropout against {p} without"
+        );
         let bad = BcConfig {
             camera_dropout: 1.0,
             ..quick

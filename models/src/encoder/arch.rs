@@ -65,7 +65,6 @@ pub(crate) struct ConvDesc {
     pub first: usize,
 }
 
-
 #[derive(Clone, Debug)]
 pub(crate) enum Unit {
     /// conv + bn + ReLU
@@ -140,7 +139,8 @@ impl Builder {
             ConvKind::Dense => cin,
             ConvKind::Depthwise => 1,
         };
-        self.spec.push((conv.to_string(), vec![cout, per_out, k, k]));
+        self.spec
+            .push((conv.to_string(), vec![cout, per_out, k, k]));
         for s in BN_SUFFIXES {
             self.spec.push((format!("{bn}.{s}"), vec![cout]));
         }
@@ -208,8 +208,17 @@ fn lite0_topology() -> Topology {
             let p = format!("_blocks.{}", units.len());
             let s = if r == 0 { stride } else { 1 };
             let mid = cin * e;
-            let expand = (e != 1)
-                .then(|| b.same(Dense, &format!("{p}._expand_conv.weight"), &format!("{p}._bn0"), cin, mid, 1, 1));
+            let expand = (e != 1).then(|| {
+                b.same(
+                    Dense,
+                    &format!("{p}._expand_conv.weight"),
+                    &format!("{p}._bn0"),
+                    cin,
+                    mid,
+                    1,
+                    1,
+                )
+            });
             let depthwise = b.same(
                 Depthwise,
                 &format!("{p}._depthwise_conv.weight"),
@@ -219,8 +228,15 @@ fn lite0_topology() -> Topology {
                 k,
                 s,
             );
-            let project =
-                b.same(Dense, &format!("{p}._project_conv.weight"), &format!("{p}._bn2"), mid, cout, 1, 1);
+            let project = b.same(
+                Dense,
+                &format!("{p}._project_conv.weight"),
+                &format!("{p}._bn2"),
+                mid,
+                cout,
+                1,
+                1,
+            );
             units.push(Unit::MbConv {
                 expand,
                 depthwise,
@@ -230,7 +246,15 @@ fn lite0_topology() -> Topology {
             cin = cout;
         }
     }
-    units.push(Unit::Plain(b.same(Dense, "_conv_head.weight", "_bn1", cin, 1280, 1, 1)));
+    units.push(Unit::Plain(b.same(
+        Dense,
+        "_conv_head.weight",
+        "_bn1",
+        cin,
+        1280,
+        1,
+        1,
+    )));
     Topology {
         stem,
         maxpool: false,
@@ -455,11 +479,23 @@ mod tests {
         let t = Arch::EfficientnetLite0.topology();
         assert_eq!(t.spec.len() + 49 + 2, 296);
         assert_eq!(t.units.len(), 17);
-        let expansions = t.spec.iter().filter(|(n, _)| n.ends_with("_expand_conv.weight")).count();
+        let expansions = t
+            .spec
+            .iter()
+            .filter(|(n, _)| n.ends_with("_expand_conv.weight"))
+            .count();
         assert_eq!(expansions, 15);
-        let head = t.spec.iter().find(|(n, _)| n == "_conv_head.weight").expect("head");
+        let head = t
+            .spec
+            .iter()
+            .find(|(n, _)| n == "_conv_head.weight")
+            .expect("head");
         assert_eq!(head.1, vec![1280, 320, 1, 1]);
-        let dw = t.spec.iter().find(|(n, _)| n == "_blocks.15._depthwise_conv.weight").expect("dw");
+        let dw = t
+            .spec
+            .iter()
+            .find(|(n, _)| n == "_blocks.15._depthwise_conv.weight")
+            .expect("dw");
         assert_eq!(dw.1, vec![1152, 1, 3, 3]);
     }
 }

@@ -7,13 +7,23 @@ use super::arch::Act;
 use super::folded::{FConv, Shape};
 
 /// `out = act(depthwise(x) + b)` over the group; returns the output's shape. `out` grows to fit.
-pub(crate) fn depthwise_conv(c: &FConv, x: &[f32], sh: Shape, out: &mut Vec<f32>, act: Act) -> Shape {
+pub(crate) fn depthwise_conv(
+    c: &FConv,
+    x: &[f32],
+    sh: Shape,
+    out: &mut Vec<f32>,
+    act: Act,
+) -> Shape {
     let (oh, ow) = (c.out_side(sh.h), c.out_side(sh.w));
     let n = sh.g * oh * ow * c.cout;
     if out.len() < n {
         out.resize(n, 0.0);
     }
-    assert!(x.len() >= sh.g * sh.h * sh.w * c.cin && c.w.len() == c.k * c.k * c.cout && c.b.len() == c.cout);
+    assert!(
+        x.len() >= sh.g * sh.h * sh.w * c.cin
+            && c.w.len() == c.k * c.k * c.cout
+            && c.b.len() == c.cout
+    );
     let hi = match act {
         Act::Relu => f32::INFINITY,
         Act::Relu6 => 6.0,
@@ -23,21 +33,40 @@ pub(crate) fn depthwise_conv(c: &FConv, x: &[f32], sh: Shape, out: &mut Vec<f32>
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F (checked just above); the buffers' sizes are asserted above.
             unsafe { avx512::run(c, x, sh, (oh, ow), out, hi) };
-            return Shape { g: sh.g, h: oh, w: ow };
+            return Shape {
+                g: sh.g,
+                h: oh,
+                w: ow,
+            };
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
             unsafe { per_pixel_avx2(c, x, sh, (oh, ow), out, hi) };
-            return Shape { g: sh.g, h: oh, w: ow };
+            return Shape {
+                g: sh.g,
+                h: oh,
+                w: ow,
+            };
         }
     }
     per_pixel(c, x, sh, (oh, ow), out, hi);
-    Shape { g: sh.g, h: oh, w: ow }
+    Shape {
+        g: sh.g,
+        h: oh,
+        w: ow,
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn per_pixel_avx2(c: &FConv, x: &[f32], sh: Shape, o: (usize, usize), out: &mut [f32], hi: f32) {
+unsafe fn per_pixel_avx2(
+    c: &FConv,
+    x: &[f32],
+    sh: Shape,
+    o: (usize, usize),
+    out: &mut [f32],
+    hi: f32,
+) {
     per_pixel(c, x, sh, o, out, hi)
 }
 
@@ -95,7 +124,14 @@ mod avx512 {
     /// The CPU has AVX-512F; `x` holds the group's input, `out` its output, `c.w` and `c.b` the conv's
     /// `k * k * c` weights and `c` biases.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn run(c: &FConv, x: &[f32], sh: Shape, (oh, ow): (usize, usize), out: &mut [f32], hi: f32) {
+    pub(super) unsafe fn run(
+        c: &FConv,
+        x: &[f32],
+        sh: Shape,
+        (oh, ow): (usize, usize),
+        out: &mut [f32],
+        hi: f32,
+    ) {
         // SAFETY: the caller's contract; every offset below stays inside the buffers it names (the input's
         // columns and rows are checked against the map, the channels masked past the last)
         unsafe { run_in(c, x, sh, (oh, ow), out, hi) }
@@ -103,7 +139,14 @@ mod avx512 {
 
     #[target_feature(enable = "avx512f")]
     #[allow(unsafe_op_in_unsafe_fn)]
-    unsafe fn run_in(c: &FConv, x: &[f32], sh: Shape, (oh, ow): (usize, usize), out: &mut [f32], hi: f32) {
+    unsafe fn run_in(
+        c: &FConv,
+        x: &[f32],
+        sh: Shape,
+        (oh, ow): (usize, usize),
+        out: &mut [f32],
+        hi: f32,
+    ) {
         let ch = c.cout;
         let (k, s) = (c.k, c.stride);
         let (h, w) = (sh.h as isize, sh.w as isize);
@@ -113,7 +156,11 @@ mod avx512 {
             let xi = xp.add(img * sh.h * sh.w * ch);
             let oi = op.add(img * oh * ow * ch);
             for c0 in (0..ch).step_by(16) {
-                let m: __mmask16 = if ch - c0 >= 16 { 0xffff } else { (1u16 << (ch - c0)) - 1 };
+                let m: __mmask16 = if ch - c0 >= 16 {
+                    0xffff
+                } else {
+                    (1u16 << (ch - c0)) - 1
+                };
                 let bias = _mm512_maskz_loadu_ps(m, c.b.as_ptr().add(c0));
                 for oy in 0..oh {
                     let iy0 = (oy * s) as isize - c.pad as isize;
@@ -141,7 +188,8 @@ mod avx512 {
                                     for (q, a) in acc.iter_mut().enumerate().take(p) {
                                         let ix = ix0 + (q * s + kx) as isize;
                                         if ix >= 0 && ix < w {
-                                            let xv = _mm512_maskz_loadu_ps(m, row.add(ix as usize * ch));
+                                            let xv =
+                                                _mm512_maskz_loadu_ps(m, row.add(ix as usize * ch));
                                             *a = _mm512_fmadd_ps(xv, wv, *a);
                                         }
                                     }
@@ -245,7 +293,10 @@ mod tests {
                 .zip(&out[..want.len()])
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0f32, f32::max);
-            assert!(err <= 1e-4, "k {k} stride {stride} {h}x{w}: max error {err}");
+            assert!(
+                err <= 1e-4,
+                "k {k} stride {stride} {h}x{w}: max error {err}"
+            );
             // the portable path (what a CPU without AVX-512 runs) agrees too
             let mut plain = vec![0.0; want.len()];
             per_pixel(&conv, &x, Shape { g, h, w }, (oh, ow), &mut plain, 6.0);
@@ -254,7 +305,10 @@ mod tests {
                 .zip(&plain)
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0f32, f32::max);
-            assert!(err <= 1e-4, "per-pixel path, k {k} stride {stride} {h}x{w}: max error {err}");
+            assert!(
+                err <= 1e-4,
+                "per-pixel path, k {k} stride {stride} {h}x{w}: max error {err}"
+            );
         }
     }
 }

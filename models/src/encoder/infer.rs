@@ -119,7 +119,13 @@ fn fold(c: &ConvDesc, params: &[Vec<f32>], eps: f32) -> FConv {
 
 impl FNet {
     /// The network up to unit `layer` (1: the stem alone), read out with `pool` into `dim` values.
-    pub fn build(topo: &Topology, params: &[Vec<f32>], layer: usize, pool: Pool, dim: usize) -> FNet {
+    pub fn build(
+        topo: &Topology,
+        params: &[Vec<f32>],
+        layer: usize,
+        pool: Pool,
+        dim: usize,
+    ) -> FNet {
         let eps = topo.bn_eps;
         let f = |c: &ConvDesc| fold(c, params, eps);
         let units = topo
@@ -286,8 +292,6 @@ fn grid_pool(x: &[f32], h: usize, w: usize, c: usize, cells: usize, out: &mut [f
     }
 }
 
-
-
 /// One image's NHWC map `[h, w, c]` -> per channel the expected pixel centre under the softmax over positions,
 /// x in `out[..c]` and y in `out[c..]`, both in [-1, 1]; `acc` (2c floats) holds each channel's max, then its sum.
 fn spatial_softmax(x: &[f32], h: usize, w: usize, c: usize, out: &mut [f32], acc: &mut [f32]) {
@@ -451,7 +455,12 @@ fn conv(
             &s.col[..m * kdim]
         };
         matmul(dst, lhs, &c.w, m, kdim, c.cout, false, par);
-        finish(dst, &c.b, residual.map(|r| &r[r0 * c.cout..r1 * c.cout]), act);
+        finish(
+            dst,
+            &c.b,
+            residual.map(|r| &r[r0 * c.cout..r1 * c.cout]),
+            act,
+        );
         r0 = r1;
     }
     Shape {
@@ -485,7 +494,11 @@ fn finish_rows(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>, act: Option
         Some(Act::Relu) => f32::INFINITY,
         Some(Act::Relu6) => 6.0,
     };
-    let lo = if act.is_some() { 0.0 } else { f32::NEG_INFINITY };
+    let lo = if act.is_some() {
+        0.0
+    } else {
+        f32::NEG_INFINITY
+    };
     match residual {
         Some(r) => {
             for (row, rr) in dst.chunks_exact_mut(n).zip(r.chunks_exact(n)) {
@@ -503,8 +516,6 @@ fn finish_rows(dst: &mut [f32], b: &[f32], residual: Option<&[f32]>, act: Option
         }
     }
 }
-
-
 
 /// `dst (m x n) (+)= lhs (m x k) * rhs (k x n)`, all row-major.
 #[allow(clippy::too_many_arguments)]
@@ -968,7 +979,16 @@ mod tests {
         let mut s = Scratch::default();
         let par = gemm::Parallelism::None;
         let mut want = Vec::new();
-        conv(&c, &x, sh, &mut want, Some(&res), Some(Act::Relu), &mut s, par);
+        conv(
+            &c,
+            &x,
+            sh,
+            &mut want,
+            Some(&res),
+            Some(Act::Relu),
+            &mut s,
+            par,
+        );
         c.wino = true;
         let u2 = winograd_weights(&c.w, cin, cout, &G2);
         let u4 = winograd_weights(&c.w, cin, cout, &G4);

@@ -387,7 +387,9 @@ impl Encoder {
             // groups of consecutive frames, one rayon task each, single-threaded inside: large enough that the
             // last layers' products have ~256 rows, small enough that the first layers stay near the caches
             let last = (h / 32).max(1) * (w / 32).max(1);
-            let g = group_rows(self.arch).div_ceil(last).clamp(1, n.div_ceil(threads));
+            let g = group_rows(self.arch)
+                .div_ceil(last)
+                .clamp(1, n.div_ceil(threads));
             frames
                 .par_chunks(g * fb)
                 .zip(out.par_chunks_mut(g * dim))

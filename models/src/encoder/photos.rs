@@ -188,7 +188,12 @@ pub fn photo_thumbnails(res: usize) -> Result<(Vec<&'static str>, Vec<u8>), Mode
     let mut images = vec![0u8; ph.len() * fb];
     for (p, out) in ph.iter().zip(images.chunks_exact_mut(fb)) {
         let side = p.h.min(p.w) as f64;
-        let rect = ((p.w as f64 - side) / 2.0, (p.h as f64 - side) / 2.0, side, side);
+        let rect = (
+            (p.w as f64 - side) / 2.0,
+            (p.h as f64 - side) / 2.0,
+            side,
+            side,
+        );
         crop_resize_u8(&p.rgb, p.h, p.w, rect, res, false, out);
     }
     Ok((PHOTOS.iter().map(|(n, _)| *n).collect(), images))

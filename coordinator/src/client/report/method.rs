@@ -67,7 +67,9 @@ impl Method {
             Method::FrozenImageNet => {
                 "out-of-domain: ImageNet-pretrained EfficientNet-Lite0, frozen (paper's R3M row)"
             }
-            Method::FrozenPhotos => "frozen MoCo on 14 bundled photographs (out-of-domain ablation)",
+            Method::FrozenPhotos => {
+                "frozen MoCo on 14 bundled photographs (out-of-domain ablation)"
+            }
             Method::NoAugmentation => "no augmentation (ablation)",
             Method::FrozenRandom => "frozen random encoder (ablation)",
             Method::FineTunedMoco => {
@@ -203,7 +205,10 @@ mod tests {
         let lite0 = json!({"input": "embeddings", "encoder": {"name": "ood", "arch": "efficientnet_lite0",
             "weights": {"kind": "pretrained", "uri": "weights:efficientnet-lite0"}}});
         assert_eq!(m(lite0), Method::FrozenImageNet);
-        assert_eq!(Method::FrozenImageNet.paper_row(), Method::FrozenOutOfDomain.paper_row());
+        assert_eq!(
+            Method::FrozenImageNet.paper_row(),
+            Method::FrozenOutOfDomain.paper_row()
+        );
         let given = json!({"input": "embeddings", "encoder": enc("given", "pretrained")});
         assert_eq!(m(given), Method::FrozenOutOfDomain);
         let plain = json!({"input": "embeddings", "encoder": enc("moco", "trained"), "augmentation": false});
