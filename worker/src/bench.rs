@@ -288,13 +288,7 @@ fn lite0_fps(
     use cacti_models::encoder::{Arch, Encoder, Pool};
     let arch = Arch::EfficientnetLite0;
     let file = weights.or_else(|| {
-        std::env::var_os(cacti_core::params::WEIGHTS_DIR_ENV)
-            .map(std::path::PathBuf::from)
-            .or_else(|| {
-                std::env::var_os("HOME")
-                    .map(|h| std::path::PathBuf::from(h).join(".cache/cacti/weights"))
-            })
-            .map(|d| d.join("efficientnet-lite0.safetensors"))
+        cacti_core::params::weights_dir().map(|d| d.join("efficientnet-lite0.safetensors"))
     });
     let (enc, what, used) = match file.as_ref().and_then(|f| std::fs::read(f).ok()) {
         Some(b) => (

@@ -203,6 +203,17 @@ pub const NAMED_WEIGHTS: [(&str, &str, Arch); 1] = [(
 /// The environment variable naming the workers' weights directory (default `$HOME/.cache/cacti/weights`).
 pub const WEIGHTS_DIR_ENV: &str = "CACTI_WEIGHTS_DIR";
 
+/// The workers' weights directory: `CACTI_WEIGHTS_DIR`, else `$HOME/.cache/cacti/weights`; `None` when neither is
+/// set.
+pub fn weights_dir() -> Option<std::path::PathBuf> {
+    std::env::var_os(WEIGHTS_DIR_ENV)
+        .map(std::path::PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("HOME")
+                .map(|h| std::path::PathBuf::from(h).join(".cache/cacti/weights"))
+        })
+}
+
 /// The named checkpoint a `weights:<name>` URL means, `None` for other URLs; an unknown name is an error
 /// listing the known ones.
 pub fn named_weights(uri: &str) -> Option<Result<(&'static str, Arch), String>> {

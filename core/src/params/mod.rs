@@ -21,7 +21,7 @@ pub use bench::{BenchParams, BenchWork};
 pub use embed::{Dtype, EmbedParams};
 pub use encoder::{
     Arch, EXEC_WEIGHTS_SCHEME, EncoderParams, NAMED_WEIGHTS, NAMED_WEIGHTS_SCHEME, Pool, Source,
-    TrainEncoderParams, WEIGHTS_DIR_ENV, WeightsParams, exec_weights, named_weights,
+    TrainEncoderParams, WEIGHTS_DIR_ENV, WeightsParams, exec_weights, named_weights, weights_dir,
 };
 pub use eval::{EvalParams, Pair, Split};
 pub use exec::{EXIT_PERMANENT, ExecCommand, ExecParams, FileRef};

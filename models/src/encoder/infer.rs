@@ -415,9 +415,13 @@ fn conv(
     par: gemm::Parallelism,
 ) -> Shape {
     debug_assert_eq!(c.kind, ConvKind::Dense);
+    // the Winograd kernels apply ReLU or nothing; a ReLU6 conv takes the im2col path
     let relu = act.is_some();
-    debug_assert!(!c.wino || act != Some(Act::Relu6));
-    let mode = if c.wino { winograd_mode() } else { 0 };
+    let mode = if c.wino && act != Some(Act::Relu6) {
+        winograd_mode()
+    } else {
+        0
+    };
     if mode == 4 && sh.g * sh.h.div_ceil(4) * sh.w.div_ceil(4) >= f4_min_tiles() {
         let u = c
             .wino4

@@ -110,11 +110,6 @@ impl Encoder {
         Ok(self)
     }
 
-    /// The unit read out and its pool.
-    pub fn readout(&self) -> (usize, Pool) {
-        (self.layer, self.pool)
-    }
-
     /// Whether it reads out its architecture's last unit with its own pool.
     pub fn default_readout(&self) -> bool {
         (self.layer, self.pool) == (self.arch.units(), self.arch.default_pool())

@@ -112,14 +112,9 @@ pub fn load_encoder(enc: &EncoderParams, inputs: &[InputFile]) -> Result<Encoder
 /// The bytes of a `weights:<name>` checkpoint from the worker's weights directory.
 fn named_weights_bytes(uri: &str, file: &str) -> Result<Vec<u8>, JobError> {
     use cacti_core::params::WEIGHTS_DIR_ENV;
-    let dir = match std::env::var_os(WEIGHTS_DIR_ENV) {
-        Some(d) => std::path::PathBuf::from(d),
-        None => std::env::var_os("HOME")
-            .map(|h| std::path::PathBuf::from(h).join(".cache/cacti/weights"))
-            .ok_or_else(|| {
-                JobError::Fatal(format!("{uri}: neither {WEIGHTS_DIR_ENV} nor HOME is set"))
-            })?,
-    };
+    let dir = cacti_core::params::weights_dir().ok_or_else(|| {
+        JobError::Fatal(format!("{uri}: neither {WEIGHTS_DIR_ENV} nor HOME is set"))
+    })?;
     let path = dir.join(file);
     std::fs::read(&path).map_err(|e| {
         JobError::Fatal(format!(
